@@ -1,0 +1,37 @@
+# Quick start: `make demo` runs the simulated landing end to end; `make test` runs the suite.
+# Each target installs what it needs: the system library Open3D loads (libusb-1.0-0),
+# a virtualenv in .venv and the package with its extras.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.lorna-installed
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+
+.PHONY: demo test lint bench sysdeps install clean
+
+sysdeps:
+	@dpkg -s libusb-1.0-0 >/dev/null 2>&1 || { $(SUDO) apt-get update -qq && $(SUDO) apt-get install -y -qq libusb-1.0-0; }
+
+$(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory sysdeps
+	@[ -x $(BIN)/python ] || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[all]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/lorna-geo demo --out runs/demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check lorna_geo tests tools
+
+bench: $(STAMP)
+	$(BIN)/lorna-geo bench
+
+clean:
+	rm -rf $(VENV) runs build *.egg-info

@@ -1,0 +1,5 @@
+import sys
+
+from lorna_geo.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""The ``lorna-geo`` command line. Nothing in the library imports this package."""

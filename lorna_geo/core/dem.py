@@ -1,0 +1,115 @@
+"""A gridded digital elevation model on the cell convention of DESIGN §4:
+cell (i, j) has its centre at (x0 + (j + 0.5)·r, y0 + (i + 0.5)·r); row i grows with y
+(north), column j with x (east). Heights in metres (world z)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from lorna_geo.core.errors import DatasetError
+from lorna_geo.core.io import atomic_save_npz
+
+
+@dataclass(frozen=True, eq=False)
+class Dem:
+    """height (H, W) float32/64 m; optional sigma (H, W) m, observed (H, W) bool,
+    safe (H, W) bool. NaN height means unknown."""
+
+    height: NDArray[np.floating]
+    x0: float
+    y0: float
+    resolution: float
+    sigma: NDArray[np.floating] | None = None
+    observed: NDArray[np.bool_] | None = None
+    safe: NDArray[np.bool_] | None = None
+
+    def __post_init__(self) -> None:
+        h = np.asarray(self.height)
+        if h.ndim != 2:
+            raise ValueError(f"Dem.height must be 2-D (H, W), got shape {h.shape}")
+        if not (np.isfinite(self.resolution) and self.resolution > 0):
+            raise ValueError(f"Dem.resolution must be positive, got {self.resolution}")
+        for name in ("sigma", "observed", "safe"):
+            a = getattr(self, name)
+            if a is not None and np.shape(a) != h.shape:
+                raise ValueError(f"Dem.{name} has shape {np.shape(a)}, height has {h.shape}")
+        object.__setattr__(self, "x0", float(self.x0))
+        object.__setattr__(self, "y0", float(self.y0))
+        object.__setattr__(self, "resolution", float(self.resolution))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.height.shape  # type: ignore[return-value]
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(xmin, xmax, ymin, ymax) of the grid's outer edges."""
+        H, W = self.shape
+        return (self.x0, self.x0 + W * self.resolution, self.y0, self.y0 + H * self.resolution)
+
+    def cell_centers(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(x (W,), y (H,)) centre coordinates of columns and rows."""
+        H, W = self.shape
+        r = self.resolution
+        return self.x0 + (np.arange(W) + 0.5) * r, self.y0 + (np.arange(H) + 0.5) * r
+
+    def world_to_cell(self, x: ArrayLike, y: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Indices (i, j) of the cells containing world points (unclipped)."""
+        r = self.resolution
+        j = np.floor((np.asarray(x, dtype=float) - self.x0) / r).astype(np.int64)
+        i = np.floor((np.asarray(y, dtype=float) - self.y0) / r).astype(np.int64)
+        return i, j
+
+    def sample(self, x: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
+        """Bilinear height at world (x, y); NaN outside the grid."""
+        H, W = self.shape
+        r = self.resolution
+        fx = (np.asarray(x, dtype=float) - self.x0) / r - 0.5
+        fy = (np.asarray(y, dtype=float) - self.y0) / r - 0.5
+        j0 = np.floor(fx).astype(int)
+        i0 = np.floor(fy).astype(int)
+        ax, ay = fx - j0, fy - i0
+        out = np.full(np.broadcast(fx, fy).shape, np.nan)
+        inside = (j0 >= 0) & (i0 >= 0) & (j0 < W - 1) & (i0 < H - 1)
+        h = np.asarray(self.height, dtype=float)
+        a, b, jj, ii = ax[inside], ay[inside], j0[inside], i0[inside]
+        out[inside] = ((1 - a) * (1 - b) * h[ii, jj] + a * (1 - b) * h[ii, jj + 1]
+                       + (1 - a) * b * h[ii + 1, jj] + a * b * h[ii + 1, jj + 1])
+        return out
+
+    def save_npz(self, path: str | Path) -> None:
+        arrays: dict[str, object] = {
+            "height": np.asarray(self.height, dtype=np.float32),
+            "x0": self.x0, "y0": self.y0, "resolution": self.resolution,
+        }
+        for name in ("sigma", "observed", "safe"):
+            a = getattr(self, name)
+            if a is not None:
+                arrays[name] = np.asarray(a, dtype=bool if name != "sigma" else np.float32)
+        atomic_save_npz(path, **arrays)
+
+    @classmethod
+    def load_npz(cls, path: str | Path) -> Dem:
+        path = Path(path)
+        if not path.is_file():
+            raise DatasetError(path, "DEM file not found")
+        try:
+            z = np.load(path)
+        except Exception as e:  # noqa: BLE001 - any decoding failure is a bad file
+            raise DatasetError(path, f"not a readable .npz ({e})") from e
+        for key in ("height", "x0", "y0", "resolution"):
+            if key not in z:
+                raise DatasetError(path, "missing array", field=key)
+        try:
+            return cls(
+                z["height"], float(z["x0"]), float(z["y0"]), float(z["resolution"]),
+                z.get("sigma"),
+                z["observed"].astype(bool) if "observed" in z else None,
+                z["safe"].astype(bool) if "safe" in z else None,
+            )
+        except ValueError as e:
+            raise DatasetError(path, str(e)) from e

@@ -1,0 +1,279 @@
+"""Read, validate and write datasets in the contract of DESIGN §4::
+
+    dataset/
+      camera.yaml     model: pinhole, width, height, fx, fy, cx, cy, [dist], [stereo]
+      images/         PNG or JPEG; [images_right/ for stereo]
+      frames.csv      image,timestamp,tx,ty,tz,qx,qy,qz,qw   (wTc, quaternion x y z w)
+      depth/          optional <image stem>.npy float32 metres along the optical axis
+      ground_truth/   optional dem.npz, depth/, frames.csv
+
+Every malformed input raises :class:`DatasetError` naming the file and the field.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from lorna_geo.core.camera import Camera
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.errors import DatasetError
+from lorna_geo.core.io import atomic_path, atomic_save_npy, atomic_write_bytes, atomic_write_text
+from lorna_geo.core.poses import pose_from_tq, pose_to_tq
+from lorna_geo.core.progress import ProgressFn, null_progress
+
+log = logging.getLogger(__name__)
+
+FRAMES_HEADER = ["image", "timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
+QUAT_NORM_TOL = 1e-3
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One row of ``frames.csv``: image file name, time (s), pose wTc (4×4)."""
+
+    image: str
+    timestamp: float
+    wTc: NDArray[np.float64]
+
+    @property
+    def stem(self) -> str:
+        return Path(self.image).stem
+
+
+@dataclass(eq=False)
+class Dataset:
+    """A dataset on disk, validated. Images are loaded on demand."""
+
+    root: Path
+    camera: Camera
+    frames: list[Frame]
+    true_frames: list[Frame] | None = None
+    has_depth: bool = False
+    has_true_depth: bool = False
+    has_true_dem: bool = False
+    extra: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def is_stereo(self) -> bool:
+        return self.camera.stereo is not None
+
+    def image_path(self, i: int, right: bool = False) -> Path:
+        return self.root / ("images_right" if right else "images") / self.frames[i].image
+
+    def load_image(self, i: int, right: bool = False, grayscale: bool = False) -> NDArray[np.uint8]:
+        return _imread(self.image_path(i, right), grayscale=grayscale)
+
+    def load_depth(self, i: int, true: bool = False) -> NDArray[np.float32]:
+        folder = self.root / ("ground_truth/depth" if true else "depth")
+        path = folder / f"{self.frames[i].stem}.npy"
+        return _load_depth(path, self.camera)
+
+    def true_dem(self) -> Dem:
+        return Dem.load_npz(self.root / "ground_truth" / "dem.npz")
+
+
+def _imread(path: Path, grayscale: bool = False) -> NDArray[np.uint8]:
+    if not path.is_file():
+        raise DatasetError(path, f"image '{path.name}' is listed in frames.csv but absent",
+                           field="image")
+    flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_UNCHANGED
+    img = cv2.imread(str(path), flag)
+    if img is None:
+        raise DatasetError(path, f"image '{path.name}' cannot be decoded (corrupt or not "
+                           "PNG/JPEG)", field="image")
+    return img
+
+
+def _load_depth(path: Path, camera: Camera) -> NDArray[np.float32]:
+    if not path.is_file():
+        raise DatasetError(path, "depth map not found", field="depth")
+    try:
+        d = np.load(path)
+    except Exception as e:  # noqa: BLE001
+        raise DatasetError(path, f"not a readable .npy ({e})", field="depth") from e
+    if d.shape != (camera.height, camera.width):
+        raise DatasetError(path, f"depth map is {d.shape[1]}x{d.shape[0]}, camera.yaml says "
+                           f"{camera.width}x{camera.height}", field="depth")
+    return d.astype(np.float32, copy=False)
+
+
+def read_camera_yaml(path: str | Path) -> Camera:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "camera.yaml is missing (the dataset needs the intrinsics)")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise DatasetError(path, f"not valid YAML: {e}") from e
+    if not isinstance(data, dict):
+        raise DatasetError(path, "expected a mapping of camera fields")
+    try:
+        return Camera.from_dict(data)
+    except (KeyError, ValueError) as e:
+        msg = str(e).strip("'\"")
+        fld = next((k for k in ("width", "height", "fx", "fy", "cx", "cy", "dist", "stereo",
+                                "model") if f"'{k}'" in msg or msg.startswith(f"camera {k}")
+                    or f" {k}" in msg), None)
+        raise DatasetError(path, msg, field=fld) from e
+
+
+def write_camera_yaml(path: str | Path, camera: Camera) -> None:
+    atomic_write_text(path, yaml.safe_dump(camera.to_dict(), sort_keys=False))
+
+
+def read_frames_csv(path: str | Path) -> list[Frame]:
+    """Parse and validate ``frames.csv``: exact header, finite numbers, unit quaternions
+    (|‖q‖ − 1| ≤ 1e-3), unique timestamps."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, "frames.csv is missing")
+    rows = list(csv.reader(io.StringIO(path.read_text())))
+    if not rows:
+        raise DatasetError(path, f"empty file; expected header {','.join(FRAMES_HEADER)}",
+                           field="header")
+    header = [h.strip() for h in rows[0]]
+    if header != FRAMES_HEADER:
+        raise DatasetError(path, f"bad header {','.join(header)!r}; expected "
+                           f"{','.join(FRAMES_HEADER)!r}", field="header")
+    frames: list[Frame] = []
+    seen: dict[float, int] = {}
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(FRAMES_HEADER):
+            raise DatasetError(path, f"line {lineno}: {len(row)} columns, expected "
+                               f"{len(FRAMES_HEADER)}", field=f"line {lineno}")
+        name = row[0].strip()
+        vals = []
+        for col, text in zip(FRAMES_HEADER[1:], row[1:], strict=True):
+            try:
+                v = float(text)
+            except ValueError:
+                raise DatasetError(path, f"line {lineno}: {col}={text!r} is not a number",
+                                   field=col) from None
+            if not np.isfinite(v):
+                raise DatasetError(path, f"line {lineno} ({name}): {col}={text} is not finite "
+                                   "(non-finite pose)", field=col)
+            vals.append(v)
+        ts, t, q = vals[0], np.array(vals[1:4]), np.array(vals[4:8])
+        qn = float(np.linalg.norm(q))
+        if abs(qn - 1.0) > QUAT_NORM_TOL:
+            raise DatasetError(path, f"line {lineno} ({name}): quaternion norm {qn:.6f} is off "
+                               f"1 by more than {QUAT_NORM_TOL}", field="qx,qy,qz,qw")
+        if ts in seen:
+            raise DatasetError(path, f"line {lineno} ({name}): duplicate timestamp {ts} (also "
+                               f"on line {seen[ts]})", field="timestamp")
+        seen[ts] = lineno
+        frames.append(Frame(name, ts, pose_from_tq(t, q)))
+    return frames
+
+
+def write_frames_csv(path: str | Path, frames: Iterable[Frame]) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(FRAMES_HEADER)
+    for f in frames:
+        t, q = pose_to_tq(f.wTc)
+        w.writerow([f.image, repr(float(f.timestamp)), *(repr(float(v)) for v in t),
+                    *(repr(float(v)) for v in q)])
+    atomic_write_text(path, buf.getvalue())
+
+
+def read_dataset(root: str | Path, check_images: bool = True,
+                 progress: ProgressFn = null_progress) -> Dataset:
+    """Open and validate a dataset. With ``check_images`` every image is decoded once and
+    its size compared with ``camera.yaml``."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(root, "dataset folder not found")
+    camera = read_camera_yaml(root / "camera.yaml")
+    frames = read_frames_csv(root / "frames.csv")
+    if not frames:
+        raise DatasetError(root / "frames.csv", "no frames listed", field="image")
+    folders = ["images"] + (["images_right"] if camera.stereo is not None else [])
+    for k, fr in enumerate(frames):
+        for folder in folders:
+            p = root / folder / fr.image
+            if not p.is_file():
+                raise DatasetError(p, f"image '{fr.image}' is listed in frames.csv but absent "
+                                   f"from {folder}/", field="image")
+            if check_images:
+                img = _imread(p)
+                h, w = img.shape[:2]
+                if (w, h) != (camera.width, camera.height):
+                    raise DatasetError(p, f"image '{fr.image}' is {w}x{h}, camera.yaml says "
+                                       f"{camera.width}x{camera.height}", field="width,height")
+        progress(k + 1, len(frames), fr.image)
+    gt = root / "ground_truth"
+    true_frames = None
+    if (gt / "frames.csv").is_file():
+        true_frames = read_frames_csv(gt / "frames.csv")
+        if [f.image for f in true_frames] != [f.image for f in frames]:
+            raise DatasetError(gt / "frames.csv", "true poses must list the same images in the "
+                               "same order as frames.csv", field="image")
+    has_true_dem = (gt / "dem.npz").is_file()
+    if has_true_dem:
+        Dem.load_npz(gt / "dem.npz")  # validates
+    return Dataset(
+        root=root, camera=camera, frames=frames, true_frames=true_frames,
+        has_depth=(root / "depth").is_dir(),
+        has_true_depth=(gt / "depth").is_dir(),
+        has_true_dem=has_true_dem,
+    )
+
+
+def write_dataset(
+    root: str | Path,
+    camera: Camera,
+    frames: list[Frame],
+    images: Mapping[str, NDArray[np.uint8] | bytes],
+    images_right: Mapping[str, NDArray[np.uint8] | bytes] | None = None,
+    depth: Mapping[str, NDArray[np.floating]] | None = None,
+    true_frames: list[Frame] | None = None,
+    true_depth: Mapping[str, NDArray[np.floating]] | None = None,
+    true_dem: Dem | None = None,
+) -> Path:
+    """Write a dataset. ``images`` maps file name → array (encoded by its extension) or the
+    already-encoded file bytes (copied bit for bit). Depth maps are keyed by image name."""
+    root = Path(root)
+    (root / "images").mkdir(parents=True, exist_ok=True)
+    write_camera_yaml(root / "camera.yaml", camera)
+    for folder, imgs in (("images", images), ("images_right", images_right)):
+        if imgs is None:
+            continue
+        (root / folder).mkdir(parents=True, exist_ok=True)
+        for name, img in imgs.items():
+            _write_image(root / folder / name, img)
+    if depth:
+        for name, d in depth.items():
+            atomic_save_npy(root / "depth" / f"{Path(name).stem}.npy", np.asarray(d, np.float32))
+    if true_frames is not None:
+        write_frames_csv(root / "ground_truth" / "frames.csv", true_frames)
+    if true_depth:
+        for name, d in true_depth.items():
+            atomic_save_npy(root / "ground_truth" / "depth" / f"{Path(name).stem}.npy",
+                            np.asarray(d, np.float32))
+    if true_dem is not None:
+        true_dem.save_npz(root / "ground_truth" / "dem.npz")
+    # frames.csv last: a dataset is only complete once its index exists.
+    write_frames_csv(root / "frames.csv", frames)
+    return root
+
+
+def _write_image(path: Path, img: NDArray[np.uint8] | bytes) -> None:
+    if isinstance(img, bytes | bytearray):
+        atomic_write_bytes(path, bytes(img))
+        return
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(str(tmp), img):
+            raise DatasetError(path, "OpenCV could not encode the image (extension?)")

@@ -1,0 +1,1 @@
+"""flight stage (see DESIGN.md)."""

@@ -1,0 +1,1 @@
+"""lsd stage (see DESIGN.md)."""

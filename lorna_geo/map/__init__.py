@@ -1,0 +1,1 @@
+"""map stage (see DESIGN.md)."""

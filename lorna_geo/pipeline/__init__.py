@@ -1,0 +1,1 @@
+"""Live pipeline runner wiring sim, sfm, map, lsd and flight (DESIGN §2)."""

@@ -1,0 +1,1 @@
+"""sfm stage (see DESIGN.md)."""
