@@ -1,0 +1,33 @@
+import numpy as np
+import pytest
+
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.errors import DatasetError
+
+
+def test_cell_convention_and_sampling():
+    h = np.add.outer(np.arange(4.0), 10 * np.arange(5.0))  # h[i, j] = i + 10 j
+    dem = Dem(h, x0=100.0, y0=200.0, resolution=0.5)
+    xs, ys = dem.cell_centers()
+    assert xs[0] == 100.25 and ys[0] == 200.25
+    i, j = dem.world_to_cell(100.25 + 0.5 * 2, 200.25 + 0.5 * 1)
+    assert (int(i), int(j)) == (1, 2)
+    # bilinear on a plane is exact: height = (y - y0 - .25)/.5 + 10 (x - x0 - .25)/.5
+    assert dem.sample(100.5, 200.5) == pytest.approx(0.5 + 5.0)
+    assert np.isnan(dem.sample(0.0, 0.0))
+    assert dem.extent == (100.0, 102.5, 200.0, 202.0)
+
+
+def test_npz_round_trip_and_errors(tmp_path):
+    h = np.random.default_rng(0).normal(size=(6, 7)).astype(np.float32)
+    dem = Dem(h, 1, 2, 0.1, sigma=np.ones_like(h), observed=h > 0, safe=h > 0.5)
+    dem.save_npz(tmp_path / "dem.npz")
+    back = Dem.load_npz(tmp_path / "dem.npz")
+    np.testing.assert_array_equal(back.height, h)
+    np.testing.assert_array_equal(back.safe, h > 0.5)
+    assert (back.x0, back.y0, back.resolution) == (1.0, 2.0, 0.1)
+    np.savez(tmp_path / "bad.npz", height=h)
+    with pytest.raises(DatasetError, match=r"bad.npz \[x0\]"):
+        Dem.load_npz(tmp_path / "bad.npz")
+    with pytest.raises(ValueError, match="sigma has shape"):
+        Dem(h, 0, 0, 0.1, sigma=np.ones((2, 2)))

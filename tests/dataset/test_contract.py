@@ -1,0 +1,154 @@
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lorna_geo.cli.main import main
+from lorna_geo.core.errors import DatasetError
+from lorna_geo.dataset.contract import Frame, read_dataset, write_dataset
+from tests.dataset.conftest import CAM, make_frames
+
+
+def test_round_trip_keeps_poses_and_images_exactly(tmp_path, rng):
+    frames = make_frames(rng, 6)
+    images = {f.image: rng.integers(0, 256, (48, 64), dtype=np.uint8) for f in frames}
+    # already-encoded bytes (a JPEG from a camera) are copied verbatim:
+    raw = {"cam_a.jpg": b"\xff\xd8 not really decoded here"}
+    write_dataset(tmp_path / "ds", CAM, frames, images)
+    ds = read_dataset(tmp_path / "ds")
+    assert ds.camera == CAM and [f.image for f in ds.frames] == [f.image for f in frames]
+    for a, b in zip(ds.frames, frames, strict=True):
+        np.testing.assert_allclose(a.wTc, b.wTc, atol=1e-9, rtol=0)
+        assert a.timestamp == b.timestamp
+    for k, f in enumerate(frames):
+        np.testing.assert_array_equal(ds.load_image(k), images[f.image])
+    write_dataset(tmp_path / "raw", CAM, [Frame("cam_a.jpg", 0.0, frames[0].wTc)], raw)
+    assert (tmp_path / "raw/images/cam_a.jpg").read_bytes() == raw["cam_a.jpg"]
+
+
+def test_ground_truth_is_found(small_dataset):
+    ds = read_dataset(small_dataset)
+    assert ds.has_true_dem and ds.has_true_depth and ds.true_frames is not None
+    assert ds.true_dem().safe is not None
+    assert ds.load_depth(0, true=True).shape == (48, 64)
+
+
+def _check_exit(path: Path, capsys) -> str:
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Traceback" not in err[0]
+    return err[0]
+
+
+def test_missing_camera_yaml(small_dataset, capsys):
+    (small_dataset / "camera.yaml").unlink()
+    with pytest.raises(DatasetError, match=r"camera.yaml.*missing"):
+        read_dataset(small_dataset)
+    assert "camera.yaml" in _check_exit(small_dataset, capsys)
+
+
+def test_bad_camera_field(small_dataset, capsys):
+    p = small_dataset / "camera.yaml"
+    p.write_text(p.read_text().replace("fx: 50.0", "fx: -50.0"))
+    msg = _check_exit(small_dataset, capsys)
+    assert "camera.yaml" in msg and "fx" in msg
+
+
+def test_absent_image_is_named(small_dataset, capsys):
+    (small_dataset / "images/img_002.png").unlink()
+    with pytest.raises(DatasetError) as e:
+        read_dataset(small_dataset)
+    assert "img_002.png" in str(e.value) and e.value.field == "image"
+    assert "img_002.png" in _check_exit(small_dataset, capsys)
+
+
+def test_unreadable_image_is_named(small_dataset, capsys):
+    (small_dataset / "images/img_001.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    with pytest.raises(DatasetError, match=r"img_001.png.*cannot be decoded"):
+        read_dataset(small_dataset)
+    assert "img_001.png" in _check_exit(small_dataset, capsys)
+
+
+def test_bad_header(small_dataset, capsys):
+    p = small_dataset / "frames.csv"
+    lines = p.read_text().splitlines()
+    lines[0] = "image,time,tx,ty,tz,qx,qy,qz,qw"
+    p.write_text("\n".join(lines))
+    with pytest.raises(DatasetError) as e:
+        read_dataset(small_dataset)
+    assert e.value.field == "header" and "frames.csv" in str(e.value)
+    assert "header" in _check_exit(small_dataset, capsys)
+
+
+def _edit_row(small_dataset: Path, row: int, col: int, value: str) -> None:
+    p = small_dataset / "frames.csv"
+    lines = p.read_text().splitlines()
+    cells = lines[row].split(",")
+    cells[col] = value
+    lines[row] = ",".join(cells)
+    p.write_text("\n".join(lines) + "\n")
+
+
+def test_non_finite_pose(small_dataset, capsys):
+    _edit_row(small_dataset, 2, 3, "nan")
+    with pytest.raises(DatasetError) as e:
+        read_dataset(small_dataset)
+    assert e.value.field == "ty" and "non-finite" in str(e.value)
+    assert "frames.csv" in _check_exit(small_dataset, capsys)
+
+
+def test_quaternion_norm(small_dataset, capsys):
+    p = small_dataset / "frames.csv"
+    lines = p.read_text().splitlines()
+    cells = lines[1].split(",")
+    cells[8] = repr(float(cells[8]) + 0.01)
+    lines[1] = ",".join(cells)
+    p.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError) as e:
+        read_dataset(small_dataset)
+    assert "quaternion norm" in str(e.value) and e.value.field == "qx,qy,qz,qw"
+    assert "quaternion" in _check_exit(small_dataset, capsys)
+
+
+def test_tiny_quaternion_denormalisation_is_accepted(small_dataset):
+    p = small_dataset / "frames.csv"
+    lines = p.read_text().splitlines()
+    cells = lines[1].split(",")
+    cells[8] = repr(float(cells[8]) * 1.0002)
+    lines[1] = ",".join(cells)
+    p.write_text("\n".join(lines) + "\n")
+    read_dataset(small_dataset)
+
+
+def test_image_size_mismatch(small_dataset, capsys):
+    import cv2
+
+    cv2.imwrite(str(small_dataset / "images/img_003.png"), np.zeros((40, 64), np.uint8))
+    with pytest.raises(DatasetError) as e:
+        read_dataset(small_dataset)
+    assert "img_003.png" in str(e.value) and "64x40" in str(e.value)
+    assert e.value.field == "width,height"
+    assert "camera.yaml" in _check_exit(small_dataset, capsys)
+
+
+def test_duplicate_timestamps(small_dataset, capsys):
+    t = (small_dataset / "frames.csv").read_text().splitlines()[1].split(",")[1]
+    _edit_row(small_dataset, 3, 1, t)
+    with pytest.raises(DatasetError) as e:
+        read_dataset(small_dataset)
+    assert e.value.field == "timestamp" and "duplicate" in str(e.value)
+    assert "duplicate timestamp" in _check_exit(small_dataset, capsys)
+
+
+def test_check_prints_summary(small_dataset, capsys):
+    assert main(["check", str(small_dataset)]) == 0
+    out = capsys.readouterr().out
+    assert "frames: 4" in out and "true poses" in out and "dem.npz 12x10" in out
+
+
+def test_check_on_missing_folder(tmp_path, capsys):
+    assert "not found" in _check_exit(tmp_path / "nothing", capsys)
+    shutil.rmtree(tmp_path, ignore_errors=True)
