@@ -2,9 +2,116 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class BAConfig:
+    """Bundle adjustment (GTSAM factor graph, Levenberg–Marquardt).
+
+    pixel_sigma_px: 1-σ of a feature measurement (px). huber_k_px: Huber threshold in
+    pixels (converted to whitened units inside). min_track_length: observations a track
+    needs to enter the graph. min_triangulation_angle_deg: smallest ray angle of a track
+    for it to be triangulated. max_reproj_px: after the solve, a point whose RMS
+    reprojection error exceeds this is marked invalid. compute_covariance: marginal pose
+    covariances (gtsam.Marginals) — turn off for speed when they are not needed.
+    """
+
+    pixel_sigma_px: float = 1.0
+    huber_k_px: float = 2.0
+    max_iterations: int = 50
+    relative_error_tol: float = 1e-5
+    absolute_error_tol: float = 1e-5
+    min_track_length: int = 2
+    min_triangulation_angle_deg: float = 0.5
+    max_reproj_px: float = 4.0
+    compute_covariance: bool = True
+
+    def __post_init__(self) -> None:
+        if not self.pixel_sigma_px > 0:
+            raise ValueError(f"ba.pixel_sigma_px must be > 0, got {self.pixel_sigma_px}")
+        if not self.huber_k_px > 0:
+            raise ValueError(f"ba.huber_k_px must be > 0, got {self.huber_k_px}")
+        if self.min_track_length < 2:
+            raise ValueError(f"ba.min_track_length must be >= 2, got {self.min_track_length}")
+        if self.max_iterations < 1:
+            raise ValueError(f"ba.max_iterations must be >= 1, got {self.max_iterations}")
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """OpenCV features tracked across the keyframe buffer.
+
+    Corners (cv2.goodFeaturesToTrack) tracked by pyramidal Lucas–Kanade from each
+    keyframe, with a forward–backward check (px).
+    """
+
+    max_features: int = 800
+    quality_level: float = 0.005
+    min_distance_px: float = 8.0
+    block_size: int = 7
+    lk_window_px: int = 21
+    lk_levels: int = 3
+    fb_max_px: float = 1.0
+    min_features: int = 40
+
+
+@dataclass(frozen=True)
+class DenseConfig:
+    """Rectification + cv2.StereoSGBM and the depth → cloud conversion.
+
+    sigma_d_px: disparity error σ_d of eq. 5.3 (px). num_disparities is rounded up to a
+    multiple of 16. uniqueness/speckle/disp12 are the OpenCV parameters of the same name
+    (disp12_max_diff is the left-right check in px). min_disparity_px rejects far, poorly
+    resolved depths. downscale: process images scaled by this factor (1 = full size).
+    """
+
+    sigma_d_px: float = 0.25
+    num_disparities: int = 128
+    block_size: int = 5
+    uniqueness_ratio: int = 10
+    speckle_window: int = 100
+    speckle_range: int = 2
+    disp12_max_diff: int = 1
+    pre_filter_cap: int = 31
+    min_disparity_px: float = 2.0
+    downscale: float = 1.0
+    max_points: int = 0
+
+
+@dataclass(frozen=True)
+class KeyframeConfig:
+    """Keyframe buffer and pair selection.
+
+    buffer_size: keyframes kept (N of DESIGN §5). A new keyframe is made when the share of
+    the latest keyframe's features still tracked drops below min_retention, or the image
+    overlap below min_overlap. A dense pair needs baseline/depth in
+    [min_baseline_ratio, max_baseline_ratio] and overlap ≥ pair_min_overlap.
+    """
+
+    buffer_size: int = 6
+    min_retention: float = 0.6
+    min_overlap: float = 0.7
+    pair_min_overlap: float = 0.5
+    min_baseline_ratio: float = 0.03
+    max_baseline_ratio: float = 0.4
+    prior_sigma_pos_m: float = 0.5
+    prior_sigma_rot_deg: float = 1.0
+
+
+@dataclass(frozen=True)
+class StereoRigConfig:
+    """Fixed stereo rig node. max_depth_error_m: Δz_max of eq. 5.4."""
+
+    max_depth_error_m: float = 0.1
 
 
 @dataclass(frozen=True)
 class SfmConfig:
     """Settings of the sfm stage. Units SI, angles in degrees (DESIGN §3)."""
+
+    ba: BAConfig = field(default_factory=BAConfig)
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    dense: DenseConfig = field(default_factory=DenseConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    stereo: StereoRigConfig = field(default_factory=StereoRigConfig)

@@ -1,0 +1,113 @@
+"""Bundle adjustment against synthetic scenes with known truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lorna_geo.core.camera import Camera
+from lorna_geo.core.poses import nadir_wTc, rotation_angle_deg
+from lorna_geo.sfm.ba import PosePrior, bundle_adjust, triangulate_tracks
+from lorna_geo.sfm.config import BAConfig
+from lorna_geo.sfm.tracks import Tracks
+from tests.sfm.synth import (
+    observe,
+    orbit_scene,
+    perturbed_priors,
+    relative_position_errors,
+)
+
+
+def test_noise_free_exact_priors_is_a_fixed_point() -> None:
+    rng = np.random.default_rng(1)
+    pts, wTcs, cams = orbit_scene(rng)
+    tr = observe(pts, wTcs, cams, rng)
+    pri = [PosePrior(T, np.full(3, 0.01), np.full(3, 0.1)) for T in wTcs]
+    r = bundle_adjust(cams, pri, tr, None)
+    assert r.reproj_rmse_px < 1e-3
+    assert r.point_valid.mean() > 0.9
+    ok = r.point_valid
+    assert np.abs(r.points[ok] - pts[ok]).max() < 1e-4
+    for a, b in zip(r.wTc, wTcs, strict=True):
+        assert np.abs(a - b).max() < 1e-6
+
+
+def test_general_cameras_two_intrinsics_noise_and_outliers() -> None:
+    rng = np.random.default_rng(2)
+    pts, wTcs, cams = orbit_scene(rng)
+    tr = observe(pts, wTcs, cams, rng, noise_px=0.5, outlier_frac=0.02)
+    pri = perturbed_priors(wTcs, rng, sigma_pos=0.3, sigma_rot_deg=1.0)
+    r = bundle_adjust(cams, pri, tr, None)
+    assert r.final_error < 0.2 * r.initial_error
+    assert r.reproj_rmse_initial_px > 5.0
+    # inlier noise is 0.5 px per axis → 0.71 px RMS norm; Huber keeps outliers from biasing
+    assert 0.5 < r.reproj_rmse_px < 0.9
+    rel_prior = np.median(relative_position_errors([p.wTc for p in pri], wTcs))
+    rel_ba = np.median(relative_position_errors(r.wTc, wTcs))
+    assert rel_ba < rel_prior / 3
+    # relative rotations are recovered far better than the 1° priors
+    for i in range(len(wTcs) - 1):
+        Rt = wTcs[i][:3, :3].T @ wTcs[i + 1][:3, :3]
+        Re = r.wTc[i][:3, :3].T @ r.wTc[i + 1][:3, :3]
+        assert rotation_angle_deg(Rt.T @ Re) < 0.2
+    # marginal covariances: symmetric positive definite, below the prior
+    for c in r.pose_cov:
+        assert np.allclose(c, c.T, atol=1e-9)
+        assert np.linalg.eigvalsh(c).min() > 0
+        assert np.all(np.sqrt(np.diag(c))[3:] <= 0.3 + 1e-9)
+
+
+def test_nadir_strip_with_given_points_init() -> None:
+    rng = np.random.default_rng(3)
+    cam = Camera(320, 240, 250, 250, 160, 120)
+    pts = np.c_[rng.uniform(-30, 70, (600, 2)), rng.normal(0, 1.0, 600)]
+    wTcs = [nadir_wTc([8.0 * i, 0.0, 40.0], yaw=0.05 * i) for i in range(6)]
+    tr = observe(pts, wTcs, [cam] * 6, rng, noise_px=0.3)
+    pri = perturbed_priors(wTcs, rng, sigma_pos=0.5, sigma_rot_deg=1.0)
+    init = pts + rng.normal(0, 0.5, pts.shape)
+    init[::3] = np.nan  # these are triangulated
+    r = bundle_adjust(cam, pri, tr, init)
+    seen = tr.track_lengths(len(pts)) >= 2
+    assert r.point_valid[seen].mean() > 0.9
+    rel_prior = np.median(relative_position_errors([p.wTc for p in pri], wTcs))
+    rel_ba = np.median(relative_position_errors(r.wTc, wTcs))
+    assert rel_ba < rel_prior / 3
+
+
+def test_triangulation_from_exact_poses() -> None:
+    rng = np.random.default_rng(4)
+    pts, wTcs, cams = orbit_scene(rng, n=4)
+    tr = observe(pts, wTcs, cams, rng)
+    tri, ok = triangulate_tracks(cams, wTcs, tr)
+    assert ok.mean() > 0.9
+    assert np.abs(tri[ok] - pts[ok]).max() < 1e-6
+
+
+def test_frame_without_observations_keeps_its_prior() -> None:
+    rng = np.random.default_rng(5)
+    pts, wTcs, cams = orbit_scene(rng, n=4)
+    tr = observe(pts, wTcs[:3], cams[:3], rng, noise_px=0.2)
+    pri = perturbed_priors(wTcs, rng, sigma_pos=0.1, sigma_rot_deg=0.5)
+    r = bundle_adjust(cams, pri, tr, None)
+    assert np.allclose(r.wTc[3], pri[3].wTc, atol=1e-9)
+    assert np.allclose(r.pose_cov[3], pri[3].covariance(), rtol=1e-6, atol=1e-12)
+
+
+def test_bad_input() -> None:
+    cam = Camera(320, 240, 250, 250, 160, 120)
+    T = nadir_wTc([0, 0, 10])
+    with pytest.raises(ValueError, match="no pose priors"):
+        bundle_adjust(cam, [], Tracks.empty(), None)
+    with pytest.raises(ValueError, match="cameras"):
+        bundle_adjust([cam, cam], [PosePrior(T, 0.01, 0.1)], Tracks.empty(), None)
+    tr = Tracks.from_arrays([0, 1], [0, 0], [[1.0, 2.0], [3.0, 4.0]])
+    with pytest.raises(ValueError, match="frame 1"):
+        bundle_adjust(cam, [PosePrior(T, 0.01, 0.1)], tr, None)
+    with pytest.raises(ValueError, match="points_init"):
+        bundle_adjust(cam, [PosePrior(T, 0.01, 0.1)] * 2, tr, np.zeros((1, 2)))
+    with pytest.raises(ValueError, match="sigma_pos_m"):
+        PosePrior(T, 0.01, -1.0)
+    with pytest.raises(ValueError, match="uv"):
+        Tracks.from_arrays([0], [0], [[np.nan, 1.0]])
+    with pytest.raises(ValueError, match="huber"):
+        BAConfig(huber_k_px=0.0)
