@@ -7,4 +7,14 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Settings of the sim stage. Units SI, angles in degrees (DESIGN §3)."""
+    """Settings of the sim stage. Units SI, angles in degrees (DESIGN §3).
+
+    scenario: preset name (``lorna_geo/data/scenarios``) or a scenario YAML/TOML path.
+    n_frames / altitude_m: override the scenario's trajectory when set.
+    write_depth: write the true depth maps into ``ground_truth/depth/``.
+    """
+
+    scenario: str = "jezero"
+    n_frames: int | None = None
+    altitude_m: float | None = None
+    write_depth: bool = True

@@ -1,0 +1,52 @@
+"""``lorna-geo simulate --scenario NAME --out DIR``: fly a simulated scenario and write a
+dataset in the contract (DESIGN §4) with ``ground_truth/``."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from lorna_geo.cli.progress import TerminalProgress
+from lorna_geo.config import load_config
+from lorna_geo.core.run import prepare_run_dir
+from lorna_geo.sim.scenarios import load_scenario, scenario_names, simulate
+
+NAME = "simulate"
+HELP = "render a simulated flight over a Mars terrain into a dataset with ground truth"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default=None,
+                   help=f"preset ({', '.join(scenario_names())}) or a scenario .yaml "
+                        "(default: sim.scenario of the config, jezero)")
+    p.add_argument("--out", required=True, help="dataset folder to write")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: config seed)")
+    p.add_argument("--frames", type=int, default=None, help="number of frames (overrides)")
+    p.add_argument("--altitude", type=float, default=None,
+                   help="flight altitude above the terrain, m (overrides)")
+    p.add_argument("--config", default=None, help="lorna_geo config .yaml/.toml")
+    p.add_argument("--no-depth", action="store_true", help="do not write true depth maps")
+
+
+def run(args: argparse.Namespace) -> int:
+    over: dict = {"sim": {}}
+    if args.scenario is not None:
+        over["sim"]["scenario"] = args.scenario
+    if args.frames is not None:
+        over["sim"]["n_frames"] = args.frames
+    if args.altitude is not None:
+        over["sim"]["altitude_m"] = args.altitude
+    if args.no_depth:
+        over["sim"]["write_depth"] = False
+    if args.seed is not None:
+        over["seed"] = args.seed
+    config = load_config(args.config, over)
+    scn = load_scenario(config.sim.scenario)
+    out = prepare_run_dir(args.out, config)
+    t0 = time.perf_counter()
+    simulate(scn, out, seed=config.seed, progress=TerminalProgress(f"simulating {scn.name}"),
+             n_frames=config.sim.n_frames, altitude_m=config.sim.altitude_m,
+             write_depth=config.sim.write_depth)
+    print(f"{out}: scenario {scn.name}, seed {config.seed}, "
+          f"{time.perf_counter() - t0:.1f} s")
+    return 0

@@ -1,0 +1,283 @@
+"""Ray-cast camera renderer over a :class:`~lorna_geo.sim.terrain.Terrain` (DESIGN §9).
+
+The DEM becomes a triangle mesh (one vertex per cell centre, two triangles per 2×2 block
+of finite cells) in an Open3D ``RaycastingScene``, built once per terrain; every frame
+casts one ray per pixel through the camera model (distortion included).
+
+Shading is Lambertian with a sun direction, an ambient (sky) term, cast shadows and the
+albedo texture. Two modes:
+
+* ``shading="baked"`` (default): Lambertian radiance is view-independent, so it is
+  computed once per cell with an occlusion ray from every cell centre towards the sun and
+  stored as a radiance map with a mip-map pyramid; each pixel samples it trilinearly at the
+  level matching its ground footprint. This keeps the texture consistent from frame to
+  frame at any altitude (no aliasing flicker for feature tracking) and costs one ray per
+  pixel.
+* ``shading="per_pixel"``: normals and albedo sampled at every hit, plus one occlusion ray
+  per pixel towards the sun (sharper shadow edges below cell size; twice the rays).
+
+Sensor model: DN = gain × radiance, plus Gaussian read noise (σ in DN) when a generator is
+given, clipped and quantised to uint8. The gain is fixed per renderer (no per-frame auto
+exposure, so brightness is constant along a flight).
+
+Sun azimuth is measured clockwise from north (compass), elevation above the horizon.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+
+from lorna_geo.core.camera import Camera, StereoRig
+from lorna_geo.core.poses import make_pose
+from lorna_geo.sim.terrain import Terrain
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(eq=False)
+class Rendered:
+    """One rendered frame: ``image`` (H, W) uint8 grey; ``depth`` (H, W) float32 metres
+    along the optical axis, NaN where no terrain was hit; ``points`` (H, W, 3) float64
+    world hit points (NaN where no hit)."""
+
+    image: NDArray[np.uint8]
+    depth: NDArray[np.float32]
+    points: F64
+
+
+def default_camera() -> Camera:
+    """The default nadir mono camera: 640×480, f = 500 px (≈ 65° × 51° field of view),
+    ideal pinhole, principal point at the image centre."""
+    return Camera(640, 480, 500.0, 500.0, 319.5, 239.5)
+
+
+def stereo_camera() -> Camera:
+    """The thesis stereo rig (JPL aerial vehicle lab): 640×480, f = 256 px, rectified,
+    baseline 0.10 m, right camera at +x of the left."""
+    return Camera(640, 480, 256.0, 256.0, 319.5, 239.5, stereo=StereoRig(0.10, "+x"))
+
+
+def sun_vector(azimuth_deg: float, elevation_deg: float) -> F64:
+    """Unit vector towards the sun in ENU (azimuth clockwise from north)."""
+    az, el = math.radians(azimuth_deg), math.radians(elevation_deg)
+    return np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
+
+
+def right_wTc(camera: Camera, wTc_left: F64) -> F64:
+    """Pose of the right camera of ``camera.stereo``: +baseline (or −) along the left x axis."""
+    if camera.stereo is None:
+        raise ValueError("camera has no stereo rig (camera.stereo is None)")
+    b = camera.stereo.baseline_m * (1.0 if camera.stereo.right_dir == "+x" else -1.0)
+    return np.asarray(wTc_left, dtype=float) @ make_pose(np.eye(3), [b, 0.0, 0.0])
+
+
+def terrain_mesh(height: NDArray[np.floating], x0: float, y0: float,
+                 res: float) -> tuple[NDArray[np.float32], NDArray[np.uint32]]:
+    """Vertices (H·W, 3) at the cell centres and triangles (M, 3) of every 2×2 block whose
+    four heights are finite (NaN cells leave holes)."""
+    h = np.asarray(height, dtype=np.float32)
+    H, W = h.shape
+    xs = (x0 + (np.arange(W) + 0.5) * res).astype(np.float32)
+    ys = (y0 + (np.arange(H) + 0.5) * res).astype(np.float32)
+    V = np.empty((H, W, 3), dtype=np.float32)
+    V[..., 0] = xs[None, :]
+    V[..., 1] = ys[:, None]
+    V[..., 2] = np.where(np.isfinite(h), h, 0.0)
+    idx = np.arange(H * W, dtype=np.uint32).reshape(H, W)
+    a, b = idx[:-1, :-1], idx[:-1, 1:]
+    c, d = idx[1:, :-1], idx[1:, 1:]
+    fin = np.isfinite(h)
+    ok = (fin[:-1, :-1] & fin[:-1, 1:] & fin[1:, :-1] & fin[1:, 1:]).reshape(-1)
+    t1 = np.stack([a.reshape(-1), b.reshape(-1), d.reshape(-1)], axis=1)[ok]
+    t2 = np.stack([a.reshape(-1), d.reshape(-1), c.reshape(-1)], axis=1)[ok]
+    return V.reshape(-1, 3), np.concatenate([t1, t2], axis=0)
+
+
+def dem_normals(height: NDArray[np.floating], res: float) -> NDArray[np.float32]:
+    """Unit surface normals (H, W, 3) from central differences of the DEM (NaN → up)."""
+    h = np.asarray(height, dtype=np.float32)
+    h = np.where(np.isfinite(h), h, np.nanmean(h) if np.isfinite(h).any() else 0.0)
+    gy, gx = np.gradient(h, res)
+    n = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return n.astype(np.float32)
+
+
+class Renderer:
+    """Renders nadir (or any) views of one terrain; build once, render many frames.
+
+    sun_azimuth_deg / sun_elevation_deg: sun direction (azimuth clockwise from north).
+    shadows: cast shadows with occlusion rays (else only Lambertian n·s).
+    ambient: share of the flat-lit radiance a surface in shadow still receives (sky light).
+    noise_sigma_dn: Gaussian read noise (DN) added when ``render`` gets a generator.
+    brightness_dn: mean DN of a flat, lit, mean-albedo surface (fixes the gain).
+    shading: "baked" (per-cell radiance map with mip-maps) or "per_pixel".
+    nthreads: Open3D threads for ray casting (0 = all cores).
+    """
+
+    def __init__(self, terrain: Terrain, sun_azimuth_deg: float = 135.0,
+                 sun_elevation_deg: float = 35.0, shadows: bool = True, ambient: float = 0.2,
+                 noise_sigma_dn: float = 1.5, brightness_dn: float = 110.0,
+                 shading: Literal["baked", "per_pixel"] = "baked", nthreads: int = 0) -> None:
+        if not 0 < sun_elevation_deg <= 90:
+            raise ValueError(f"sun_elevation_deg must be in (0, 90], got {sun_elevation_deg}")
+        if shading not in ("baked", "per_pixel"):
+            raise ValueError(f"shading must be 'baked' or 'per_pixel', got {shading!r}")
+        if not 0 <= ambient < 1:
+            raise ValueError(f"ambient must be in [0, 1), got {ambient}")
+        self.terrain = terrain
+        self.dem = terrain.dem
+        self.sun = sun_vector(sun_azimuth_deg, sun_elevation_deg)
+        self.shadows = shadows
+        self.ambient = float(ambient)
+        self.noise_sigma_dn = float(noise_sigma_dn)
+        self.shading = shading
+        self.nthreads = int(nthreads)
+        alb = np.asarray(terrain.albedo, dtype=np.float32)
+        mean_alb = float(np.nanmean(alb)) if alb.size else 0.25
+        flat_lit = self.ambient + (1 - self.ambient) * float(self.sun[2])
+        self.gain = float(brightness_dn) / max(mean_alb * flat_lit, 1e-6)
+        d = self.dem
+        V, T = terrain_mesh(d.height, d.x0, d.y0, d.resolution)
+        self.n_triangles = int(T.shape[0])
+        self.scene = o3d.t.geometry.RaycastingScene(nthreads=self.nthreads)
+        self.scene.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(T))
+        self._vertices = V
+        self.normals = dem_normals(d.height, d.resolution)
+        self._rays_cache: dict[Camera, NDArray[np.float64]] = {}
+        self.lit: NDArray[np.float32] | None = None
+        if shading == "baked":
+            cos_i = np.clip(self.normals @ self.sun.astype(np.float32), 0.0, None)
+            if shadows:
+                self.lit = self._cell_lit()
+                cos_i = cos_i * self.lit
+            radiance = alb * (self.ambient + (1 - self.ambient) * cos_i)
+            radiance[~np.isfinite(np.asarray(d.height))] = 0.0
+            self._levels = _pyramid(radiance.astype(np.float32))
+        else:
+            self._levels = _pyramid(alb)
+
+    # ---- precomputation -------------------------------------------------------------------
+    def _cell_lit(self) -> NDArray[np.float32]:
+        """1 where the cell centre sees the sun, 0 where the terrain occludes it."""
+        d = self.dem
+        eps = max(1e-3, 0.05 * d.resolution)
+        o = self._vertices.copy()
+        o[:, 2] += eps
+        rays = np.empty((o.shape[0], 6), dtype=np.float32)
+        rays[:, :3] = o
+        rays[:, 3:] = self.sun.astype(np.float32)
+        occ = self.scene.test_occlusions(o3d.core.Tensor(rays), nthreads=self.nthreads).numpy()
+        return (~occ).reshape(d.shape).astype(np.float32)
+
+    def _camera_rays(self, camera: Camera) -> NDArray[np.float64]:
+        r = self._rays_cache.get(camera)
+        if r is None:
+            r = camera.rays()
+            self._rays_cache[camera] = r
+        return r
+
+    # ---- rendering ------------------------------------------------------------------------
+    def cast(self, camera: Camera, wTc: F64) -> tuple[NDArray[np.float32], F64, F64]:
+        """Ray-cast only: depth (H, W) float32 (NaN no hit), world points (H, W, 3),
+        world ray directions (H, W, 3) with unit camera-z component."""
+        T = np.asarray(wTc, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"wTc must be a finite 4x4 pose, got shape {T.shape}")
+        d_c = self._camera_rays(camera)
+        d_w = d_c @ T[:3, :3].T
+        o = T[:3, 3]
+        rays = np.empty(d_w.shape[:2] + (6,), dtype=np.float32)
+        rays[..., :3] = o.astype(np.float32)
+        rays[..., 3:] = d_w
+        ans = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
+        t = ans["t_hit"].numpy()
+        hit = np.isfinite(t)
+        depth = np.where(hit, t, np.nan).astype(np.float32)
+        # Depth is t itself: the camera-frame direction has z = 1.
+        pts = o[None, None, :] + t[..., None].astype(np.float64) * d_w
+        pts[~hit] = np.nan
+        return depth, pts, d_w
+
+    def render(self, camera: Camera, wTc: F64, rng: np.random.Generator | None = None) -> Rendered:
+        """Render one frame from pose ``wTc`` (camera→world). Noise only when ``rng`` is given."""
+        depth, pts, d_w = self.cast(camera, wTc)
+        hit = np.isfinite(depth)
+        d = self.dem
+        u = np.where(hit, (pts[..., 0] - d.x0) / d.resolution - 0.5, -10.0).astype(np.float32)
+        v = np.where(hit, (pts[..., 1] - d.y0) / d.resolution - 0.5, -10.0).astype(np.float32)
+        # Ground footprint of a pixel, in cells: range / f.
+        rng_m = np.where(hit, depth, 0.0) * np.linalg.norm(d_w, axis=-1)
+        level = np.log2(np.maximum(rng_m / (camera.focal_px * d.resolution), 1.0)).astype(np.float32)
+        tex = _sample_trilinear(self._levels, u, v, level)
+        if self.shading == "baked":
+            radiance = tex
+        else:
+            nrm = np.stack([cv2.remap(self.normals[..., k], u, v, cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_REPLICATE) for k in range(3)], axis=-1)
+            cos_i = np.clip(nrm @ self.sun.astype(np.float32), 0.0, None)
+            if self.shadows:
+                cos_i = cos_i * self._pixel_lit(pts, nrm, hit)
+            radiance = tex * (self.ambient + (1 - self.ambient) * cos_i)
+        dn = self.gain * radiance
+        if rng is not None and self.noise_sigma_dn > 0:
+            dn = dn + rng.normal(0.0, self.noise_sigma_dn, dn.shape)
+        dn = np.where(hit, dn, 0.0)
+        img = np.clip(np.rint(dn), 0, 255).astype(np.uint8)
+        return Rendered(img, depth, pts)
+
+    def _pixel_lit(self, pts: F64, nrm: NDArray[np.float32], hit: NDArray[np.bool_]) -> NDArray[np.float32]:
+        eps = max(1e-3, 0.05 * self.dem.resolution)
+        o = np.where(hit[..., None], pts + eps * nrm, 0.0)
+        rays = np.empty(pts.shape[:2] + (6,), dtype=np.float32)
+        rays[..., :3] = o
+        rays[..., 3:] = self.sun.astype(np.float32)
+        occ = self.scene.test_occlusions(o3d.core.Tensor(rays), nthreads=self.nthreads).numpy()
+        return (~occ).astype(np.float32)
+
+    def render_stereo(self, camera: Camera, wTc_left: F64,
+                      rng: np.random.Generator | None = None) -> tuple[Rendered, Rendered]:
+        """Left and right frames of ``camera.stereo`` (right at +baseline along left x)."""
+        wTc_r = right_wTc(camera, wTc_left)
+        return self.render(camera, wTc_left, rng), self.render(camera, wTc_r, rng)
+
+    def height_at(self, x: float, y: float) -> float:
+        """True terrain height (bilinear) at world (x, y); NaN outside."""
+        return float(self.dem.sample(np.array([x]), np.array([y]))[0])
+
+
+def _pyramid(img: NDArray[np.float32], max_levels: int = 8) -> list[NDArray[np.float32]]:
+    levels = [np.ascontiguousarray(img, dtype=np.float32)]
+    while len(levels) < max_levels and min(levels[-1].shape) >= 16:
+        levels.append(cv2.pyrDown(levels[-1]))
+    return levels
+
+
+def _sample_trilinear(levels: list[NDArray[np.float32]], u: NDArray[np.float32],
+                      v: NDArray[np.float32], level: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Sample a mip pyramid at level-0 pixel coordinates (u, v) and fractional ``level``.
+
+    Level l pixel centres sit at level-0 coordinates 2^l·(i + ½) − ½ (pyrDown halves)."""
+    lv = np.clip(level, 0.0, len(levels) - 1.0)
+    l0 = np.floor(lv).astype(np.int32)
+    frac = lv - l0
+    out = np.zeros(u.shape, dtype=np.float32)
+    for k in range(int(l0.max()) + 2 if l0.size else 1):
+        if k >= len(levels):
+            break
+        w = np.where(l0 == k, 1.0 - frac, 0.0) + np.where(l0 + 1 == k, frac, 0.0)
+        if not np.any(w > 0):
+            continue
+        s = 2.0 ** k
+        uk = ((u + 0.5) / s - 0.5).astype(np.float32)
+        vk = ((v + 0.5) / s - 0.5).astype(np.float32)
+        val = cv2.remap(levels[k], uk, vk, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        out += (w * val).astype(np.float32)
+    return out

@@ -1,0 +1,282 @@
+"""Named simulation scenarios (``lorna_geo/data/scenarios/NAME.yaml``) and ``simulate``,
+which flies one through the renderer and writes a dataset in the contract of DESIGN §4
+with ``ground_truth/`` (dem.npz with the true safe mask, true depth, true poses).
+
+The camera poses in ``frames.csv`` are the *priors* (true poses with the drift model of
+:func:`~lorna_geo.sim.trajectory.drift_priors`); the true ones are in
+``ground_truth/frames.csv``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from lorna_geo.core import config as cfgmod
+from lorna_geo.core.camera import Camera
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.errors import ConfigError, DatasetError
+from lorna_geo.core.io import atomic_write_json
+from lorna_geo.core.lander import load_lander
+from lorna_geo.core.progress import ProgressFn, null_progress
+from lorna_geo.dataset.contract import Frame, write_dataset
+from lorna_geo.sim import trajectory as traj
+from lorna_geo.sim.ground_truth import hazard_maps
+from lorna_geo.sim.render import Renderer, default_camera, stereo_camera
+from lorna_geo.sim.terrain import (
+    Terrain,
+    TerrainConfig,
+    generate_terrain,
+    load_challenge_terrain,
+    load_hirise_terrain,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    """The flight of a scenario. Positions ENU m relative to the terrain centre; altitudes
+    are metres above the terrain's median height (= world z, since terrains are centred
+    on z ≈ 0). ``heading_deg`` from east counter-clockwise; ``yaw_deg`` likewise for the
+    camera (None-like value "follow" is not offered: yaw is fixed per trajectory)."""
+
+    kind: Literal["cruise", "lawnmower", "descent", "hover"] = "cruise"
+    n_frames: int = 20
+    fps: float = 2.0
+    altitude_m: float = 30.0
+    end_altitude_m: float = 5.0
+    speed_mps: float = 3.0
+    heading_deg: float = 0.0
+    yaw_deg: float = 0.0
+    center_xy: tuple[float, float] = (0.0, 0.0)
+    survey_size_m: tuple[float, float] = (60.0, 40.0)
+    lane_spacing_m: float = 20.0
+    hover_jitter_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class DriftConfig:
+    """Pose-prior drift per frame (random walk) and initial error, 1-σ."""
+
+    pos_walk_m: float = 0.02
+    yaw_walk_deg: float = 0.05
+    initial_pos_m: float = 0.0
+    initial_yaw_deg: float = 0.0
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """A simulation scenario: where the terrain comes from, the light, the camera, the
+    flight and the lander whose ground truth is written.
+
+    source: "procedural" (``terrain``), "challenge" (a JPL 2015 ``.raw`` DEM, its ``.pgm``
+        descent image as albedo) or "hirise" (the HiRISE crop, resampled); for the real
+        DEMs only ``terrain.resolution_m`` is used (resampling).
+    dem_path: for challenge/hirise, relative to the shared data folder
+        (``$LORNA_SHARED_DATA`` or ``<repo>/../shared/data``) or absolute.
+    """
+
+    name: str = "custom"
+    description: str = ""
+    source: Literal["procedural", "challenge", "hirise"] = "procedural"
+    dem_path: str = ""
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+    sun_azimuth_deg: float = 135.0
+    sun_elevation_deg: float = 35.0
+    shadows: bool = True
+    ambient: float = 0.2
+    noise_sigma_dn: float = 1.5
+    camera: Literal["default", "stereo"] = "default"
+    stereo: bool = False
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    drift: DriftConfig = field(default_factory=DriftConfig)
+    lander: str = "default"
+    image_ext: Literal["png", "jpg"] = "png"
+
+
+def scenario_dir() -> Path:
+    return Path(str(resources.files("lorna_geo") / "data" / "scenarios"))
+
+
+def scenario_names() -> list[str]:
+    return sorted(p.stem for p in scenario_dir().glob("*.yaml"))
+
+
+def shared_data_dir() -> Path:
+    """``$LORNA_SHARED_DATA`` or ``<repo>/../shared/data``."""
+    env = os.environ.get("LORNA_SHARED_DATA")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[3] / "shared" / "data"
+
+
+def load_scenario(name_or_path: str | Path, overrides: dict | None = None) -> ScenarioConfig:
+    """A preset by name or a YAML/TOML file, strictly parsed; ``overrides`` merged in
+    (nested mapping, e.g. ``{"trajectory": {"n_frames": 5}}``)."""
+    p = Path(name_or_path)
+    if p.suffix.lower() in (".yaml", ".yml", ".toml") and p.is_file():
+        path = p
+    else:
+        path = scenario_dir() / f"{name_or_path}.yaml"
+        if not path.is_file():
+            raise ConfigError("scenario", f"unknown scenario {str(name_or_path)!r}; presets: "
+                              f"{', '.join(scenario_names())} (or a .yaml/.toml file)")
+    data = cfgmod.read_mapping(path)
+    data.setdefault("name", path.stem)
+    if overrides:
+        data = cfgmod.merge(data, overrides)
+    return cfgmod.from_dict(ScenarioConfig, data)
+
+
+_CACHE: dict[tuple, Terrain] = {}
+_CACHE_MAX = 4
+
+
+def _resolve_data(path: str) -> Path:
+    p = Path(path)
+    return p if p.is_absolute() else shared_data_dir() / p
+
+
+def build_terrain(scenario: ScenarioConfig | str, seed: int = 0, size_m: float | None = None,
+                  resolution_m: float | None = None, use_cache: bool = True) -> Terrain:
+    """The terrain of a scenario for ``seed`` (deterministic). ``size_m`` / ``resolution_m``
+    override the preset (procedural: both; real DEMs: resolution only) so tests can use
+    small terrains. Cached in memory per (scenario, seed, size, resolution); the cached
+    object is shared, do not modify it."""
+    scn = load_scenario(scenario) if isinstance(scenario, str) else scenario
+    key = (scn.source, scn.dem_path, scn.terrain, seed, size_m, resolution_m)
+    if use_cache and key in _CACHE:
+        return _CACHE[key]
+    if scn.source == "procedural":
+        tc = scn.terrain
+        if size_m is not None:
+            tc = dataclasses.replace(tc, size_m=float(size_m))
+        if resolution_m is not None:
+            tc = dataclasses.replace(tc, resolution_m=float(resolution_m))
+        terrain = generate_terrain(tc, np.random.default_rng(seed))
+    elif scn.source == "challenge":
+        if not scn.dem_path:
+            raise ConfigError("dem_path", "a challenge scenario needs dem_path (the .raw DEM)")
+        terrain = load_challenge_terrain(_resolve_data(scn.dem_path),
+                                         resolution_m or scn.terrain.resolution_m)
+    else:
+        if not scn.dem_path:
+            raise ConfigError("dem_path", "a hirise scenario needs dem_path (the .npy DTM)")
+        terrain = load_hirise_terrain(_resolve_data(scn.dem_path),
+                                      resolution_m or scn.terrain.resolution_m, seed=seed)
+    if use_cache:
+        if len(_CACHE) >= _CACHE_MAX:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = terrain
+    return terrain
+
+
+def scenario_camera(scn: ScenarioConfig) -> Camera:
+    if scn.camera == "stereo" or scn.stereo:
+        return stereo_camera()
+    return default_camera()
+
+
+def make_renderer(scn: ScenarioConfig, terrain: Terrain) -> Renderer:
+    return Renderer(terrain, scn.sun_azimuth_deg, scn.sun_elevation_deg, shadows=scn.shadows,
+                    ambient=scn.ambient, noise_sigma_dn=scn.noise_sigma_dn)
+
+
+def scenario_trajectory(scn: ScenarioConfig, ground_z: float = 0.0,
+                        rng: np.random.Generator | None = None) -> traj.Trajectory:
+    """The true trajectory of a scenario; altitudes relative to ``ground_z``."""
+    t = scn.trajectory
+    yaw = math.radians(t.yaw_deg)
+    cx, cy = t.center_xy
+    z = ground_z + t.altitude_m
+    if t.kind == "cruise":
+        length = (t.n_frames - 1) * t.speed_mps / t.fps
+        h = math.radians(t.heading_deg)
+        start = (cx - 0.5 * length * math.cos(h), cy - 0.5 * length * math.sin(h))
+        return traj.cruise(start, t.heading_deg, z, t.speed_mps, t.n_frames, t.fps, yaw=yaw)
+    if t.kind == "lawnmower":
+        w, hgt = t.survey_size_m
+        return traj.lawnmower((cx, cy), w, hgt, t.lane_spacing_m, z, t.speed_mps, t.fps,
+                              n_frames=t.n_frames, yaw=yaw)
+    if t.kind == "descent":
+        return traj.descent((cx, cy), z, ground_z + t.end_altitude_m, t.n_frames, t.fps, yaw=yaw)
+    return traj.hover((cx, cy, z), t.n_frames, t.fps, yaw=yaw, jitter_m=t.hover_jitter_m, rng=rng)
+
+
+def simulate(name_or_cfg: str | ScenarioConfig, out_dir: str | Path, seed: int = 0,
+             progress: ProgressFn = null_progress, n_frames: int | None = None,
+             altitude_m: float | None = None, write_depth: bool = True) -> Path:
+    """Fly a scenario and write a dataset (DESIGN §4) to ``out_dir``: camera.yaml,
+    images/ (+ images_right/ for stereo), frames.csv (pose priors with drift),
+    ground_truth/{dem.npz (true heights + safe mask for the scenario's lander),
+    depth/*.npy, frames.csv (true poses)}, plus ``scenario.json`` (resolved scenario,
+    seed, terrain meta, hazard statistics). Returns ``out_dir``."""
+    scn = load_scenario(name_or_cfg) if isinstance(name_or_cfg, str) else name_or_cfg
+    over: dict = {}
+    if n_frames is not None:
+        over["n_frames"] = int(n_frames)
+    if altitude_m is not None:
+        over["altitude_m"] = float(altitude_m)
+    if over:
+        scn = dataclasses.replace(scn, trajectory=dataclasses.replace(scn.trajectory, **over))
+    out = Path(out_dir)
+    rng = np.random.default_rng(seed)
+    progress(0, 1, "terrain")
+    terrain = build_terrain(scn, seed)
+    lander = load_lander(scn.lander)
+    progress(0, 1, "ground truth")
+    hz = hazard_maps(terrain.dem, lander)
+    d = terrain.dem
+    true_dem = Dem(d.height, d.x0, d.y0, d.resolution, safe=hz.safe)
+    progress(0, 1, "scene")
+    renderer = make_renderer(scn, terrain)
+    camera = scenario_camera(scn)
+    h = np.asarray(d.height)
+    ground_z = float(np.nanmedian(h))
+    true_traj = scenario_trajectory(scn, ground_z, rng)
+    priors = traj.drift_priors([T for _, T in true_traj], rng, scn.drift.pos_walk_m,
+                               scn.drift.yaw_walk_deg, scn.drift.initial_pos_m,
+                               scn.drift.initial_yaw_deg)
+    images: dict[str, np.ndarray] = {}
+    images_r: dict[str, np.ndarray] | None = {} if camera.stereo is not None else None
+    depth: dict[str, np.ndarray] = {}
+    frames: list[Frame] = []
+    true_frames: list[Frame] = []
+    n = len(true_traj)
+    for k, ((ts, T), P) in enumerate(zip(true_traj, priors, strict=True)):
+        name = f"{k:06d}.{scn.image_ext}"
+        if images_r is not None:
+            left, right = renderer.render_stereo(camera, T, rng)
+            images_r[name] = right.image
+        else:
+            left = renderer.render(camera, T, rng)
+        images[name] = left.image
+        depth[name] = left.depth
+        frames.append(Frame(name, ts, P))
+        true_frames.append(Frame(name, ts, T))
+        progress(k + 1, n, name)
+    if not frames:
+        raise DatasetError(out, "the scenario's trajectory has no frames")
+    write_dataset(out, camera, frames, images, images_right=images_r,
+                  true_frames=true_frames, true_depth=depth if write_depth else None,
+                  true_dem=true_dem)
+    finite = np.isfinite(hz.slope_deg)
+    atomic_write_json(out / "scenario.json", {
+        "scenario": cfgmod.to_dict(scn), "seed": seed, "terrain": terrain.meta,
+        "n_rocks": len(terrain.rocks), "n_craters": len(terrain.craters),
+        "lander": dataclasses.asdict(lander),
+        "safe_fraction": float(hz.safe.mean()),
+        "median_slope_deg": float(np.median(hz.slope_deg[finite])) if finite.any() else None,
+        "sun_vector_enu": renderer.sun.tolist(), "gain": renderer.gain,
+    })
+    log.info("simulated %s: %d frames into %s", scn.name, n, out)
+    return out
