@@ -62,7 +62,10 @@ class DenseConfig:
 
     sigma_d_px: disparity error σ_d of eq. 5.3 (px). num_disparities is rounded up to a
     multiple of 16. uniqueness/speckle/disp12 are the OpenCV parameters of the same name
-    (disp12_max_diff is the left-right check in px). min_disparity_px rejects far, poorly
+    (disp12_max_diff is the left-right check in px). SGBM's smoothness penalties are
+    P1 = p1_per_area·block², P2 = p2_per_area·block²; a quarter of OpenCV's customary 8/32
+    keeps slanted ground from locking to whole pixels (measured: sub-pixel errors halve).
+    min_disparity_px rejects far, poorly
     resolved depths. downscale: process images scaled by this factor (1 = full size).
     """
 
@@ -74,6 +77,8 @@ class DenseConfig:
     speckle_range: int = 2
     disp12_max_diff: int = 1
     pre_filter_cap: int = 31
+    p1_per_area: float = 2.0
+    p2_per_area: float = 8.0
     min_disparity_px: float = 2.0
     downscale: float = 1.0
     max_points: int = 0
@@ -101,9 +106,10 @@ class KeyframeConfig:
 
 @dataclass(frozen=True)
 class StereoRigConfig:
-    """Fixed stereo rig node. max_depth_error_m: Δz_max of eq. 5.4."""
+    """Fixed stereo rig node. max_depth_error_m: Δz_max of eq. 5.4 (0.3 m puts the thesis
+    rig, b = 0.10 m, f = 256 px, Δd = 0.25 px, at z_max ≈ 5.5 m: its verification altitude)."""
 
-    max_depth_error_m: float = 0.1
+    max_depth_error_m: float = 0.3
 
 
 @dataclass(frozen=True)

@@ -70,3 +70,36 @@ def relative_position_errors(est: list[np.ndarray], true: list[np.ndarray]) -> n
     d_e = np.array([est[i + 1][:3, 3] - est[i][:3, 3] for i in range(len(est) - 1)])
     d_t = np.array([true[i + 1][:3, 3] - true[i][:3, 3] for i in range(len(true) - 1)])
     return np.linalg.norm(d_e - d_t, axis=1)
+
+
+def plane_texture(rng: np.random.Generator, size_px: int = 1200) -> np.ndarray:
+    """Random multi-scale texture (uint8) for a ground plane."""
+    import cv2
+
+    acc = np.zeros((size_px, size_px), np.float32)
+    for s in (1, 3, 9, 27):
+        n = rng.random((size_px // s + 1, size_px // s + 1)).astype(np.float32)
+        acc += cv2.resize(n, (size_px, size_px), interpolation=cv2.INTER_CUBIC)[:size_px, :size_px]
+    acc = cv2.GaussianBlur(acc, (0, 0), 0.8)
+    acc = (acc - acc.min()) / (acc.max() - acc.min())
+    return (acc * 255).astype(np.uint8)
+
+
+def render_plane(texture: np.ndarray, res_m: float, cam: Camera, wTc: np.ndarray,
+                 plane_z: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Image (H, W) uint8 and depth (H, W) of the textured plane z = plane_z, the texture
+    centred on the world origin with ``res_m`` metres per texel (ideal pinhole)."""
+    import cv2
+
+    n = texture.shape[0]
+    x0 = -0.5 * n * res_m
+    R, C = wTc[:3, :3], wTc[:3, 3] - np.array([0.0, 0.0, plane_z])
+    M = np.array([[res_m, 0.0, x0], [0.0, res_m, x0], [0.0, 0.0, 1.0]])
+    H = cam.K @ np.stack([R.T[:, 0], R.T[:, 1], -R.T @ C], axis=1) @ M
+    img = cv2.warpPerspective(texture, H, (cam.width, cam.height), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT)
+    rays = cam.rays().reshape(-1, 3) @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -C[2] / rays[:, 2]
+    depth = np.where(t > 0, t, np.nan).reshape(cam.height, cam.width)
+    return img, depth

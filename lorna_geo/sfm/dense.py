@@ -1,0 +1,246 @@
+"""Dense depth of an image pair: rectification from the relative pose, cv2.StereoSGBM,
+depth → world cloud with per-point uncertainty (DESIGN §5, thesis eq. 5.3).
+
+The pair may be any two calibrated views with a lateral baseline (a moving camera or a
+fixed rig). ``cv2.stereoRectify`` turns it into a horizontal or vertical rectified pair;
+vertical pairs are transposed so SGBM always searches along rows. SGBM runs with its
+left-right consistency check (``disp12MaxDiff``) and speckle filter. Depth of every valid
+pixel is z = f·b/d in the rectified reference camera (``cv2.reprojectImageTo3D``), its
+1-σ uncertainty σ_z = z²/(f·b)·σ_d and its ground footprint z/f (m per pixel).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from lorna_geo.core.camera import Camera
+from lorna_geo.core.pointcloud import PointCloud
+from lorna_geo.core.poses import inverse
+from lorna_geo.sfm.config import DenseConfig
+
+log = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+
+
+class DegeneratePairError(ValueError):
+    """The pair cannot give depth (no lateral baseline, or nothing in range)."""
+
+
+@dataclass(eq=False)
+class DenseResult:
+    """Depth of one pair.
+
+    cloud: world points (ENU) with sigma = σ_z (eq. 5.3) and footprint z/f.
+    ref: 0 if the first image of the call was the reference (left) view, 1 otherwise.
+    points_cam: (N, 3) the same points in the reference camera frame (OpenCV optical,
+    unrectified), for evaluation against a depth image of that camera.
+    depth: (N,) depth along the rectified optical axis (m); sigma_z: (N,) m.
+    baseline_m, focal_px: b and f of the rectified pair (f in processed pixels).
+    disparity: rectified disparity image (px, NaN invalid), rows along the baseline.
+    n_candidates: pixels SGBM was asked about (inside the search band).
+    """
+
+    cloud: PointCloud
+    ref: int
+    points_cam: F64
+    depth: F64
+    sigma_z: F64
+    baseline_m: float
+    focal_px: float
+    disparity: NDArray[np.float32]
+    n_candidates: int
+    seconds: float
+
+
+def _grey(img: ArrayLike) -> NDArray[np.uint8]:
+    a = np.asarray(img)
+    if a.ndim == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY if a.shape[2] == 3 else cv2.COLOR_RGBA2GRAY)
+    if a.dtype != np.uint8:
+        a = np.clip(a * (255.0 if a.dtype.kind == "f" and a.max() <= 1.0 else 1.0), 0, 255)
+        a = a.astype(np.uint8)
+    return np.ascontiguousarray(a)
+
+
+def _matcher(cfg: DenseConfig, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
+    bs = cfg.block_size
+    return cv2.StereoSGBM.create(
+        minDisparity=min_disp, numDisparities=num_disp, blockSize=bs,
+        P1=int(cfg.p1_per_area * bs * bs), P2=int(cfg.p2_per_area * bs * bs),
+        disp12MaxDiff=cfg.disp12_max_diff,
+        preFilterCap=cfg.pre_filter_cap, uniquenessRatio=cfg.uniqueness_ratio,
+        speckleWindowSize=cfg.speckle_window, speckleRange=cfg.speckle_range,
+        mode=cv2.StereoSGBM_MODE_SGBM_3WAY,
+    )
+
+
+def relative_baseline(wTc_a: ArrayLike, wTc_b: ArrayLike) -> F64:
+    """Position (3,) of camera b in camera a's frame (m)."""
+    return (inverse(wTc_a) @ np.asarray(wTc_b, dtype=float))[:3, 3]
+
+
+def dense_pair(
+    img_a: ArrayLike,
+    img_b: ArrayLike,
+    cam_a: Camera,
+    cam_b: Camera,
+    wTc_a: ArrayLike,
+    wTc_b: ArrayLike,
+    cfg: DenseConfig | None = None,
+    depth_range_m: tuple[float, float] | None = None,
+    timestamp: float | None = None,
+) -> DenseResult:
+    """Dense depth of a calibrated pair with known poses → world cloud.
+
+    img_a, img_b: (H, W) grey or (H, W, 3) RGB images of cam_a and cam_b.
+    wTc_a, wTc_b: (4, 4) camera→world poses (only their relative pose shapes the
+    rectification; the world cloud uses them as given).
+    depth_range_m: (z_min, z_max) expected depths; sets the SGBM search band (else
+    [0, cfg.num_disparities) px). Raises :class:`DegeneratePairError` when the pair has no
+    lateral baseline.
+    """
+    t0 = time.perf_counter()
+    cfg = cfg or DenseConfig()
+    A, B = np.asarray(wTc_a, dtype=float), np.asarray(wTc_b, dtype=float)
+    t = relative_baseline(A, B)
+    lateral = float(np.hypot(t[0], t[1]))
+    if not np.isfinite(lateral) or lateral < 1e-6 or lateral < 0.2 * abs(t[2]):
+        raise DegeneratePairError(
+            f"pair has no usable lateral baseline (lateral {lateral:.3g} m, along the optical "
+            f"axis {t[2]:.3g} m)")
+    vertical = abs(t[1]) > abs(t[0])
+    # the reference (left/top) view is the one the other lies at +x (or +y) of
+    swap = (t[1] < 0) if vertical else (t[0] < 0)
+    imgs = [_grey(img_a), _grey(img_b)]
+    cams, poses = [cam_a, cam_b], [A, B]
+    for k, (im, c) in enumerate(zip(imgs, cams, strict=True)):
+        if im.shape != (c.height, c.width):
+            raise ValueError(f"image {k} is {im.shape[1]}x{im.shape[0]}, its camera is "
+                             f"{c.width}x{c.height}")
+    if swap:
+        imgs, cams, poses = imgs[::-1], cams[::-1], poses[::-1]
+    s = cfg.downscale
+    if s != 1.0:
+        cams = [c.scaled(s) for c in cams]
+        imgs = [cv2.resize(im, (c.width, c.height), interpolation=cv2.INTER_AREA)
+                for im, c in zip(imgs, cams, strict=True)]
+    cl, cr = cams
+    rTl = inverse(poses[1]) @ poses[0]
+    size = (cl.width, cl.height)
+    args = (cl.K, np.asarray(cl.dist), cr.K, np.asarray(cr.dist), size, rTl[:3, :3],
+            rTl[:3, 3].reshape(3, 1))
+    R1 = cv2.stereoRectify(*args, flags=cv2.STEREO_ZERO_DISPARITY, alpha=0)[0]
+    # Rectification turns the views about their optical axes to put the baseline along a
+    # row; a fixed-size crop would then zoom in. Keep the focal length instead: an output
+    # big enough for the turned image, with every source pixel retained (alpha = 1).
+    th = abs(np.arctan2(R1[1, 0], R1[0, 0]))
+    th = min(th, abs(np.pi / 2 - th)) if th > np.pi / 4 else th
+    new_size = (int(np.ceil(cl.width * np.cos(th) + cl.height * np.sin(th))),
+                int(np.ceil(cl.width * np.sin(th) + cl.height * np.cos(th))))
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+        *args, flags=cv2.STEREO_ZERO_DISPARITY, alpha=1, newImageSize=new_size)
+    f = float(P1[0, 0])
+    b = float(np.linalg.norm(rTl[:3, 3]))
+    m1 = cv2.initUndistortRectifyMap(cl.K, np.asarray(cl.dist), R1, P1, new_size, cv2.CV_16SC2)
+    m2 = cv2.initUndistortRectifyMap(cr.K, np.asarray(cr.dist), R2, P2, new_size, cv2.CV_16SC2)
+    L = cv2.remap(imgs[0], m1[0], m1[1], cv2.INTER_LINEAR)
+    R = cv2.remap(imgs[1], m2[0], m2[1], cv2.INTER_LINEAR)
+    # pixels that came from inside both source images (SGBM must not match the borders)
+    ones = np.full((cl.height, cl.width), 255, np.uint8)
+    kern = np.ones((cfg.block_size + 2, cfg.block_size + 2), np.uint8)
+    in_l = cv2.erode(cv2.remap(ones, m1[0], m1[1], cv2.INTER_NEAREST), kern) > 0
+    in_r = cv2.erode(cv2.remap(np.full((cr.height, cr.width), 255, np.uint8), m2[0], m2[1],
+                               cv2.INTER_NEAREST), kern) > 0
+    # what stereoRectify decided is authoritative (it may differ from our guess)
+    is_vert = abs(P2[1, 3]) > abs(P2[0, 3])
+    if is_vert:
+        L, R = np.ascontiguousarray(L.T), np.ascontiguousarray(R.T)
+        in_l, in_r = in_l.T, in_r.T
+
+    if depth_range_m is not None:
+        z0, z1 = depth_range_m
+        if not (0 < z0 < z1):
+            raise ValueError(f"depth_range_m must be 0 < z_min < z_max, got {depth_range_m}")
+        d_lo = max(0.0, f * b / z1)
+        d_hi = f * b / z0
+        min_disp = int(np.floor(d_lo)) - 2
+        num = int(np.ceil((d_hi + 2 - min_disp) / 16.0)) * 16
+        num = min(max(num, 16), int(np.ceil(cfg.num_disparities / 16.0)) * 16 * 2)
+    else:
+        min_disp, num = 0, int(np.ceil(cfg.num_disparities / 16.0)) * 16
+    min_disp = max(min_disp, 0)
+    disp = _matcher(cfg, min_disp, num).compute(L, R).astype(np.float32) / 16.0
+    bad = (disp < max(min_disp, cfg.min_disparity_px)) | ~in_l
+    # the match in the right image must lie inside its source image too
+    rows, cols = np.nonzero(~bad)
+    xr = np.rint(cols - disp[rows, cols]).astype(np.int64)
+    out = (xr < 0) | ~in_r[rows, np.clip(xr, 0, in_r.shape[1] - 1)]
+    bad[rows[out], cols[out]] = True
+    # columns left of the search band never get a match; do not count them as candidates
+    n_cand = int(in_l[:, min_disp + num:].sum())
+    disp[bad] = np.nan
+    if is_vert:
+        disp = np.ascontiguousarray(disp.T)
+    valid = np.isfinite(disp)
+    d_img = np.where(valid, disp, 0.0).astype(np.float32)
+    xyz = cv2.reprojectImageTo3D(d_img, Q)  # rectified reference frame
+    p_rect = xyz[valid].astype(np.float64)
+    z = p_rect[:, 2]
+    keep = np.isfinite(p_rect).all(axis=1) & (z > 0)
+    if depth_range_m is not None:
+        keep &= (z > 0.5 * depth_range_m[0]) & (z < 2.0 * depth_range_m[1])
+    p_rect, z = p_rect[keep], z[keep]
+    grey = L.T[valid][keep] if is_vert else L[valid][keep]
+    if cfg.max_points and z.size > cfg.max_points:
+        sel = np.linspace(0, z.size - 1, cfg.max_points).astype(np.int64)
+        p_rect, z, grey = p_rect[sel], z[sel], grey[sel]
+    p_cam = p_rect @ R1  # R1 maps unrectified → rectified, so R1ᵀ back
+    wTc_ref = poses[0]
+    p_w = p_cam @ wTc_ref[:3, :3].T + wTc_ref[:3, 3]
+    sigma_z = z * z / (f * b) * cfg.sigma_d_px
+    cloud, _ = PointCloud.from_arrays(
+        p_w, sigma_z, z / f, np.repeat(grey[:, None], 3, axis=1), baseline_m=b,
+        timestamp=timestamp)
+    res = DenseResult(cloud=cloud, ref=1 if swap else 0, points_cam=p_cam, depth=z,
+                      sigma_z=sigma_z, baseline_m=b, focal_px=f, disparity=disp,
+                      n_candidates=n_cand, seconds=time.perf_counter() - t0)
+    log.debug("dense: b=%.3f m f=%.1f px, disparities [%d, %d), %d points, %.3f s", b, f,
+              min_disp, min_disp + num, len(cloud), res.seconds)
+    return res
+
+
+def depth_errors(res: DenseResult, camera_ref: Camera, true_depth: ArrayLike) -> tuple[F64, F64]:
+    """Signed depth errors (N,) of the points of ``res`` against a true depth image of the
+    reference camera (nearest pixel), and the matching predicted σ_z (N,). Points that
+    project outside the image or onto NaN truth are dropped."""
+    td = np.asarray(true_depth, dtype=float)
+    uv = camera_ref.project(res.points_cam)
+    fin = np.isfinite(uv).all(axis=1)
+    uvr = np.rint(np.where(fin[:, None], uv, -1.0)).astype(np.int64)
+    u, v = uvr[:, 0], uvr[:, 1]
+    ok = fin & (u >= 0) & (v >= 0) & (u < td.shape[1]) & (v < td.shape[0])
+    tz = np.full(len(uv), np.nan)
+    tz[ok] = td[v[ok], u[ok]]
+    ok &= np.isfinite(tz)
+    return res.points_cam[ok, 2] - tz[ok], res.sigma_z[ok]
+
+
+def depth_image(res: DenseResult, camera_ref: Camera) -> NDArray[np.float32]:
+    """Depth (H, W) in the reference camera (m, NaN where no point), each point splatted
+    to its nearest pixel (the nearest point wins)."""
+    out = np.full((camera_ref.height, camera_ref.width), np.inf, dtype=np.float32)
+    uv = camera_ref.project(res.points_cam)
+    fin = np.isfinite(uv).all(axis=1)
+    uvr = np.rint(np.where(fin[:, None], uv, -1.0)).astype(np.int64)
+    ok = fin & (uvr[:, 0] >= 0) & (uvr[:, 1] >= 0) & (uvr[:, 0] < camera_ref.width) \
+        & (uvr[:, 1] < camera_ref.height)
+    np.minimum.at(out, (uvr[ok, 1], uvr[ok, 0]), res.points_cam[ok, 2].astype(np.float32))
+    out[~np.isfinite(out)] = np.nan
+    return out
