@@ -2,9 +2,47 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class DepthSensorConfig:
+    """Height uncertainty of a real depth sensor's ``depth/`` maps: σ = const + quad·z²
+    (metres, z the depth in metres) — a stereo/ToF-like model."""
+
+    sigma_const_m: float = 0.02
+    sigma_quadratic_per_m: float = 0.001
+
+
+@dataclass(frozen=True)
+class FuseConfig:
+    """How ``lorna-geo fuse`` turns depth maps into clouds."""
+
+    pixel_stride: int = 1            # use every n-th pixel in u and v
+    true_depth_sigma_m: float = 0.01  # σ given to noise-free true depth (must be > 0)
+    follow_vehicle: bool = True      # recenter the rolling map on every camera position
+    max_depth_m: float = 1.0e4       # depths beyond this are ignored
+    sensor: DepthSensorConfig = field(default_factory=DepthSensorConfig)
 
 
 @dataclass(frozen=True)
 class MapConfig:
-    """Settings of the map stage. Units SI, angles in degrees (DESIGN §3)."""
+    """Settings of the map stage. Units SI, angles in degrees (DESIGN §3).
+
+    Layers 0 (coarsest, ``finest_resolution_m``·2^(L−1)) … L−1 (finest); every layer spans
+    the same square window of about ``size_m`` (rounded up to whole coarsest cells).
+    """
+
+    n_layers: int = 4
+    finest_resolution_m: float = 0.1
+    size_m: float = 100.0
+    gate: bool = True
+    gate_sigmas: float = 3.0          # reject (x−μ)² > gate_sigmas²·σ² ...
+    gate_min_fusions: int = 3         # ... once the cell holds this many measurements
+    fill_variance_factor: float = 4.0  # σ² of a child filled from its parent = factor·σ²_parent
+    voxel_size_m: float = 0.0         # > 0: Open3D voxel downsampling of incoming clouds
+    outlier_nb_neighbors: int = 0     # > 0: Open3D statistical outlier removal ...
+    outlier_std_ratio: float = 2.0    # ... with this std ratio
+    default_sigma_m: float = 0.05     # σ of Open3D cloud points without a 'sigma' attribute
+    export_layer: int = -1            # layer written as cloud.ply (−1 = finest)
+    fuse: FuseConfig = field(default_factory=FuseConfig)

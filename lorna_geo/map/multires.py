@@ -1,0 +1,513 @@
+"""Rolling multi-resolution elevation map of OMG cells (DESIGN §6).
+
+Geometry
+--------
+Layer k (0 = coarsest … L−1 = finest) has resolution r_k = r_f·2^(L−1−k) and N_k = N_0·2^k
+cells a side, so every layer spans the same square window and each cell of layer k is
+2×2 cells of layer k+1. World cell indices are anchored at the world origin:
+finest cell (i, j) covers x ∈ [j·r_f, (j+1)·r_f), y ∈ [i·r_f, (i+1)·r_f) (row i grows
+north, column j east — the DESIGN §4 convention), and the layer-k index of a point is its
+finest index shifted right by L−1−k bits, so the layers nest exactly (no float rounding
+can put a point in a parent that does not contain its child).
+
+Rolling buffer
+--------------
+As grid_map: a cell of world index w lives at storage index w mod N_k of its layer. The
+window origin moves in whole coarsest cells; then (w mod 2N)//2 = (w//2) mod N, so the
+storage arrays of all layers stay aligned 2×2 → 1 and pooling works directly on storage.
+:meth:`MultiResMap.recenter` clears only the rows/columns that scroll out; nothing moves.
+
+State and fusion
+----------------
+Per layer, in contiguous arrays (views into one float64 buffer per quantity): the OMG
+state (S, μ, σ²) of the measurements fused *directly* into that layer, the number of
+fused measurements and the time of the last update. A point goes to the finest layer
+whose cell is not smaller than its footprint (level of detail; points coarser than the
+coarsest layer go to layer 0). A call of :meth:`MultiResMap.fuse_arrays` is one batch:
+per-cell sums (np.bincount) merged into the state, equal to sequential fusion to
+rounding, in any order (see :mod:`lorna_geo.map.omg`).
+
+Outlier gate (batch semantics): a point is rejected when the cell it goes to held at
+least ``gate_min_fusions`` measurements *before this call* and (x − μ)² > g²·σ² with that
+pre-call (μ, σ²). Points of one call never gate each other, so a batch is independent of
+its order; fusing points one call each equals fusing them in one call whenever the gate
+rejects nothing either way.
+
+Pooling (computed on demand, cached until the next change)
+----------------------------------------------------------
+Up: the *observed* state of layer k is its direct state merged with the pooled mixture of
+its children's observed states (children as mixture components, weights S), from the
+finest layer up — as if every finer measurement had also been fused into the coarser
+cell. Down: a cell with no observed state takes its parent's (observed or filled) μ with
+σ² inflated by ``fill_variance_factor``, from the coarsest layer down. The exported
+:class:`Dem` keeps ``observed`` (direct or pooled-up measurements) distinct from filled
+cells; cells no layer knows are NaN.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from lorna_geo.core import config as _cfg
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.errors import DatasetError, LornaError
+from lorna_geo.core.io import atomic_path
+from lorna_geo.core.pointcloud import PointCloud
+from lorna_geo.map import omg
+from lorna_geo.map.config import MapConfig
+
+log = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+STATE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class FuseStats:
+    """Outcome of one fusion call (counts of points)."""
+
+    accepted: int
+    rejected_invalid: int      # NaN/inf coordinates, sigma or footprint not finite and > 0
+    rejected_gate: int         # outlier gate
+    rejected_outside: int      # outside the map window
+    per_layer: tuple[int, ...]  # accepted points per layer, 0 = coarsest
+    cells_touched: int = 0
+    filtered_open3d: int = 0   # removed by voxel downsampling / outlier removal on the way in
+
+    @property
+    def total(self) -> int:
+        return self.accepted + self.rejected_invalid + self.rejected_gate + self.rejected_outside
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _check_config(cfg: MapConfig) -> None:
+    if cfg.n_layers < 1:
+        raise LornaError(f"map.n_layers must be >= 1, got {cfg.n_layers}")
+    if not (np.isfinite(cfg.finest_resolution_m) and cfg.finest_resolution_m > 0):
+        raise LornaError(f"map.finest_resolution_m must be > 0, got {cfg.finest_resolution_m}")
+    if not (np.isfinite(cfg.size_m) and cfg.size_m > 0):
+        raise LornaError(f"map.size_m must be > 0, got {cfg.size_m}")
+    if cfg.fill_variance_factor < 1:
+        raise LornaError(f"map.fill_variance_factor must be >= 1, got {cfg.fill_variance_factor}")
+    if cfg.gate_sigmas <= 0:
+        raise LornaError(f"map.gate_sigmas must be > 0, got {cfg.gate_sigmas}")
+
+
+class MultiResMap:
+    """The rolling multi-resolution OMG map. See the module docstring for the semantics.
+
+    ``center_xy``: world (x, y) in metres the window is centred on (snapped to whole
+    coarsest cells)."""
+
+    def __init__(self, cfg: MapConfig | None = None, center_xy: ArrayLike = (0.0, 0.0)) -> None:
+        cfg = cfg or MapConfig()
+        _check_config(cfg)
+        self.cfg = cfg
+        L = cfg.n_layers
+        self.n_layers = L
+        self.r_finest = float(cfg.finest_resolution_m)
+        self.r_base = self.r_finest * 2 ** (L - 1)
+        self.n_base = max(1, int(np.ceil(cfg.size_m / self.r_base - 1e-9)))
+        self.sizes: tuple[int, ...] = tuple(self.n_base << k for k in range(L))
+        self.resolutions: tuple[float, ...] = tuple(self.r_finest * 2 ** (L - 1 - k) for k in range(L))
+        counts = [n * n for n in self.sizes]
+        self._offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self.n_cells = int(self._offsets[-1])
+        # One contiguous buffer per quantity; per-layer 2-D views into it.
+        self._S = np.zeros(self.n_cells)
+        self._mu = np.zeros(self.n_cells)
+        self._var = np.zeros(self.n_cells)
+        self._n = np.zeros(self.n_cells, dtype=np.int64)
+        self._t = np.zeros(self.n_cells)
+        # Window origin in finest-cell world indices (row, col); a multiple of 2^(L−1).
+        self._origin = np.zeros(2, dtype=np.int64)
+        self._work: dict[int, F64] = {}
+        self._n_max = 0  # upper bound of the cells' fusion counts (skips the gate early on)
+        self._cache: list[tuple[F64, F64, F64, NDArray[np.bool_]]] | None = None
+        self._set_origin(self._origin_for(center_xy))
+
+    # --- geometry ------------------------------------------------------------------------
+    @property
+    def extent_m(self) -> float:
+        """Side of the square window in metres."""
+        return self.n_base * self.r_base
+
+    @property
+    def origin_xy(self) -> tuple[float, float]:
+        """World (x, y) of the window's south-west corner."""
+        return float(self._origin[1] * self.r_finest), float(self._origin[0] * self.r_finest)
+
+    @property
+    def center_xy(self) -> tuple[float, float]:
+        x0, y0 = self.origin_xy
+        h = 0.5 * self.extent_m
+        return x0 + h, y0 + h
+
+    def _origin_for(self, center_xy: ArrayLike) -> NDArray[np.int64]:
+        c = np.asarray(center_xy, dtype=float).reshape(-1)
+        if c.shape[0] < 2 or not np.isfinite(c[:2]).all():
+            raise LornaError(f"map centre must be a finite (x, y), got {center_xy!r}")
+        base = np.round(c[[1, 0]] / self.r_base - 0.5 * self.n_base).astype(np.int64)
+        return base << (self.n_layers - 1)
+
+    def layer_origin(self, k: int) -> tuple[int, int]:
+        """World (row, col) index of the window's first cell in layer k."""
+        s = self.n_layers - 1 - k
+        return int(self._origin[0] >> s), int(self._origin[1] >> s)
+
+    def _view(self, arr: NDArray[Any], k: int) -> NDArray[Any]:
+        n = self.sizes[k]
+        return arr[self._offsets[k]:self._offsets[k + 1]].reshape(n, n)
+
+    def _set_origin(self, origin: NDArray[np.int64]) -> None:
+        self._origin = origin.copy()
+        self._cache = None
+
+    def _check_layer(self, k: int) -> int:
+        if not isinstance(k, int | np.integer):
+            raise LornaError(f"layer index must be an int, got {k!r}")
+        kk = int(k) + (self.n_layers if k < 0 else 0)
+        if not 0 <= kk < self.n_layers:
+            raise LornaError(f"layer {k} does not exist; the map has layers 0..{self.n_layers - 1}")
+        return kk
+
+    # --- rolling -------------------------------------------------------------------------
+    def recenter(self, center_xy: ArrayLike) -> int:
+        """Move the window to be centred on ``center_xy`` (world metres, snapped to the
+        coarsest cell). Clears the rows/columns of every layer that scroll out; copies
+        nothing. Returns the number of cells cleared."""
+        new = self._origin_for(center_xy)
+        if (new == self._origin).all():
+            return 0
+        cleared = 0
+        for k in range(self.n_layers):
+            n = self.sizes[k]
+            s = self.n_layers - 1 - k
+            old_o, new_o = self._origin >> s, new >> s
+            rows = _scrolled_out(int(old_o[0]), int(new_o[0]), n)
+            cols = _scrolled_out(int(old_o[1]), int(new_o[1]), n)
+            for arr in (self._S, self._mu, self._var, self._n, self._t):
+                v = self._view(arr, k)
+                if rows.size:
+                    v[rows, :] = 0
+                if cols.size:
+                    v[:, cols] = 0
+            cleared += rows.size * n + cols.size * n - rows.size * cols.size
+        self._set_origin(new)
+        return cleared
+
+    # --- fusion --------------------------------------------------------------------------
+    def fuse(self, cloud: Any, timestamp: float = 0.0) -> FuseStats:
+        """Fuse a world-frame cloud: our :class:`PointCloud` or an
+        ``open3d.t.geometry.PointCloud`` (``positions`` plus optional ``sigma`` and
+        ``footprint`` attributes, metres). Optional Open3D voxel downsampling and
+        statistical outlier removal first (``MapConfig.voxel_size_m``,
+        ``outlier_nb_neighbors``)."""
+        from lorna_geo.map import open3d_io
+
+        xyz, sigma, fp, removed = open3d_io.prepare_cloud(cloud, self.cfg)
+        st = self.fuse_arrays(xyz, sigma, fp, timestamp)
+        return dataclasses.replace(st, filtered_open3d=removed) if removed else st
+
+    def fuse_cloud(self, cloud: PointCloud, timestamp: float = 0.0) -> FuseStats:
+        """Fuse our PointCloud directly (no Open3D filtering)."""
+        return self.fuse_arrays(cloud.xyz, cloud.sigma, cloud.footprint, timestamp)
+
+    def fuse_arrays(self, xyz: ArrayLike, sigma: ArrayLike, footprint: ArrayLike,
+                    timestamp: float = 0.0) -> FuseStats:
+        """Fuse world points as one batch.
+
+        xyz: (N, 3) m (ENU world); sigma: (N,) or scalar, 1-σ height uncertainty (m);
+        footprint: (N,) or scalar, ground size of the pixel (m) — level-of-detail key;
+        timestamp: s. Points with non-finite coordinates or sigma/footprint not finite and
+        positive are rejected and counted; they never touch a cell. Points outside the
+        window are counted and dropped. The gate is described in the module docstring."""
+        xyz = np.asarray(xyz, dtype=np.float64)
+        if xyz.ndim != 2 or xyz.shape[1] != 3:
+            raise LornaError(f"fuse_arrays: xyz must have shape (N, 3), got {xyz.shape}")
+        N = xyz.shape[0]
+        try:
+            sig = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (N,))
+            fp = np.broadcast_to(np.asarray(footprint, dtype=np.float64), (N,))
+        except ValueError as e:
+            raise LornaError(f"fuse_arrays: sigma/footprint must be scalars or ({N},) arrays") from e
+        L = self.n_layers
+        empty = FuseStats(0, 0, 0, 0, (0,) * L)
+        if N == 0:
+            return empty
+        x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        # NaN compares False, so the comparisons also reject NaN; isfinite catches ±inf.
+        valid = (sig > 0) & (fp > 0)
+        valid &= np.isfinite(sig)
+        valid &= np.isfinite(fp)
+        for c in (x, y, z):
+            valid &= np.isfinite(c)
+        n_invalid = 0
+        if not valid.all():
+            n_invalid = int(N - np.count_nonzero(valid))
+            x, y, z, sig, fp = x[valid], y[valid], z[valid], sig[valid], fp[valid]
+            if x.size == 0:
+                return dataclasses.replace(empty, rejected_invalid=n_invalid)
+        lo, hi = self._level(float(fp.min())), self._level(float(fp.max()))
+        if lo == hi:
+            k = L - 1 - lo
+            flat, inside = self._flat_one_layer(x, y, k)
+            layer_of = None
+        else:
+            flat, inside, layer_of = self._flat_mixed(x, y, fp)
+        n_outside = 0
+        if not inside.all():
+            n_outside = int(inside.size - np.count_nonzero(inside))
+            flat, z, sig = flat[inside], z[inside], sig[inside]
+            if layer_of is not None:
+                layer_of = layer_of[inside]
+        w = sig * sig
+        np.reciprocal(w, out=w)
+        n_gate = 0
+        if self.cfg.gate and flat.size and self._n_max >= self.cfg.gate_min_fusions:
+            # Against the cell state before this call (module docstring): mask form, no
+            # index compaction in the common case where nothing is rejected.
+            m = flat.size
+            d = np.take(self._mu, flat, out=self._scratch(0, m))
+            np.subtract(z, d, out=d)
+            np.multiply(d, d, out=d)
+            thr = np.take(self._var, flat, out=self._scratch(1, m))
+            thr *= self.cfg.gate_sigmas ** 2
+            bad = d > thr
+            bad &= self._n[flat] >= self.cfg.gate_min_fusions
+            n_gate = int(np.count_nonzero(bad))
+            if n_gate:
+                keep = ~bad
+                flat, z, w = flat[keep], z[keep], w[keep]
+                if layer_of is not None:
+                    layer_of = layer_of[keep]
+        per_layer = [0] * L
+        touched = 0
+        if flat.size:
+            # Sums over the index range the batch spans only (a frame covers a patch).
+            fmin, fmax = int(flat.min()), int(flat.max())
+            rel = flat - fmin if fmin else flat
+            Sb, mub, varb, cnt = omg.batch_stats(rel, z, w, fmax - fmin + 1,
+                                                 (self._scratch(0, rel.size), self._scratch(1, rel.size)))
+            sel = np.flatnonzero(cnt)
+            cells = sel + fmin
+            touched = int(cells.size)
+            S, mu, var = omg.merge(self._S[cells], self._mu[cells], self._var[cells],
+                                   Sb[sel], mub[sel], varb[sel])
+            self._S[cells], self._mu[cells], self._var[cells] = S, mu, var
+            n_new = self._n[cells] + cnt[sel]
+            self._n[cells] = n_new
+            self._n_max = max(self._n_max, int(n_new.max()))
+            self._t[cells] = np.maximum(self._t[cells], float(timestamp))
+            if layer_of is None:
+                per_layer[L - 1 - lo] = int(flat.size)
+            else:
+                per_layer = [int(c) for c in np.bincount(layer_of, minlength=L)]
+            self._cache = None
+        return FuseStats(int(flat.size), n_invalid, n_gate, n_outside, tuple(per_layer), touched)
+
+    def _level(self, fp: float) -> int:
+        """Halvings of resolution below the finest layer a footprint needs (0 = finest),
+        capped at the coarsest layer; the same comparisons as :meth:`_flat_mixed`."""
+        return int(sum(fp > self.r_finest * 2 ** m for m in range(self.n_layers - 1)))
+
+    def _flat_one_layer(self, x: F64, y: F64, k: int) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+        """Flat buffer index of world points in layer k, and whether each is inside the
+        window (indices of outside points are arbitrary but valid)."""
+        n = self.sizes[k]
+        inv = 1.0 / self.resolutions[k]
+        o_r, o_c = self.layer_origin(k)
+        li = self._floor_int(y, inv, 2)
+        li -= o_r
+        lj = self._floor_int(x, inv, 3)
+        lj -= o_c
+        # Negative local indices wrap to huge unsigned values: one comparison per axis.
+        inside = li.view(np.uint64) < n
+        inside &= lj.view(np.uint64) < n
+        # Storage index = world index mod n, through small tables instead of a modulo.
+        rowtab = ((np.arange(n) + o_r) % n) * n + self._offsets[k]
+        coltab = (np.arange(n) + o_c) % n
+        flat = np.take(rowtab, li, mode="clip")
+        flat += np.take(coltab, lj, mode="clip")
+        return flat, inside
+
+    def _scratch(self, slot: int, n: int) -> F64:
+        """A reusable float64 work buffer of length n (grown on demand). Contents are
+        garbage; never stored in the state."""
+        buf = self._work.get(slot)
+        if buf is None or buf.size < n:
+            buf = np.empty(max(n, 1024))
+            self._work[slot] = buf
+        return buf[:n]
+
+    def _floor_int(self, v: F64, scale: float, slot: int) -> NDArray[np.int64]:
+        """floor(v·scale) as int64 (a fresh array), through a work buffer."""
+        a = self._scratch(slot, v.shape[0])
+        np.multiply(v, scale, out=a)
+        np.floor(a, out=a)
+        return a.astype(np.int64)
+
+    def _flat_mixed(self, x: F64, y: F64, fp: F64
+                    ) -> tuple[NDArray[np.int64], NDArray[np.bool_], NDArray[np.int64]]:
+        level = np.zeros(x.size, dtype=np.int64)
+        for m in range(self.n_layers - 1):
+            level += fp > self.r_finest * 2 ** m
+        layer_of = (self.n_layers - 1) - level
+        flat = np.empty(x.size, dtype=np.int64)
+        inside = np.empty(x.size, dtype=bool)
+        for k in np.unique(layer_of):
+            m = layer_of == k
+            flat[m], inside[m] = self._flat_one_layer(x[m], y[m], int(k))
+        return flat, inside, layer_of
+
+    # --- pooling and export --------------------------------------------------------------
+    def _pooled(self) -> list[tuple[F64, F64, F64, NDArray[np.bool_]]]:
+        """Per layer, in storage order: (μ, σ², S_observed, observed) with pooling up and
+        filling down applied; μ = σ² = NaN where nothing is known."""
+        if self._cache is not None:
+            return self._cache
+        L = self.n_layers
+        obs: list[tuple[F64, F64, F64]] = [None] * L  # type: ignore[list-item]
+        k = L - 1
+        obs[k] = (self._view(self._S, k), self._view(self._mu, k), self._view(self._var, k))
+        for k in range(L - 2, -1, -1):
+            up = omg.pool4(*obs[k + 1])
+            obs[k] = omg.merge(self._view(self._S, k), self._view(self._mu, k),
+                               self._view(self._var, k), *up)
+        out: list[tuple[F64, F64, F64, NDArray[np.bool_]]] = []
+        f = self.cfg.fill_variance_factor
+        for k in range(L):
+            S, mu, var = obs[k]
+            observed = S > 0
+            mu_v = np.where(observed, mu, np.nan)
+            var_v = np.where(observed, var, np.nan)
+            if k > 0:
+                pmu, pvar = out[k - 1][0], out[k - 1][1]
+                fill = ~observed
+                mu_v[fill] = _up2(pmu)[fill]
+                var_v[fill] = f * _up2(pvar)[fill]
+            out.append((mu_v, var_v, np.asarray(S), observed))
+        self._cache = out
+        return out
+
+    def _world_order(self, a: NDArray[Any], k: int) -> NDArray[Any]:
+        n = self.sizes[k]
+        o_r, o_c = self.layer_origin(k)
+        ri = (o_r + np.arange(n)) % n
+        ci = (o_c + np.arange(n)) % n
+        return a[ri][:, ci]
+
+    def layer_dem(self, k: int) -> Dem:
+        """Layer k as a :class:`Dem` over the current window in world order (rows north,
+        columns east): height = μ (m), sigma = √σ² (m), observed = direct or pooled-up
+        measurements; filled-from-parent cells are finite but not observed; unknown = NaN."""
+        k = self._check_layer(k)
+        mu, var, _, observed = self._pooled()[k]
+        x0, y0 = self.origin_xy
+        return Dem(self._world_order(mu, k), x0, y0, self.resolutions[k],
+                   sigma=np.sqrt(self._world_order(var, k)),
+                   observed=self._world_order(observed, k))
+
+    def layer_state(self, k: int) -> dict[str, NDArray[Any]]:
+        """Direct (un-pooled) state of layer k in world order: S, mu, var, n, t."""
+        k = self._check_layer(k)
+        return {name: self._world_order(self._view(arr, k), k)
+                for name, arr in (("S", self._S), ("mu", self._mu), ("var", self._var),
+                                  ("n", self._n), ("t", self._t))}
+
+    def layer_dems(self) -> list[Dem]:
+        return [self.layer_dem(k) for k in range(self.n_layers)]
+
+    def n_observed(self) -> tuple[int, ...]:
+        """Observed cells per layer."""
+        return tuple(int(p[3].sum()) for p in self._pooled())
+
+    def memory_bytes(self) -> int:
+        """Bytes of the persistent cell state (not counting the pooled-view cache)."""
+        return int(sum(a.nbytes for a in (self._S, self._mu, self._var, self._n, self._t)))
+
+    def write_layers(self, run_dir: str | Path) -> list[Path]:
+        """Write ``dem_layer{k}.npz`` (DESIGN §4) for every layer; returns the paths."""
+        run_dir = Path(run_dir)
+        paths = []
+        for k in range(self.n_layers):
+            p = run_dir / f"dem_layer{k}.npz"
+            self.layer_dem(k).save_npz(p)
+            paths.append(p)
+        return paths
+
+    def export_cloud(self, k: int = -1, observed_only: bool = True) -> Any:
+        """Layer k as an ``open3d.t.geometry.PointCloud`` (cell centres, μ heights, colours
+        from σ, ``sigma`` attribute)."""
+        from lorna_geo.map import open3d_io
+
+        return open3d_io.dem_to_cloud(self.layer_dem(k), observed_only)
+
+    def export_mesh(self, k: int = -1) -> Any:
+        """Layer k as an ``open3d.t.geometry.TriangleMesh`` over the known cells (vertex
+        colours from σ)."""
+        from lorna_geo.map import open3d_io
+
+        return open3d_io.dem_to_mesh(self.layer_dem(k))
+
+    def debug_image(self, path: str | Path) -> None:
+        """PNG of every layer's height and uncertainty."""
+        from lorna_geo.map.debug import plot_layers
+
+        plot_layers(self.layer_dems(), path)
+
+    # --- persistence ---------------------------------------------------------------------
+    def save(self, path: str | Path) -> None:
+        """The complete state (config, window, every cell) as one npz, atomically."""
+        cfg_json = json.dumps(dataclasses.asdict(self.cfg))
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez_compressed(f, version=STATE_VERSION, config=np.array(cfg_json),
+                                origin=self._origin, S=self._S, mu=self._mu, var=self._var,
+                                n=self._n, t=self._t)
+
+    @classmethod
+    def load(cls, path: str | Path) -> MultiResMap:
+        path = Path(path)
+        if not path.is_file():
+            raise DatasetError(path, "map state file not found")
+        try:
+            z = np.load(path)
+            cfg = _cfg.from_dict(MapConfig, json.loads(str(z["config"])), "map")
+            m = cls(cfg)
+            for name in ("S", "mu", "var", "n", "t"):
+                a = z[name]
+                if a.shape != (m.n_cells,):
+                    raise DatasetError(path, f"has {a.shape} cells, config implies {m.n_cells}",
+                                       field=name)
+                getattr(m, f"_{name}")[:] = a
+            m._set_origin(np.asarray(z["origin"], dtype=np.int64))
+            m._n_max = int(m._n.max()) if m._n.size else 0
+        except KeyError as e:
+            raise DatasetError(path, "not a map state file (missing array)", field=str(e)) from e
+        except (ValueError, OSError) as e:
+            raise DatasetError(path, f"not a readable map state npz ({e})") from e
+        return m
+
+
+def _scrolled_out(old: int, new: int, n: int) -> NDArray[np.int64]:
+    """Storage indices of the world indices in [old, old+n) that are not in [new, new+n)."""
+    d = new - old
+    if abs(d) >= n:
+        return np.arange(n)
+    if d > 0:
+        return np.arange(old, new) % n
+    return np.arange(new + n, old + n) % n
+
+
+def _up2(a: NDArray[Any]) -> NDArray[Any]:
+    return np.repeat(np.repeat(a, 2, axis=0), 2, axis=1)

@@ -1,0 +1,106 @@
+"""Optimal Mixture of Gaussians (OMG) cell arithmetic (DESIGN §6, thesis eq. 4.1–4.3).
+
+A cell state is (S, μ, σ²): S = Σ 1/σx² over the fused measurements, μ their
+inverse-variance weighted mean, σ² the variance of the mixture of the measurement
+Gaussians N(x, σx²) weighted by 1/σx²:
+
+    S' = S + 1/σx²;  μ' = (S·μ + x/σx²)/S';  σ²' = (S·(σ² + μ²) + x²/σx² + 1)/S' − μ'².
+
+Written as moments, S·μ = Σ w·x and S·(σ² + μ²) = Σ (w·x² + 1) with w = 1/σx², so fusing a
+set of measurements is a sum and its result does not depend on their order. We never form
+the raw second moment (it cancels catastrophically when |μ| ≫ σ); instead every fusion is
+the exact pairwise combination of two mixtures (Chan et al.):
+
+    S = S_a + S_b;  μ = (S_a μ_a + S_b μ_b)/S;
+    σ² = (S_a σ_a² + S_b σ_b² + S_a S_b/S · (μ_a − μ_b)²)/S,
+
+which is algebraically identical to the sequential update above (a single measurement is
+the mixture (1/σx², x, σx²)) and equally the pooling of child cells into a parent.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+
+def omg_update(S: float, mu: float, var: float, x: float, sigma: float) -> tuple[float, float, float]:
+    """One sequential OMG update of a single cell (scalars; the per-point reference).
+
+    (S, mu, var): the cell before (S = 0 means empty); x: measured height (m); sigma: its
+    1-σ (m, > 0). Returns (S', μ', σ²')."""
+    w = 1.0 / (sigma * sigma)
+    S1 = S + w
+    d = x - mu
+    mu1 = mu + (w / S1) * d
+    var1 = (S * var + 1.0 + (S * w / S1) * d * d) / S1
+    return S1, mu1, var1
+
+
+def omg_update_literal(S: float, mu: float, var: float, x: float, sigma: float) -> tuple[float, float, float]:
+    """Eq. 4.1–4.3 exactly as written (for tests: agrees with :func:`omg_update` up to the
+    cancellation of the raw second moment)."""
+    w = 1.0 / (sigma * sigma)
+    S1 = S + w
+    mu1 = (S * mu + x * w) / S1
+    var1 = (S * (var + mu * mu) + x * x * w + 1.0) / S1 - mu1 * mu1
+    return S1, mu1, var1
+
+
+def batch_stats(flat: NDArray[np.int64], x: F64, w: F64, n_cells: int,
+                scratch: tuple[F64, F64] | None = None) -> tuple[F64, F64, F64, NDArray[np.int64]]:
+    """Per-cell OMG state of a batch of measurements (two-pass, order independent).
+
+    flat: (N,) cell index in [0, n_cells); x: (N,) heights (m); w: (N,) weights 1/σx².
+    ``scratch``: optional two (≥ N,) float64 work buffers (avoids page faults of fresh
+    temporaries in the hot path). Returns (S, μ, σ², count), each (n_cells,);
+    μ = σ² = 0 where count = 0."""
+    n = flat.shape[0]
+    a, b = (np.empty(n), np.empty(n)) if scratch is None else (scratch[0][:n], scratch[1][:n])
+    S = np.bincount(flat, weights=w, minlength=n_cells)
+    cnt = np.bincount(flat, minlength=n_cells)
+    np.multiply(w, x, out=a)
+    wx = np.bincount(flat, weights=a, minlength=n_cells)
+    has = S > 0
+    mu = np.zeros(n_cells)
+    np.divide(wx, S, out=mu, where=has)
+    np.take(mu, flat, out=b)
+    np.subtract(x, b, out=b)
+    np.multiply(b, b, out=b)
+    np.multiply(b, w, out=b)
+    q = np.bincount(flat, weights=b, minlength=n_cells)
+    q += cnt
+    var = np.zeros(n_cells)
+    np.divide(q, S, out=var, where=has)
+    return S, mu, var, cnt
+
+
+def merge(Sa: F64, mua: F64, vara: F64, Sb: F64, mub: F64, varb: F64) -> tuple[F64, F64, F64]:
+    """Combine two sets of OMG states elementwise (arrays of equal shape). Empty states
+    (S = 0) are neutral; the result is empty (0, 0, 0) where both are."""
+    S = Sa + Sb
+    has = S > 0
+    inv = np.zeros_like(S)
+    np.divide(1.0, S, out=inv, where=has)
+    d = mub - mua
+    mu = mua + Sb * inv * d
+    var = (Sa * vara + Sb * varb + Sa * Sb * inv * d * d) * inv
+    return S, np.where(has, mu, 0.0), np.where(has, var, 0.0)
+
+
+def pool4(S: F64, mu: F64, var: F64) -> tuple[F64, F64, F64]:
+    """Pool 2×2 blocks of a (2H, 2W) layer into (H, W) parents, each parent the mixture of
+    its children (weights S). Empty children are ignored; a parent is empty when all are."""
+    H2, W2 = S.shape
+    shp = (H2 // 2, 2, W2 // 2, 2)
+    Sr, mur, varr = S.reshape(shp), mu.reshape(shp), var.reshape(shp)
+    Sp = Sr.sum(axis=(1, 3))
+    has = Sp > 0
+    inv = np.zeros_like(Sp)
+    np.divide(1.0, Sp, out=inv, where=has)
+    mup = (Sr * mur).sum(axis=(1, 3)) * inv
+    d = mur - mup[:, None, :, None]
+    varp = (Sr * (varr + d * d)).sum(axis=(1, 3)) * inv
+    return Sp, mup, varp

@@ -1,0 +1,86 @@
+"""OMG arithmetic: batched = sequential, any order; agreement with eq. 4.1–4.3."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lorna_geo.map import omg
+
+heights = st.floats(-50.0, 50.0, allow_nan=False)
+sigmas = st.floats(0.01, 2.0, allow_nan=False)
+meas = st.lists(st.tuples(heights, sigmas), min_size=1, max_size=40)
+
+
+def _sequential(points: list[tuple[float, float]]) -> tuple[float, float, float]:
+    S = mu = var = 0.0
+    for x, s in points:
+        S, mu, var = omg.omg_update(S, mu, var, x, s)
+    return S, mu, var
+
+
+def _close(a: tuple[float, float, float], b: tuple[float, float, float], rel: float = 1e-9) -> None:
+    # μ relative to the cell's own scale (|μ| or σ), S and σ² plainly relative.
+    assert abs(a[0] - b[0]) <= rel * abs(b[0])
+    assert abs(a[1] - b[1]) <= rel * max(abs(b[1]), np.sqrt(b[2]))
+    assert abs(a[2] - b[2]) <= rel * abs(b[2])
+
+
+@settings(max_examples=60, deadline=None)
+@given(meas, st.randoms(use_true_random=False))
+def test_batch_equals_sequential_any_order(points: list[tuple[float, float]], rnd) -> None:  # noqa: ANN001
+    seq = _sequential(points)
+    shuffled = points[:]
+    rnd.shuffle(shuffled)
+    seq2 = _sequential(shuffled)
+    x = np.array([p[0] for p in shuffled])
+    w = 1.0 / np.array([p[1] for p in shuffled]) ** 2
+    S, mu, var, cnt = omg.batch_stats(np.zeros(len(x), dtype=np.int64), x, w, 1)
+    assert cnt[0] == len(points)
+    _close(seq2, seq)
+    _close((S[0], mu[0], var[0]), seq)
+
+
+@settings(max_examples=60, deadline=None)
+@given(meas, meas)
+def test_merge_of_two_batches_equals_one(a: list[tuple[float, float]], b: list[tuple[float, float]]) -> None:
+    sa, sb, sab = _sequential(a), _sequential(b), _sequential(a + b)
+    S, mu, var = omg.merge(*(np.array([v]) for v in sa), *(np.array([v]) for v in sb))
+    _close((S[0], mu[0], var[0]), sab)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(-5, 5), st.floats(0.05, 1.0)), min_size=1, max_size=30))
+def test_stable_update_equals_literal_equations(points: list[tuple[float, float]]) -> None:
+    """The cancellation-free form equals eq. 4.1–4.3 as printed (moderate |μ|/σ)."""
+    S = mu = var = 0.0
+    Sl = mul = varl = 0.0
+    for x, s in points:
+        S, mu, var = omg.omg_update(S, mu, var, x, s)
+        Sl, mul, varl = omg.omg_update_literal(Sl, mul, varl, x, s)
+    _close((S, mu, var), (Sl, mul, varl), rel=1e-9)
+
+
+def test_single_measurement_and_disagreement() -> None:
+    S, mu, var = omg.omg_update(0.0, 0.0, 0.0, 2.0, 0.1)
+    assert np.isclose(S, 100.0) and mu == 2.0 and np.isclose(var, 0.01)
+    # Two agreeing measurements keep σ² = σx²; disagreeing ones grow it (unlike Kalman).
+    _, _, v_agree = omg.omg_update(S, mu, var, 2.0, 0.1)
+    _, m_dis, v_dis = omg.omg_update(S, mu, var, 3.0, 0.1)
+    assert np.isclose(v_agree, 0.01)
+    assert np.isclose(m_dis, 2.5) and np.isclose(v_dis, 0.01 + 0.25)
+
+
+def test_pool4_equals_fusing_children_measurements(rng: np.random.Generator) -> None:
+    x = rng.normal(3.0, 0.5, 64)
+    w = rng.uniform(1, 100, 64)
+    child = rng.integers(0, 16, 64)  # a 4×4 child grid
+    S, mu, var, _ = omg.batch_stats(child, x, w, 16)
+    Sp, mup, varp = omg.pool4(S.reshape(4, 4), mu.reshape(4, 4), var.reshape(4, 4))
+    r, c = child // 4, child % 4
+    parent = (r // 2) * 2 + c // 2
+    S2, mu2, var2, _ = omg.batch_stats(parent, x, w, 4)
+    np.testing.assert_allclose(Sp.ravel(), S2, rtol=1e-12)
+    np.testing.assert_allclose(mup.ravel(), mu2, rtol=1e-12)
+    np.testing.assert_allclose(varp.ravel(), var2, rtol=1e-10)
