@@ -1,0 +1,95 @@
+"""Sim(3) alignment of one reconstruction onto another (or onto ground truth).
+
+Robust over hypotheses, as GTSfM's ``align_poses_sim3_robust``: LO-RANSAC on the camera
+centres (pycolmap ``estimate_sim3d_robust``), then Umeyama (``estimate_sim3d``) on the
+inliers. With fewer than three common cameras (or degenerate, collinear centres) each
+single pose gives a hypothesis (rotation from that pose, scale from the centre spread)
+and the one with most inliers wins.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+from numpy.typing import NDArray
+
+from lorna_geo.colmap.model import SfmRun
+
+log = logging.getLogger(__name__)
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class Sim3:
+    """x_ref = s·R·x_src + t."""
+
+    s: float
+    R: F64
+    t: F64
+    n_inliers: int = 0
+    n_common: int = 0
+
+    def apply(self, run: SfmRun) -> SfmRun:
+        return run.transformed(self.s, self.R, self.t)
+
+    def to_dict(self) -> dict[str, object]:
+        return {"scale": self.s, "rotation": self.R.tolist(), "translation": self.t.tolist(),
+                "n_inliers": self.n_inliers, "n_common_cameras": self.n_common}
+
+
+def _umeyama(src: F64, tgt: F64) -> tuple[float, F64, F64] | None:
+    sim = pycolmap.estimate_sim3d(src, tgt)
+    if sim is None:
+        return None
+    M = np.asarray(sim.matrix())
+    s = float(np.cbrt(np.linalg.det(M[:3, :3])))
+    return s, M[:3, :3] / s, M[:3, 3].copy()
+
+
+def align_sim3(src: dict[str, F64], ref: dict[str, F64], max_error_ratio: float = 0.1,
+               seed: int = 0) -> Sim3 | None:
+    """Sim(3) mapping ``src`` poses (name → wTc) onto ``ref`` poses over their common
+    names. ``max_error_ratio``: inlier threshold as a share of the reference centres' RMS
+    spread. None when fewer than two cameras are common."""
+    names = [n for n in src if n in ref]
+    if len(names) < 2:
+        return None
+    A = np.array([src[n][:3, 3] for n in names])
+    B = np.array([ref[n][:3, 3] for n in names])
+    spread = float(np.sqrt(np.mean(np.sum((B - B.mean(0)) ** 2, axis=1)))) or 1.0
+    thr = max_error_ratio * spread
+    best: tuple[float, F64, F64] | None = None
+    ninl = 0
+    if len(names) >= 3:
+        opts = pycolmap.RANSACOptions()
+        opts.max_error = thr
+        opts.random_seed = seed
+        sim = pycolmap.estimate_sim3d_robust(A, B, opts)
+        if sim is not None:
+            M = np.asarray(sim["tgt_from_src"].matrix()) if isinstance(sim, dict) else \
+                np.asarray(sim.matrix())
+            s = float(np.cbrt(np.linalg.det(M[:3, :3])))
+            cand = (s, M[:3, :3] / s, M[:3, 3].copy())
+            res = np.linalg.norm(cand[0] * A @ cand[1].T + cand[2] - B, axis=1)
+            inl = res <= thr
+            if inl.sum() >= 3:
+                ref_fit = _umeyama(A[inl], B[inl])
+                cand = ref_fit or cand
+            best, ninl = cand, int(inl.sum())
+    # Pose hypotheses: each camera's rotation, scale from the spreads, best by inliers.
+    sA = float(np.sqrt(np.mean(np.sum((A - A.mean(0)) ** 2, axis=1))))
+    if sA > 0:
+        for n in names:
+            R = ref[n][:3, :3] @ src[n][:3, :3].T
+            s = spread / sA
+            t = B.mean(0) - s * R @ A.mean(0)
+            res = np.linalg.norm(s * A @ R.T + t - B, axis=1)
+            k = int((res <= thr).sum())
+            if best is None or k > ninl:
+                best, ninl = (s, R, t), k
+    if best is None:
+        return None
+    return Sim3(best[0], best[1], best[2], ninl, len(names))

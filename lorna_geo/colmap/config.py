@@ -1,0 +1,72 @@
+"""Settings of the COLMAP comparison (``lorna-geo compare-colmap``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class PycolmapConfig:
+    """The pycolmap reference run (COLMAP defaults unless said otherwise).
+
+    matching: "auto" = exhaustive up to ``exhaustive_max_images`` images, else sequential
+    (overlap ``sequential_overlap``) — or "spatial" when the priors are trusted.
+    max_num_features: SIFT features per image (COLMAP default 8192). Intrinsics are the
+    dataset's camera.yaml (PINHOLE) and are held fixed in the mapper's bundle adjustment.
+    """
+
+    matching: Literal["auto", "exhaustive", "sequential", "spatial"] = "auto"
+    exhaustive_max_images: int = 30
+    sequential_overlap: int = 10
+    spatial_max_neighbors: int = 20
+    max_num_features: int = 8192
+    num_threads: int = -1
+    refine_intrinsics: bool = False
+    min_num_matches: int = 15
+
+
+@dataclass(frozen=True)
+class OursConfig:
+    """Our pipeline on the same images: OpenCV SIFT features, ratio-test matching of the
+    pairs chosen from the priors (exhaustive up to ``exhaustive_max_images``, else a
+    sequential window plus the ``spatial_neighbors`` nearest priors), essential-matrix
+    RANSAC (known K), union-find tracks, then the GTSAM bundle adjustment with pose priors
+    (:func:`lorna_geo.sfm.ba.bundle_adjust`).
+
+    prior_sigma_rot_deg / prior_sigma_pos_m: used when the dataset has no
+    ``priors_sigma.csv``. min_inliers: verified matches a pair needs. min_points_registered:
+    valid BA points an image needs to count as registered (otherwise it only keeps its prior).
+    """
+
+    max_features: int = 3000
+    ratio: float = 0.8
+    ransac_px: float = 1.0
+    min_inliers: int = 30
+    exhaustive_max_images: int = 0
+    sequential_overlap: int = 2
+    spatial_neighbors: int = 4
+    prior_sigma_rot_deg: float = 2.0
+    prior_sigma_pos_m: float = 0.5
+    min_points_registered: int = 20
+    outlier_px: float = 3.0
+    refine_passes: int = 2
+    first_pass_tol: float = 1e-3
+    first_pass_iterations: int = 15
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    """The comparison. align_max_error_ratio: RANSAC inlier threshold of the Sim(3) fit on
+    camera centres, as a share of the reference's camera spread. dem_resolution_m: grid of
+    the DEM differences. auc_thresholds_deg: pose AUC thresholds (GTSfM's)."""
+
+    seed: int = 0
+    colmap: PycolmapConfig = field(default_factory=PycolmapConfig)
+    ours: OursConfig = field(default_factory=OursConfig)
+    align_max_error_ratio: float = 0.1
+    dem_resolution_m: float = 0.5
+    auc_thresholds_deg: tuple[float, ...] = (1.0, 2.5, 5.0, 10.0, 20.0)
+    max_cloud_points: int = 200_000
+    run_ours: bool = True
+    run_colmap: bool = True

@@ -1,0 +1,244 @@
+"""Our pipeline on the same images as COLMAP: pose priors + features + GTSAM BA.
+
+OpenCV SIFT on each image (grey, working size), ratio-test matching of the pairs the
+priors suggest (all pairs for small sets; otherwise a sequential window plus the nearest
+priors), essential-matrix RANSAC with the known intrinsics, tracks by union-find over the
+verified matches (a track that sees one image twice is dropped), then the sfm area's
+bundle adjustment (:func:`lorna_geo.sfm.ba.bundle_adjust`) with the priors and their
+sigmas (``priors_sigma.csv`` when the dataset has it). Observations with a large
+reprojection error after a pass are removed and the BA is run again (``refine_passes``).
+
+An image counts as registered when at least ``min_points_registered`` valid points are
+seen in it; the others keep only their prior and are listed in the notes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from lorna_geo.colmap.config import OursConfig
+from lorna_geo.colmap.model import SfmRun
+from lorna_geo.core.progress import ProgressFn, null_progress
+from lorna_geo.dataset.contract import Dataset
+from lorna_geo.dataset.photos import read_prior_sigmas
+from lorna_geo.sfm.ba import PosePrior, bundle_adjust
+from lorna_geo.sfm.config import BAConfig
+from lorna_geo.sfm.tracks import Tracks
+
+log = logging.getLogger(__name__)
+F64 = NDArray[np.float64]
+
+
+def select_pairs(centres: F64, cfg: OursConfig) -> list[tuple[int, int]]:
+    """Image pairs to match from the prior camera centres (N, 3)."""
+    n = len(centres)
+    if n <= cfg.exhaustive_max_images:
+        return [(i, j) for i in range(n) for j in range(i + 1, n)]
+    pairs = {(i, j) for i in range(n) for j in range(i + 1, min(n, i + 1 + cfg.sequential_overlap))}
+    d = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    for i in range(n):
+        for j in np.argsort(d[i])[1: cfg.spatial_neighbors + 1]:
+            pairs.add((min(i, int(j)), max(i, int(j))))
+    return sorted(pairs)
+
+
+def _workers() -> int:
+    return max(1, min(4, cv2.getNumberOfCPUs()))
+
+
+def _features(ds: Dataset, cfg: OursConfig) -> tuple[list[F64], list[NDArray[np.float32]]]:
+    """SIFT keypoints (N_i, 2) px and descriptors per image; OpenCV releases the GIL, so
+    images are processed in a small thread pool."""
+
+    def one(i: int) -> tuple[F64, NDArray[np.float32]]:
+        sift = cv2.SIFT_create(nfeatures=cfg.max_features)
+        img = ds.load_image(i, grayscale=True)
+        k, d = sift.detectAndCompute(img, None)
+        return (np.array([p.pt for p in k], float).reshape(-1, 2),
+                d if d is not None else np.zeros((0, 128), np.float32))
+
+    with ThreadPoolExecutor(_workers()) as ex:
+        out = list(ex.map(one, range(len(ds.frames))))
+    return [o[0] for o in out], [o[1] for o in out]
+
+
+def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64,
+                cfg: OursConfig) -> NDArray[np.int64]:
+    """Verified matches (Q, 2) of keypoint indices (brute force, ratio test, essential
+    matrix RANSAC)."""
+    if len(d1) < 8 or len(d2) < 8:
+        return np.zeros((0, 2), np.int64)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
+    m = np.array([(a.queryIdx, a.trainIdx) for a, b in (p for p in knn if len(p) == 2)
+                  if a.distance < cfg.ratio * b.distance], np.int64).reshape(-1, 2)
+    if len(m) < max(cfg.min_inliers, 8):
+        return np.zeros((0, 2), np.int64)
+    # one-to-one: keep the first query for each train index
+    _, first = np.unique(m[:, 1], return_index=True)
+    m = m[np.sort(first)]
+    try:
+        E, mask = cv2.findEssentialMat(k1[m[:, 0]], k2[m[:, 1]], K, method=cv2.RANSAC,
+                                       prob=0.999, threshold=cfg.ransac_px)
+    except cv2.error:
+        # OpenCV's 5-point solver asserts on some degenerate samples; fall back to F.
+        E, mask = cv2.findFundamentalMat(k1[m[:, 0]], k2[m[:, 1]], cv2.FM_RANSAC,
+                                         cfg.ransac_px, 0.999)
+    if E is None or mask is None:
+        return np.zeros((0, 2), np.int64)
+    m = m[mask.ravel().astype(bool)]
+    return m if len(m) >= cfg.min_inliers else np.zeros((0, 2), np.int64)
+
+
+def build_tracks(kps: list[F64], matches: dict[tuple[int, int], NDArray[np.int64]]) -> Tracks:
+    """Union-find (connected components) over (image, keypoint) nodes; components that
+    contain two keypoints of one image are inconsistent and dropped."""
+    offs = np.cumsum([0] + [len(k) for k in kps])
+    rows, cols = [], []
+    for (i, j), m in matches.items():
+        rows.append(offs[i] + m[:, 0])
+        cols.append(offs[j] + m[:, 1])
+    if not rows:
+        return Tracks.empty()
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    N = int(offs[-1])
+    g = coo_matrix((np.ones(len(r)), (r, c)), shape=(N, N))
+    _, lab = connected_components(g, directed=False)
+    used = np.zeros(N, bool)
+    used[r] = True
+    used[c] = True
+    nodes = np.flatnonzero(used)
+    img = np.searchsorted(offs, nodes, side="right") - 1
+    comp = lab[nodes]
+    # drop components with a repeated image
+    key = comp.astype(np.int64) * len(kps) + img
+    uk, cnt = np.unique(key, return_counts=True)
+    bad_comp = np.unique(uk[cnt > 1] // len(kps))
+    keep = ~np.isin(comp, bad_comp)
+    nodes, img, comp = nodes[keep], img[keep], comp[keep]
+    _, track = np.unique(comp, return_inverse=True)
+    uv = np.concatenate(kps)[nodes]
+    return Tracks(img.astype(np.int64), track.astype(np.int64), uv)
+
+
+def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None = None,
+             progress: ProgressFn = null_progress) -> SfmRun:
+    """Priors + features + GTSAM BA on ``ds``. Returns an :class:`SfmRun` named "ours" in
+    the priors' world frame (ENU for imported photos)."""
+    cfg = cfg or OursConfig()
+    t0 = time.perf_counter()
+    names = [f.image for f in ds.frames]
+    run = SfmRun("ours", ds.camera, names, {})
+    K = ds.camera.K
+    n = len(names)
+    progress(0, 4, "ours: features")
+    ts = time.perf_counter()
+    kps, descs = _features(ds, cfg)
+    run.stages["features"] = time.perf_counter() - ts
+
+    ts = time.perf_counter()
+    centres = np.array([f.wTc[:3, 3] for f in ds.frames])
+    pairs = select_pairs(centres, cfg)
+    progress(1, 4, f"ours: matching {len(pairs)} pairs")
+    kps_u = [ds.camera.undistort_pixels(k) if ds.camera.has_distortion and len(k) else k for k in kps]
+    with ThreadPoolExecutor(_workers()) as ex:
+        found = list(ex.map(lambda p: _match_pair(descs[p[0]], descs[p[1]], kps_u[p[0]],
+                                                  kps_u[p[1]], K, cfg), pairs))
+    matches = {p: m for p, m in zip(pairs, found, strict=True) if len(m)}
+    tracks = build_tracks(kps, matches)
+    run.stages["matching"] = time.perf_counter() - ts
+    log.info("ours: %d pairs verified of %d, %d tracks, %d observations", len(matches),
+             len(pairs), tracks.n_tracks, len(tracks))
+
+    sig = read_prior_sigmas(ds.root) or {}
+    priors = []
+    for f in ds.frames:
+        s = sig.get(f.image)
+        if s is None:
+            priors.append(PosePrior(f.wTc, np.full(3, np.radians(cfg.prior_sigma_rot_deg)),
+                                    np.full(3, cfg.prior_sigma_pos_m)))
+        else:
+            priors.append(PosePrior(f.wTc, s.sigma_rot_rad, s.sigma_pos_m))
+    # Pass 1 stops early (it only has to expose the outliers); the last pass converges.
+    ba_first = BAConfig(compute_covariance=False, relative_error_tol=cfg.first_pass_tol,
+                        max_iterations=cfg.first_pass_iterations)
+    ba_cfg = ba_cfg or BAConfig(compute_covariance=False, relative_error_tol=1e-4)
+    progress(2, 4, "ours: bundle adjustment")
+    ts = time.perf_counter()
+    res = None
+    cur = tracks
+    points_init = None
+    for p in range(max(1, cfg.refine_passes)):
+        if len(cur) == 0:
+            break
+        last = p + 1 >= cfg.refine_passes
+        res = bundle_adjust(ds.camera, priors, cur, points_init, ba_cfg if last else ba_first)
+        if last:
+            break
+        # drop outlying observations, restart from the refined poses and points
+        tmp = SfmRun("tmp", ds.camera, names, {nm: T for nm, T in zip(names, res.wTc, strict=True)},
+                     res.points, None, cur.frame_idx, cur.track_idx, cur.uv)
+        err = tmp.reprojection_errors_px()
+        keep = np.isfinite(err) & (err <= cfg.outlier_px) & res.point_valid[cur.track_idx]
+        cur = cur.select(keep)
+        # re-index the tracks compactly
+        _, tid = np.unique(cur.track_idx, return_inverse=True)
+        points_init = res.points[np.unique(cur.track_idx)]
+        cur = Tracks(cur.frame_idx, tid.astype(np.int64), cur.uv)
+    run.stages["bundle_adjustment"] = time.perf_counter() - ts
+    if res is None:
+        run.notes.append("ours: no verified matches; poses are the priors only")
+        run.wTc = {}
+        run.seconds = time.perf_counter() - t0
+        return run
+    valid = res.point_valid
+    keep_obs = valid[cur.track_idx]
+    jmap = -np.ones(len(valid), np.int64)
+    jmap[valid] = np.arange(int(valid.sum()))
+    run.points = res.points[valid]
+    run.obs_image = cur.frame_idx[keep_obs]
+    run.obs_point = jmap[cur.track_idx[keep_obs]]
+    run.obs_uv = cur.uv[keep_obs]
+    run.colors = _colors(ds, run)
+    per_img = np.bincount(run.obs_image, minlength=n)
+    for k, name in enumerate(names):
+        if per_img[k] >= cfg.min_points_registered:
+            run.wTc[name] = res.wTc[k]
+        else:
+            run.notes.append(f"ours: {name} has {per_img[k]} valid points (< "
+                             f"{cfg.min_points_registered}); only its prior is known")
+    run.seconds = time.perf_counter() - t0
+    progress(4, 4, "ours: done")
+    log.info("ours: %d/%d registered, %d points, rmse %.3f px, %.2f s", len(run.wTc), n,
+             len(run.points), res.reproj_rmse_px, run.seconds)
+    return run
+
+
+def _colors(ds: Dataset, run: SfmRun) -> NDArray[np.uint8]:
+    """RGB colour of each point from its first observation."""
+    cols = np.full((len(run.points), 3), 200, np.uint8)
+    if not len(run.points):
+        return cols
+    first = {}
+    for r in range(len(run.obs_point)):
+        first.setdefault(int(run.obs_point[r]), r)
+    by_img: dict[int, list[int]] = {}
+    for j, r in first.items():
+        by_img.setdefault(int(run.obs_image[r]), []).append(j)
+    for k, js in by_img.items():
+        img = ds.load_image(k)
+        if img.ndim == 2:
+            img = np.repeat(img[:, :, None], 3, axis=2)
+        js_a = np.array(js)
+        uv = np.rint(run.obs_uv[[first[j] for j in js]]).astype(int)
+        u = np.clip(uv[:, 0], 0, img.shape[1] - 1)
+        v = np.clip(uv[:, 1], 0, img.shape[0] - 1)
+        cols[js_a] = img[v, u, :3][:, ::-1]
+    return cols
