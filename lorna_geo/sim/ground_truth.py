@@ -92,7 +92,9 @@ def hazard_maps(dem: Dem, lander: Lander, block_rows: int = 64) -> HazardMaps:
                 tmp -= oy * cy
             np.maximum(top, tmp, out=top)
         # NaN anywhere in the disk propagates into sz and top: that cell stays NaN.
-        slope[r0:r1, m:W - m] = np.degrees(np.arctan(np.hypot(bx, cy)))
+        sl = np.degrees(np.arctan(np.hypot(bx, cy)))
+        sl[~np.isfinite(a0)] = np.nan  # offsets with dx = dy = 0 do not reach bx, cy
+        slope[r0:r1, m:W - m] = sl
         rough[r0:r1, m:W - m] = top
         plane[r0:r1, m:W - m] = a0
     with np.errstate(invalid="ignore"):

@@ -1,0 +1,127 @@
+"""Scenario presets, build_terrain overrides, simulate → a valid dataset, the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lorna_geo.cli.main import main
+from lorna_geo.core.errors import ConfigError
+from lorna_geo.core.poses import transform_points
+from lorna_geo.dataset.contract import read_dataset
+from lorna_geo.sim.scenarios import (
+    ScenarioConfig,
+    TrajectoryConfig,
+    build_terrain,
+    load_scenario,
+    scenario_names,
+    simulate,
+)
+from lorna_geo.sim.terrain import TerrainConfig
+from tests.conftest import shared_data
+
+REQUIRED = {"flat", "jezero", "rocky", "cratered", "slope", "jpl_challenge"}
+
+
+def test_presets_load():
+    names = set(scenario_names())
+    assert names >= REQUIRED
+    for n in names:
+        scn = load_scenario(n)
+        assert scn.name == n and scn.description
+    assert load_scenario("jezero").terrain.rock_abundance_k == 0.05
+    assert load_scenario("rocky").terrain.rock_abundance_k == 0.15
+    assert load_scenario("slope").terrain.rms_slope_deg == 8.0
+    assert load_scenario("jpl_challenge").source == "challenge"
+    with pytest.raises(ConfigError, match="unknown scenario"):
+        load_scenario("atlantis")
+    with pytest.raises(ConfigError, match="terrain.rock_abundance_k"):
+        load_scenario("jezero", {"terrain": {"rock_abundance_k": "lots"}})
+
+
+def test_build_terrain_overrides_and_cache():
+    t = build_terrain("jezero", 3, size_m=20.0, resolution_m=0.2)
+    assert t.dem.shape == (100, 100) and t.dem.resolution == pytest.approx(0.2)
+    assert build_terrain("jezero", 3, size_m=20.0, resolution_m=0.2) is t
+    assert build_terrain("jezero", 4, size_m=20.0, resolution_m=0.2) is not t
+
+
+def small(kind: str = "cruise", stereo: bool = False, **traj) -> ScenarioConfig:
+    return ScenarioConfig(
+        name=f"small_{kind}", terrain=TerrainConfig(size_m=40.0, resolution_m=0.1, rock_abundance_k=0.05),
+        camera="stereo" if stereo else "default", stereo=stereo,
+        trajectory=TrajectoryConfig(kind=kind, n_frames=3, altitude_m=12.0, speed_mps=2.0, **traj))
+
+
+def test_simulate_writes_valid_dataset(tmp_path):
+    out = simulate(small(), tmp_path / "ds", seed=1)
+    ds = read_dataset(out)
+    assert len(ds.frames) == 3 and ds.true_frames is not None
+    assert ds.has_true_dem and ds.has_true_depth and not ds.is_stereo
+    dem = ds.true_dem()
+    assert dem.safe is not None and 0 < dem.safe.mean() < 1
+    # True depth is consistent with the true pose and the true DEM.
+    d = ds.load_depth(1, true=True)
+    pts_c, mask = ds.camera.depth_to_points(d)
+    assert mask.mean() > 0.99
+    pw = transform_points(ds.true_frames[1].wTc, pts_c[::97])
+    assert np.nanmax(np.abs(dem.sample(pw[:, 0], pw[:, 1]) - pw[:, 2])) < 0.05
+    # Priors drift from the truth, but only a little.
+    dp = [np.linalg.norm(f.wTc[:3, 3] - g.wTc[:3, 3]) for f, g in zip(ds.frames, ds.true_frames, strict=True)]
+    assert dp[0] == 0 and 0 < dp[-1] < 0.5
+    img = ds.load_image(0)
+    assert img.dtype == np.uint8 and img.shape == (480, 640) and img.std() > 5
+    # Same seed → the same dataset.
+    out2 = simulate(small(), tmp_path / "ds2", seed=1)
+    assert np.array_equal(read_dataset(out2).load_image(2), ds.load_image(2))
+
+
+@pytest.mark.parametrize("kind", ["hover", "descent"])
+def test_simulate_stereo(tmp_path, kind):
+    extra = {"end_altitude_m": 6.0} if kind == "descent" else {"hover_jitter_m": 0.02}
+    ds = read_dataset(simulate(small(kind, stereo=True, **extra), tmp_path / kind, seed=2))
+    assert ds.is_stereo and ds.camera.stereo.baseline_m == 0.10 and ds.camera.fx == 256.0
+    left, right = ds.load_image(0), ds.load_image(0, right=True)
+    assert left.shape == right.shape and not np.array_equal(left, right)
+    z = [f.wTc[2, 3] for f in ds.true_frames]
+    if kind == "descent":
+        assert z[0] > z[-1]
+    # The right camera sits 0.10 m along the left x axis: the right image is the left one
+    # shifted left by the disparity f·b/z (≈ 2 px here), not by 0.
+    zc = float(np.median(ds.load_depth(0, true=True)))
+    disp = round(256.0 * 0.10 / zc)
+    assert disp >= 2
+    a, b = left[:, 40:-40].astype(float), right.astype(float)
+
+    def diff(s: int) -> float:
+        return float(np.mean(np.abs(a - b[:, 40 - s:b.shape[1] - 40 - s])))
+
+    assert diff(disp) < diff(0) and diff(disp) < diff(-disp)
+
+
+def test_cli_simulate(tmp_path, capsys):
+    scn = tmp_path / "tiny.yaml"
+    scn.write_text("description: tiny\nterrain: {size_m: 30.0, resolution_m: 0.1}\n"
+                   "trajectory: {kind: cruise, n_frames: 2, altitude_m: 10.0}\n")
+    assert main(["simulate", "--scenario", str(scn), "--out", str(tmp_path / "o"),
+                 "--seed", "5", "--frames", "3", "--altitude", "9.0"]) == 0
+    ds = read_dataset(tmp_path / "o")
+    assert len(ds.frames) == 3
+    assert ds.true_frames[0].wTc[2, 3] == pytest.approx(9.0, abs=0.05)
+    assert (tmp_path / "o" / "config.yaml").is_file() and (tmp_path / "o" / "scenario.json").is_file()
+    assert "tiny" in capsys.readouterr().out
+
+
+@pytest.mark.realdata
+def test_jpl_challenge_scenario_renders(tmp_path):
+    shared_data("jpl_hazard_2015")
+    scn = load_scenario("jpl_challenge")
+    scn = dataclasses.replace(scn, trajectory=dataclasses.replace(scn.trajectory, n_frames=2),
+                              terrain=dataclasses.replace(scn.terrain, resolution_m=0.2))
+    ds = read_dataset(simulate(scn, tmp_path / "jpl", seed=0))
+    dem = ds.true_dem()
+    assert dem.shape == (500, 500) and dem.resolution == pytest.approx(0.2)
+    assert 0.3 < dem.safe.mean() < 1.0
+    assert ds.load_image(0).std() > 10
