@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -40,6 +41,9 @@ class MapConfig:
     gate_sigmas: float = 3.0          # reject (x−μ)² > gate_sigmas²·σ² ...
     gate_min_fusions: int = 3         # ... once the cell holds this many measurements
     fill_variance_factor: float = 4.0  # σ² of a child filled from its parent = factor·σ²_parent
+    # Exported Dem.sigma: "mean" = √(σ²/n), the uncertainty of the cell's height μ;
+    # "mixture" = √σ², the OMG mixture's spread (measurement noise + disagreement).
+    sigma_export: Literal["mean", "mixture"] = "mean"
     voxel_size_m: float = 0.0         # > 0: Open3D voxel downsampling of incoming clouds
     outlier_nb_neighbors: int = 0     # > 0: Open3D statistical outlier removal ...
     outlier_std_ratio: float = 2.0    # ... with this std ratio

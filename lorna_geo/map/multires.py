@@ -42,6 +42,13 @@ cell. Down: a cell with no observed state takes its parent's (observed or filled
 σ² inflated by ``fill_variance_factor``, from the coarsest layer down. The exported
 :class:`Dem` keeps ``observed`` (direct or pooled-up measurements) distinct from filled
 cells; cells no layer knows are NaN.
+
+Exported uncertainty: the cell state is the OMG mixture (S, μ, σ²) of DESIGN §6, whose σ²
+is the spread of the measurements (noise + disagreement) and does not shrink with more
+agreeing measurements. ``Dem.sigma`` is by default the uncertainty of the height estimate
+μ, √(σ²/n) (n measurements fused, direct or pooled up): it declines as measurements agree
+(thesis §4.2.2: "the DEM's terrain estimate converges") and grows when they disagree.
+``MapConfig.sigma_export = "mixture"`` exports √σ² instead.
 """
 
 from __future__ import annotations
@@ -133,7 +140,7 @@ class MultiResMap:
         self._origin = np.zeros(2, dtype=np.int64)
         self._work: dict[int, F64] = {}
         self._n_max = 0  # upper bound of the cells' fusion counts (skips the gate early on)
-        self._cache: list[tuple[F64, F64, F64, NDArray[np.bool_]]] | None = None
+        self._cache: list[tuple[F64, F64, NDArray[np.bool_]]] | None = None
         self._set_origin(self._origin_for(center_xy))
 
     # --- geometry ------------------------------------------------------------------------
@@ -371,32 +378,43 @@ class MultiResMap:
         return flat, inside, layer_of
 
     # --- pooling and export --------------------------------------------------------------
-    def _pooled(self) -> list[tuple[F64, F64, F64, NDArray[np.bool_]]]:
-        """Per layer, in storage order: (μ, σ², S_observed, observed) with pooling up and
-        filling down applied; μ = σ² = NaN where nothing is known."""
+    def _pooled(self) -> list[tuple[F64, F64, NDArray[np.bool_]]]:
+        """Per layer, in storage order: (μ, exported σ², observed) with pooling up and
+        filling down applied; NaN where nothing is known."""
         if self._cache is not None:
             return self._cache
         L = self.n_layers
         obs: list[tuple[F64, F64, F64]] = [None] * L  # type: ignore[list-item]
+        cnt: list[NDArray[np.int64]] = [None] * L  # type: ignore[list-item]
         k = L - 1
         obs[k] = (self._view(self._S, k), self._view(self._mu, k), self._view(self._var, k))
+        cnt[k] = self._view(self._n, k)
         for k in range(L - 2, -1, -1):
             up = omg.pool4(*obs[k + 1])
             obs[k] = omg.merge(self._view(self._S, k), self._view(self._mu, k),
                                self._view(self._var, k), *up)
-        out: list[tuple[F64, F64, F64, NDArray[np.bool_]]] = []
+            c = cnt[k + 1]
+            cnt[k] = self._view(self._n, k) + c.reshape(c.shape[0] // 2, 2, -1, 2).sum(axis=(1, 3))
+        out: list[tuple[F64, F64, NDArray[np.bool_]]] = []
         f = self.cfg.fill_variance_factor
+        mean_mode = self.cfg.sigma_export == "mean"
+        mix_parent: F64 | None = None
         for k in range(L):
             S, mu, var = obs[k]
             observed = S > 0
             mu_v = np.where(observed, mu, np.nan)
-            var_v = np.where(observed, var, np.nan)
+            mix_v = np.where(observed, var, np.nan)
             if k > 0:
-                pmu, pvar = out[k - 1][0], out[k - 1][1]
                 fill = ~observed
-                mu_v[fill] = _up2(pmu)[fill]
-                var_v[fill] = f * _up2(pvar)[fill]
-            out.append((mu_v, var_v, np.asarray(S), observed))
+                mu_v[fill] = _up2(out[k - 1][0])[fill]
+                mix_v[fill] = f * _up2(mix_parent)[fill]  # type: ignore[arg-type]
+            if mean_mode:
+                exp_v = mix_v.copy()
+                np.divide(mix_v, cnt[k], out=exp_v, where=observed)
+            else:
+                exp_v = mix_v
+            out.append((mu_v, exp_v, observed))
+            mix_parent = mix_v
         self._cache = out
         return out
 
@@ -409,10 +427,15 @@ class MultiResMap:
 
     def layer_dem(self, k: int) -> Dem:
         """Layer k as a :class:`Dem` over the current window in world order (rows north,
-        columns east): height = μ (m), sigma = √σ² (m), observed = direct or pooled-up
-        measurements; filled-from-parent cells are finite but not observed; unknown = NaN."""
+        columns east): height = μ (m); sigma (m) = the uncertainty of μ, √(σ²/n) with the
+        OMG mixture variance σ² and n fused measurements (``sigma_export = "mean"``,
+        default: it declines as agreeing measurements arrive and grows when they
+        disagree) or the mixture's own √σ² (``"mixture"``); observed = direct or pooled-up
+        measurements. Filled-from-parent cells are finite but not observed, their σ² the
+        parent's mixture σ² × ``fill_variance_factor`` (the terrain spread under the parent
+        is what a child may deviate by); unknown cells are NaN."""
         k = self._check_layer(k)
-        mu, var, _, observed = self._pooled()[k]
+        mu, var, observed = self._pooled()[k]
         x0, y0 = self.origin_xy
         return Dem(self._world_order(mu, k), x0, y0, self.resolutions[k],
                    sigma=np.sqrt(self._world_order(var, k)),
@@ -430,7 +453,7 @@ class MultiResMap:
 
     def n_observed(self) -> tuple[int, ...]:
         """Observed cells per layer."""
-        return tuple(int(p[3].sum()) for p in self._pooled())
+        return tuple(int(p[2].sum()) for p in self._pooled())
 
     def memory_bytes(self) -> int:
         """Bytes of the persistent cell state (not counting the pooled-view cache)."""
