@@ -1,0 +1,46 @@
+"""``lorna-geo montecarlo --trials N [--workers W | --scheduler tcp://HOST:PORT]``."""
+
+from __future__ import annotations
+
+import argparse
+
+from lorna_geo.cli.progress import TerminalProgress
+from lorna_geo.core.errors import LornaError
+from lorna_geo.pipeline.montecarlo import DEFAULT_SCENARIOS, MonteCarloConfig, run_montecarlo
+
+NAME = "montecarlo"
+HELP = "randomized closed-loop landings on dask.distributed; success statistics and plots"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trials", type=int, required=True, help="number of trials")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, help="LocalCluster worker processes (default: cores)")
+    g.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
+    p.add_argument("--out", default="runs/montecarlo", help="output folder (resumable)")
+    p.add_argument("--seed", type=int, default=MonteCarloConfig.seed, help="planning seed")
+    p.add_argument("--scenarios", default=",".join(DEFAULT_SCENARIOS),
+                   help="comma-separated scenario names")
+    p.add_argument("--no-faults", action="store_true", help="inject no faults")
+    p.add_argument("--quick", action="store_true",
+                   help="small terrain and images (for smoke tests; not representative)")
+    p.add_argument("--keep-runs", action="store_true", help="keep every trial's run folder")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.workers is not None and args.workers < 1:
+        raise LornaError(f"--workers must be at least 1, got {args.workers}")
+    scenarios = tuple(s.strip() for s in args.scenarios.split(",") if s.strip())
+    cfg = MonteCarloConfig(seed=args.seed, scenarios=scenarios,
+                           faults=(None,) if args.no_faults else MonteCarloConfig.faults)
+    options = {"quick": args.quick}
+    if args.keep_runs:
+        options["out_dir"] = str(args.out) + "/runs"
+    s = run_montecarlo(args.trials, args.out, cfg, workers=args.workers, scheduler=args.scheduler,
+                       options=options, progress=TerminalProgress("trials"))
+    lo, hi = s["success_rate_wilson95"]
+    print(f"{s['trials']} trials: success {s['successes']}/{s['trials']} "
+          f"({100 * s['success_rate']:.1f} %, 95 % CI {100 * lo:.1f}–{100 * hi:.1f} %), "
+          f"hazard landings {s['landings_on_hazard']}, not landed {s['not_landed']}")
+    print(f"results: {args.out}/results.csv, {args.out}/summary.md, {args.out}/montecarlo.png")
+    return 0
