@@ -1,0 +1,49 @@
+"""``lorna-geo compare-colmap DATASET --out DIR``: our pipeline (priors + features + GTSAM BA)
+and pycolmap on the same images; Sim(3) alignment, GTSfM-named metrics, report with plots."""
+
+from __future__ import annotations
+
+import argparse
+
+from lorna_geo.cli.progress import TerminalProgress
+from lorna_geo.colmap.compare import compare_colmap, headline
+from lorna_geo.colmap.config import CompareConfig
+from lorna_geo.core import config as core_config
+
+NAME = "compare-colmap"
+HELP = "run pycolmap and our pipeline on a dataset; align by Sim(3); metrics + report.md"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("dataset", help="dataset folder (the contract of DESIGN §4)")
+    p.add_argument("--out", required=True, help="run folder to write")
+    p.add_argument("--config", default=None, help="CompareConfig .yaml/.toml (colmap:, ours:, ...)")
+    p.add_argument("--matching", choices=["auto", "exhaustive", "sequential", "spatial"],
+                   default=None, help="COLMAP matching (default auto)")
+    p.add_argument("--reference-cloud", default=None,
+                   help="LAS/LAZ in UTM (e.g. ODM model.laz) to compare clouds and DEMs against; "
+                        "needs a dataset made by import-photos (ENU origin)")
+    p.add_argument("--ours-run", default=None,
+                   help="a 'lorna-geo reconstruct' run folder of the same dataset: its DEM, "
+                        "debug.png and sites join the report")
+    p.add_argument("--no-colmap", action="store_true", help="skip pycolmap (ours only)")
+    p.add_argument("--seed", type=int, default=None)
+
+
+def run(args: argparse.Namespace) -> int:
+    over: dict = {}
+    if args.matching:
+        over["colmap"] = {"matching": args.matching}
+    if args.no_colmap:
+        over["run_colmap"] = False
+    if args.seed is not None:
+        over["seed"] = args.seed
+    cfg = core_config.load(CompareConfig, args.config, over)
+    comp = compare_colmap(args.dataset, args.out, cfg, reference_cloud=args.reference_cloud,
+                          ours_run=args.ours_run, progress=TerminalProgress("compare-colmap"))
+    print(f"{args.out}: report.md, report.json")
+    for line in headline(comp.report):
+        print(f"  {line}")
+    for n in comp.report.get("notes", []):
+        print(f"  note: {n}")
+    return 0

@@ -1,0 +1,43 @@
+"""``lorna-geo import-photos SRC --out DATASET``: geotagged drone photos (EXIF GPS + DJI XMP)
+→ a dataset in the contract with ENU pose priors and their sigmas (priors_sigma.csv)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+from lorna_geo.cli.progress import TerminalProgress
+from lorna_geo.dataset.photos import ImportConfig, import_photos
+
+NAME = "import-photos"
+HELP = "import geotagged drone photos (EXIF/DJI XMP) as a dataset with ENU pose priors"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("src", help="folder of photos (JPEG/PNG/TIFF)")
+    p.add_argument("--out", required=True, help="dataset folder to write")
+    p.add_argument("--width", type=int, default=ImportConfig.width,
+                   help=f"working image width in px (default {ImportConfig.width}; 0 = full size)")
+    p.add_argument("--camera", default=None,
+                   help="camera.yaml overriding the EXIF intrinsics (any size of the same aspect)")
+    p.add_argument("--origin", choices=["first", "centroid"], default="first",
+                   help="ENU origin: the first image or the centroid of the GPS fixes")
+    p.add_argument("--sigma-gps", type=float, default=ImportConfig.sigma_gps_horizontal_m,
+                   help="horizontal GPS 1-sigma, m")
+    p.add_argument("--sigma-yaw", type=float, default=ImportConfig.sigma_yaw_deg,
+                   help="gimbal yaw 1-sigma, deg")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = dataclasses.replace(ImportConfig(), width=args.width or None, origin=args.origin,
+                              sigma_gps_horizontal_m=args.sigma_gps, sigma_yaw_deg=args.sigma_yaw)
+    rep = import_photos(args.src, args.out, cfg, camera_yaml=args.camera,
+                        progress=TerminalProgress("importing photos"))
+    c = rep.camera
+    print(f"{args.out}: {len(rep.imported)} photos imported, {len(rep.skipped)} skipped; "
+          f"camera {c['width']}x{c['height']} fx {float(c['fx']):.1f} px ({rep.camera_source})")
+    print(f"  ENU origin lat {rep.origin['lat']:.7f} lon {rep.origin['lon']:.7f} "
+          f"h {rep.origin['h']:.2f} m")
+    for name, why in rep.skipped.items():
+        print(f"  skipped {name}: {why}")
+    return 0

@@ -1,0 +1,281 @@
+"""``compare-colmap``: our pipeline and COLMAP on the same images, aligned and measured.
+
+Frames: our result lives in the dataset's world frame (the priors' frame: ENU for imported
+photos); COLMAP's arbitrary frame is brought into it by Sim(3) over the camera centres.
+With ground truth (``ground_truth/frames.csv``) each is also aligned to the truth by its
+own Sim(3) and measured there. Every figure uses GTSfM's metric names
+(:mod:`lorna_geo.colmap.metrics`); ``report.json`` additionally carries, under ``ours``
+and ``colmap``, the headline keys ``seconds``, ``registered_images`` and — with ground
+truth — ``rotation_error_deg``, ``position_error_m`` (medians after Sim(3)) and
+``pose_auc`` ({"1", "2.5", "5", "10", "20"}).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lorna_geo.colmap.align import Sim3, align_sim3
+from lorna_geo.colmap.config import CompareConfig
+from lorna_geo.colmap.metrics import (
+    cloud_distances,
+    dem_difference,
+    grid_dem,
+    pose_metrics,
+    reconstruction_metrics,
+    summary,
+)
+from lorna_geo.colmap.model import SfmRun, write_colmap_model
+from lorna_geo.colmap.ours import run_ours
+from lorna_geo.colmap.pipeline import run_pycolmap
+from lorna_geo.colmap.reference import load_utm_cloud
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.errors import DatasetError
+from lorna_geo.core.io import atomic_save_npz
+from lorna_geo.core.progress import ProgressFn, null_progress
+from lorna_geo.core.run import prepare_run_dir, write_report
+from lorna_geo.dataset.contract import Dataset, read_dataset
+from lorna_geo.dataset.photos import read_import_origin
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(eq=False)
+class Comparison:
+    """Everything the report is made of (runs in the dataset frame)."""
+
+    dataset: Dataset
+    ours: SfmRun | None
+    colmap: SfmRun | None
+    colmap_in_ours: SfmRun | None
+    gt: dict[str, np.ndarray] | None
+    ours_in_gt: SfmRun | None
+    colmap_in_gt: SfmRun | None
+    reference_cloud: np.ndarray | None
+    dems: dict[str, Dem]
+    dem_diffs: dict[str, np.ndarray]
+    report: dict[str, Any]
+
+
+def _auc_keys(m: dict[str, Any], thresholds: tuple[float, ...]) -> dict[str, float]:
+    return {f"{t:g}": float(m[f"pose_auc_@{t:g}_deg"]) for t in thresholds}
+
+
+def _scene_depth(run: SfmRun) -> float:
+    """Median depth (m) of the observed points along the optical axes."""
+    d = []
+    for k, name in enumerate(run.images):
+        if name not in run.wTc:
+            continue
+        m = run.obs_image == k
+        if not m.any():
+            continue
+        T = run.wTc[name]
+        p = (run.points[run.obs_point[m]] - T[:3, 3]) @ T[:3, :3]
+        d.append(p[:, 2])
+    return float(np.median(np.concatenate(d))) if d else float("nan")
+
+
+def is_nadir(ds: Dataset, min_cos: float = 0.8) -> bool:
+    """All cameras look down (optical axis · −z ≥ min_cos)."""
+    return bool(all(-f.wTc[2, 2] >= min_cos for f in ds.frames))
+
+
+def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | None = None,
+                   reference_cloud: str | Path | None = None,
+                   ours_run: str | Path | None = None,
+                   progress: ProgressFn = null_progress) -> Comparison:
+    """Run both pipelines on ``dataset``, align, measure, and write the run folder ``out``:
+    ``report.json``, ``report.md``, plots, ``ours_model/`` and ``colmap_model/`` (COLMAP
+    format; ``colmap_model_aligned/`` is COLMAP's model in our frame), DEMs and their
+    differences (nadir sets). ``reference_cloud``: LAS/LAZ in UTM (e.g. ODM's model.laz),
+    mapped to ENU via the dataset's ``import_report.json``. ``ours_run``: a
+    ``lorna-geo reconstruct`` run folder whose finest DEM layer and debug.png join the
+    report."""
+    cfg = cfg or CompareConfig()
+    out = prepare_run_dir(out, cfg)
+    ds = read_dataset(dataset, check_images=False)
+    names = [f.image for f in ds.frames]
+    rng = np.random.default_rng(cfg.seed)
+    notes: list[str] = []
+    t_all = time.perf_counter()
+
+    ours = run_ours(ds, cfg.ours, progress=progress) if cfg.run_ours else None
+    colmap = run_pycolmap(ds, out / "colmap_work", cfg.colmap, cfg.seed, progress) \
+        if cfg.run_colmap else None
+    for r in (ours, colmap):
+        if r is not None:
+            notes.extend(r.notes)
+
+    priors = {f.image: f.wTc for f in ds.frames}
+    gt = {f.image: f.wTc for f in ds.true_frames} if ds.true_frames else None
+    rep: dict[str, Any] = {"dataset": str(Path(dataset).resolve()), "images": len(names),
+                           "config": {"matching_colmap": cfg.colmap.matching}}
+    align_info: dict[str, Any] = {}
+
+    def align(run: SfmRun | None, ref: dict[str, np.ndarray], key: str) -> SfmRun | None:
+        if run is None or len(run.registered) < 2:
+            if run is not None:
+                notes.append(f"{run.name}: fewer than 2 registered images, no {key} alignment")
+            return None
+        s = align_sim3(run.wTc, ref, cfg.align_max_error_ratio, cfg.seed)
+        if s is None:
+            notes.append(f"{run.name}: Sim(3) alignment for {key} failed")
+            return None
+        align_info[key] = s.to_dict()
+        return s.apply(run)
+
+    # COLMAP into our frame (the dataset's world frame): onto ours if we have it, else the priors.
+    colmap_in_ours = align(colmap, ours.wTc if ours and len(ours.registered) >= 2 else priors,
+                           "colmap_to_ours")
+    for name, run in (("ours", ours), ("colmap", colmap)):
+        if run is None:
+            continue
+        d: dict[str, Any] = {"seconds": run.seconds, "registered_images": len(run.registered),
+                             "unregistered_images": run.unregistered, "stages_seconds": run.stages}
+        d.update(reconstruction_metrics(run))
+        rep[name] = d
+    if ours is not None and colmap is not None and ours.seconds > 0:
+        rep["speedup_colmap_over_ours"] = colmap.seconds / ours.seconds
+
+    ours_in_gt = colmap_in_gt = None
+    if gt is not None:
+        ours_in_gt = align(ours, gt, "ours_to_gt")
+        colmap_in_gt = align(colmap, gt, "colmap_to_gt")
+        for name, run in (("ours", ours_in_gt), ("colmap", colmap_in_gt)):
+            if run is None:
+                continue
+            m = pose_metrics(run.wTc, gt, names, cfg.auc_thresholds_deg)
+            depth = _scene_depth(run)
+            rep[name].update({
+                "rotation_error_deg": m["rotation_angle_error_deg"].get("median"),
+                "position_error_m": m["translation_error_distance"].get("median"),
+                "pose_auc": _auc_keys(m, cfg.auc_thresholds_deg),
+                "scene_depth_m": depth,
+                "position_error_pct_of_depth": 100.0 * m["translation_error_distance"].get(
+                    "median", float("nan")) / depth if depth > 0 else None,
+                "vs_ground_truth": m,
+            })
+        if ours is not None:
+            m = pose_metrics(priors, gt, names, cfg.auc_thresholds_deg)
+            rep["priors_vs_ground_truth"] = {
+                "rotation_error_deg": m["rotation_angle_error_deg"].get("median"),
+                "position_error_m": m["translation_error_distance"].get("median"),
+                "note": "the input priors, no alignment applied", "metrics": m}
+    if ours is not None and colmap_in_ours is not None:
+        rep["ours_vs_colmap"] = pose_metrics(ours.wTc, colmap_in_ours.wTc, names,
+                                             cfg.auc_thresholds_deg)
+        if len(ours.points) and len(colmap_in_ours.points):
+            rep["ours_vs_colmap"]["cloud_distance"] = cloud_distances(
+                ours.points, colmap_in_ours.points, cfg.max_cloud_points, rng)
+    for name, run in (("ours", ours), ("colmap", colmap_in_ours)):
+        if run is not None and run.name in rep:
+            m = pose_metrics(run.wTc, priors, names, cfg.auc_thresholds_deg)
+            rep[name]["vs_priors"] = {
+                "translation_error_distance": m["translation_error_distance"],
+                "rotation_angle_error_deg": m["rotation_angle_error_deg"]}
+
+    # Point clouds and DEMs.
+    ref_cloud = None
+    if reference_cloud is not None:
+        origin = read_import_origin(ds.root)
+        if origin is None:
+            raise DatasetError(ds.root / "import_report.json",
+                               "a UTM reference cloud needs the dataset's ENU origin (made by "
+                               "import-photos)")
+        ref_cloud, _ = load_utm_cloud(reference_cloud, origin, max_points=2_000_000, rng=rng)
+        rep["reference_cloud"] = {"path": str(reference_cloud), "points": int(len(ref_cloud))}
+        for name, run in (("ours", ours), ("colmap", colmap_in_ours)):
+            if run is not None and len(run.points):
+                rep[name]["cloud_distance_to_reference"] = cloud_distances(
+                    run.points, ref_cloud, cfg.max_cloud_points, rng)
+    dems: dict[str, Dem] = {}
+    diffs: dict[str, np.ndarray] = {}
+    if is_nadir(ds):
+        res = cfg.dem_resolution_m
+        sources = {"ours_sparse": ours.points if ours is not None else None,
+                   "colmap_sparse": colmap_in_ours.points if colmap_in_ours is not None else None,
+                   "reference": ref_cloud}
+        dense = _load_run_dem(ours_run) if ours_run is not None else None
+        clouds = [c for c in sources.values() if c is not None and len(c)]
+        if clouds:
+            allp = np.concatenate(clouds)
+            base = grid_dem(allp, res)
+            for k, c in sources.items():
+                if c is not None and len(c):
+                    dems[k] = grid_dem(c, res, base.x0, base.y0, base.shape)
+            if dense is not None:
+                dems["ours_dense"] = dense
+            pairs = [("ours_sparse", "colmap_sparse"), ("ours_sparse", "reference"),
+                     ("colmap_sparse", "reference"), ("ours_dense", "reference"),
+                     ("ours_dense", "colmap_sparse")]
+            rep["dem_difference"] = {"resolution_m": res}
+            for a, b in pairs:
+                if a in dems and b in dems:
+                    d, s = dem_difference(dems[a], dems[b])
+                    diffs[f"{a}-{b}"] = d
+                    rep["dem_difference"][f"{a}-{b}"] = s
+            for k, dm in dems.items():
+                atomic_save_npz(out / f"dem_{k}.npz", height=dm.height, x0=dm.x0, y0=dm.y0,
+                                resolution=dm.resolution,
+                                observed=np.isfinite(dm.height))
+    if ours_run is not None:
+        rep["ours_run"] = str(ours_run)
+
+    # Models for the COLMAP GUI.
+    if ours is not None:
+        write_colmap_model(ours, out / "ours_model")
+    if colmap is not None and colmap.registered:
+        write_colmap_model(colmap, out / "colmap_model")
+    if colmap_in_ours is not None:
+        write_colmap_model(colmap_in_ours, out / "colmap_model_aligned")
+    rep["alignment"] = align_info
+    rep["notes"] = notes
+    rep["seconds_total"] = time.perf_counter() - t_all
+    comp = Comparison(ds, ours, colmap, colmap_in_ours, gt, ours_in_gt, colmap_in_gt,
+                      ref_cloud, dems, diffs, rep)
+    from lorna_geo.colmap.report import make_plots, markdown
+
+    plots = make_plots(comp, out, ours_run)
+    rep["plots"] = plots
+    write_report(out, rep, markdown(comp, plots))
+    return comp
+
+
+def _load_run_dem(run_dir: str | Path) -> Dem | None:
+    """The finest ``dem_layer{k}.npz`` of a reconstruct run folder."""
+    files = sorted(Path(run_dir).glob("dem_layer*.npz"),
+                   key=lambda p: int(p.stem.replace("dem_layer", "") or 0))
+    if not files:
+        log.warning("no dem_layer*.npz in %s", run_dir)
+        return None
+    return Dem.load_npz(files[-1])
+
+
+def headline(rep: dict[str, Any]) -> list[str]:
+    """Short lines for the CLI."""
+    lines = []
+    for k in ("ours", "colmap"):
+        if k not in rep:
+            continue
+        r = rep[k]
+        s = f"{k:>6}: {r['seconds']:.2f} s, {r['registered_images']}/{rep['images']} registered"
+        if "rotation_error_deg" in r:
+            s += (f", rotation error {r['rotation_error_deg']:.4f} deg, position error "
+                  f"{r['position_error_m']:.4f} m, AUC@1 {r['pose_auc']['1']:.3f}")
+        lines.append(s)
+    if "speedup_colmap_over_ours" in rep:
+        lines.append(f"ours is {rep['speedup_colmap_over_ours']:.1f}x faster than pycolmap")
+    if "ours_vs_colmap" in rep:
+        m = rep["ours_vs_colmap"]["translation_error_distance"]
+        if m.get("len"):
+            lines.append(f"ours vs COLMAP (Sim(3)): median camera distance {m['median']:.3f} m")
+    return lines
+
+
+__all__ = ["Comparison", "Sim3", "compare_colmap", "headline", "is_nadir", "summary"]
