@@ -2,9 +2,112 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """Ground side of the MAVLink link (:class:`lorna_geo.flight.mavlink_link.MavLink`).
+
+    url: ``udpout:HOST:PORT`` (we send first; the vehicle listens, as ``lorna-geo vehicle``),
+    ``udpin:HOST:PORT`` (we listen; the vehicle sends to us, as ArduPilot SITL does) or
+    ``tcp:HOST:PORT``. signing_key_hex: 64 hex digits (32 bytes) or "" for no signing.
+    Times in seconds of the clock the link is given (vehicle time in lock-step runs).
+    """
+
+    url: str = "udpout:127.0.0.1:14560"
+    source_system: int = 255
+    source_component: int = 190  # MAV_COMP_ID_MISSIONPLANNER: a ground station
+    target_system: int = 1
+    target_component: int = 1
+    heartbeat_period_s: float = 1.0
+    link_timeout_s: float = 3.0
+    command_timeout_s: float = 1.0
+    command_retries: int = 3
+    telemetry_rate_hz: float = 10.0
+    signing_key_hex: str = ""
+    autopilot: Literal["auto", "ardupilot", "px4"] = "auto"
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """The simulated ArduCopter (:class:`lorna_geo.flight.vehicle.SimVehicle`).
+
+    Speeds m/s, accelerations m/s², altitudes m, battery mAh / A / cells. These seed the
+    vehicle's ArduCopter parameters (WPNAV_SPEED, LAND_SPEED, ...), which a ground station
+    may change with PARAM_SET. home_*: geodetic origin of the ENU world (deg, m AMSL).
+    """
+
+    listen: str = "udpin:127.0.0.1:14560"
+    system_id: int = 1
+    home_lat_deg: float = 18.4447
+    home_lon_deg: float = 77.4508
+    home_alt_amsl_m: float = 0.0
+    start_xy: tuple[float, float] = (0.0, 0.0)
+    max_speed_xy_mps: float = 5.0
+    max_speed_up_mps: float = 2.5
+    max_speed_down_mps: float = 1.5
+    land_speed_mps: float = 0.5
+    land_alt_low_m: float = 10.0
+    max_accel_mps2: float = 2.5
+    physics_dt_s: float = 0.01
+    battery_capacity_mah: float = 5000.0
+    battery_cells: int = 6
+    hover_current_a: float = 25.0
+    idle_current_a: float = 0.5
+    gcs_failsafe_timeout_s: float = 5.0
+    disarm_delay_s: float = 10.0
+    default_stream_rate_hz: float = 4.0
+
+
+@dataclass(frozen=True)
+class SiteManagerConfig:
+    """Landing-site manager: merge radius (m) and the thesis loss
+    loss = w_d·d/h_cruise + w_r·roughness + w_u·uncertainty + w_s·(1 − size/max size)
+           + w_v·verification altitude/h_cruise."""
+
+    merge_radius_m: float = 2.0
+    cruise_altitude_m: float = 100.0
+    w_distance: float = 1.0
+    w_roughness: float = 1.0
+    w_uncertainty: float = 1.0
+    w_size: float = 1.0
+    w_verification_altitude: float = 1.0
+
+
+@dataclass(frozen=True)
+class AutonomyConfig:
+    """State machine, landing tree and healthguard (m, s, %, of the autonomy clock)."""
+
+    takeoff_altitude_m: float = 20.0
+    transit_altitude_m: float = 20.0  # above the site, for flights between sites
+    verification_altitude_m: float = 10.0  # above the site, stereo re-detection
+    final_approach_altitude_m: float = 3.0  # above the site, where LAND takes over
+    hover_s: float = 2.0
+    position_tolerance_m: float = 1.5  # re-detection within this of the site verifies it
+    arrive_tolerance_m: float = 0.5
+    arrive_speed_mps: float = 0.3
+    setpoint_resend_s: float = 1.0
+    detection_timeout_s: float = 10.0
+    max_site_attempts: int = 5
+    search_altitude_m: float = 15.0  # above home
+    search_spacing_m: float = 10.0
+    search_legs: int = 8
+    landed_timeout_s: float = 120.0
+    goto_timeout_margin_s: float = 30.0
+    init_timeout_s: float = 10.0
+    prechecks_timeout_s: float = 20.0
+    battery_low_pct: float = 30.0
+    battery_critical_pct: float = 15.0
+    emergency_retry_limit: int = 5
 
 
 @dataclass(frozen=True)
 class FlightConfig:
     """Settings of the flight stage. Units SI, angles in degrees (DESIGN §3)."""
+
+    link: LinkConfig = field(default_factory=LinkConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    sites: SiteManagerConfig = field(default_factory=SiteManagerConfig)
+    autonomy: AutonomyConfig = field(default_factory=AutonomyConfig)
