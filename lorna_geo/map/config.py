@@ -19,8 +19,11 @@ class DepthSensorConfig:
 class FuseConfig:
     """How ``lorna-geo fuse`` turns depth maps into clouds."""
 
+    true_depth: bool = False         # fuse ground_truth/depth with the true poses
+    depth_noise_m: float = 0.0       # Gaussian noise added to true depth (1-σ, m)
     pixel_stride: int = 1            # use every n-th pixel in u and v
-    true_depth_sigma_m: float = 0.01  # σ given to noise-free true depth (must be > 0)
+    true_depth_sigma_m: float = 0.01  # σ given to noise-free true depth (must be > 0);
+    #                                   with depth_noise_m > 0 the points get σ = depth_noise_m
     follow_vehicle: bool = True      # recenter the rolling map on every camera position
     max_depth_m: float = 1.0e4       # depths beyond this are ignored
     sensor: DepthSensorConfig = field(default_factory=DepthSensorConfig)

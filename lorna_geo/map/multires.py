@@ -46,9 +46,11 @@ cells; cells no layer knows are NaN.
 Exported uncertainty: the cell state is the OMG mixture (S, μ, σ²) of DESIGN §6, whose σ²
 is the spread of the measurements (noise + disagreement) and does not shrink with more
 agreeing measurements. ``Dem.sigma`` is by default the uncertainty of the height estimate
-μ, √(σ²/n) (n measurements fused, direct or pooled up): it declines as measurements agree
-(thesis §4.2.2: "the DEM's terrain estimate converges") and grows when they disagree.
-``MapConfig.sigma_export = "mixture"`` exports √σ² instead.
+μ: √(σ²/n) for a cell's own n measurements — it declines as measurements agree (thesis
+§4.2.2: "the DEM's terrain estimate converges") and grows when they disagree — and for a
+pooled-up cell the mixture of its children's estimates (weights S, component variance the
+child's σ²/n), so a parent's σ also holds the relief between its children.
+``MapConfig.sigma_export = "mixture"`` exports the mixture's √σ² instead.
 """
 
 from __future__ import annotations
@@ -384,35 +386,41 @@ class MultiResMap:
         if self._cache is not None:
             return self._cache
         L = self.n_layers
-        obs: list[tuple[F64, F64, F64]] = [None] * L  # type: ignore[list-item]
-        cnt: list[NDArray[np.int64]] = [None] * L  # type: ignore[list-item]
-        k = L - 1
-        obs[k] = (self._view(self._S, k), self._view(self._mu, k), self._view(self._var, k))
-        cnt[k] = self._view(self._n, k)
+        mean_mode = self.cfg.sigma_export == "mean"
+
+        def direct(k: int) -> tuple[tuple[F64, F64, F64], tuple[F64, F64, F64]]:
+            S, mu, var = self._view(self._S, k), self._view(self._mu, k), self._view(self._var, k)
+            if not mean_mode:
+                return (S, mu, var), (S, mu, var)
+            n = self._view(self._n, k)
+            est = np.zeros_like(var)
+            np.divide(var, n, out=est, where=n > 0)
+            return (S, mu, var), (S, mu, est)
+
+        # Pool up twice with the same weights: the mixtures (spread of the measurements,
+        # used to fill children) and the estimates (children's μ uncertainty as mixture
+        # components, so a parent's σ also holds the terrain relief between its children).
+        mix: list[tuple[F64, F64, F64]] = [None] * L  # type: ignore[list-item]
+        est: list[tuple[F64, F64, F64]] = [None] * L  # type: ignore[list-item]
+        mix[L - 1], est[L - 1] = direct(L - 1)
         for k in range(L - 2, -1, -1):
-            up = omg.pool4(*obs[k + 1])
-            obs[k] = omg.merge(self._view(self._S, k), self._view(self._mu, k),
-                               self._view(self._var, k), *up)
-            c = cnt[k + 1]
-            cnt[k] = self._view(self._n, k) + c.reshape(c.shape[0] // 2, 2, -1, 2).sum(axis=(1, 3))
+            dm, de = direct(k)
+            mix[k] = omg.merge(*dm, *omg.pool4(*mix[k + 1]))
+            est[k] = omg.merge(*de, *omg.pool4(*est[k + 1])) if mean_mode else mix[k]
         out: list[tuple[F64, F64, NDArray[np.bool_]]] = []
         f = self.cfg.fill_variance_factor
-        mean_mode = self.cfg.sigma_export == "mean"
         mix_parent: F64 | None = None
         for k in range(L):
-            S, mu, var = obs[k]
+            S, mu, var = mix[k]
             observed = S > 0
             mu_v = np.where(observed, mu, np.nan)
             mix_v = np.where(observed, var, np.nan)
+            exp_v = np.where(observed, est[k][2], np.nan)
             if k > 0:
                 fill = ~observed
                 mu_v[fill] = _up2(out[k - 1][0])[fill]
                 mix_v[fill] = f * _up2(mix_parent)[fill]  # type: ignore[arg-type]
-            if mean_mode:
-                exp_v = mix_v.copy()
-                np.divide(mix_v, cnt[k], out=exp_v, where=observed)
-            else:
-                exp_v = mix_v
+                exp_v[fill] = mix_v[fill]
             out.append((mu_v, exp_v, observed))
             mix_parent = mix_v
         self._cache = out
@@ -427,10 +435,9 @@ class MultiResMap:
 
     def layer_dem(self, k: int) -> Dem:
         """Layer k as a :class:`Dem` over the current window in world order (rows north,
-        columns east): height = μ (m); sigma (m) = the uncertainty of μ, √(σ²/n) with the
-        OMG mixture variance σ² and n fused measurements (``sigma_export = "mean"``,
-        default: it declines as agreeing measurements arrive and grows when they
-        disagree) or the mixture's own √σ² (``"mixture"``); observed = direct or pooled-up
+        columns east): height = μ (m); sigma (m) = the uncertainty of μ (``sigma_export =
+        "mean"``, default; module docstring) or the mixture's own √σ² (``"mixture"``);
+        observed = direct or pooled-up
         measurements. Filled-from-parent cells are finite but not observed, their σ² the
         parent's mixture σ² × ``fill_variance_factor`` (the terrain spread under the parent
         is what a child may deviate by); unknown cells are NaN."""

@@ -166,8 +166,11 @@ def test_level_of_detail_picks_finest_layer_not_smaller_than_footprint() -> None
 
 
 def test_pooling_up_equals_fusing_into_the_coarse_layer(rng: np.random.Generator) -> None:
+    """Children pool into the parent as mixture components: the parent's mixture equals
+    fusing every child measurement directly into it (sigma_export="mixture" shows it)."""
     xyz, sigma, _ = _points(500, rng)
-    fine, coarse = MultiResMap(_cfg(gate=False)), MultiResMap(_cfg(gate=False))
+    cfg = _cfg(gate=False, sigma_export="mixture")
+    fine, coarse = MultiResMap(cfg), MultiResMap(cfg)
     fine.fuse_arrays(xyz, sigma, 0.2)     # all into the finest layer
     coarse.fuse_arrays(xyz, sigma, 1.0)   # the same points directly into layer 0
     d_f, d_c = fine.layer_dem(0), coarse.layer_dem(0)
@@ -178,6 +181,16 @@ def test_pooling_up_equals_fusing_into_the_coarse_layer(rng: np.random.Generator
     # The middle layer is the pooled mixture too, and its observed cells cover the finest.
     mid_f = fine.layer_dem(1)
     assert mid_f.observed.sum() >= (fine.layer_dem(2).observed.sum() + 3) // 4
+    # Default export: the uncertainty of μ. A parent's σ² is the mixture of its children's
+    # estimates (their σ²/n plus the spread of their μ), never below the smallest child's.
+    est = MultiResMap(_cfg(gate=False))
+    est.fuse_arrays(xyz, sigma, 0.2)
+    e0, e2 = est.layer_dem(0), est.layer_dem(2)
+    np.testing.assert_array_equal(e0.height, d_f.height)
+    st2 = est.layer_state(2)
+    ok = e2.observed
+    np.testing.assert_allclose(e2.sigma[ok] ** 2, st2["var"][ok] / st2["n"][ok], rtol=1e-12)
+    assert np.all(e0.sigma[o] <= d_c.sigma[o] + 1e-12)
 
 
 def test_pooling_down_fills_unobserved_children_with_inflated_variance() -> None:
