@@ -28,6 +28,10 @@ class Lander:
     footpad_radius_m / n_footpads / footpad_angle_deg: footpad layout (pads on the
         footprint circle, the first at ``footpad_angle_deg`` from +x); 0 pads = a flat base.
     max_uncertainty_m: map 1-σ above which a cell is not trusted as safe.
+    slope_margin_deg / roughness_margin_m: detector margins (≥ 0) for relief the map
+        cannot resolve (e.g. a DEM coarser than the footpads): the detector uses
+        max_slope_deg − slope_margin_deg and max_roughness_m − roughness_margin_m; ground
+        truth uses the physical limits.
     """
 
     name: str = "default"
@@ -38,6 +42,8 @@ class Lander:
     n_footpads: int = 0
     footpad_angle_deg: float = 45.0
     max_uncertainty_m: float = 0.10
+    slope_margin_deg: float = 0.0
+    roughness_margin_m: float = 0.0
 
     def __post_init__(self) -> None:
         for k in ("footprint_radius_m", "max_roughness_m", "max_uncertainty_m"):
@@ -48,10 +54,29 @@ class Lander:
             raise ValueError(f"max_slope_deg must be in (0, 90), got {self.max_slope_deg}")
         if self.n_footpads < 0 or self.footpad_radius_m < 0:
             raise ValueError("n_footpads and footpad_radius_m must be >= 0")
+        if not (0 <= self.slope_margin_deg < self.max_slope_deg):
+            raise ValueError(f"slope_margin_deg must be in [0, max_slope_deg), got {self.slope_margin_deg}")
+        if not (0 <= self.roughness_margin_m < self.max_roughness_m):
+            raise ValueError("roughness_margin_m must be in [0, max_roughness_m), "
+                             f"got {self.roughness_margin_m}")
 
     @property
     def footprint_diameter_m(self) -> float:
         return 2.0 * self.footprint_radius_m
+
+    @property
+    def envelope_radius_m(self) -> float:
+        """Radius of everything that may touch the ground: the footprint circle plus the
+        footpads centred on it (= footprint_radius_m without pads)."""
+        return self.footprint_radius_m + (self.footpad_radius_m if self.n_footpads > 0 else 0.0)
+
+    @property
+    def detector_max_slope_deg(self) -> float:
+        return self.max_slope_deg - self.slope_margin_deg
+
+    @property
+    def detector_max_roughness_m(self) -> float:
+        return self.max_roughness_m - self.roughness_margin_m
 
 
 def _preset_dir() -> Path:

@@ -3,8 +3,67 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass(frozen=True)
 class LsdConfig:
-    """Settings of the lsd stage. Units SI, angles in degrees (DESIGN §3)."""
+    """Settings of the lsd stage. Units SI, angles in degrees (DESIGN §3).
+
+    Hazards (``hazards.py``):
+        plane_model: ``disk`` = least-squares plane over the lander's envelope disk;
+            ``footpads`` = additionally the plane through the footpads (each pad resting on
+            the highest terrain under it) for every yaw of ``footpad_yaws_deg``; a cell is
+            a hazard if any yaw is.
+        footpad_yaws_deg: lander orientations evaluated by the footpad model.
+        exact_band_m: roughness is evaluated exactly wherever its conservative bounds do
+            not decide ``roughness < limit − band`` or ``> limit + band``; a band > 0 keeps
+            the roughness map exact near the limit (needed when it is interpolated).
+        block_splits: the envelope disk is split into block_splits² blocks for the
+            second, tighter bound level of the coarse-to-fine roughness.
+    Layer choice (list of map layers):
+        min_cells_per_radius: a layer must resolve the footprint radius with this many
+            cells (hazard size).
+        altitude_cell_ratio: a layer cell must not be finer than altitude × this (what the
+            camera resolves from that altitude: 1/f for a focal length f px).
+        min_observed_fraction: a layer needs this share of observed cells to be used.
+    Sites:
+        max_sites: sites reported, best first.
+        min_size_m: smallest accepted site size (radius of the largest safe circle).
+        nms_radius_factor: non-maximum-suppression separation, × footprint radius.
+        mean_shift_iterations / mean_shift_radius_factor: refinement window, × site size.
+        candidates_factor: candidates kept after NMS = max_sites × this.
+        obstacle_radius_factor: obstacle altitude is searched within this × footprint radius.
+        ransac_top_k: the top candidates re-checked by Open3D plane RANSAC.
+        ransac_distance_m / ransac_iterations: segment_plane settings.
+        ransac_seed: seed of Open3D's RANSAC (reproducible runs).
+        sigma_floor_m: height 1-σ assumed for cells without one (p_safe of a truth DEM).
+        min_p_safe: candidates below are dropped.
+    Challenge:
+        challenge_border_px: border of the 0.1 m challenge grid that is always hazard.
+        challenge_exact_band_m: ``exact_band_m`` used for the challenge map, whose roughness
+            is interpolated to the finer truth grid and so must be exact near the limit.
+    """
+
+    plane_model: Literal["disk", "footpads"] = "disk"
+    footpad_yaws_deg: tuple[float, ...] = (0.0, 22.5, 45.0, 67.5)
+    exact_band_m: float = 0.0
+    block_splits: int = 4
+    min_cells_per_radius: float = 4.0
+    altitude_cell_ratio: float = 1.0 / 256.0
+    min_observed_fraction: float = 0.02
+    max_sites: int = 10
+    min_size_m: float = 0.0
+    nms_radius_factor: float = 2.0
+    mean_shift_iterations: int = 10
+    mean_shift_radius_factor: float = 1.0
+    candidates_factor: int = 3
+    obstacle_radius_factor: float = 3.0
+    ransac_top_k: int = 5
+    ransac_distance_m: float = 0.05
+    ransac_iterations: int = 200
+    ransac_seed: int = 0
+    sigma_floor_m: float = 0.0
+    min_p_safe: float = 0.0
+    challenge_border_px: int = 21
+    challenge_exact_band_m: float = 0.05
