@@ -16,6 +16,10 @@ albedo texture. Two modes:
 * ``shading="per_pixel"``: normals and albedo sampled at every hit, plus one occlusion ray
   per pixel towards the sun (sharper shadow edges below cell size; twice the rays).
 
+Below the DEM cell size the albedo gets a periodic, high-pass detail texture (sub-cell
+grain, wavelengths < 2 cells, mip-mapped so it fades out once a pixel covers a cell):
+without it a low-altitude stereo view of 0.1 m cells would be a smooth blur.
+
 Sensor model: DN = gain × radiance, plus Gaussian read noise (σ in DN) when a generator is
 given, clipped and quantised to uint8. The gain is fixed per renderer (no per-frame auto
 exposure, so brightness is constant along a flight).
@@ -36,7 +40,7 @@ from numpy.typing import NDArray
 
 from lorna_geo.core.camera import Camera, StereoRig
 from lorna_geo.core.poses import make_pose
-from lorna_geo.sim.terrain import Terrain
+from lorna_geo.sim.terrain import Terrain, spectral_noise
 
 F64 = NDArray[np.float64]
 
@@ -120,12 +124,14 @@ class Renderer:
     brightness_dn: mean DN of a flat, lit, mean-albedo surface (fixes the gain).
     shading: "baked" (per-cell radiance map with mip-maps) or "per_pixel".
     nthreads: Open3D threads for ray casting (0 = all cores).
+    detail_contrast: relative std of the sub-cell detail texture (0 = none).
     """
 
     def __init__(self, terrain: Terrain, sun_azimuth_deg: float = 135.0,
                  sun_elevation_deg: float = 35.0, shadows: bool = True, ambient: float = 0.2,
                  noise_sigma_dn: float = 1.5, brightness_dn: float = 110.0,
-                 shading: Literal["baked", "per_pixel"] = "baked", nthreads: int = 0) -> None:
+                 shading: Literal["baked", "per_pixel"] = "baked", nthreads: int = 0,
+                 detail_contrast: float = 0.15) -> None:
         if not 0 < sun_elevation_deg <= 90:
             raise ValueError(f"sun_elevation_deg must be in (0, 90], got {sun_elevation_deg}")
         if shading not in ("baked", "per_pixel"):
@@ -163,6 +169,14 @@ class Renderer:
             self._levels = _pyramid(radiance.astype(np.float32))
         else:
             self._levels = _pyramid(alb)
+        self.detail_contrast = float(detail_contrast)
+        self._detail_res = d.resolution / 4.0
+        self._detail: list[NDArray[np.float32]] | None = None
+        if self.detail_contrast > 0:
+            n = 1024
+            # Wavelengths below two DEM cells only (8 detail cells): k ≥ n/8 cycles per tile.
+            tile = spectral_noise((n, n), 2.0, np.random.default_rng(20261213), k_min=n / 8)
+            self._detail = _pyramid(tile * np.float32(self.detail_contrast))
 
     # ---- precomputation -------------------------------------------------------------------
     def _cell_lit(self) -> NDArray[np.float32]:
@@ -217,6 +231,12 @@ class Renderer:
         rng_m = np.where(hit, depth, 0.0) * np.linalg.norm(d_w, axis=-1)
         level = np.log2(np.maximum(rng_m / (camera.focal_px * d.resolution), 1.0)).astype(np.float32)
         tex = _sample_trilinear(self._levels, u, v, level)
+        if self._detail is not None:
+            s = d.resolution / self._detail_res
+            lvl_d = np.log2(np.maximum(rng_m / (camera.focal_px * self._detail_res), 1.0))
+            det = _sample_trilinear(self._detail, (u + 0.5) * s - 0.5, (v + 0.5) * s - 0.5,
+                                    lvl_d.astype(np.float32), wrap=True)
+            tex = tex * (1.0 + det)
         if self.shading == "baked":
             radiance = tex
         else:
@@ -261,7 +281,8 @@ def _pyramid(img: NDArray[np.float32], max_levels: int = 8) -> list[NDArray[np.f
 
 
 def _sample_trilinear(levels: list[NDArray[np.float32]], u: NDArray[np.float32],
-                      v: NDArray[np.float32], level: NDArray[np.float32]) -> NDArray[np.float32]:
+                      v: NDArray[np.float32], level: NDArray[np.float32],
+                      wrap: bool = False) -> NDArray[np.float32]:
     """Sample a mip pyramid at level-0 pixel coordinates (u, v) and fractional ``level``.
 
     Level l pixel centres sit at level-0 coordinates 2^l·(i + ½) − ½ (pyrDown halves)."""
@@ -278,6 +299,11 @@ def _sample_trilinear(levels: list[NDArray[np.float32]], u: NDArray[np.float32],
         s = 2.0 ** k
         uk = ((u + 0.5) / s - 0.5).astype(np.float32)
         vk = ((v + 0.5) / s - 0.5).astype(np.float32)
-        val = cv2.remap(levels[k], uk, vk, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if wrap:  # periodic tile: fold coordinates into range (remap's wrap is per pixel)
+            hk, wk = levels[k].shape
+            uk = np.mod(uk, wk).astype(np.float32)
+            vk = np.mod(vk, hk).astype(np.float32)
+        val = cv2.remap(levels[k], uk, vk, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE)
         out += (w * val).astype(np.float32)
     return out

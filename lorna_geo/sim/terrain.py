@@ -409,8 +409,9 @@ def load_challenge_terrain(raw_path: str | Path, resolution_m: float | None = No
 def load_hirise_terrain(npy_path: str | Path, resolution_m: float = 0.1,
                         native_resolution_m: float = 1.01, seed: int = 0) -> Terrain:
     """The HiRISE DTM crop (float32 (H, W), ≈ 1.01 m/px, rows top = north) resampled
-    bicubically to ``resolution_m``, centred on the origin, median height subtracted;
-    the albedo is procedural 1/f texture (seeded by ``seed``) modulated by the slope."""
+    bicubically (and lightly smoothed when upsampled) to ``resolution_m``, centred on the
+    origin, median height subtracted; the albedo is procedural 1/f texture (seeded by
+    ``seed``) modulated by the slope."""
     npy_path = Path(npy_path)
     if not npy_path.is_file():
         raise DatasetError(npy_path, "HiRISE DTM .npy not found")
@@ -423,7 +424,13 @@ def load_hirise_terrain(npy_path: str | Path, resolution_m: float = 0.1,
     a = a[::-1].copy()
     offset = float(np.nanmedian(a))
     a -= np.float32(offset)
-    h = _resample(a, native_resolution_m / resolution_m, cv2.INTER_CUBIC)
+    factor = native_resolution_m / resolution_m
+    h = _resample(a, factor, cv2.INTER_CUBIC)
+    if factor > 1.5:
+        # Bicubic upsampling leaves curvature kinks on the native 1 m grid that shading
+        # shows as stripes; a Gaussian of ~0.4 native cells removes them (the DTM's
+        # effective resolution is a few native cells anyway).
+        h = cv2.GaussianBlur(h, (0, 0), 0.4 * factor)
     rng = np.random.default_rng(seed)
     alb = albedo_texture(h.shape, rng)
     gy, gx = np.gradient(h, resolution_m)

@@ -100,7 +100,7 @@ def test_box_casts_shadow_away_from_sun(shading):
     t.albedo[:] = 0.3
     h[95:105, 95:105] = 1.0  # 1 m box at the centre
     az, el = 90.0, 30.0  # sun in the east → shadow to the west
-    R = Renderer(t, az, el, ambient=0.2, shading=shading)
+    R = Renderer(t, az, el, ambient=0.2, shading=shading, detail_contrast=0.0)
     cam = default_camera()
     r = R.render(cam, nadir_wTc([0, 0, 10.0]))
     # Ground 1 m west of the box (inside the ≈1.7 m shadow) vs 1 m east.
@@ -112,7 +112,7 @@ def test_box_casts_shadow_away_from_sun(shading):
     assert iw < 0.5 * ie
     assert abs(iw / ie - 0.2 / (0.2 + 0.8 * sun_vector(az, el)[2])) < 0.1
     # Without shadows both sides are alike.
-    R2 = Renderer(t, az, el, ambient=0.2, shading=shading, shadows=False)
+    R2 = Renderer(t, az, el, ambient=0.2, shading=shading, shadows=False, detail_contrast=0.0)
     r2 = R2.render(cam, nadir_wTc([0, 0, 10.0]))
     assert abs(float(r2.image[round(uw[1]), round(uw[0])]) - ie) < 3
 

@@ -8,5 +8,5 @@ trajectory:
   heading_deg: 90.0
   yaw_deg: 90.0
   n_frames: 15
-  altitude_m: 60.0
+  altitude_m: 40.0
   speed_mps: 3.0
