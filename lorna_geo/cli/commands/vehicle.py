@@ -1,0 +1,46 @@
+"""``lorna-geo vehicle --listen URL``: run the simulated ArduCopter as its own process."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from pathlib import Path
+
+from lorna_geo.config import load_config
+from lorna_geo.flight.vehicle import FAULT_KINDS, SimVehicle, parse_fault, run_vehicle_process
+
+NAME = "vehicle"
+HELP = "run the simulated MAVLink 2 vehicle (ArduCopter semantics) on a UDP/TCP port"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--listen", default=None,
+                   help="udpin:HOST:PORT (default from config: udpin:127.0.0.1:14560; port 0 = any free), "
+                        "udpout:HOST:PORT or tcpin:HOST:PORT")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per real second")
+    p.add_argument("--terrain", type=Path, default=None, help="DEM .npz for ground contact (default: flat)")
+    p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key, 64 hex digits")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help=f"KIND@START[:DURATION][,value=V][,commands=ID/ID]; KIND in {', '.join(FAULT_KINDS)}")
+    p.add_argument("--duration", type=float, default=None, help="stop after this much simulated time (s)")
+    p.add_argument("--config", default=None, help="config file (flight.vehicle section is used)")
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config).flight.vehicle
+    faults = [parse_fault(f) for f in args.fault]
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+    def ready(v: SimVehicle) -> None:
+        scheme, host, _ = v.listen.split(":")
+        print(f"vehicle listening on {scheme}:{host}:{v.port} (connect with {v.client_url}), "
+              f"speed-up {v.speedup:g}, {len(faults)} fault(s)", flush=True)
+
+    veh = run_vehicle_process(cfg, args.listen or cfg.listen, args.speedup, args.terrain, args.signing_key,
+                              faults, args.duration, stop, on_ready=ready)
+    print(f"vehicle stopped at t = {veh.t:.1f} s ({veh.steps} steps, {veh.commands_handled} commands, "
+          f"{veh.rejected_packets} badly signed packets ignored)", flush=True)
+    return 0

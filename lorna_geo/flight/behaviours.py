@@ -1,0 +1,525 @@
+"""py_trees behaviours and the takeoff / mission / landing / emergency trees (DESIGN §8).
+
+Lifecycle as py_trees intends: ``__init__`` takes configuration only, ``setup`` checks the
+connections (link, perception), ``initialise`` sends a command or a request, ``update``
+polls and returns a status, ``terminate`` cleans up. Behaviours send and poll; the work
+(flying, detecting) happens in the vehicle and in perception.
+
+Landing tree::
+
+    Landing (Selector, memory)
+    ├── KnownSites: WhileSitesRemain(LandOnSite)
+    └── Search (Sequence): SearchPattern → WhileSitesRemain(LandOnSite)
+
+    LandOnSite (Sequence, memory): SelectBestSite → FlyOver (climb first) →
+        DescendToVerification → HoverAndRedetect → VerifySite (or discard) →
+        DescendWatchingHazards (abort + discard on a new hazard) → Land → ConfirmLanded
+
+When the landing tree fails (no site left after the search) the state machine runs the
+emergency tree: FindEmergencySpot → GoTo spot → Land → ConfirmLanded (or, in place:
+Land → ConfirmLanded).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import py_trees
+from py_trees.common import Status
+
+from lorna_geo.core.landing_site import LandingSite
+from lorna_geo.flight.config import AutonomyConfig
+from lorna_geo.flight.mavlink_link import Clock, LandedState, MavLink, PendingCommand
+from lorna_geo.flight.perception import DetectionRequest, Perception, Purpose
+from lorna_geo.flight.site_manager import LandingSiteManager, ManagedSite
+
+log = logging.getLogger(__name__)
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass
+class FlightContext:
+    """What the behaviours share (instead of a py_trees blackboard: typed and explicit)."""
+
+    link: MavLink
+    sites: LandingSiteManager
+    perception: Perception | None
+    clock: Clock
+    cfg: AutonomyConfig
+    target: ManagedSite | None = None
+    touchdown: Vec3 | None = None  # where to land: the verified (re-detected) position
+    redetection: list[LandingSite] | None = None
+    no_sites: bool = False
+    events: list[tuple[float, str]] = field(default_factory=list)
+    landed_sites: list[Vec3] = field(default_factory=list)
+
+    def note(self, text: str) -> None:
+        self.events.append((self.clock(), text))
+        log.info("%.1f s: %s", self.clock(), text)
+
+    def position(self) -> Vec3 | None:
+        return self.link.state.position
+
+    def home_z(self) -> float:
+        h = self.link.state.home
+        return h.position[2] if h is not None else 0.0
+
+    def request(self, purpose: Purpose, target: Vec3 | None) -> bool:
+        """Send a detection request; False when there is no perception."""
+        if self.perception is None:
+            return False
+        p = self.position() or (0.0, 0.0, 0.0)
+        ref = target[2] if target is not None else self.home_z()
+        self.perception.request_detection(DetectionRequest(purpose, p, target, p[2] - ref, self.clock()))
+        return True
+
+
+class _Base(py_trees.behaviour.Behaviour):
+    def __init__(self, name: str, ctx: FlightContext) -> None:
+        super().__init__(name)
+        self.ctx = ctx
+
+    def setup(self, **kwargs: object) -> None:
+        if self.ctx.link is None:
+            raise RuntimeError(f"{self.name}: FlightContext has no MAVLink link")
+
+
+class SendCommand(_Base):
+    """Send a COMMAND_LONG in ``initialise``; SUCCESS when acknowledged ACCEPTED."""
+
+    def __init__(self, name: str, ctx: FlightContext, send: Callable[[MavLink], PendingCommand]) -> None:
+        super().__init__(name, ctx)
+        self.send = send
+        self.pending: PendingCommand | None = None
+
+    def initialise(self) -> None:
+        self.pending = self.send(self.ctx.link)
+
+    def update(self) -> Status:
+        pc = self.pending
+        if pc is None or not pc.done:
+            return Status.RUNNING
+        if pc.accepted:
+            return Status.SUCCESS
+        self.ctx.note(f"{self.name} failed: {pc.describe()}")
+        return Status.FAILURE
+
+    def terminate(self, new_status: Status) -> None:
+        self.pending = None
+
+
+class WaitUntil(_Base):
+    """RUNNING until ``predicate(ctx)``; FAILURE after ``timeout_s`` of the autonomy clock."""
+
+    def __init__(self, name: str, ctx: FlightContext, predicate: Callable[[FlightContext], bool],
+                 timeout_s: float) -> None:
+        super().__init__(name, ctx)
+        self.predicate = predicate
+        self.timeout_s = timeout_s
+        self.t0 = 0.0
+
+    def initialise(self) -> None:
+        self.t0 = self.ctx.clock()
+
+    def update(self) -> Status:
+        if self.predicate(self.ctx):
+            return Status.SUCCESS
+        if self.ctx.clock() - self.t0 > self.timeout_s:
+            self.ctx.note(f"{self.name} timed out after {self.timeout_s:.0f} s")
+            return Status.FAILURE
+        return Status.RUNNING
+
+
+class GoTo(_Base):
+    """Fly to ``target_fn(ctx)`` (world ENU) with SET_POSITION_TARGET_LOCAL_NED; climbs
+    vertically first when the target is higher (no low lateral flight near hazards).
+    SUCCESS when within ``tolerance_m`` and slower than ``cfg.arrive_speed_mps``."""
+
+    def __init__(self, name: str, ctx: FlightContext, target_fn: Callable[[FlightContext], Vec3 | None],
+                 climb_first: bool = True, tolerance_m: float | None = None) -> None:
+        super().__init__(name, ctx)
+        self.target_fn = target_fn
+        self.climb_first = climb_first
+        self.tolerance_m = tolerance_m
+        self.legs: list[Vec3] = []
+        self.sent_at = 0.0
+        self.deadline = 0.0
+
+    def initialise(self) -> None:
+        tgt = self.target_fn(self.ctx)
+        p = self.ctx.position()
+        self.legs = []
+        if tgt is None or p is None:
+            return
+        if self.climb_first and p[2] < tgt[2] - 1.0:
+            self.legs.append((p[0], p[1], tgt[2]))
+        self.legs.append(tgt)
+        dist = math.dist(p, tgt)
+        self.deadline = self.ctx.clock() + dist / 2.0 + self.ctx.cfg.goto_timeout_margin_s
+        self._send()
+
+    def _send(self) -> None:
+        self.ctx.link.goto_local_enu(*self.legs[0])
+        self.sent_at = self.ctx.clock()
+
+    def update(self) -> Status:
+        if not self.legs:
+            return Status.FAILURE
+        s = self.ctx.link.state
+        p, v = s.position, s.velocity
+        if s.mode not in (None, "GUIDED", "OFFBOARD"):
+            self.ctx.note(f"{self.name}: vehicle left GUIDED (now {s.mode})")
+            return Status.FAILURE
+        tol = self.tolerance_m if self.tolerance_m is not None else self.ctx.cfg.arrive_tolerance_m
+        if p is not None and v is not None and math.dist(p, self.legs[0]) <= tol \
+                and math.hypot(*v) <= self.ctx.cfg.arrive_speed_mps:
+            self.legs.pop(0)
+            if not self.legs:
+                return Status.SUCCESS
+            self._send()
+        now = self.ctx.clock()
+        if now > self.deadline:
+            self.ctx.note(f"{self.name}: not reached in time")
+            return Status.FAILURE
+        if now - self.sent_at >= self.ctx.cfg.setpoint_resend_s:
+            self._send()  # setpoints are not acknowledged: repeat them
+        return Status.RUNNING
+
+
+class SelectBestSite(_Base):
+    """Take the lowest-loss site from the manager; FAILURE (and ``ctx.no_sites``) if none."""
+
+    def update(self) -> Status:
+        p = self.ctx.position() or (0.0, 0.0, 0.0)
+        best = self.ctx.sites.best((p[0], p[1]))
+        self.ctx.target = best
+        self.ctx.redetection = None
+        if best is None:
+            self.ctx.no_sites = True
+            return Status.FAILURE
+        self.ctx.no_sites = False
+        self.ctx.touchdown = best.site.position
+        self.ctx.note(f"selected site {best.id} at ({best.site.position[0]:.1f}, {best.site.position[1]:.1f})")
+        return Status.SUCCESS
+
+
+class HoverAndRedetect(_Base):
+    """Hover ``cfg.hover_s`` (the stereo map converges), request a re-detection, poll it.
+    SUCCESS with ``ctx.redetection`` set (empty after ``cfg.detection_timeout_s``)."""
+
+    def __init__(self, name: str, ctx: FlightContext) -> None:
+        super().__init__(name, ctx)
+        self.t0 = 0.0
+        self.t_req: float | None = None
+
+    def initialise(self) -> None:
+        self.t0 = self.ctx.clock()
+        self.t_req = None
+
+    def update(self) -> Status:
+        now = self.ctx.clock()
+        if now - self.t0 < self.ctx.cfg.hover_s:
+            return Status.RUNNING
+        tgt = self.ctx.target.site.position if self.ctx.target else None
+        if self.t_req is None:
+            if not self.ctx.request("verify", tgt):
+                self.ctx.redetection = None  # no perception: nothing to verify against
+                return Status.SUCCESS
+            self.t_req = now
+            return Status.RUNNING
+        assert self.ctx.perception is not None
+        res = self.ctx.perception.poll_detection()
+        if res is not None:
+            self.ctx.redetection = list(res)
+            return Status.SUCCESS
+        if now - self.t_req > self.ctx.cfg.detection_timeout_s:
+            self.ctx.note("re-detection timed out")
+            self.ctx.redetection = []
+            return Status.SUCCESS
+        return Status.RUNNING
+
+
+def _near(sites: Sequence[LandingSite], target: Vec3, tol: float) -> LandingSite | None:
+    close = [s for s in sites if s.distance_xy(target[0], target[1]) <= tol]
+    return min(close, key=lambda s: s.distance_xy(target[0], target[1])) if close else None
+
+
+class VerifySite(_Base):
+    """Verified if the re-detection still finds a safe site within ``position_tolerance_m``:
+    merge it into the manager (lower detection altitude) and land on its position; else
+    discard the site (it never comes back) and FAIL so the next one is tried."""
+
+    def update(self) -> Status:
+        m = self.ctx.target
+        if m is None:
+            return Status.FAILURE
+        if self.ctx.redetection is None:  # no perception configured
+            self.ctx.note(f"site {m.id} accepted without re-detection (no perception)")
+            return Status.SUCCESS
+        found = _near(self.ctx.redetection, m.site.position, self.ctx.cfg.position_tolerance_m)
+        if found is None:
+            self.ctx.sites.discard(m.id)
+            self.ctx.note(f"site {m.id} failed verification: discarded")
+            return Status.FAILURE
+        self.ctx.sites.confirm(m.id, found)
+        self.ctx.touchdown = found.position
+        self.ctx.note(f"site {m.id} verified at {found.detection_altitude_m:.1f} m")
+        return Status.SUCCESS
+
+
+class DescendWatchingHazards(GoTo):
+    """Descend onto the touchdown point to ``cfg.final_approach_altitude_m`` while asking
+    perception again and again; a result without the site is a new hazard: discard, FAIL."""
+
+    def __init__(self, name: str, ctx: FlightContext) -> None:
+        super().__init__(name, ctx, self._target, climb_first=False,
+                         tolerance_m=ctx.cfg.arrive_tolerance_m / 2)
+        self.watching = False
+
+    @staticmethod
+    def _target(ctx: FlightContext) -> Vec3 | None:
+        t = ctx.touchdown
+        return None if t is None else (t[0], t[1], t[2] + ctx.cfg.final_approach_altitude_m)
+
+    def initialise(self) -> None:
+        super().initialise()
+        self.watching = self.ctx.request("descent", self.ctx.touchdown)
+
+    def update(self) -> Status:
+        if self.watching and self.ctx.touchdown is not None:
+            assert self.ctx.perception is not None
+            res = self.ctx.perception.poll_detection()
+            if res is not None:
+                if _near(res, self.ctx.touchdown, self.ctx.cfg.position_tolerance_m) is None:
+                    if self.ctx.target is not None:
+                        self.ctx.sites.discard(self.ctx.target.id)
+                    self.ctx.note("new hazard during descent: site discarded, aborting")
+                    self.ctx.link.goto_local_enu(*(self.ctx.position() or self.ctx.touchdown))  # stop here
+                    return Status.FAILURE
+                self.ctx.request("descent", self.ctx.touchdown)
+        return super().update()
+
+
+class ConfirmLanded(WaitUntil):
+    """SUCCESS when EXTENDED_SYS_STATE reports ON_GROUND."""
+
+    def __init__(self, name: str, ctx: FlightContext) -> None:
+        super().__init__(name, ctx, lambda c: c.link.state.landed_state == LandedState.ON_GROUND,
+                         ctx.cfg.landed_timeout_s)
+
+    def update(self) -> Status:
+        st = super().update()
+        if st == Status.SUCCESS:
+            p = self.ctx.position()
+            if p is not None:
+                self.ctx.landed_sites.append(p)
+            self.ctx.note("landed (EXTENDED_SYS_STATE ON_GROUND)")
+        return st
+
+
+class SearchPattern(_Base):
+    """A square spiral around where it starts, at ``cfg.search_altitude_m`` above home,
+    asking perception for sites at each corner and adding them to the manager. SUCCESS
+    when a site appears or the pattern ends (the next branch tells the two apart)."""
+
+    def __init__(self, name: str, ctx: FlightContext) -> None:
+        super().__init__(name, ctx)
+        self.wps: list[Vec3] = []
+        self.goto: GoTo | None = None
+        self.t_req: float | None = None
+
+    def initialise(self) -> None:
+        p = self.ctx.position() or (0.0, 0.0, 0.0)
+        z = self.ctx.home_z() + self.ctx.cfg.search_altitude_m
+        s = self.ctx.cfg.search_spacing_m
+        x, y, k = p[0], p[1], 1
+        dirs = [(1, 0), (0, 1), (-1, 0), (0, -1)]
+        self.wps = []
+        for leg in range(self.ctx.cfg.search_legs):
+            dx, dy = dirs[leg % 4]
+            x, y = x + dx * s * k, y + dy * s * k
+            self.wps.append((x, y, z))
+            if leg % 2 == 1:
+                k += 1
+        self.ctx.note(f"search pattern: {len(self.wps)} legs")
+        self._next()
+
+    def _next(self) -> None:
+        self.t_req = None
+        if self.wps:
+            wp = self.wps.pop(0)
+            self.goto = GoTo(f"{self.name}/leg", self.ctx, lambda c: wp, climb_first=True)
+            self.goto.initialise()
+        else:
+            self.goto = None
+
+    def update(self) -> Status:
+        if self.goto is None:
+            return Status.SUCCESS
+        if self.t_req is None:
+            st = self.goto.update()
+            if st == Status.FAILURE:
+                return Status.FAILURE
+            if st == Status.RUNNING:
+                return Status.RUNNING
+            if not self.ctx.request("search", None):
+                self._next()
+                return Status.RUNNING
+            self.t_req = self.ctx.clock()
+            return Status.RUNNING
+        assert self.ctx.perception is not None
+        res = self.ctx.perception.poll_detection()
+        if res is None and self.ctx.clock() - self.t_req <= self.ctx.cfg.detection_timeout_s:
+            return Status.RUNNING
+        if res:
+            self.ctx.sites.add(res)
+        p = self.ctx.position() or (0.0, 0.0, 0.0)
+        if self.ctx.sites.best((p[0], p[1])) is not None:
+            self.ctx.note("search found a site")
+            return Status.SUCCESS
+        self._next()
+        return Status.RUNNING
+
+
+class FindEmergencySpot(_Base):
+    """Ask perception for any spot near the vehicle (purpose "emergency"); the best by the
+    manager's loss, else straight below. Always SUCCESS (sets ``ctx.touchdown``)."""
+
+    def __init__(self, name: str, ctx: FlightContext) -> None:
+        super().__init__(name, ctx)
+        self.t_req: float | None = None
+
+    def initialise(self) -> None:
+        self.t_req = self.ctx.clock() if self.ctx.request("emergency", None) else None
+
+    def update(self) -> Status:
+        p = self.ctx.position() or (0.0, 0.0, 0.0)
+        res: list[LandingSite] | None = []
+        if self.t_req is not None:
+            assert self.ctx.perception is not None
+            res = self.ctx.perception.poll_detection()
+            if res is None and self.ctx.clock() - self.t_req <= self.ctx.cfg.detection_timeout_s:
+                return Status.RUNNING
+        cands = [s for s in (res or []) if not self.ctx.sites.is_discarded_near(*s.position[:2])]
+        if cands:
+            best = self.ctx.sites.rank_sites(cands, (p[0], p[1]))[0]
+            self.ctx.touchdown = best.position
+            self.ctx.note(f"emergency spot at ({best.position[0]:.1f}, {best.position[1]:.1f})")
+        else:
+            self.ctx.touchdown = (p[0], p[1], p[2])
+            self.ctx.note("no emergency spot found: landing straight below")
+        return Status.SUCCESS
+
+
+class WhileSitesRemain(py_trees.decorators.Decorator):
+    """Re-run the child after each failure while sites remain (``ctx.no_sites`` false) and
+    fewer than ``max_attempts`` were tried; FAILURE otherwise."""
+
+    def __init__(self, name: str, child: py_trees.behaviour.Behaviour, ctx: FlightContext,
+                 max_attempts: int) -> None:
+        super().__init__(name=name, child=child)
+        self.ctx = ctx
+        self.max_attempts = max_attempts
+        self.attempts = 0
+
+    def initialise(self) -> None:
+        self.attempts = 0
+
+    def update(self) -> Status:
+        st = self.decorated.status
+        if st != Status.FAILURE:
+            return st
+        self.attempts += 1
+        if self.ctx.no_sites or self.attempts >= self.max_attempts:
+            return Status.FAILURE
+        self.decorated.stop(Status.INVALID)
+        return Status.RUNNING
+
+
+# ---------------------------------------------------------------- trees
+
+def _land_cmd(ctx: FlightContext, name: str = "Land") -> SendCommand:
+    return SendCommand(name, ctx, lambda link: link.land())
+
+
+def takeoff_tree(ctx: FlightContext) -> py_trees.behaviour.Behaviour:
+    alt = ctx.cfg.takeoff_altitude_m
+
+    def airborne(c: FlightContext) -> bool:
+        p = c.position()
+        return (c.link.state.landed_state == LandedState.IN_AIR and p is not None
+                and p[2] >= c.home_z() + alt - 1.0)
+
+    return py_trees.composites.Sequence("Takeoff", memory=True, children=[
+        SendCommand("SetGuided", ctx, lambda link: link.set_mode("GUIDED")),
+        SendCommand("Arm", ctx, lambda link: link.arm()),
+        SendCommand("TakeoffCommand", ctx, lambda link: link.takeoff(alt)),
+        WaitUntil("ReachTakeoffAltitude", ctx, airborne, alt / 1.0 + ctx.cfg.goto_timeout_margin_s),
+    ])
+
+
+def mission_tree(ctx: FlightContext, waypoints: Sequence[Vec3]) -> py_trees.behaviour.Behaviour:
+    """Fly the mission waypoints (world ENU) in order."""
+    children: list[py_trees.behaviour.Behaviour] = [
+        GoTo(f"Waypoint{i}", ctx, (lambda c, w=tuple(w): w), climb_first=True)  # type: ignore[misc]
+        for i, w in enumerate(waypoints)]
+    if not children:
+        children = [py_trees.behaviours.Success("NoWaypoints")]
+    return py_trees.composites.Sequence("Mission", memory=True, children=children)
+
+
+def _land_on_site(ctx: FlightContext, suffix: str) -> py_trees.behaviour.Behaviour:
+    cfg = ctx.cfg
+
+    def over(c: FlightContext) -> Vec3 | None:
+        t, p = c.touchdown, c.position()
+        if t is None or p is None:
+            return None
+        return (t[0], t[1], max(p[2], t[2] + cfg.transit_altitude_m))
+
+    def verify_alt(c: FlightContext) -> Vec3 | None:
+        t = c.touchdown
+        return None if t is None else (t[0], t[1], t[2] + cfg.verification_altitude_m)
+
+    return py_trees.composites.Sequence(f"LandOnSite{suffix}", memory=True, children=[
+        SelectBestSite(f"SelectBestSite{suffix}", ctx),
+        GoTo(f"FlyOver{suffix}", ctx, over, climb_first=True),
+        GoTo(f"DescendToVerification{suffix}", ctx, verify_alt, climb_first=False),
+        HoverAndRedetect(f"HoverAndRedetect{suffix}", ctx),
+        VerifySite(f"VerifySite{suffix}", ctx),
+        DescendWatchingHazards(f"DescendAndWatch{suffix}", ctx),
+        _land_cmd(ctx, f"Land{suffix}"),
+        ConfirmLanded(f"ConfirmLanded{suffix}", ctx),
+    ])
+
+
+def landing_tree(ctx: FlightContext) -> py_trees.behaviour.Behaviour:
+    n = ctx.cfg.max_site_attempts
+    return py_trees.composites.Selector("Landing", memory=True, children=[
+        WhileSitesRemain("KnownSites", _land_on_site(ctx, ""), ctx, n),
+        py_trees.composites.Sequence("Search", memory=True, children=[
+            SearchPattern("SearchPattern", ctx),
+            WhileSitesRemain("SearchedSites", _land_on_site(ctx, "AfterSearch"), ctx, n),
+        ]),
+    ])
+
+
+def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Behaviour:
+    if in_place:
+        return py_trees.composites.Sequence("EmergencyLandInPlace", memory=True, children=[
+            _land_cmd(ctx, "EmergencyLandCommand"), ConfirmLanded("ConfirmLandedEmergency", ctx)])
+
+    def spot(c: FlightContext) -> Vec3 | None:
+        t, p = c.touchdown, c.position()
+        return None if t is None or p is None else (t[0], t[1], p[2])
+
+    return py_trees.composites.Sequence("EmergencyLandAtSpot", memory=True, children=[
+        FindEmergencySpot("FindEmergencySpot", ctx),
+        GoTo("GoToEmergencySpot", ctx, spot, climb_first=False),
+        _land_cmd(ctx, "EmergencyLandCommand"),
+        ConfirmLanded("ConfirmLandedEmergency", ctx),
+    ])
