@@ -203,7 +203,8 @@ class SelectBestSite(_Base):
             return Status.FAILURE
         self.ctx.no_sites = False
         self.ctx.touchdown = best.site.position
-        self.ctx.note(f"selected site {best.id} at ({best.site.position[0]:.1f}, {best.site.position[1]:.1f})")
+        x, y, _ = best.site.position
+        self.ctx.note(f"selected site {best.id} at ({x:.1f}, {y:.1f})")
         return Status.SUCCESS
 
 
