@@ -18,12 +18,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
 from lorna_geo.core.dem import Dem
+from lorna_geo.core.io import atomic_save_npz
 from lorna_geo.core.lander import Lander
+from lorna_geo.sim.terrain import Terrain
 
 
 @dataclass(eq=False)
@@ -107,3 +110,18 @@ def dem_with_safe(dem: Dem, lander: Lander) -> tuple[Dem, HazardMaps]:
     """A copy of ``dem`` with its ``safe`` mask filled from :func:`hazard_maps`."""
     hz = hazard_maps(dem, lander)
     return Dem(dem.height, dem.x0, dem.y0, dem.resolution, dem.sigma, dem.observed, hz.safe), hz
+
+
+def terrain_with_safe(terrain: Terrain, lander: Lander) -> tuple[Terrain, HazardMaps]:
+    """The same terrain (albedo, rocks, craters shared) with ``dem.safe`` filled."""
+    dem, hz = dem_with_safe(terrain.dem, lander)
+    return Terrain(dem, terrain.albedo, terrain.rocks, terrain.craters, dict(terrain.meta)), hz
+
+
+def save_hazards_npz(path: str | Path, dem: Dem, hz: HazardMaps, lander: Lander) -> None:
+    """``slope_deg``, ``roughness_m`` (NaN = footprint leaves the DEM / holds NaN), ``safe``,
+    the grid (x0, y0, resolution) and the lander limits, atomically."""
+    atomic_save_npz(path, slope_deg=hz.slope_deg, roughness_m=hz.roughness_m, safe=hz.safe,
+                    x0=dem.x0, y0=dem.y0, resolution=dem.resolution,
+                    footprint_radius_m=lander.footprint_radius_m,
+                    max_slope_deg=lander.max_slope_deg, max_roughness_m=lander.max_roughness_m)

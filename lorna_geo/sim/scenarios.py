@@ -24,12 +24,12 @@ from lorna_geo.core import config as cfgmod
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.dem import Dem
 from lorna_geo.core.errors import ConfigError, DatasetError
-from lorna_geo.core.io import atomic_write_json
+from lorna_geo.core.io import atomic_write_json, atomic_write_text
 from lorna_geo.core.lander import load_lander
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import Frame, write_dataset
 from lorna_geo.sim import trajectory as traj
-from lorna_geo.sim.ground_truth import hazard_maps
+from lorna_geo.sim.ground_truth import hazard_maps, save_hazards_npz
 from lorna_geo.sim.render import Renderer, default_camera, stereo_camera
 from lorna_geo.sim.terrain import (
     Terrain,
@@ -218,8 +218,9 @@ def simulate(name_or_cfg: str | ScenarioConfig, out_dir: str | Path, seed: int =
     """Fly a scenario and write a dataset (DESIGN §4) to ``out_dir``: camera.yaml,
     images/ (+ images_right/ for stereo), frames.csv (pose priors with drift),
     ground_truth/{dem.npz (true heights + safe mask for the scenario's lander),
-    depth/*.npy, frames.csv (true poses)}, plus ``scenario.json`` (resolved scenario,
-    seed, terrain meta, hazard statistics). Returns ``out_dir``."""
+    depth/*.npy, frames.csv (true poses), hazards.npz (true slope_deg, roughness_m, safe),
+    rocks.csv (x, y, diameter_m, height_m of every placed rock)}, plus ``scenario.json``
+    (resolved scenario, seed, terrain meta, hazard statistics). Returns ``out_dir``."""
     scn = load_scenario(name_or_cfg) if isinstance(name_or_cfg, str) else name_or_cfg
     over: dict = {}
     if n_frames is not None:
@@ -269,6 +270,10 @@ def simulate(name_or_cfg: str | ScenarioConfig, out_dir: str | Path, seed: int =
     write_dataset(out, camera, frames, images, images_right=images_r,
                   true_frames=true_frames, true_depth=depth if write_depth else None,
                   true_dem=true_dem)
+    save_hazards_npz(out / "ground_truth" / "hazards.npz", d, hz, lander)
+    rows = ["x,y,diameter_m,height_m"] + [f"{r.x:.4f},{r.y:.4f},{r.diameter:.4f},{r.height:.4f}"
+                                          for r in terrain.rocks]
+    atomic_write_text(out / "ground_truth" / "rocks.csv", "\n".join(rows) + "\n")
     finite = np.isfinite(hz.slope_deg)
     atomic_write_json(out / "scenario.json", {
         "scenario": cfgmod.to_dict(scn), "seed": seed, "terrain": terrain.meta,

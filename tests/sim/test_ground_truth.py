@@ -124,3 +124,14 @@ def test_dem_with_safe_and_tiny_dem():
     assert d2.safe is not None and np.array_equal(d2.safe, hz.safe)
     tiny = hazard_maps(plane_dem(0.0, n=10), load_lander("default"))
     assert not tiny.safe.any() and np.isnan(tiny.slope_deg).all()
+
+
+def test_terrain_with_safe_fills_dem_safe():
+    from lorna_geo.sim.ground_truth import terrain_with_safe
+    from lorna_geo.sim.terrain import TerrainConfig, generate_terrain
+
+    t = generate_terrain(TerrainConfig(size_m=12.0, resolution_m=0.1, rock_abundance_k=0.1),
+                         np.random.default_rng(0))
+    t2, hz = terrain_with_safe(t, load_lander("default"))
+    assert t.dem.safe is None and t2.dem.safe is not None and np.array_equal(t2.dem.safe, hz.safe)
+    assert t2.albedo is t.albedo and len(t2.rocks) == len(t.rocks)

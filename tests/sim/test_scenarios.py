@@ -125,3 +125,13 @@ def test_jpl_challenge_scenario_renders(tmp_path):
     assert dem.shape == (500, 500) and dem.resolution == pytest.approx(0.2)
     assert 0.3 < dem.safe.mean() < 1.0
     assert ds.load_image(0).std() > 10
+
+
+def test_simulate_writes_hazards_and_rocks(tmp_path):
+    out = simulate(small(), tmp_path / "h", seed=4)
+    z = np.load(out / "ground_truth" / "hazards.npz")
+    dem = read_dataset(out).true_dem()
+    assert np.array_equal(z["safe"], dem.safe) and z["slope_deg"].shape == dem.shape
+    assert float(z["footprint_radius_m"]) == 1.0
+    rocks = np.loadtxt(out / "ground_truth" / "rocks.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert rocks.shape[1] == 4 and len(rocks) > 100
