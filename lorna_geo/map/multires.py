@@ -334,11 +334,11 @@ class MultiResMap:
         """Flat buffer index of world points in layer k, and whether each is inside the
         window (indices of outside points are arbitrary but valid)."""
         n = self.sizes[k]
-        inv = 1.0 / self.resolutions[k]
+        r = self.resolutions[k]
         o_r, o_c = self.layer_origin(k)
-        li = self._floor_int(y, inv, 2)
+        li = self._floor_int(y, r, 2)
         li -= o_r
-        lj = self._floor_int(x, inv, 3)
+        lj = self._floor_int(x, r, 3)
         lj -= o_c
         # Negative local indices wrap to huge unsigned values: one comparison per axis.
         inside = li.view(np.uint64) < n
@@ -359,10 +359,12 @@ class MultiResMap:
             self._work[slot] = buf
         return buf[:n]
 
-    def _floor_int(self, v: F64, scale: float, slot: int) -> NDArray[np.int64]:
-        """floor(v·scale) as int64 (a fresh array), through a work buffer."""
+    def _floor_int(self, v: F64, r: float, slot: int) -> NDArray[np.int64]:
+        """floor(v / r) as int64 (a fresh array), through a work buffer. A division, not a
+        multiplication by 1/r, so that a point exactly on a cell edge (x = 0.3, r = 0.1)
+        lands where ``math.floor(x / r)`` puts it."""
         a = self._scratch(slot, v.shape[0])
-        np.multiply(v, scale, out=a)
+        np.divide(v, r, out=a)
         np.floor(a, out=a)
         return a.astype(np.int64)
 

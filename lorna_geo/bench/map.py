@@ -1,0 +1,131 @@
+"""Benchmark of the map: points fused per second (batched numpy fusion of a 1,000,000-point
+cloud into the default map) beside a straightforward per-point Python loop on a
+10,000-point subset in the same run, the ratio, the time to export a pooled layer, and the
+map's memory. Medians over repeats (the machine is shared)."""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from lorna_geo.map import MapConfig, MultiResMap
+
+log = logging.getLogger(__name__)
+
+
+def synthetic_cloud(n_side: int, rng: np.random.Generator, pixel_m: float = 0.06,
+                    sigma_m: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A depth-image-like cloud: n_side² points on a pixel_m grid in image (row-major)
+    order over gently undulating terrain with σ-noise; footprint = pixel_m."""
+    u, v = np.meshgrid(np.arange(n_side), np.arange(n_side))
+    x = (u.ravel() - n_side / 2) * pixel_m
+    y = (n_side / 2 - v.ravel()) * pixel_m
+    z = 0.5 * np.sin(x / 7.0) * np.cos(y / 5.0) + rng.normal(0, sigma_m, x.size)
+    return np.c_[x, y, z], np.full(x.size, sigma_m), np.full(x.size, pixel_m)
+
+
+def naive_fuse(m: MultiResMap, xyz: np.ndarray, sigma: np.ndarray, footprint: np.ndarray,
+               timestamp: float = 0.0) -> int:
+    """The straightforward reference: one point at a time in Python — validity, level of
+    detail, window test, gate, OMG update of eq. 4.1–4.3 into the map's own arrays."""
+    cfg = m.cfg
+    L = m.n_layers
+    g2 = cfg.gate_sigmas ** 2
+    accepted = 0
+    for p in range(xyz.shape[0]):
+        x, y, z = float(xyz[p, 0]), float(xyz[p, 1]), float(xyz[p, 2])
+        s, f = float(sigma[p]), float(footprint[p])
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+                and math.isfinite(s) and s > 0 and math.isfinite(f) and f > 0):
+            continue
+        level = sum(f > m.r_finest * 2 ** k for k in range(L - 1))
+        k = L - 1 - level
+        n = m.sizes[k]
+        r = m.resolutions[k]
+        o_r, o_c = m.layer_origin(k)
+        i, j = math.floor(y / r), math.floor(x / r)
+        if not (o_r <= i < o_r + n and o_c <= j < o_c + n):
+            continue
+        c = int(m._offsets[k]) + (i % n) * n + (j % n)
+        S, mu, var = m._S[c], m._mu[c], m._var[c]
+        if cfg.gate and m._n[c] >= cfg.gate_min_fusions and (z - mu) ** 2 > g2 * var:
+            continue
+        w = 1.0 / (s * s)
+        S1 = S + w
+        mu1 = (S * mu + z * w) / S1
+        m._var[c] = (S * (var + mu * mu) + z * z * w + 1.0) / S1 - mu1 * mu1
+        m._S[c], m._mu[c] = S1, mu1
+        m._n[c] += 1
+        m._t[c] = max(m._t[c], timestamp)
+        accepted += 1
+    m._cache = None
+    return accepted
+
+
+def _median_time(fn: Any, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    rng = np.random.default_rng(0)
+    n_side = 316 if quick else 1000          # ≈ 100k or 1,000,000 points
+    n_naive = 2000 if quick else 10_000
+    repeats = 3 if quick else 7
+    xyz, sig, fp = synthetic_cloud(n_side, rng)
+    n = xyz.shape[0]
+    m = MultiResMap(MapConfig())
+    m.fuse_arrays(xyz, sig, fp, 0.0)  # warm-up; later repeats fuse into a populated map
+    t_batch = _median_time(lambda: m.fuse_arrays(xyz, sig, fp, 1.0), repeats)
+    perm = rng.permutation(n)
+    xs, ss, fs = xyz[perm], sig[perm], fp[perm]
+    m_rand = MultiResMap(MapConfig())
+    m_rand.fuse_arrays(xs, ss, fs, 0.0)
+    t_rand = _median_time(lambda: m_rand.fuse_arrays(xs, ss, fs, 1.0), repeats)
+    sub = rng.choice(n, n_naive, replace=False)
+    sub.sort()
+    m_naive = MultiResMap(MapConfig())
+    t_naive = _median_time(lambda: naive_fuse(m_naive, xyz[sub], sig[sub], fp[sub], 1.0),
+                           max(1, repeats // 2))
+    # Same-run check that the reference does the same thing (first pass, gate idle).
+    a, b = MultiResMap(MapConfig()), MultiResMap(MapConfig())
+    a.fuse_arrays(xyz[sub], sig[sub], fp[sub])
+    naive_fuse(b, xyz[sub], sig[sub], fp[sub])
+    agree = bool(np.allclose(a._mu, b._mu, rtol=1e-9, atol=1e-12)
+                 and np.allclose(a._var, b._var, rtol=1e-6, atol=1e-12))
+
+    def export() -> None:
+        m._cache = None
+        m.layer_dem(m.n_layers - 1)
+
+    t_export = _median_time(export, repeats)
+    out = {
+        "points": n,
+        "fuse_points_per_s": n / t_batch,
+        "fuse_ms": 1e3 * t_batch,
+        "fuse_random_order_points_per_s": n / t_rand,
+        "naive_points": n_naive,
+        "naive_points_per_s": n_naive / t_naive,
+        "speedup_vs_naive": (n / t_batch) / (n_naive / t_naive),
+        "naive_agrees": agree,
+        "pool_and_export_finest_ms": 1e3 * t_export,
+        "map_cells": m.n_cells,
+        "map_state_mb": m.memory_bytes() / 1e6,
+        "map_with_pooled_cache_mb": (m.memory_bytes() + _cache_bytes(m)) / 1e6,
+        "repeats": repeats,
+    }
+    log.info("map bench: %s", out)
+    return out
+
+
+def _cache_bytes(m: MultiResMap) -> int:
+    m.layer_dem(0)
+    return int(sum(a.nbytes for layer in (m._cache or []) for a in layer))
