@@ -1,0 +1,363 @@
+"""Landing-site detection (DESIGN §7): layer choice → hazard maps → landing map → distance
+transform → non-maximum suppression → mean shift → site properties and p_safe → Open3D
+RANSAC re-check of the top candidates → ranked :class:`LandingSite` list.
+
+``detect_sites`` works on any :class:`Dem` (``sigma``/``observed`` optional; unknown or NaN
+cells are never safe) or on the layers of a multi-resolution map (k = 0 coarsest).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.lander import Lander
+from lorna_geo.core.landing_site import LandingSite
+from lorna_geo.lsd.config import LsdConfig
+from lorna_geo.lsd.hazards import Hazards, compute_hazards, disk_offsets
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(eq=False)
+class Detection:
+    """Result of :func:`detect_sites`.
+
+    sites: best first (ranked by p_safe × size).
+    safe_map: the chosen layer's grid with ``safe`` = the landing map.
+    slope_deg, roughness_m, uncertainty_m: hazard maps of that layer (see ``hazards``).
+    distance_m: metres from each cell centre to the nearest unsafe/unknown cell centre.
+    layer: index of the chosen layer (0 = coarsest), -1 when none could be used.
+    reason: why there are no sites ("" when there are).
+    rejected_ransac: candidates the RANSAC re-check discarded.
+    timings_s: wall seconds per step.
+    """
+
+    sites: list[LandingSite]
+    safe_map: Dem
+    slope_deg: NDArray[np.float32]
+    roughness_m: NDArray[np.float32]
+    uncertainty_m: NDArray[np.float32]
+    distance_m: NDArray[np.float32]
+    layer: int
+    reason: str = ""
+    rejected_ransac: int = 0
+    hazards: Hazards | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+def _known(dem: Dem) -> NDArray[np.bool_]:
+    k = np.isfinite(np.asarray(dem.height))
+    if dem.observed is not None:
+        k &= np.asarray(dem.observed, bool)
+    return k
+
+
+def choose_layer(layers: Sequence[Dem], lander: Lander, cfg: LsdConfig,
+                 altitude_m: float | None = None) -> tuple[int, str]:
+    """The finest layer that (1) resolves the hazard size — envelope radius ≥
+    ``min_cells_per_radius`` cells, (2) is not finer than the camera resolves from the
+    altitude — cell ≥ (altitude above the terrain) × ``altitude_cell_ratio``, and (3) has
+    ≥ ``min_observed_fraction`` known cells. Falls back to the layer with most known cells
+    that fits the footprint. Returns (k, reason); k = -1 when no layer has a known cell."""
+    counts = [int(_known(d).sum()) for d in layers]
+    if sum(counts) == 0:
+        return -1, "the map has no observed cells"
+    ground = None
+    if altitude_m is not None:
+        k_best = int(np.argmax(counts))
+        ground = float(np.median(np.asarray(layers[k_best].height)[_known(layers[k_best])]))
+    for k in range(len(layers) - 1, -1, -1):
+        d = layers[k]
+        if lander.envelope_radius_m / d.resolution < cfg.min_cells_per_radius:
+            continue
+        if (ground is not None and altitude_m is not None
+                and d.resolution < (altitude_m - ground) * cfg.altitude_cell_ratio):
+            continue
+        if counts[k] / max(1, d.height.size) < cfg.min_observed_fraction:
+            continue
+        return k, ""
+    fits = [k for k, d in enumerate(layers)
+            if 2 * lander.envelope_radius_m / d.resolution + 1 <= min(d.shape) and counts[k] > 0]
+    if not fits:
+        return -1, "no layer is large enough to hold the lander footprint"
+    return max(fits, key=lambda k: counts[k]), ""
+
+
+def _distance_m(safe: NDArray[np.bool_], res: float) -> NDArray[np.float32]:
+    """Exact Euclidean distance (m) from each cell centre to the nearest unsafe cell centre;
+    the outside of the grid counts as unsafe."""
+    padded = np.pad(safe.astype(np.uint8), 1)
+    d = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return (d[1:-1, 1:-1] * np.float32(res)).astype(np.float32)
+
+
+def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: float,
+         n_keep: int) -> list[tuple[int, int]]:
+    """Local maxima of the distance map, greedily at least ``radius_m`` apart, largest first."""
+    w = max(1, int(round(radius_m / res)))
+    dil = cv2.dilate(dist, np.ones((2 * w + 1, 2 * w + 1), np.uint8))
+    peak = (dist >= dil) & (dist > 0) & (dist >= min_size_m)
+    ii, jj = np.nonzero(peak)
+    if ii.size == 0:
+        return []
+    order = np.argsort(-dist[ii, jj], kind="stable")[: max(50 * n_keep, 2000)]
+    ii, jj = ii[order], jj[order]
+    kept: list[tuple[int, int]] = []
+    ki = np.empty(0)
+    kj = np.empty(0)
+    r2 = (radius_m / res) ** 2
+    for i, j in zip(ii, jj, strict=True):
+        if ki.size and np.min((ki - i) ** 2 + (kj - j) ** 2) < r2:
+            continue
+        kept.append((int(i), int(j)))
+        ki = np.append(ki, i)
+        kj = np.append(kj, j)
+        if len(kept) >= n_keep:
+            break
+    return kept
+
+
+def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], lander: Lander,
+                cfg: LsdConfig) -> tuple[int, int]:
+    """Refine a site towards the weighted centre of the safe cells around it; weights
+    favour room (distance map), low roughness and low uncertainty. A step that would leave
+    the safe area is not taken."""
+    H, W = hz.safe.shape
+    res = hz.resolution
+    dmax = float(dist.max()) or 1.0
+    for _ in range(cfg.mean_shift_iterations):
+        w = max(1, int(round(max(dist[i, j], res) * cfg.mean_shift_radius_factor / res)))
+        i0, i1, j0, j1 = max(0, i - w), min(H, i + w + 1), max(0, j - w), min(W, j + w + 1)
+        s = hz.safe[i0:i1, j0:j1]
+        yy, xx = np.mgrid[i0:i1, j0:j1]
+        inside = s & ((yy - i) ** 2 + (xx - j) ** 2 <= w * w)
+        if not inside.any():
+            break
+        rough = np.clip(np.nan_to_num(hz.roughness_m[i0:i1, j0:j1], nan=hz.max_roughness_m), 0, None)
+        wt = (dist[i0:i1, j0:j1] / dmax) * np.clip(1.0 - rough / hz.max_roughness_m, 0.0, 1.0)
+        wt = wt * np.clip(1.0 - hz.uncertainty_m[i0:i1, j0:j1] / lander.max_uncertainty_m, 0.0, 1.0)
+        wt = np.where(inside, wt + 1e-6, 0.0)
+        tot = float(wt.sum())
+        ni = int(round(float((wt * yy).sum()) / tot))
+        nj = int(round(float((wt * xx).sum()) / tot))
+        if not hz.safe[ni, nj] or (ni == i and nj == j):
+            break
+        i, j = ni, nj
+    return i, j
+
+
+def _phi(x: float) -> float:
+    return 0.5 * (1.0 + math.erf(x / math.sqrt(2.0)))
+
+
+@dataclass
+class _SiteStats:
+    roughness: float
+    slope_deg: float
+    z: float
+    grad: float
+    uncertainty: float
+    p_safe: float
+
+
+def _site_stats(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int, hz: Hazards) -> _SiteStats | None:
+    """Exact (float64) plane, roughness, mean σ and the ALHAT-style probability of safety
+    at cell (i, j): heights with independent N(0, σ²) errors; the plane gradient has per
+    axis σ_g = σ̄/√Σdx²; the roughness the σ of its highest cell plus the plane's;
+    p_safe = P(|g| ≤ tan θmax) · P(r ≤ rmax) with normal approximations."""
+    h = np.asarray(dem.height, dtype=np.float64)
+    di, dj = disk_offsets(lander.envelope_radius_m, dem.resolution)
+    ii, jj = i + di, j + dj
+    H, W = h.shape
+    if ii.min() < 0 or jj.min() < 0 or ii.max() >= H or jj.max() >= W:
+        return None
+    z = h[ii, jj]
+    if not np.isfinite(z).all():
+        return None
+    dx, dy = dj * dem.resolution, di * dem.resolution
+    a = float(z.mean())
+    sxx, syy = float(np.dot(dx, dx)), float(np.dot(dy, dy))
+    gx, gy = float(np.dot(dx, z)) / sxx, float(np.dot(dy, z)) / syy
+    above = z - a - gx * dx - gy * dy
+    k = int(np.argmax(above))
+    r = float(above[k])
+    g = math.hypot(gx, gy)
+    if dem.sigma is not None:
+        sig = np.nan_to_num(np.asarray(dem.sigma, np.float64)[ii, jj], nan=np.inf)
+    else:
+        sig = np.zeros(len(di))
+    sig = np.maximum(sig, cfg.sigma_floor_m)
+    sbar = float(np.sqrt(np.mean(sig ** 2)))
+    sg = sbar / math.sqrt(min(sxx, syy))
+    sr = math.sqrt(float(sig[k]) ** 2 + sbar ** 2 / len(di) + (lander.envelope_radius_m * sg) ** 2)
+    tmax = math.tan(math.radians(hz.max_slope_deg))
+    if not math.isfinite(sbar):
+        p = 0.0
+    else:
+        ps = _phi((tmax - g) / sg) if sg > 0 else float(g <= tmax)
+        pr = _phi((hz.max_roughness_m - r) / sr) if sr > 0 else float(r <= hz.max_roughness_m)
+        p = ps * pr
+    return _SiteStats(r, math.degrees(math.atan(g)), a, g, float(np.mean(sig)), float(min(max(p, 0.0), 1.0)))
+
+
+def _ransac_ok(xyz: NDArray[np.float64], lander: Lander, hz: Hazards, cfg: LsdConfig
+               ) -> tuple[bool, float, float]:
+    """Open3D ``segment_plane`` on the points of the envelope: (ok, slope_deg, roughness_m)
+    with roughness = highest point above the RANSAC plane (vertical distance)."""
+    import open3d as o3d
+
+    if len(xyz) < 3:
+        return True, math.nan, math.nan
+    o3d.utility.random.seed(cfg.ransac_seed)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(xyz, np.float64)))
+    (a, b, c, d), _ = pc.segment_plane(distance_threshold=cfg.ransac_distance_m, ransac_n=3,
+                                       num_iterations=cfg.ransac_iterations)
+    if abs(c) < 1e-9:
+        return False, 90.0, math.inf
+    slope = math.degrees(math.acos(min(1.0, abs(c) / math.sqrt(a * a + b * b + c * c))))
+    zp = -(a * xyz[:, 0] + b * xyz[:, 1] + d) / c
+    rough = float(np.max(xyz[:, 2] - zp))
+    return (slope <= hz.max_slope_deg and rough <= hz.max_roughness_m), slope, rough
+
+
+def _empty(dem: Dem | None, layer: int, reason: str, t: dict[str, float]) -> Detection:
+    shape = dem.shape if dem is not None else (0, 0)
+    grid = dem if dem is not None else Dem(np.zeros((1, 1), np.float32), 0.0, 0.0, 1.0)
+    safe = np.zeros(grid.shape, bool)
+    nanm = np.full(shape, np.nan, np.float32)
+    log.info("no landing sites: %s", reason)
+    return Detection([], Dem(grid.height, grid.x0, grid.y0, grid.resolution, grid.sigma,
+                             grid.observed, safe), nanm, nanm.copy(), nanm.copy(),
+                     np.zeros(shape, np.float32), layer, reason, timings_s=t)
+
+
+def _no_safe_reason(hz: Hazards, lander: Lander) -> str:
+    c = hz.complete
+    n = max(1, int(c.sum()))
+    if not c.any():
+        return "no cell has its whole lander footprint on known terrain"
+    with np.errstate(invalid="ignore"):
+        steep = float(np.mean(hz.slope_deg[c] > hz.max_slope_deg))
+        rough = float(np.mean(hz.roughness_m[c] > hz.max_roughness_m))
+        unc = float(np.mean(hz.uncertainty_m[c] > lander.max_uncertainty_m))
+    return (f"no safe cell: of {n} cells with a complete footprint {100 * steep:.0f}% are steeper "
+            f"than {hz.max_slope_deg:g} deg, {100 * rough:.0f}% rougher than {hz.max_roughness_m:g} m, "
+            f"{100 * unc:.0f}% more uncertain than {lander.max_uncertainty_m:g} m")
+
+
+def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None = None,
+                 altitude_m: float | None = None, timestamp: float = 0.0,
+                 points: NDArray[np.floating] | None = None) -> Detection:
+    """Landing sites on a DEM or on map layers (k = 0 coarsest).
+
+    altitude_m: vehicle altitude (world z, ENU m) at detection time, or None; it steers the
+        layer choice and gives each site's ``detection_altitude_m`` (altitude − site z; 0
+        when unknown).
+    points: optional (N, 3) world points (e.g. the latest cloud) for the RANSAC re-check;
+        without them the chosen layer's cell centres are used.
+    """
+    cfg = cfg or LsdConfig()
+    t: dict[str, float] = {}
+    t0 = time.perf_counter()
+    layers = [dem] if isinstance(dem, Dem) else list(dem)
+    if not layers:
+        return _empty(None, -1, "no map layers were given", t)
+    k, why = choose_layer(layers, lander, cfg, altitude_m)
+    if k < 0:
+        return _empty(layers[-1], -1, why, t)
+    d = layers[k]
+    hz = compute_hazards(d, lander, cfg)
+    t["hazards"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    res = d.resolution
+    dist = _distance_m(hz.safe, res)
+    safe_map = Dem(d.height, d.x0, d.y0, res, d.sigma, d.observed, hz.safe)
+    det = Detection([], safe_map, hz.slope_deg, hz.roughness_m, hz.uncertainty_m, dist, k,
+                    hazards=hz, timings_s=t)
+    if not hz.safe.any():
+        det.reason = _no_safe_reason(hz, lander)
+        t["total"] = time.perf_counter() - t0
+        return det
+    n_cand = max(1, cfg.max_sites * cfg.candidates_factor)
+    cands = _nms(dist, res, cfg.nms_radius_factor * lander.envelope_radius_m, cfg.min_size_m, n_cand)
+    t["distance_nms"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    finest = next((lay for lay in reversed(layers) if _known(lay).any()), d)
+    fk = _known(finest)
+    fh = np.where(fk, np.asarray(finest.height, np.float64), -np.inf)
+    scored: list[tuple[float, int, int, LandingSite]] = []
+    for ci, cj in cands:
+        i, j = _mean_shift(ci, cj, hz, dist, lander, cfg)
+        st = _site_stats(d, lander, cfg, i, j, hz)
+        if st is None or st.p_safe < cfg.min_p_safe:
+            continue
+        x = d.x0 + (j + 0.5) * res
+        y = d.y0 + (i + 0.5) * res
+        ro = cfg.obstacle_radius_factor * lander.envelope_radius_m
+        oi, oj = finest.world_to_cell(np.array([x - ro, x + ro]), np.array([y - ro, y + ro]))
+        fi0, fi1 = max(0, int(oi[0])), min(finest.shape[0], int(oi[1]) + 1)
+        fj0, fj1 = max(0, int(oj[0])), min(finest.shape[1], int(oj[1]) + 1)
+        top = st.z
+        if fi1 > fi0 and fj1 > fj0:
+            yy = finest.y0 + (np.arange(fi0, fi1) + 0.5) * finest.resolution
+            xx = finest.x0 + (np.arange(fj0, fj1) + 0.5) * finest.resolution
+            near = (yy[:, None] - y) ** 2 + (xx[None, :] - x) ** 2 <= ro * ro
+            win = np.where(near, fh[fi0:fi1, fj0:fj1], -np.inf)
+            if np.isfinite(win).any():
+                top = max(top, float(win.max()))
+        site = LandingSite(
+            position=(x, y, st.z), size_m=float(dist[i, j]), roughness_m=st.roughness,
+            slope_deg=st.slope_deg, uncertainty_m=st.uncertainty,
+            obstacle_altitude_m=max(0.0, top - st.z), p_safe=st.p_safe, layer=k,
+            detection_altitude_m=(altitude_m - st.z) if altitude_m is not None else 0.0,
+            timestamp=float(timestamp))
+        scored.append((st.p_safe * site.size_m, i, j, site))
+    # Mean shift may pull two candidates onto one cell: keep the first.
+    scored.sort(key=lambda s: -s[0])
+    seen: set[tuple[int, int]] = set()
+    uniq = []
+    for s in scored:
+        if (s[1], s[2]) not in seen:
+            seen.add((s[1], s[2]))
+            uniq.append(s)
+    t["sites"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    out: list[LandingSite] = []
+    rejected = 0
+    pts = None if points is None else np.asarray(points, np.float64).reshape(-1, 3)
+    for rank, (_, i, j, site) in enumerate(uniq):
+        if len(out) >= cfg.max_sites:
+            break
+        if rank < cfg.ransac_top_k + rejected:
+            R = lander.envelope_radius_m
+            if pts is not None:
+                sel = (pts[:, 0] - site.position[0]) ** 2 + (pts[:, 1] - site.position[1]) ** 2 <= R * R
+                xyz = pts[sel & np.isfinite(pts).all(axis=1)]
+            else:
+                di, dj = disk_offsets(R, res)
+                zz = np.asarray(d.height, np.float64)[i + di, j + dj]
+                xyz = np.column_stack([d.x0 + (j + dj + 0.5) * res, d.y0 + (i + di + 0.5) * res, zz])
+            ok, rs, rr = _ransac_ok(xyz, lander, hz, cfg)
+            if not ok:
+                rejected += 1
+                log.debug("RANSAC re-check rejects site at (%.2f, %.2f): slope %.1f deg, "
+                          "roughness %.3f m", site.position[0], site.position[1], rs, rr)
+                continue
+        out.append(site)
+    t["ransac"] = time.perf_counter() - t3
+    det.sites = out
+    det.rejected_ransac = rejected
+    if not out:
+        det.reason = ("every candidate failed the RANSAC re-check" if rejected
+                      else "no candidate site passed the checks")
+    t["total"] = time.perf_counter() - t0
+    return det
