@@ -286,24 +286,23 @@ def _sample_trilinear(levels: list[NDArray[np.float32]], u: NDArray[np.float32],
     """Sample a mip pyramid at level-0 pixel coordinates (u, v) and fractional ``level``.
 
     Level l pixel centres sit at level-0 coordinates 2^l·(i + ½) − ½ (pyrDown halves)."""
-    lv = np.clip(level, 0.0, len(levels) - 1.0)
-    l0 = np.floor(lv).astype(np.int32)
-    frac = lv - l0
+    lv = np.clip(level, 0.0, len(levels) - 1.0).astype(np.float32)
     out = np.zeros(u.shape, dtype=np.float32)
-    for k in range(int(l0.max()) + 2 if l0.size else 1):
-        if k >= len(levels):
-            break
-        w = np.where(l0 == k, 1.0 - frac, 0.0) + np.where(l0 + 1 == k, frac, 0.0)
-        if not np.any(w > 0):
-            continue
-        s = 2.0 ** k
-        uk = ((u + 0.5) / s - 0.5).astype(np.float32)
-        vk = ((v + 0.5) / s - 0.5).astype(np.float32)
-        if wrap:  # periodic tile: fold coordinates into range (remap's wrap is per pixel)
+    if lv.size == 0:
+        return out
+    # Trilinear weight of level k: max(0, 1 − |lv − k|).
+    for k in range(int(np.floor(lv.min())), min(int(np.ceil(lv.max())), len(levels) - 1) + 1):
+        w = np.abs(lv - np.float32(k))
+        np.subtract(np.float32(1.0), w, out=w)
+        np.maximum(w, 0.0, out=w)
+        s = np.float32(2.0 ** k)
+        uk = (u + np.float32(0.5)) / s - np.float32(0.5)
+        vk = (v + np.float32(0.5)) / s - np.float32(0.5)
+        if wrap:  # periodic tile: fold coordinates into range
             hk, wk = levels[k].shape
-            uk = np.mod(uk, wk).astype(np.float32)
-            vk = np.mod(vk, hk).astype(np.float32)
-        val = cv2.remap(levels[k], uk, vk, cv2.INTER_LINEAR,
+            uk = np.mod(uk, np.float32(wk))
+            vk = np.mod(vk, np.float32(hk))
+        val = cv2.remap(levels[k], uk.astype(np.float32), vk.astype(np.float32), cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE)
-        out += (w * val).astype(np.float32)
+        out += w * val
     return out
