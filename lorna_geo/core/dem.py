@@ -81,6 +81,23 @@ class Dem:
                        + (1 - a) * b * h[ii + 1, jj] + a * b * h[ii + 1, jj + 1])
         return out
 
+    def crop(self, xmin: float, xmax: float, ymin: float, ymax: float) -> Dem:
+        """The cells whose centres lie in [xmin, xmax] × [ymin, ymax] (world m), as a new Dem
+        on the same grid (views, no copy). Raises ValueError when nothing is left."""
+        xs, ys = self.cell_centers()
+        j = np.flatnonzero((xs >= xmin) & (xs <= xmax))
+        i = np.flatnonzero((ys >= ymin) & (ys <= ymax))
+        if i.size == 0 or j.size == 0:
+            raise ValueError(f"crop [{xmin}, {xmax}] x [{ymin}, {ymax}] is outside the DEM {self.extent}")
+        sl = (slice(i[0], i[-1] + 1), slice(j[0], j[-1] + 1))
+        r = self.resolution
+
+        def cut(a: NDArray | None) -> NDArray | None:  # type: ignore[type-arg]
+            return None if a is None else np.asarray(a)[sl]
+
+        return Dem(np.asarray(self.height)[sl], self.x0 + j[0] * r, self.y0 + i[0] * r, r,
+                   cut(self.sigma), cut(self.observed), cut(self.safe))
+
     def save_npz(self, path: str | Path) -> None:
         arrays: dict[str, object] = {
             "height": np.asarray(self.height, dtype=np.float32),

@@ -31,3 +31,14 @@ def test_npz_round_trip_and_errors(tmp_path):
         Dem.load_npz(tmp_path / "bad.npz")
     with pytest.raises(ValueError, match="sigma has shape"):
         Dem(h, 0, 0, 0.1, sigma=np.ones((2, 2)))
+
+
+def test_crop_keeps_the_grid():
+    h = np.add.outer(np.arange(10.0), 100 * np.arange(12.0))
+    dem = Dem(h, 0.0, 0.0, 1.0, safe=h > 300)
+    c = dem.crop(2.0, 5.0, 3.0, 4.9)
+    assert c.shape == (2, 3) and (c.x0, c.y0) == (2.0, 3.0)
+    np.testing.assert_array_equal(c.height, h[3:5, 2:5])
+    np.testing.assert_array_equal(c.safe, h[3:5, 2:5] > 300)
+    with pytest.raises(ValueError, match="outside"):
+        dem.crop(50, 60, 0, 1)
