@@ -161,18 +161,22 @@ def open_connection(url: str, source_system: int, source_component: int) -> Any:
         raise LinkError(f"cannot open MAVLink URL {url!r}: {e}") from e
 
 
-def start_tlog(conn: Any, path: str | Path) -> None:
-    """Write every message received on ``conn`` and every message sent through it to a
-    .tlog (8-byte big-endian µs UNIX timestamp + raw MAVLink packet, as pymavlink and
-    ground stations write it)."""
-    conn.setup_logfile(str(path), mode="wb")
+class TlogWriter:
+    """A .tlog as ground stations write it and ``mavlogdump.py`` reads it: per message an
+    8-byte big-endian UNIX timestamp (µs) then the raw MAVLink packet. Logs what we send
+    (hooked into pymavlink's send callback) and what :meth:`write` is given (received)."""
 
-    def on_send(msg: Any, *args: Any, **kwargs: Any) -> None:
-        if conn.logfile and not conn.logfile.closed:
+    def __init__(self, conn: Any, path: str | Path) -> None:
+        self.file = open(path, "wb")  # noqa: SIM115 - closed by close()
+        conn.mav.set_send_callback(lambda msg, *a, **k: self.write(msg))
+
+    def write(self, msg: Any) -> None:
+        if not self.file.closed:
             usec = int(time.time() * 1.0e6) & ~3
-            conn.logfile.write(struct.pack(">Q", usec) + msg.get_msgbuf())
+            self.file.write(struct.pack(">Q", usec) + msg.get_msgbuf())
 
-    conn.mav.set_send_callback(on_send)
+    def close(self) -> None:
+        self.file.close()
 
 
 # ---------------------------------------------------------------- telemetry dataclasses
@@ -374,8 +378,7 @@ class MavLink:
         if self._key is not None:
             # Unsigned messages from the vehicle are refused too: a signed link both ways.
             self.conn.setup_signing(self._key, sign_outgoing=True, link_id=signing_link_id)
-        if tlog_path is not None:
-            start_tlog(self.conn, tlog_path)
+        self.tlog = TlogWriter(self.conn, tlog_path) if tlog_path is not None else None
         self.state = VehicleState()
         self.statustexts: list[StatusText] = []
         self._pending: dict[int, list[PendingCommand]] = {}
@@ -401,8 +404,8 @@ class MavLink:
         if self._closed:
             return
         self._closed = True
-        if self.conn.logfile and not self.conn.logfile.closed:
-            self.conn.logfile.close()
+        if self.tlog is not None:
+            self.tlog.close()
         self.conn.close()
 
     def __enter__(self) -> MavLink:
@@ -458,6 +461,8 @@ class MavLink:
         t = msg.get_type()
         if t == "BAD_DATA":
             return
+        if self.tlog is not None:
+            self.tlog.write(msg)
         if msg.get_srcSystem() != self.target_system:
             return
         self.messages_received += 1

@@ -1,0 +1,212 @@
+"""The link against the simulated vehicle over real UDP on 127.0.0.1 (free ports)."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from lorna_geo.core.errors import LornaError
+from lorna_geo.flight.clock import ScaledWallClock
+from lorna_geo.flight.mavlink_link import (
+    CommandStatus,
+    GeoOrigin,
+    LandedState,
+    LinkError,
+    MavLink,
+    enu_to_ned,
+    mav2,
+    ned_to_enu,
+    parse_signing_key,
+    yaw_enu_to_ned,
+    yaw_ned_to_enu,
+)
+from lorna_geo.flight.vehicle import Fault
+from tests.flight.conftest import run_lockstep
+
+REPO = Path(__file__).resolve().parents[2]
+SPEEDUP = 20.0
+KEY = "11" * 32
+
+
+@pytest.fixture(scope="module")
+def process_flight(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """Fly the ``lorna-geo vehicle`` process: takeoff to 20 m, 50 m east, land; log a .tlog."""
+    tlog = tmp_path_factory.mktemp("flight") / "flight.tlog"
+    proc = subprocess.Popen([sys.executable, "-m", "lorna_geo", "-q", "vehicle",
+                             "--listen", "udpin:127.0.0.1:0", "--speedup", str(SPEEDUP)],
+                            stdout=subprocess.PIPE, text=True, cwd=REPO)
+    out: dict = {"tlog": tlog}
+    try:
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        url = line.split("connect with ")[1].split(")")[0]
+        with MavLink(url, clock=ScaledWallClock(SPEEDUP), tlog_path=tlog) as link:
+            assert link.wait_heartbeat(20)
+            out["hb"] = link.state.heartbeat
+            for pc in link.set_telemetry_rates(10):
+                assert link.complete(pc).accepted
+            assert link.complete(link.set_mode("GUIDED")).accepted
+            assert link.complete(link.arm()).accepted
+            assert link.complete(link.takeoff(20)).accepted
+            assert link.wait(lambda s: s.landed_state == LandedState.IN_AIR, 60)
+            out["after_takeoff"] = link.state.position
+            link.goto_local_enu(50, 0, 20)
+            assert link.wait(lambda s: math.dist(s.position, (50, 0, 20)) < 0.1
+                             and math.hypot(*s.velocity) < 0.05, 90)
+            assert link.complete(link.land()).accepted
+            out["landed"] = link.wait(lambda s: s.landed_state == LandedState.ON_GROUND, 120)
+            link.wait(lambda s: not s.armed, 10)
+            out["final"] = link.state
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        if proc.stdout:
+            proc.stdout.close()
+    return out
+
+
+def test_takeoff_fly_50m_and_land_on_the_vehicle_process(process_flight: dict) -> None:
+    hb = process_flight["hb"]
+    assert hb.vehicle_type == mav2.MAV_TYPE_QUADROTOR and hb.autopilot == mav2.MAV_AUTOPILOT_ARDUPILOTMEGA
+    assert abs(process_flight["after_takeoff"][2] - 20.0) < 0.5
+    s = process_flight["final"]
+    assert process_flight["landed"] and s.landed_state == LandedState.ON_GROUND
+    x, y, z = s.position
+    assert math.hypot(x - 50.0, y) < 0.5 and abs(z) < 0.05
+    assert not s.armed and s.mode == "LAND"  # ArduCopter disarms when LAND completes
+    assert s.battery_pct is not None and s.battery_pct < 100
+
+
+def test_mavlogdump_reads_our_tlog(process_flight: dict) -> None:
+    tool = Path(sys.executable).parent / "mavlogdump.py"
+    res = subprocess.run([sys.executable, str(tool), "--types", "HEARTBEAT,EXTENDED_SYS_STATE,COMMAND_LONG",
+                          str(process_flight["tlog"])], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert "HEARTBEAT" in res.stdout and "EXTENDED_SYS_STATE" in res.stdout
+    assert "MAV_CMD_NAV_TAKEOFF" in res.stdout or "command : 22" in res.stdout  # our commands too
+
+
+def test_signing_unsigned_and_wrongly_signed_commands_are_ignored(lockstep) -> None:
+    v, signed = lockstep(signing_key=KEY, link_kwargs={"signing_key": KEY})
+    unsigned = MavLink(v.client_url, clock=v.clock, source_system=250)
+    wrong = MavLink(v.client_url, clock=v.clock, source_system=251, signing_key="22" * 32)
+    try:
+        run_lockstep(v, signed, 1.0)
+        bad = [unsigned.set_mode("GUIDED"), unsigned.arm(), wrong.set_mode("GUIDED"), wrong.arm()]
+        for _ in range(120):
+            v.advance(0.05)
+            for link in (signed, unsigned, wrong):
+                link.poll()
+        assert all(pc.status is CommandStatus.TIMEOUT for pc in bad)
+        assert not v.armed and v.mode_name == "STABILIZE"
+        assert v.rejected_packets >= 8  # every attempt of each command, plus heartbeats
+        assert wrong.state.heartbeat is None  # nor does it accept the vehicle's signed telemetry
+        # our signed link flies it
+        ok = [signed.set_mode("GUIDED"), signed.arm(), signed.takeoff(5)]
+        run_lockstep(v, signed, 1.0)
+        assert all(pc.accepted for pc in ok), [pc.describe() for pc in ok]
+        assert run_lockstep(v, signed, 30, until=lambda: signed.state.landed_state == LandedState.IN_AIR)
+        assert abs(signed.state.position[2] - 5.0) < 0.3
+    finally:
+        unsigned.close()
+        wrong.close()
+
+
+def test_ardu_copter_refusals(lockstep) -> None:
+    v, link = lockstep(faults=[Fault("gps_loss", 0.0, 5.0)])
+    run_lockstep(v, link, 1.0)
+    pcs = [link.set_mode("GUIDED"), link.arm(), link.takeoff(10)]
+    run_lockstep(v, link, 1.0)
+    assert [pc.result for pc in pcs] == [mav2.MAV_RESULT_FAILED] * 3
+    assert any("Need Position Estimate" in t.text for t in link.statustexts)
+    run_lockstep(v, link, 5.0)  # GPS back
+    assert link.state.position_ok
+    takeoff_disarmed = link.takeoff(10)
+    run_lockstep(v, link, 0.5)
+    assert takeoff_disarmed.result == mav2.MAV_RESULT_FAILED
+    pcs = [link.set_mode("GUIDED"), link.arm(), link.takeoff(10)]
+    run_lockstep(v, link, 3.0)
+    assert all(pc.accepted for pc in pcs)
+    disarm_in_air = link.disarm()
+    run_lockstep(v, link, 0.5)
+    assert disarm_in_air.result == mav2.MAV_RESULT_FAILED and v.armed
+    unknown = link.send_command(mav2.MAV_CMD_DO_SET_ROI_LOCATION, 0)
+    run_lockstep(v, link, 0.5)
+    assert unknown.result == mav2.MAV_RESULT_UNSUPPORTED
+
+
+def test_command_timeouts_and_retries(lockstep) -> None:
+    v, link = lockstep(faults=[Fault("delay_commands", 0.0, 10.0, value=2.5)],
+                       link_kwargs={"command_timeout_s": 1.0, "command_retries": 3})
+    run_lockstep(v, link, 0.5)
+    pc = link.set_mode("GUIDED")
+    run_lockstep(v, link, 4.0, until=lambda: pc.done)
+    assert pc.accepted and pc.attempts == 3 and pc.acked_at - pc.sent_at < 1.0  # answered on the 3rd try
+    v.inject(Fault("link_loss", v.t, 10.0))
+    lost = link.arm()
+    run_lockstep(v, link, 6.0, until=lambda: lost.done)
+    assert lost.status is CommandStatus.TIMEOUT and lost.attempts == 4
+    run_lockstep(v, link, 6.5)  # link back
+    v.inject(Fault("reject_commands", v.t, 10.0))
+    rejected = link.arm()
+    run_lockstep(v, link, 1.0, until=lambda: rejected.done)
+    assert rejected.status is CommandStatus.REJECTED and rejected.attempts == 1
+
+
+def test_message_intervals_are_honoured(lockstep) -> None:
+    v, link = lockstep()
+    counts = {"n": 0}
+    pcs = [link.set_message_interval("LOCAL_POSITION_NED", 20.0), link.set_message_interval("ATTITUDE", 0)]
+    run_lockstep(v, link, 0.5)
+    assert all(pc.accepted for pc in pcs)
+    att_before = link.state.attitude
+    orig = link._handle
+
+    def counting(msg):  # count what arrives on the wire
+        if msg.get_type() == "LOCAL_POSITION_NED":
+            counts["n"] += 1
+        orig(msg)
+
+    link._handle = counting  # type: ignore[method-assign]
+    run_lockstep(v, link, 5.0)
+    assert 95 <= counts["n"] <= 105
+    assert link.state.attitude == att_before  # ATTITUDE disabled
+    unknown = link.set_message_interval(99999 % 65536, 1.0)
+    run_lockstep(v, link, 0.5)
+    assert unknown.result == mav2.MAV_RESULT_FAILED
+
+
+def test_bad_url_and_key_are_user_errors() -> None:
+    with pytest.raises(LinkError, match="expected udpin"):
+        MavLink("serial:/dev/null")
+    with pytest.raises(LornaError, match="64 hex digits"):
+        parse_signing_key("zz")
+    with pytest.raises(LornaError, match="32 bytes"):
+        parse_signing_key("ab" * 8)
+
+
+@given(st.floats(-1e4, 1e4), st.floats(-1e4, 1e4), st.floats(-1e4, 1e4))
+def test_ned_enu_round_trip(x: float, y: float, z: float) -> None:
+    assert ned_to_enu(*enu_to_ned(x, y, z)) == (x, y, z)
+    n, e, d = enu_to_ned(x, y, z)
+    assert (n, e, d) == (y, x, -z)
+
+
+@given(st.floats(-math.pi, math.pi))
+def test_yaw_round_trip(yaw: float) -> None:
+    back = yaw_ned_to_enu(yaw_enu_to_ned(yaw))
+    assert abs(math.remainder(back - yaw, 2 * math.pi)) < 1e-9
+    assert abs(yaw_ned_to_enu(0.0) - math.pi / 2) < 1e-12  # north in ENU
+
+
+@given(st.floats(-5000, 5000), st.floats(-5000, 5000), st.floats(-100, 100))
+def test_geodetic_round_trip(x: float, y: float, z: float) -> None:
+    o = GeoOrigin(18.44, 77.45, 10.0)
+    back = o.to_enu(*o.to_geodetic(x, y, z))
+    assert math.dist(back, (x, y, z)) < 1e-6
