@@ -39,7 +39,7 @@ from lorna_geo.core.errors import DatasetError
 from lorna_geo.core.io import atomic_save_npz
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.core.run import prepare_run_dir, write_report
-from lorna_geo.dataset.contract import Dataset, read_dataset
+from lorna_geo.dataset.contract import Dataset, Frame, read_dataset, write_dataset
 from lorna_geo.dataset.photos import read_import_origin
 
 log = logging.getLogger(__name__)
@@ -227,9 +227,11 @@ def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | No
     if ours_run is not None:
         rep["ours_run"] = str(ours_run)
 
-    # Models for the COLMAP GUI.
+    # Models for the COLMAP GUI, and our refined poses as a dataset for reconstruct.
     if ours is not None:
         write_colmap_model(ours, out / "ours_model")
+        if cfg.write_refined_dataset:
+            write_refined_dataset(ds, ours, out / "refined_dataset")
     if colmap is not None and colmap.registered:
         write_colmap_model(colmap, out / "colmap_model")
     if colmap_in_ours is not None:
@@ -245,6 +247,21 @@ def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | No
     rep["plots"] = plots
     write_report(out, rep, markdown(comp, plots))
     return comp
+
+
+def write_refined_dataset(ds: Dataset, ours: SfmRun, root: Path) -> Path:
+    """A copy of the dataset (same images, bit for bit) whose frames.csv holds our refined
+    poses (registered images) or the priors (the others), with priors_sigma.csv and
+    ground_truth/ carried over."""
+    import shutil
+
+    frames = [Frame(f.image, f.timestamp, ours.wTc.get(f.image, f.wTc)) for f in ds.frames]
+    images = {f.image: (ds.root / "images" / f.image).read_bytes() for f in ds.frames}
+    write_dataset(root, ds.camera, frames, images, true_frames=ds.true_frames)
+    for extra in ("priors_sigma.csv", "import_report.json"):
+        if (ds.root / extra).is_file():
+            shutil.copyfile(ds.root / extra, root / extra)
+    return root
 
 
 def _load_run_dem(run_dir: str | Path) -> Dem | None:

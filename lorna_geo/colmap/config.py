@@ -37,6 +37,8 @@ class OursConfig:
     prior_sigma_rot_deg / prior_sigma_pos_m: used when the dataset has no
     ``priors_sigma.csv``. min_inliers: verified matches a pair needs. min_points_registered:
     valid BA points an image needs to count as registered (otherwise it only keeps its prior).
+    fix_prior_yaw: on nadir sets, correct prior yaws that the essential matrices contradict
+    by ≥ ``yaw_fix_min_deg`` (a flipped DJI gimbal yaw) before the BA; listed in the notes.
     """
 
     max_features: int = 3000
@@ -53,6 +55,8 @@ class OursConfig:
     refine_passes: int = 2
     first_pass_tol: float = 1e-3
     first_pass_iterations: int = 15
+    fix_prior_yaw: bool = True
+    yaw_fix_min_deg: float = 20.0
 
 
 @dataclass(frozen=True)
@@ -70,3 +74,4 @@ class CompareConfig:
     max_cloud_points: int = 200_000
     run_ours: bool = True
     run_colmap: bool = True
+    write_refined_dataset: bool = True

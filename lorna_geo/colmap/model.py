@@ -45,6 +45,7 @@ class SfmRun:
     seconds: float = 0.0
     stages: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    prior_wTc: list[F64] | None = None
 
     @property
     def registered(self) -> list[str]:

@@ -14,6 +14,7 @@ seen in it; the others keep only their prior and are listed in the notes.
 
 from __future__ import annotations
 
+import heapq
 import logging
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -70,31 +71,81 @@ def _features(ds: Dataset, cfg: OursConfig) -> tuple[list[F64], list[NDArray[np.
     return [o[0] for o in out], [o[1] for o in out]
 
 
+_NONE = (np.zeros((0, 2), np.int64), None)
+
+
 def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64,
-                cfg: OursConfig) -> NDArray[np.int64]:
+                cfg: OursConfig) -> tuple[NDArray[np.int64], F64 | None]:
     """Verified matches (Q, 2) of keypoint indices (brute force, ratio test, essential
-    matrix RANSAC)."""
+    matrix RANSAC) and the relative rotation c2_R_c1 of the essential matrix (None when it
+    was not recovered)."""
     if len(d1) < 8 or len(d2) < 8:
-        return np.zeros((0, 2), np.int64)
+        return _NONE
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
     m = np.array([(a.queryIdx, a.trainIdx) for a, b in (p for p in knn if len(p) == 2)
                   if a.distance < cfg.ratio * b.distance], np.int64).reshape(-1, 2)
     if len(m) < max(cfg.min_inliers, 8):
-        return np.zeros((0, 2), np.int64)
+        return _NONE
     # one-to-one: keep the first query for each train index
     _, first = np.unique(m[:, 1], return_index=True)
     m = m[np.sort(first)]
+    p1, p2 = k1[m[:, 0]], k2[m[:, 1]]
+    R = None
     try:
-        E, mask = cv2.findEssentialMat(k1[m[:, 0]], k2[m[:, 1]], K, method=cv2.RANSAC,
-                                       prob=0.999, threshold=cfg.ransac_px)
+        E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.RANSAC, prob=0.999,
+                                       threshold=cfg.ransac_px)
+        if E is not None and E.shape == (3, 3) and mask is not None:
+            _, R, _, _ = cv2.recoverPose(E, p1, p2, K, mask=mask.copy())
     except cv2.error:
         # OpenCV's 5-point solver asserts on some degenerate samples; fall back to F.
-        E, mask = cv2.findFundamentalMat(k1[m[:, 0]], k2[m[:, 1]], cv2.FM_RANSAC,
-                                         cfg.ransac_px, 0.999)
+        E, mask = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, cfg.ransac_px, 0.999)
     if E is None or mask is None:
-        return np.zeros((0, 2), np.int64)
+        return _NONE
     m = m[mask.ravel().astype(bool)]
-    return m if len(m) >= cfg.min_inliers else np.zeros((0, 2), np.int64)
+    return (m, R) if len(m) >= cfg.min_inliers else _NONE
+
+
+def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple[F64, int]]) -> F64:
+    """Yaw corrections ψ (N,) rad about world +z such that Rz(ψ_i)·R_i agrees with the
+    image geometry: each verified pair gives ψ_i − ψ_j from its essential-matrix rotation
+    c_j R c_i vs the priors'; propagated along the maximum-inlier spanning tree, gauge by
+    the circular mean (so the majority of the priors' yaws is kept). Meant for nadir sets,
+    where a flipped gimbal yaw is the gross prior error that breaks a BA."""
+    n = len(wTc)
+    psi = np.full(n, np.nan)
+    delta: dict[tuple[int, int], float] = {}
+    for (i, j), (R_meas, _) in rel.items():
+        Ri, Rj = wTc[i][:3, :3], wTc[j][:3, :3]
+        D = R_meas @ (Rj.T @ Ri).T  # camera-j frame discrepancy
+        w = cv2.Rodrigues(D)[0].ravel()
+        u = Rj.T @ np.array([0.0, 0.0, 1.0])
+        delta[(i, j)] = float(w @ u)  # = ψ_i − ψ_j
+    # maximum spanning tree by inliers, from every component's first node
+    order = sorted(rel, key=lambda e: -rel[e][1])
+    adj: dict[int, list[tuple[int, float]]] = {}
+    for (i, j) in order:
+        adj.setdefault(i, []).append((j, -delta[(i, j)]))
+        adj.setdefault(j, []).append((i, delta[(i, j)]))
+    for root in range(n):
+        if not np.isnan(psi[root]) or root not in adj:
+            continue
+        psi[root] = 0.0
+        # Prim-like growth: always take the strongest edge out of the tree
+        heap = [(-rel[(min(root, k), max(root, k))][1], root, k, d) for k, d in adj[root]]
+        heapq.heapify(heap)
+        while heap:
+            _, a, b, d = heapq.heappop(heap)
+            if not np.isnan(psi[b]):
+                continue
+            psi[b] = psi[a] + d
+            for k, d2 in adj.get(b, []):
+                if np.isnan(psi[k]):
+                    heapq.heappush(heap, (-rel[(min(b, k), max(b, k))][1], b, k, d2))
+    ok = np.isfinite(psi)
+    if ok.any():
+        gauge = np.arctan2(np.sin(psi[ok]).mean(), np.cos(psi[ok]).mean())
+        psi[ok] = np.angle(np.exp(1j * (psi[ok] - gauge)))
+    return np.where(ok, psi, 0.0)
 
 
 def build_tracks(kps: list[F64], matches: dict[tuple[int, int], NDArray[np.int64]]) -> Tracks:
@@ -151,21 +202,34 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
     with ThreadPoolExecutor(_workers()) as ex:
         found = list(ex.map(lambda p: _match_pair(descs[p[0]], descs[p[1]], kps_u[p[0]],
                                                   kps_u[p[1]], K, cfg), pairs))
-    matches = {p: m for p, m in zip(pairs, found, strict=True) if len(m)}
+    matches = {p: m for p, (m, _) in zip(pairs, found, strict=True) if len(m)}
+    rel = {p: (R, len(m)) for p, (m, R) in zip(pairs, found, strict=True)
+           if len(m) and R is not None}
     tracks = build_tracks(kps, matches)
     run.stages["matching"] = time.perf_counter() - ts
     log.info("ours: %d pairs verified of %d, %d tracks, %d observations", len(matches),
              len(pairs), tracks.n_tracks, len(tracks))
 
+    prior_wTc = [f.wTc.copy() for f in ds.frames]
+    if cfg.fix_prior_yaw and all(-T[2, 2] >= 0.8 for T in prior_wTc) and rel:
+        psi = yaw_corrections(prior_wTc, rel)
+        for k, a in enumerate(psi):
+            if abs(np.degrees(a)) >= cfg.yaw_fix_min_deg:
+                c, s_ = np.cos(a), np.sin(a)
+                Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+                prior_wTc[k][:3, :3] = Rz @ prior_wTc[k][:3, :3]
+                run.notes.append(f"ours: prior yaw of {names[k]} contradicts the image geometry "
+                                 f"by {np.degrees(a):+.1f} deg; corrected before the BA")
+        run.prior_wTc = prior_wTc
     sig = read_prior_sigmas(ds.root) or {}
     priors = []
-    for f in ds.frames:
+    for f, T0 in zip(ds.frames, prior_wTc, strict=True):
         s = sig.get(f.image)
         if s is None:
-            priors.append(PosePrior(f.wTc, np.full(3, np.radians(cfg.prior_sigma_rot_deg)),
+            priors.append(PosePrior(T0, np.full(3, np.radians(cfg.prior_sigma_rot_deg)),
                                     np.full(3, cfg.prior_sigma_pos_m)))
         else:
-            priors.append(PosePrior(f.wTc, s.sigma_rot_rad, s.sigma_pos_m))
+            priors.append(PosePrior(T0, s.sigma_rot_rad, s.sigma_pos_m))
     # Pass 1 stops early (it only has to expose the outliers); the last pass converges.
     ba_first = BAConfig(compute_covariance=False, relative_error_tol=cfg.first_pass_tol,
                         max_iterations=cfg.first_pass_iterations)

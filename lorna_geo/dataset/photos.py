@@ -274,12 +274,13 @@ def read_photo_meta(path: str | Path) -> PhotoMeta:
     path = Path(path)
     try:
         with Image.open(path) as im:
-            im.load()  # decodes: truncated/corrupt files fail here, not later
             w, h = im.size
             exif = im.getexif()
             xmp = im.info.get("xmp")
-            if xmp is None and hasattr(im, "getxmp"):
-                xmp = None
+            # Decode (JPEG: at 1/8 scale through DCT scaling, fast) so that truncated or
+            # corrupt files fail here, not later.
+            im.draft("RGB", (max(1, w // 8), max(1, h // 8)))
+            im.load()
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise PhotoSkipError(f"unreadable or corrupt image ({type(e).__name__}: {e})") from None
     gps = exif.get_ifd(0x8825) if exif else {}
@@ -394,6 +395,15 @@ def _timestamp(meta: PhotoMeta) -> float | None:
         return None
 
 
+def _reduced_flag(full_width: int, target_width: int) -> int:
+    """The fastest OpenCV decode flag that still yields at least ``target_width`` px."""
+    for k, flag in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
+                    (2, cv2.IMREAD_REDUCED_COLOR_2)):
+        if full_width // k >= target_width:
+            return flag
+    return cv2.IMREAD_COLOR
+
+
 def _camera_sigma(R_wc: NDArray, sig_world: NDArray) -> NDArray[np.float64]:
     """Diagonal of R_cw·diag(σ²)·R_wc, square-rooted: world-axis sigmas → camera axes."""
     C = R_wc.T @ np.diag(np.asarray(sig_world, float) ** 2) @ R_wc
@@ -484,11 +494,11 @@ def import_photos(
     used_ts: set[float] = set()
     for k, m in enumerate(kept):
         progress(k + 1, len(kept), m.file)
-        img = cv2.imread(str(src / m.file), cv2.IMREAD_COLOR)
+        img = cv2.imread(str(src / m.file), _reduced_flag(m.width, camera.width))
         if img is None:
             rep.skipped[m.file] = "OpenCV cannot decode the image"
             continue
-        if s != 1.0:
+        if (img.shape[1], img.shape[0]) != (camera.width, camera.height):
             img = cv2.resize(img, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
         if m.relative_alt is not None:
             z = h0 + m.relative_alt

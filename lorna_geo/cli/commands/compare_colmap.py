@@ -6,9 +6,6 @@ from __future__ import annotations
 import argparse
 
 from lorna_geo.cli.progress import TerminalProgress
-from lorna_geo.colmap.compare import compare_colmap, headline
-from lorna_geo.colmap.config import CompareConfig
-from lorna_geo.core import config as core_config
 
 NAME = "compare-colmap"
 HELP = "run pycolmap and our pipeline on a dataset; align by Sim(3); metrics + report.md"
@@ -31,6 +28,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Heavy imports (pycolmap, gtsam, open3d) only when the command runs.
+    from lorna_geo.colmap.compare import compare_colmap, headline
+    from lorna_geo.colmap.config import CompareConfig
+    from lorna_geo.core import config as core_config
+
     over: dict = {}
     if args.matching:
         over["colmap"] = {"matching": args.matching}
