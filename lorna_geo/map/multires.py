@@ -255,14 +255,20 @@ class MultiResMap:
         if N == 0:
             return empty
         x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-        # NaN compares False, so the comparisons also reject NaN; isfinite catches ±inf.
-        valid = (sig > 0) & (fp > 0)
-        valid &= np.isfinite(sig)
-        valid &= np.isfinite(fp)
-        for c in (x, y, z):
-            valid &= np.isfinite(c)
         n_invalid = 0
-        if not valid.all():
+        # Fast path: NaN/inf propagate through a sum and through min/max, so five
+        # reductions prove a batch clean; only a dirty batch pays for the per-point mask.
+        with np.errstate(invalid="ignore", over="ignore"):
+            s_lo, f_lo = float(sig.min()), float(fp.min())
+            clean = (np.isfinite(xyz.sum()) and s_lo > 0 and f_lo > 0
+                     and np.isfinite(float(sig.max())) and np.isfinite(float(fp.max())))
+        if not clean:
+            # NaN compares False, so the comparisons also reject NaN; isfinite catches ±inf.
+            valid = (sig > 0) & (fp > 0)
+            valid &= np.isfinite(sig)
+            valid &= np.isfinite(fp)
+            for c in (x, y, z):
+                valid &= np.isfinite(c)
             n_invalid = int(N - np.count_nonzero(valid))
             x, y, z, sig, fp = x[valid], y[valid], z[valid], sig[valid], fp[valid]
             if x.size == 0:
