@@ -14,10 +14,12 @@ from lorna_geo.flight.mavlink_link import SENSOR_AHRS, SENSOR_GPS, MavLink
 
 
 class HealthEvent(enum.Enum):
+    """In order of severity: :meth:`Healthguard.check` reports the worst first."""
+
     LINK_LOST = "link lost"
     ESTIMATOR_FAULT = "estimator fault"
-    BATTERY_LOW = "battery low"
     BATTERY_CRITICAL = "battery critical"
+    BATTERY_LOW = "battery low"
 
 
 class Healthguard:

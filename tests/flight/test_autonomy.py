@@ -1,0 +1,92 @@
+"""Each injected fault ends in its defined safe behaviour (docs/flight.md table)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from lorna_geo.flight.autonomy import Autonomy, FlightState
+from lorna_geo.flight.config import AutonomyConfig
+from lorna_geo.flight.site_manager import LandingSiteManager
+from lorna_geo.flight.vehicle import Fault, parse_fault
+from tests.flight.conftest import ScriptedPerception, make_site
+
+SITE = (60.0, 0.0)
+MISSION = [(150.0, 0.0, 20.0)]  # ~25 s of cruise: faults at 20 s hit it in the Mission state
+CFG = AutonomyConfig(hover_s=1.0)
+
+
+def confirm(req):
+    t = req.target
+    return [] if t is None else [make_site(t[0], t[1], altitude=req.altitude_m)]
+
+
+def fly(lockstep, faults, tail_s: float = 0.0):
+    v, link = lockstep(faults=faults)
+    lsm = LandingSiteManager()
+    lsm.add(make_site(*SITE))
+    auto = Autonomy(link, lsm, ScriptedPerception(v.clock, confirm), v.clock, CFG, mission=MISSION)
+    at_fault: dict = {}
+
+    def step() -> None:
+        v.advance(0.05)
+        if not at_fault and any(f.active(v.t) for f in v.faults):
+            at_fault["pos"] = v.pos.copy()
+            at_fault["state"] = auto.state
+
+    auto.run(step, timeout_s=600)
+    for _ in range(int(tail_s / 0.05)):  # the vehicle's own failsafes keep running
+        v.advance(0.05)
+    return v, auto, at_fault
+
+
+def states(auto):
+    return [s for _, s, _ in auto.history]
+
+
+@pytest.mark.parametrize("fault", ["heartbeat_loss@20", "estimator_fault@20", "gps_loss@20",
+                                   "battery_drop@20,value=10"])
+def test_airborne_faults_land_in_place(lockstep, fault: str) -> None:
+    v, auto, at = fly(lockstep, [parse_fault(fault)])
+    assert at["state"] is FlightState.MISSION
+    assert FlightState.EMERGENCY_LAND in states(auto) and FlightState.LAND not in states(auto)
+    assert auto.outcome == "landed (emergency)"
+    assert v.on_ground and not v.armed
+    # landed below where it was flying (straight down), not at the site or the waypoint
+    moved = math.hypot(v.pos[0] - at["pos"][0], v.pos[1] - at["pos"][1])
+    assert moved < 12.0 and v.pos[0] < 140
+
+
+def test_low_battery_goes_to_the_landing_site(lockstep) -> None:
+    v, auto, at = fly(lockstep, [Fault("battery_drop", 20.0, value=25.0)])
+    assert at["state"] is FlightState.MISSION
+    assert FlightState.LAND in states(auto) and FlightState.EMERGENCY_LAND not in states(auto)
+    assert auto.outcome == "landed" and math.hypot(v.pos[0] - SITE[0], v.pos[1] - SITE[1]) < 0.6
+
+
+def test_total_link_loss_leaves_it_to_the_vehicle_failsafe(lockstep) -> None:
+    v, auto, at = fly(lockstep, [Fault("link_loss", 20.0)], tail_s=60.0)
+    assert FlightState.EMERGENCY_LAND in states(auto) and auto.state is FlightState.TERMINATE
+    assert "not confirmed" in (auto.outcome or "")
+    assert v.failsafe == "gcs" and v.on_ground and not v.armed  # ArduCopter GCS failsafe: LAND
+
+
+def test_rejected_commands_terminate_on_the_ground(lockstep) -> None:
+    v, auto, _ = fly(lockstep, [Fault("reject_commands", 0.0)])
+    assert auto.state is FlightState.TERMINATE and FlightState.TAKEOFF in states(auto)
+    assert "takeoff failed on the ground" in (auto.outcome or "")
+    assert not v.armed and v.on_ground and v.t < 30
+
+
+def test_delayed_commands_are_retried_and_the_flight_completes(lockstep) -> None:
+    v, auto, _ = fly(lockstep, [Fault("delay_commands", 0.0, value=2.5)])
+    assert auto.outcome == "landed"
+    assert math.hypot(v.pos[0] - SITE[0], v.pos[1] - SITE[1]) < 0.6
+
+
+def test_fault_before_takeoff_never_arms(lockstep) -> None:
+    v, auto, _ = fly(lockstep, [Fault("gps_loss", 0.0)])
+    assert auto.state is FlightState.TERMINATE and FlightState.TAKEOFF not in states(auto)
+    assert "before takeoff" in (auto.outcome or "") or "prechecks failed" in (auto.outcome or "")
+    assert not v.armed and v.commands_handled <= 10

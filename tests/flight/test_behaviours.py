@@ -1,0 +1,103 @@
+"""Landing tree paths, over real UDP with the simulated vehicle in lock-step and scripted
+detections (the perception interface)."""
+
+from __future__ import annotations
+
+import math
+
+import py_trees
+
+from lorna_geo.flight.autonomy import Autonomy, FlightState
+from lorna_geo.flight.behaviours import FlightContext, landing_tree
+from lorna_geo.flight.config import AutonomyConfig
+from lorna_geo.flight.perception import DetectionRequest
+from lorna_geo.flight.site_manager import LandingSiteManager
+from tests.flight.conftest import ScriptedPerception, make_site
+
+CFG = AutonomyConfig(search_legs=4, search_spacing_m=8.0, hover_s=1.0)
+A, B = (30.0, 10.0), (-20.0, 5.0)
+
+
+def fly(lockstep, sites, script, cfg=CFG):
+    v, link = lockstep()
+    lsm = LandingSiteManager()
+    lsm.add(sites)
+    perception = ScriptedPerception(v.clock, script)
+    auto = Autonomy(link, lsm, perception, v.clock, cfg)
+    auto.run(lambda: v.advance(0.05), timeout_s=900)
+    return v, auto, lsm, perception
+
+
+def confirm_near(req: DetectionRequest) -> list:
+    t = req.target
+    return [] if t is None else [make_site(t[0] + 0.2, t[1] - 0.1, altitude=req.altitude_m)]
+
+
+def states(auto: Autonomy) -> list[FlightState]:
+    return [s for _, s, _ in auto.history]
+
+
+def test_best_site_is_verified_and_landed_on(lockstep) -> None:
+    v, auto, lsm, perception = fly(lockstep, [make_site(*A, size=4.0), make_site(*B, size=2.0)], confirm_near)
+    assert auto.outcome == "landed" and FlightState.EMERGENCY_LAND not in states(auto)
+    assert math.hypot(v.pos[0] - (A[0] + 0.2), v.pos[1] - (A[1] - 0.1)) < 0.5  # on the re-detected spot
+    assert v.on_ground and not v.armed
+    verify = [r for r in perception.requests if r.purpose == "verify"]
+    assert len(verify) == 1 and abs(verify[0].altitude_m - CFG.verification_altitude_m) < 0.6
+    best = lsm.best(A)
+    assert best is not None and best.verified and best.site.detection_altitude_m < 11
+
+
+def test_failed_verification_discards_and_uses_the_next_site(lockstep) -> None:
+    def reject_a(req: DetectionRequest) -> list:
+        t = req.target
+        if t is not None and math.hypot(t[0] - A[0], t[1] - A[1]) < 1:
+            return [make_site(A[0] + 6, A[1])]  # something safe, but not where A was
+        return confirm_near(req)
+
+    v, auto, lsm, _ = fly(lockstep, [make_site(*A, size=4.0), make_site(*B, size=2.0)], reject_a)
+    assert auto.outcome == "landed"
+    assert math.hypot(v.pos[0] - B[0], v.pos[1] - B[1]) < 0.6
+    assert any("failed verification" in e for _, e in auto.ctx.events)
+    assert lsm.add(make_site(*A))[0] == -1  # discarded sites never come back
+
+
+def test_no_sites_left_runs_the_search_then_an_emergency_landing(lockstep) -> None:
+    spot: dict = {}
+
+    def nothing_safe(req: DetectionRequest) -> list:
+        if req.purpose == "emergency":
+            p = req.vehicle_position
+            spot["xy"] = (p[0] + 3.0, p[1] + 2.0)
+            return [make_site(p[0] + 3.0, p[1] + 2.0, roughness=0.3)]
+        return []
+
+    v, auto, lsm, perception = fly(lockstep, [make_site(*A)], nothing_safe)
+    assert [r.purpose for r in perception.requests] == ["verify"] + ["search"] * 4 + ["emergency"]
+    assert FlightState.EMERGENCY_LAND in states(auto) and auto.outcome == "landed (emergency)"
+    assert math.hypot(v.pos[0] - spot["xy"][0], v.pos[1] - spot["xy"][1]) < 0.6
+    assert v.on_ground and len(lsm) == 0
+
+
+def test_new_hazard_during_descent_aborts_and_moves_on(lockstep) -> None:
+    def hazard_on_a(req: DetectionRequest) -> list:
+        t = req.target
+        if req.purpose == "descent" and t is not None and math.hypot(t[0] - A[0], t[1] - A[1]) < 1:
+            return []  # a rock appeared
+        return confirm_near(req)
+
+    v, auto, _, _ = fly(lockstep, [make_site(*A, size=4.0), make_site(*B, size=2.0)], hazard_on_a)
+    assert any("new hazard" in e for _, e in auto.ctx.events)
+    assert auto.outcome == "landed" and math.hypot(v.pos[0] - B[0], v.pos[1] - B[1]) < 0.6
+
+
+def test_landing_tree_is_a_py_trees_tree(lockstep) -> None:
+    v, link = lockstep()
+    ctx = FlightContext(link, LandingSiteManager(), None, v.clock, CFG)
+    tree = landing_tree(ctx)
+    tree.setup_with_descendants()
+    names = [b.name for b in tree.iterate()]
+    for n in ("SelectBestSite", "FlyOver", "DescendToVerification", "HoverAndRedetect", "VerifySite",
+              "DescendAndWatch", "Land", "ConfirmLanded", "SearchPattern"):
+        assert n in names
+    assert isinstance(tree, py_trees.composites.Selector)
