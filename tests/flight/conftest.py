@@ -11,6 +11,7 @@ import psutil
 import pytest
 
 from lorna_geo.core.landing_site import LandingSite
+from lorna_geo.flight.config import VehicleConfig
 from lorna_geo.flight.mavlink_link import MavLink
 from lorna_geo.flight.perception import DetectionRequest
 from lorna_geo.flight.vehicle import SimVehicle
@@ -71,8 +72,9 @@ def lockstep() -> Iterator[Callable[..., tuple[SimVehicle, MavLink]]]:
     """Factory: ``vehicle, link = lockstep(**vehicle_kwargs)``; both closed afterwards."""
     made: list[tuple[SimVehicle, MavLink]] = []
 
-    def make(link_kwargs: dict | None = None, **vkw: object) -> tuple[SimVehicle, MavLink]:
-        v = SimVehicle(listen="udpin:127.0.0.1:0", **vkw)  # type: ignore[arg-type]
+    def make(cfg: VehicleConfig | None = None, link_kwargs: dict | None = None,
+             **vkw: object) -> tuple[SimVehicle, MavLink]:
+        v = SimVehicle(cfg, listen="udpin:127.0.0.1:0", **vkw)  # type: ignore[arg-type]
         link = MavLink(v.client_url, clock=v.clock, **(link_kwargs or {}))
         made.append((v, link))
         return v, link
