@@ -135,3 +135,11 @@ def test_simulate_writes_hazards_and_rocks(tmp_path):
     assert float(z["footprint_radius_m"]) == 1.0
     rocks = np.loadtxt(out / "ground_truth" / "rocks.csv", delimiter=",", skiprows=1, ndmin=2)
     assert rocks.shape[1] == 4 and len(rocks) > 100
+
+
+def test_cli_simulate_list_and_missing_out(capsys):
+    assert main(["simulate", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert all(n in out for n in REQUIRED)
+    assert main(["simulate", "--scenario", "flat"]) == 2
+    assert main(["simulate", "--scenario", "nowhere", "--out", "/tmp/x_never"]) == 2

@@ -8,6 +8,7 @@ import time
 
 from lorna_geo.cli.progress import TerminalProgress
 from lorna_geo.config import load_config
+from lorna_geo.core.errors import LornaError
 from lorna_geo.core.run import prepare_run_dir
 from lorna_geo.sim.scenarios import load_scenario, scenario_names, simulate
 
@@ -19,7 +20,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default=None,
                    help=f"preset ({', '.join(scenario_names())}) or a scenario .yaml "
                         "(default: sim.scenario of the config, jezero)")
-    p.add_argument("--out", required=True, help="dataset folder to write")
+    p.add_argument("--out", default=None, help="dataset folder to write (required unless --list)")
+    p.add_argument("--list", action="store_true", help="list the scenario presets and exit")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: config seed)")
     p.add_argument("--frames", type=int, default=None, help="number of frames (overrides)")
     p.add_argument("--altitude", type=float, default=None,
@@ -29,6 +31,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.list:
+        for name in scenario_names():
+            print(f"{name:16s} {load_scenario(name).description}")
+        return 0
+    if not args.out:
+        raise LornaError("--out DIR is required (the dataset folder to write)")
     over: dict = {"sim": {}}
     if args.scenario is not None:
         over["sim"]["scenario"] = args.scenario
