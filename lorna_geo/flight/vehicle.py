@@ -227,7 +227,8 @@ class SimVehicle:
     @property
     def port(self) -> int:
         """The bound local port (useful with ``udpin:HOST:0``)."""
-        return int(self.conn.port.getsockname()[1])
+        sock = getattr(self.conn, "listen", None) or self.conn.port  # tcpin listens on .listen
+        return int(sock.getsockname()[1])
 
     @property
     def client_url(self) -> str:
