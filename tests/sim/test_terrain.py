@@ -8,9 +8,8 @@ import numpy as np
 import pytest
 
 from lorna_geo.core.errors import DatasetError
-from lorna_geo.core.poses import nadir_wTc
 from lorna_geo.sim.render import Renderer, default_camera
-from lorna_geo.sim.scenarios import build_terrain, load_scenario
+from lorna_geo.sim.scenarios import build_terrain, load_scenario, scenario_trajectory
 from lorna_geo.sim.terrain import (
     TerrainConfig,
     generate_terrain,
@@ -131,12 +130,16 @@ def jezero_renderer() -> Renderer:
     return Renderer(build_terrain(scn, 0), scn.sun_azimuth_deg, scn.sun_elevation_deg)
 
 
-@pytest.mark.parametrize("altitude", [30.0, 100.0])
-def test_orb_finds_500_keypoints_on_jezero_frames(jezero_renderer, altitude):
+@pytest.mark.parametrize(("scenario", "altitude"), [("jezero", 30.0), ("jezero_survey", 100.0)])
+def test_orb_finds_500_keypoints_on_jezero_frames(jezero_renderer, scenario, altitude):
+    scn = load_scenario(scenario)
+    assert scn.terrain == load_scenario("jezero").terrain and scn.trajectory.altitude_m == altitude
+    poses = [T for _, T in scenario_trajectory(scn)]
     cam = default_camera()
     orb = cv2.ORB_create(nfeatures=2000)
     rng = np.random.default_rng(0)
-    for x, y, yaw in [(-20.0, 0.0, 0.0), (0.0, 5.0, 0.5), (10.0, -5.0, 1.2)]:
-        r = jezero_renderer.render(cam, nadir_wTc([x, y, altitude], yaw), rng)
+    for T in poses[::max(1, len(poses) // 5)]:
+        r = jezero_renderer.render(cam, T, rng)
+        assert np.isfinite(r.depth).all()  # the footprint stays on the terrain
         kps = orb.detect(r.image, None)
-        assert len(kps) >= 500, (altitude, x, y, len(kps))
+        assert len(kps) >= 500, (scenario, T[:3, 3], len(kps))

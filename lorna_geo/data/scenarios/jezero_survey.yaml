@@ -12,5 +12,5 @@ trajectory:
   n_frames: 40
   altitude_m: 100.0
   speed_mps: 10.0
-  survey_size_m: [40.0, 40.0]
-  lane_spacing_m: 20.0
+  survey_size_m: [20.0, 20.0]
+  lane_spacing_m: 10.0
