@@ -114,7 +114,8 @@ def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | No
 
     priors = {f.image: f.wTc for f in ds.frames}
     gt = {f.image: f.wTc for f in ds.true_frames} if ds.true_frames else None
-    rep: dict[str, Any] = {"dataset": str(Path(dataset).resolve()), "images": len(names),
+    rep: dict[str, Any] = {"dataset": str(Path(dataset).resolve()), "out_dir": str(out),
+                           "images": len(names),
                            "config": {"matching_colmap": cfg.colmap.matching}}
     align_info: dict[str, Any] = {}
 
