@@ -1,0 +1,159 @@
+"""Benchmark and accuracy tables of landing-site detection.
+
+``run``: milliseconds for a full detection (hazards + landing map + sites) on a 1000×1000
+map — the true DEM of the jezero and rocky scenarios, 100 m at 0.1 m, default lander — beside
+the brute-force exact hazard maps of ``sim.ground_truth`` (offset-by-offset, the naive
+reference) measured in the same run, and on the 500×500 challenge DEMs (jpl2015 lander,
+1000×1000 output) where pydem's published time is 1.6–2.0 s. Medians over repeats, one
+OpenCV thread (the machine is shared).
+
+``challenge_table`` and ``sim_table`` produce the accuracy tables of
+``tools/score_challenge.py`` and ``tools/lsd_sim_table.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from lorna_geo.core.lander import load_lander
+from lorna_geo.lsd import challenge as ch
+from lorna_geo.lsd.config import LsdConfig
+from lorna_geo.lsd.detect import detect_sites
+from lorna_geo.lsd.hazards import compute_hazards
+from lorna_geo.lsd.scoring import challenge_scores, safe_area_recall, site_precision
+
+log = logging.getLogger(__name__)
+
+PYDEM = {  # ../shared/data/README.md
+    "terrainS0C0R10_100": {"accuracy": 0.968, "safe_precision": 0.976, "safe_recall": 0.985},
+    "terrainS4C4R10_100": {"accuracy": 0.941, "safe_precision": 0.887, "safe_recall": 0.597},
+}
+
+
+def _data_dir(data: str | Path | None = None) -> Path:
+    if data is not None:
+        return Path(data)
+    return Path(__file__).resolve().parents[2].parent / "shared" / "data" / "jpl_hazard_2015"
+
+
+def _median_time(fn: Any, repeats: int) -> tuple[float, Any]:
+    ts, out = [], None
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), out
+
+
+def challenge_safe(raw: Path, lander_name: str = "jpl2015", cfg: LsdConfig | None = None
+                   ) -> np.ndarray:
+    """Our 1000×1000 challenge safe image for one ``.raw`` DEM."""
+    cfg = cfg or LsdConfig()
+    lander = load_lander(lander_name)
+    dem = ch.load_challenge_dem(raw)
+    c = dataclasses.replace(cfg, exact_band_m=max(cfg.exact_band_m, cfg.challenge_exact_band_m))
+    return ch.challenge_safe_image(compute_hazards(dem, lander, c), 2, cfg.challenge_border_px)
+
+
+def challenge_table(lander_name: str = "jpl2015", repeats: int = 3,
+                    data: str | Path | None = None) -> list[dict[str, Any]]:
+    """Rows (set, method, accuracy, safe_precision, safe_recall, safe_f1, time_s) for ours
+    and pydem on every challenge set found."""
+    cv2.setNumThreads(1)
+    rows = []
+    for d in sorted(_data_dir(data).glob("terrain*")):
+        raws = sorted(d.glob("*.raw"))
+        tp = ch.find_truth(raws[0]) if raws else None
+        if not raws or tp is None:
+            continue
+        truth = ch.read_truth(tp)
+        t, safe = _median_time(lambda r=raws[0]: challenge_safe(r, lander_name), repeats)
+        rows.append({"set": d.name, "method": "lorna_geo", **challenge_scores(safe, truth), "time_s": t})
+        if d.name in PYDEM:
+            p = PYDEM[d.name]
+            f1 = 2 * p["safe_precision"] * p["safe_recall"] / (p["safe_precision"] + p["safe_recall"])
+            rows.append({"set": d.name, "method": "pydem", **p, "safe_f1": f1, "time_s": None})
+    return rows
+
+
+def sim_table(scenarios: Iterable[str], seeds: Iterable[int], size_m: float | None = None,
+              cfg: LsdConfig | None = None, progress: bool = False) -> list[dict[str, Any]]:
+    """Per scenario: sites, site precision, safe-area recall (mean and min over seeds) of
+    ``detect_sites`` on the true DEM against ``sim.ground_truth.hazard_maps``."""
+    from lorna_geo.sim.ground_truth import hazard_maps
+    from lorna_geo.sim.scenarios import build_terrain, load_scenario
+
+    cv2.setNumThreads(1)
+    cfg = cfg or LsdConfig()
+    rows = []
+    for name in scenarios:
+        scn = load_scenario(name)
+        lander = load_lander(scn.lander)
+        n_sites = n_good = 0
+        recalls, fracs, times = [], [], []
+        seeds_l = list(seeds)
+        for seed in seeds_l:
+            dem = build_terrain(scn, seed=seed, size_m=size_m).dem
+            truth = hazard_maps(dem, lander)
+            t0 = time.perf_counter()
+            det = detect_sites(dem, lander, cfg)
+            times.append(time.perf_counter() - t0)
+            p = site_precision(det.sites, dem, truth.safe)
+            n_sites += len(det.sites)
+            n_good += round(p * len(det.sites)) if det.sites else 0
+            recalls.append(safe_area_recall(det.safe_map.safe, dem, truth.safe))
+            fracs.append(float(truth.safe.mean()))
+            if progress:
+                print(f"  {name} seed {seed}: {len(det.sites)} sites, precision {p:.3f}, "
+                      f"recall {recalls[-1]:.4f}, true safe {fracs[-1]:.3f}, {times[-1]:.2f} s", flush=True)
+        rec = [r for r in recalls if not math.isnan(r)]
+        rows.append({"scenario": name, "lander": lander.name, "seeds": len(seeds_l), "sites": n_sites,
+                     "site_precision": n_good / n_sites if n_sites else math.nan,
+                     "safe_area_recall": float(np.mean(rec)) if rec else math.nan,
+                     "min_recall": float(np.min(rec)) if rec else math.nan,
+                     "true_safe_fraction": float(np.mean(fracs)),
+                     "median_detect_s": float(np.median(times))})
+    return rows
+
+
+def run(quick: bool = False) -> dict[str, Any]:
+    """Figures: detection ms on 1000×1000 maps vs the brute-force exact reference, and on
+    the challenge DEMs (pydem: 1.6–2.0 s)."""
+    from lorna_geo.sim.ground_truth import hazard_maps
+    from lorna_geo.sim.scenarios import build_terrain, load_scenario
+
+    cv2.setNumThreads(1)
+    repeats = 3 if quick else 7
+    size = 40.0 if quick else 100.0
+    lander = load_lander("default")
+    cfg = LsdConfig()
+    out: dict[str, Any] = {}
+    for name in ("jezero", "rocky"):
+        dem = build_terrain(load_scenario(name), seed=0, size_m=size).dem
+        t_det, det = _median_time(lambda d=dem: detect_sites(d, lander, cfg), repeats)
+        t_ref, _ = _median_time(lambda d=dem: hazard_maps(d, lander), max(1, repeats // 3))
+        out[f"{name}_{dem.shape[0]}x{dem.shape[1]}_detect_ms"] = 1e3 * t_det
+        out[f"{name}_hazards_ms"] = 1e3 * float(det.timings_s.get("hazards", math.nan))
+        out[f"{name}_bruteforce_exact_hazards_ms"] = 1e3 * t_ref
+        out[f"{name}_speedup_vs_bruteforce"] = t_ref / t_det
+    d = _data_dir()
+    raws = sorted(d.glob("terrain*/*.raw")) if d.is_dir() else []
+    for raw in raws[: 1 if quick else None]:
+        t, _ = _median_time(lambda r=raw: challenge_safe(r), repeats)
+        out[f"challenge_{raw.parent.name}_map_ms"] = 1e3 * t
+        dem = ch.load_challenge_dem(raw)
+        jl = load_lander("jpl2015")
+        t, _ = _median_time(lambda dm=dem, lnd=jl: detect_sites(dm, lnd, cfg), repeats)
+        out[f"challenge_{raw.parent.name}_detect_ms"] = 1e3 * t
+    if raws:
+        out["pydem_challenge_ms_published"] = "1600-2000"
+    return out

@@ -1,0 +1,118 @@
+"""Landing sites on true simulator DEMs, scored against the exact ground truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.lander import load_lander
+from lorna_geo.lsd.config import LsdConfig
+from lorna_geo.lsd.detect import choose_layer, detect_sites
+from lorna_geo.lsd.scoring import safe_area_recall, site_precision
+from lorna_geo.sim.ground_truth import hazard_maps
+from lorna_geo.sim.scenarios import build_terrain, load_scenario
+
+SCENARIOS = ["jezero", "rocky", "cratered", "slope"]
+
+
+@pytest.fixture(scope="module")
+def cases() -> list[tuple[str, int, Dem, np.ndarray]]:
+    lander = load_lander("default")
+    out = []
+    for name in SCENARIOS:
+        for seed in (0, 1):
+            dem = build_terrain(load_scenario(name), seed=seed, size_m=25.0).dem
+            out.append((name, seed, dem, hazard_maps(dem, lander).safe))
+    return out
+
+
+def test_precision_and_recall_on_true_dems(cases):
+    lander = load_lander("default")
+    for name, seed, dem, truth in cases:
+        det = detect_sites(dem, lander, LsdConfig())
+        assert det.sites, f"{name}/{seed}: {det.reason}"
+        assert site_precision(det.sites, dem, truth) == 1.0, (name, seed)
+        assert safe_area_recall(det.safe_map.safe, dem, truth) >= 0.9, (name, seed)
+
+
+def test_site_fields_and_ranking(cases):
+    lander = load_lander("default")
+    name, seed, dem, truth = cases[0]
+    det = detect_sites(dem, lander, LsdConfig(max_sites=6), altitude_m=30.0, timestamp=12.5)
+    assert 0 < len(det.sites) <= 6
+    keys = [s.p_safe * s.size_m for s in det.sites]
+    assert keys == sorted(keys, reverse=True)
+    for s in det.sites:
+        i, j = dem.world_to_cell(s.position[0], s.position[1])
+        assert det.safe_map.safe[i, j]
+        assert s.size_m == pytest.approx(float(det.distance_m[i, j]))
+        assert s.size_m >= dem.resolution
+        assert 0 <= s.roughness_m <= lander.max_roughness_m
+        assert 0 <= s.slope_deg <= lander.max_slope_deg
+        assert s.obstacle_altitude_m >= 0
+        assert s.p_safe == 1.0  # no σ on a true DEM
+        assert s.layer == 0 and s.timestamp == 12.5
+        assert s.detection_altitude_m == pytest.approx(30.0 - s.position[2])
+        assert s.position[2] == pytest.approx(float(dem.sample(s.position[0], s.position[1])), abs=0.15)
+    # Sites are separated by the NMS radius.
+    pts = np.array([s.position[:2] for s in det.sites])
+    d = np.hypot(*(pts[:, None, :] - pts[None, :, :]).transpose(2, 0, 1))
+    assert np.all(d[np.triu_indices(len(pts), 1)] > 0.5 * lander.envelope_radius_m)
+
+
+def test_p_safe_falls_with_uncertainty(cases):
+    lander = load_lander("default")
+    _, _, dem, _ = cases[1]
+    det0 = detect_sites(dem, lander, LsdConfig())
+    noisy = Dem(dem.height, dem.x0, dem.y0, dem.resolution, sigma=np.full(dem.shape, 0.05, np.float32))
+    det1 = detect_sites(noisy, lander, LsdConfig())
+    assert det1.sites
+    assert all(0.0 <= s.p_safe < 1.0 for s in det1.sites)
+    assert np.mean([s.p_safe for s in det1.sites]) < np.mean([s.p_safe for s in det0.sites])
+    assert all(s.uncertainty_m == pytest.approx(0.05) for s in det1.sites)
+
+
+def test_no_observed_cells_gives_no_sites_and_a_reason():
+    lander = load_lander("default")
+    dem = Dem(np.full((100, 100), np.nan, np.float32), 0, 0, 0.1)
+    det = detect_sites(dem, lander)
+    assert det.sites == [] and "no observed cells" in det.reason
+    obs = Dem(np.zeros((100, 100), np.float32), 0, 0, 0.1, observed=np.zeros((100, 100), bool))
+    det = detect_sites([obs, obs], lander)
+    assert det.sites == [] and "no observed cells" in det.reason and det.layer == -1
+
+
+def test_all_hazard_says_why():
+    lander = load_lander("default")
+    x = np.arange(100) * 0.1
+    steep = Dem(np.tile(x * 0.5, (100, 1)).astype(np.float32), 0, 0, 0.1)  # 26.6 deg
+    det = detect_sites(steep, lander)
+    assert det.sites == [] and "steeper" in det.reason
+
+
+def test_layer_choice_by_hazard_size_and_altitude():
+    lander = load_lander("default")
+    cfg = LsdConfig()
+    layers = [Dem(np.zeros((n, n), np.float32), -10, -10, 20.0 / n) for n in (10, 80, 320)]
+    assert choose_layer(layers, lander, cfg)[0] == 2          # finest: 0.0625 m
+    # From 60 m the camera resolves ~0.23 m: the 0.0625 m layer is too fine.
+    assert choose_layer(layers, lander, cfg, altitude_m=60.0)[0] == 1
+    # A layer without enough known cells is skipped.
+    sparse = [layers[0], layers[1], Dem(np.full((320, 320), np.nan, np.float32), -10, -10, 0.0625)]
+    assert choose_layer(sparse, lander, cfg)[0] == 1
+    # The 2 m layer cannot resolve a 1 m footprint: not chosen while another can.
+    assert choose_layer(layers[:2], lander, cfg)[0] == 1
+
+
+def test_multilayer_detection_uses_finest_for_obstacles(cases):
+    lander = load_lander("default")
+    _, _, dem, _ = cases[2]
+    H, W = dem.shape
+    coarse = Dem(dem.height[: H // 2 * 2, : W // 2 * 2].reshape(H // 2, 2, W // 2, 2).mean((1, 3)),
+                 dem.x0, dem.y0, dem.resolution * 2)
+    det = detect_sites([coarse, dem], lander, LsdConfig())
+    assert det.layer == 1 and det.sites
+    assert all(math.isfinite(s.obstacle_altitude_m) for s in det.sites)

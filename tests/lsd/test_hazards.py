@@ -1,0 +1,112 @@
+"""Hazard maps against the simulator's independent brute-force ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.lander import Lander, load_lander
+from lorna_geo.lsd.config import LsdConfig
+from lorna_geo.lsd.hazards import compute_hazards, exact_roughness_at
+from lorna_geo.sim.ground_truth import hazard_maps
+from lorna_geo.sim.scenarios import build_terrain, load_scenario
+
+
+@pytest.fixture(scope="module")
+def terrains() -> dict[str, Dem]:
+    return {name: build_terrain(load_scenario(name), seed=3, size_m=20.0).dem
+            for name in ("jezero", "rocky", "cratered", "slope")}
+
+
+@pytest.mark.parametrize("name", ["jezero", "rocky", "cratered", "slope"])
+def test_matches_exact_ground_truth(terrains, name):
+    dem = terrains[name]
+    lander = load_lander("default")
+    hz = compute_hazards(dem, lander, LsdConfig())
+    gt = hazard_maps(dem, lander)
+    # The landing map is exactly the ground truth's: coarse-to-fine bounds decide only
+    # where they are sure, the rest is evaluated exactly.
+    assert np.array_equal(hz.safe, gt.safe)
+    m = np.isfinite(gt.slope_deg)
+    assert np.array_equal(m, hz.complete)
+    assert np.nanmax(np.abs(hz.slope_deg[m] - gt.slope_deg[m])) < 1e-3
+    ex = hz.roughness_exact
+    assert ex.any()
+    assert np.max(np.abs(hz.roughness_m[ex] - gt.roughness_m[ex])) < 1e-5
+    # Elsewhere an upper bound (conservative).
+    assert np.min(hz.roughness_m[m] - gt.roughness_m[m]) > -1e-5
+
+
+def test_unknown_cells_are_never_safe(terrains):
+    dem = terrains["cratered"]
+    lander = load_lander("default")
+    h = np.array(dem.height, dtype=np.float32)
+    h[40:43, 60:62] = np.nan
+    observed = np.ones(h.shape, bool)
+    observed[120:125, 100:101] = False
+    hz = compute_hazards(Dem(h, dem.x0, dem.y0, dem.resolution, observed=observed), lander)
+    n = int(round(lander.envelope_radius_m / dem.resolution))
+    ii, jj = np.nonzero(~np.isfinite(h) | ~observed)
+    for i, j in zip(ii, jj, strict=True):
+        assert not hz.safe[max(0, i - n):i + n + 1, j].any()
+        assert not hz.safe[i, max(0, j - n):j + n + 1].any()
+    # The border: the footprint must lie inside the grid.
+    assert not hz.safe[:n].any() and not hz.safe[:, -n:].any()
+
+
+def test_uncertainty_threshold(terrains):
+    dem = terrains["cratered"]
+    lander = load_lander("default")
+    sigma = np.full(dem.shape, 0.01, np.float32)
+    sigma[100, 100] = 1.0
+    hz = compute_hazards(Dem(dem.height, dem.x0, dem.y0, dem.resolution, sigma=sigma), lander)
+    assert hz.uncertainty_m[100, 100] == pytest.approx(1.0)
+    assert not hz.safe[100, 95:106].any()
+    assert hz.uncertainty_m[100, 130] == pytest.approx(0.01)
+
+
+def test_margins_make_the_detector_stricter(terrains):
+    dem = terrains["jezero"]
+    base = Lander(footprint_radius_m=1.0)
+    strict = Lander(footprint_radius_m=1.0, slope_margin_deg=3.0, roughness_margin_m=0.03)
+    a, b = compute_hazards(dem, base).safe, compute_hazards(dem, strict).safe
+    assert b.sum() < a.sum() and not (b & ~a).any()
+
+
+def test_footpad_model_is_stricter_than_the_disk(terrains):
+    dem = terrains["rocky"]
+    lander = Lander(name="pads", footprint_radius_m=0.8, max_roughness_m=0.15, footpad_radius_m=0.2,
+                    n_footpads=4)
+    disk = compute_hazards(dem, lander, LsdConfig(plane_model="disk")).safe
+    pads = compute_hazards(dem, lander, LsdConfig(plane_model="footpads", footpad_yaws_deg=(0.0, 45.0))).safe
+    assert not (pads & ~disk).any()
+    assert pads.sum() < disk.sum()
+
+
+def test_footprint_larger_than_map_gives_nothing_safe():
+    dem = Dem(np.zeros((8, 8), np.float32), 0, 0, 0.1)
+    hz = compute_hazards(dem, load_lander("default"))
+    assert not hz.safe.any() and not hz.complete.any()
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), offset=st.floats(-500, 500), band=st.sampled_from([0.0, 0.02]))
+def test_bound_and_exact_property(seed, offset, band):
+    """Any terrain: safe is what exact evaluation gives, the map never under-states the
+    roughness, and a constant height offset changes nothing."""
+    rng = np.random.default_rng(seed)
+    h = np.cumsum(np.cumsum(rng.normal(0, 0.01, (40, 40)), 0), 1).astype(np.float32)
+    h += (rng.random((40, 40)) < 0.02) * rng.uniform(0, 0.3, (40, 40)).astype(np.float32)
+    lander = Lander(footprint_radius_m=0.5, max_roughness_m=0.05, max_slope_deg=10)
+    dem = Dem(h, 0, 0, 0.1)
+    hz = compute_hazards(dem, lander, LsdConfig(exact_band_m=band))
+    hz2 = compute_hazards(Dem(h + np.float32(offset), 0, 0, 0.1), lander, LsdConfig(exact_band_m=band))
+    assert np.array_equal(hz.safe, hz2.safe)
+    for i, j in zip(*np.nonzero(hz.complete), strict=True):
+        r, s, _ = exact_roughness_at(dem, lander, int(i), int(j))
+        assert hz.roughness_m[i, j] >= r - 1e-5
+        assert hz.safe[i, j] == (r <= lander.max_roughness_m + 1e-6 and s <= lander.max_slope_deg + 1e-4) or \
+            abs(r - lander.max_roughness_m) < 1e-5
