@@ -365,7 +365,7 @@ class MavLink:
                  tlog_path: str | Path | None = None, autopilot: str = "auto",
                  signing_link_id: int = 1) -> None:
         self.url = url
-        self.clock = clock
+        self._clock = clock
         self.target_system = target_system
         self.target_component = target_component
         self.heartbeat_period_s = heartbeat_period_s
@@ -413,6 +413,27 @@ class MavLink:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def use_vehicle_clock(self) -> MavLink:
+        """Time everything by the vehicle's own ``time_boot_ms`` (for scripts against a
+        free-running simulated vehicle whose speed-up may lag under load). Not for link-loss
+        detection: that clock stops when the vehicle falls silent."""
+        self.clock = lambda: self.state.time_boot_s
+        return self
+
+    @property
+    def clock(self) -> Clock:
+        return self._clock
+
+    @clock.setter
+    def clock(self, clock: Clock) -> None:
+        """Swap the clock; timers restart on the new one (its epoch may differ)."""
+        self._clock = clock
+        self._last_hb_sent = None
+        now = clock()
+        for pcs in self._pending.values():
+            for pc in pcs:
+                pc.sent_at = now
 
     @property
     def mav(self) -> Any:

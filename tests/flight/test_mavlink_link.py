@@ -12,7 +12,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from lorna_geo.core.errors import LornaError
-from lorna_geo.flight.clock import ScaledWallClock
 from lorna_geo.flight.mavlink_link import (
     CommandStatus,
     GeoOrigin,
@@ -46,7 +45,8 @@ def process_flight(tmp_path_factory: pytest.TempPathFactory) -> dict:
         assert proc.stdout is not None
         line = proc.stdout.readline()
         url = line.split("connect with ")[1].split(")")[0]
-        with MavLink(url, clock=ScaledWallClock(SPEEDUP), tlog_path=tlog) as link:
+        # timed by the vehicle's time_boot_ms, so a vehicle slowed by a busy machine is fine
+        with MavLink(url, tlog_path=tlog).use_vehicle_clock() as link:
             assert link.wait_heartbeat(20)
             out["hb"] = link.state.heartbeat
             for pc in link.set_telemetry_rates(10):
