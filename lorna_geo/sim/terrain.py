@@ -156,13 +156,15 @@ def spectral_noise(shape: tuple[int, int], beta: float, rng: np.random.Generator
     n = max(H, W)
     ky = scipy.fft.fftfreq(H, d=1.0 / H)[:, None] * (n / H)
     kx = scipy.fft.rfftfreq(W, d=1.0 / W)[None, :] * (n / W)
-    k = np.sqrt(kx * kx + ky * ky).astype(np.float32)
-    amp = np.zeros_like(k)
-    nz = k >= k_min
-    amp[nz] = k[nz] ** (-beta / 2.0)
-    spec = (rng.standard_normal(k.shape, dtype=np.float32)
-            + 1j * rng.standard_normal(k.shape, dtype=np.float32)).astype(np.complex64) * amp
-    f = scipy.fft.irfft2(spec, s=(H, W), workers=1).astype(np.float32)
+    k = np.sqrt((kx * kx).astype(np.float32) + (ky * ky).astype(np.float32))
+    # Below k_min the amplitude is 0: inf ** (negative) = 0.
+    k[k < k_min] = np.inf
+    amp = k ** np.float32(-beta / 2.0)
+    spec = np.empty(k.shape, dtype=np.complex64)
+    spec.real = rng.standard_normal(k.shape, dtype=np.float32)
+    spec.imag = rng.standard_normal(k.shape, dtype=np.float32)
+    spec *= amp
+    f = scipy.fft.irfft2(spec, s=(H, W), workers=1).astype(np.float32, copy=False)
     f -= f.mean()
     s = float(f.std())
     return f / s if s > 0 else f
@@ -172,12 +174,14 @@ def rms_slope_deg(height: NDArray[np.floating], resolution: float, baseline_m: f
     """RMS slope (deg) = atan of the RMS gradient magnitude from differences over
     ``baseline_m`` (at least one cell)."""
     s = max(1, round(baseline_m / resolution))
-    h = np.asarray(height, dtype=np.float64)
-    gx = (h[:, s:] - h[:, :-s]) / (s * resolution)
-    gy = (h[s:, :] - h[:-s, :]) / (s * resolution)
+    h = np.asarray(height, dtype=np.float32)
+    gx = h[:, s:] - h[:, :-s]
+    gy = h[s:, :] - h[:-s, :]
     if gx.size == 0 or gy.size == 0:
         return 0.0
-    return math.degrees(math.atan(math.sqrt(np.mean(gx * gx) + np.mean(gy * gy))))
+    mx = float(np.square(gx, out=gx).sum(dtype=np.float64)) / gx.size
+    my = float(np.square(gy, out=gy).sum(dtype=np.float64)) / gy.size
+    return math.degrees(math.atan(math.sqrt(mx + my) / (s * resolution)))
 
 
 def golombek_q(k: float) -> float:
