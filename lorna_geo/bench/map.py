@@ -66,13 +66,16 @@ def naive_fuse(m: MultiResMap, xyz: np.ndarray, sigma: np.ndarray, footprint: np
     return accepted
 
 
-def _median_time(fn: Any, repeats: int) -> float:
-    ts = []
+def _median_time(fn: Any, repeats: int) -> tuple[float, float]:
+    """Median wall and median CPU (process) seconds of ``fn``; on a shared machine the CPU
+    time is the better measure of one core's throughput."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu))
 
 
 def run(quick: bool = False) -> dict[str, Any]:
@@ -84,17 +87,17 @@ def run(quick: bool = False) -> dict[str, Any]:
     n = xyz.shape[0]
     m = MultiResMap(MapConfig())
     m.fuse_arrays(xyz, sig, fp, 0.0)  # warm-up; later repeats fuse into a populated map
-    t_batch = _median_time(lambda: m.fuse_arrays(xyz, sig, fp, 1.0), repeats)
+    t_batch, c_batch = _median_time(lambda: m.fuse_arrays(xyz, sig, fp, 1.0), repeats)
     perm = rng.permutation(n)
     xs, ss, fs = xyz[perm], sig[perm], fp[perm]
     m_rand = MultiResMap(MapConfig())
     m_rand.fuse_arrays(xs, ss, fs, 0.0)
-    t_rand = _median_time(lambda: m_rand.fuse_arrays(xs, ss, fs, 1.0), repeats)
+    t_rand, c_rand = _median_time(lambda: m_rand.fuse_arrays(xs, ss, fs, 1.0), repeats)
     sub = rng.choice(n, n_naive, replace=False)
     sub.sort()
     m_naive = MultiResMap(MapConfig())
-    t_naive = _median_time(lambda: naive_fuse(m_naive, xyz[sub], sig[sub], fp[sub], 1.0),
-                           max(1, repeats // 2))
+    t_naive, c_naive = _median_time(
+        lambda: naive_fuse(m_naive, xyz[sub], sig[sub], fp[sub], 1.0), max(1, repeats // 2))
     # Same-run check that the reference does the same thing (first pass, gate idle).
     a, b = MultiResMap(MapConfig()), MultiResMap(MapConfig())
     a.fuse_arrays(xyz[sub], sig[sub], fp[sub])
@@ -106,15 +109,19 @@ def run(quick: bool = False) -> dict[str, Any]:
         m._cache = None
         m.layer_dem(m.n_layers - 1)
 
-    t_export = _median_time(export, repeats)
+    t_export, _ = _median_time(export, repeats)
     out = {
         "points": n,
         "fuse_points_per_s": n / t_batch,
+        "fuse_points_per_cpu_s": n / c_batch,
         "fuse_ms": 1e3 * t_batch,
         "fuse_random_order_points_per_s": n / t_rand,
+        "fuse_random_order_points_per_cpu_s": n / c_rand,
         "naive_points": n_naive,
         "naive_points_per_s": n_naive / t_naive,
+        "naive_points_per_cpu_s": n_naive / c_naive,
         "speedup_vs_naive": (n / t_batch) / (n_naive / t_naive),
+        "speedup_vs_naive_cpu": (n / c_batch) / (n_naive / c_naive),
         "naive_agrees": agree,
         "pool_and_export_finest_ms": 1e3 * t_export,
         "map_cells": m.n_cells,

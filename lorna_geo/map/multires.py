@@ -140,7 +140,7 @@ class MultiResMap:
         self._t = np.zeros(self.n_cells)
         # Window origin in finest-cell world indices (row, col); a multiple of 2^(L−1).
         self._origin = np.zeros(2, dtype=np.int64)
-        self._work: dict[int, F64] = {}
+        self._work: dict[tuple[int, str], NDArray[Any]] = {}
         self._n_max = 0  # upper bound of the cells' fusion counts (skips the gate early on)
         self._cache: list[tuple[F64, F64, NDArray[np.bool_]]] | None = None
         self._set_origin(self._origin_for(center_xy))
@@ -281,64 +281,85 @@ class MultiResMap:
         else:
             flat, inside, layer_of = self._flat_mixed(x, y, fp)
         n_outside = 0
-        if not inside.all():
+        if inside is not None:
             n_outside = int(inside.size - np.count_nonzero(inside))
             flat, z, sig = flat[inside], z[inside], sig[inside]
             if layer_of is not None:
                 layer_of = layer_of[inside]
-        w = sig * sig
+        per_layer = [0] * L
+        if flat.size == 0:
+            return FuseStats(0, n_invalid, 0, n_outside, tuple(per_layer), 0)
+        # Everything below works on the index range the batch spans (a frame covers a
+        # patch of the window): rel = flat − fmin indexes the slices [fmin, fmax].
+        fmin, fmax = int(flat.min()), int(flat.max())
+        M = fmax - fmin + 1
+        sl = slice(fmin, fmax + 1)
+        rel = flat
+        if fmin:
+            rel -= fmin
+        w = np.multiply(sig, sig, out=self._scratch(5, sig.size))
         np.reciprocal(w, out=w)
         n_gate = 0
-        if self.cfg.gate and flat.size and self._n_max >= self.cfg.gate_min_fusions:
-            # Against the cell state before this call (module docstring): mask form, no
-            # index compaction in the common case where nothing is rejected.
-            m = flat.size
-            d = np.take(self._mu, flat, out=self._scratch(0, m))
+        gmin = self.cfg.gate_min_fusions
+        if self.cfg.gate and self._n_max >= gmin:
+            # Against the cell state before this call (module docstring). Per-cell
+            # threshold g²·σ² (∞ for young cells), then one comparison per point.
+            thr_cell = np.multiply(self._var[sl], self.cfg.gate_sigmas ** 2,
+                                   out=self._scratch(4, M))
+            np.copyto(thr_cell, np.inf, where=self._n[sl] < gmin)
+            d = np.take(self._mu[sl], rel, out=self._scratch(0, rel.size))
             np.subtract(z, d, out=d)
             np.multiply(d, d, out=d)
-            thr = np.take(self._var, flat, out=self._scratch(1, m))
-            thr *= self.cfg.gate_sigmas ** 2
-            bad = d > thr
-            bad &= self._n[flat] >= self.cfg.gate_min_fusions
+            bad = d > np.take(thr_cell, rel, out=self._scratch(1, rel.size))
             n_gate = int(np.count_nonzero(bad))
             if n_gate:
                 keep = ~bad
-                flat, z, w = flat[keep], z[keep], w[keep]
+                rel, z, w = rel[keep], z[keep], w[keep]
                 if layer_of is not None:
                     layer_of = layer_of[keep]
-        per_layer = [0] * L
         touched = 0
-        if flat.size:
-            # Sums over the index range the batch spans only (a frame covers a patch).
-            fmin, fmax = int(flat.min()), int(flat.max())
-            rel = flat - fmin if fmin else flat
-            Sb, mub, varb, cnt = omg.batch_stats(rel, z, w, fmax - fmin + 1,
-                                                 (self._scratch(0, rel.size), self._scratch(1, rel.size)))
-            sel = np.flatnonzero(cnt)
-            cells = sel + fmin
-            touched = int(cells.size)
-            S, mu, var = omg.merge(self._S[cells], self._mu[cells], self._var[cells],
-                                   Sb[sel], mub[sel], varb[sel])
-            self._S[cells], self._mu[cells], self._var[cells] = S, mu, var
-            n_new = self._n[cells] + cnt[sel]
-            self._n[cells] = n_new
-            self._n_max = max(self._n_max, int(n_new.max()))
-            self._t[cells] = np.maximum(self._t[cells], float(timestamp))
+        if rel.size:
+            Sb, mub, varb, cnt = omg.batch_stats(rel, z, w, M, (self._scratch(0, rel.size),
+                                                               self._scratch(1, rel.size)))
+            has = cnt > 0
+            ts = float(timestamp)
+            if 4 * rel.size >= M:
+                # Dense batch: merge in place over the slices, no gather/scatter.
+                omg.merge_into(self._S[sl], self._mu[sl], self._var[sl], Sb, mub, varb, has)
+                n_sl = self._n[sl]
+                n_sl += cnt
+                t_sl = self._t[sl]
+                np.maximum(t_sl, ts, out=t_sl, where=has)
+                touched = int(np.count_nonzero(has))
+                self._n_max = max(self._n_max, int(n_sl.max()))
+            else:
+                sel = np.flatnonzero(has)
+                cells = sel + fmin
+                touched = int(cells.size)
+                S0, mu0, v0 = self._S[cells], self._mu[cells], self._var[cells]
+                omg.merge_into(S0, mu0, v0, Sb[sel], mub[sel], varb[sel],
+                               np.ones(touched, dtype=bool))
+                self._S[cells], self._mu[cells], self._var[cells] = S0, mu0, v0
+                n_new = self._n[cells] + cnt[sel]
+                self._n[cells] = n_new
+                self._n_max = max(self._n_max, int(n_new.max()))
+                self._t[cells] = np.maximum(self._t[cells], ts)
             if layer_of is None:
-                per_layer[L - 1 - lo] = int(flat.size)
+                per_layer[L - 1 - lo] = int(rel.size)
             else:
                 per_layer = [int(c) for c in np.bincount(layer_of, minlength=L)]
             self._cache = None
-        return FuseStats(int(flat.size), n_invalid, n_gate, n_outside, tuple(per_layer), touched)
+        return FuseStats(int(rel.size), n_invalid, n_gate, n_outside, tuple(per_layer), touched)
 
     def _level(self, fp: float) -> int:
         """Halvings of resolution below the finest layer a footprint needs (0 = finest),
         capped at the coarsest layer; the same comparisons as :meth:`_flat_mixed`."""
         return int(sum(fp > self.r_finest * 2 ** m for m in range(self.n_layers - 1)))
 
-    def _flat_one_layer(self, x: F64, y: F64, k: int) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    def _flat_one_layer(self, x: F64, y: F64, k: int
+                        ) -> tuple[NDArray[np.int64], NDArray[np.bool_] | None]:
         """Flat buffer index of world points in layer k, and whether each is inside the
-        window (indices of outside points are arbitrary but valid)."""
+        window (None: all are; indices of outside points are arbitrary but valid)."""
         n = self.sizes[k]
         r = self.resolutions[k]
         o_r, o_c = self.layer_origin(k)
@@ -346,9 +367,12 @@ class MultiResMap:
         li -= o_r
         lj = self._floor_int(x, r, 3)
         lj -= o_c
-        # Negative local indices wrap to huge unsigned values: one comparison per axis.
-        inside = li.view(np.uint64) < n
-        inside &= lj.view(np.uint64) < n
+        if li.min() >= 0 and li.max() < n and lj.min() >= 0 and lj.max() < n:
+            inside = None  # the common case, proven by four reductions
+        else:
+            # Negative local indices wrap to huge unsigned values: one comparison per axis.
+            inside = li.view(np.uint64) < n
+            inside &= lj.view(np.uint64) < n
         # Storage index = world index mod n, through small tables instead of a modulo.
         rowtab = ((np.arange(n) + o_r) % n) * n + self._offsets[k]
         coltab = (np.arange(n) + o_c) % n
@@ -356,26 +380,29 @@ class MultiResMap:
         flat += np.take(coltab, lj, mode="clip")
         return flat, inside
 
-    def _scratch(self, slot: int, n: int) -> F64:
-        """A reusable float64 work buffer of length n (grown on demand). Contents are
-        garbage; never stored in the state."""
-        buf = self._work.get(slot)
+    def _scratch(self, slot: int, n: int, dtype: type = np.float64) -> NDArray[Any]:
+        """A reusable work buffer of length n (grown on demand; one per slot and dtype).
+        Contents are garbage; never stored in the state."""
+        key = (slot, np.dtype(dtype).char)
+        buf = self._work.get(key)
         if buf is None or buf.size < n:
-            buf = np.empty(max(n, 1024))
-            self._work[slot] = buf
+            buf = np.empty(max(n, 1024), dtype=dtype)
+            self._work[key] = buf
         return buf[:n]
 
     def _floor_int(self, v: F64, r: float, slot: int) -> NDArray[np.int64]:
-        """floor(v / r) as int64 (a fresh array), through a work buffer. A division, not a
-        multiplication by 1/r, so that a point exactly on a cell edge (x = 0.3, r = 0.1)
-        lands where ``math.floor(x / r)`` puts it."""
+        """floor(v / r) as int64 in work buffer ``slot`` (valid until the slot is reused).
+        A division, not a multiplication by 1/r, so that a point exactly on a cell edge
+        (x = 0.3, r = 0.1) lands where ``math.floor(x / r)`` puts it."""
         a = self._scratch(slot, v.shape[0])
         np.divide(v, r, out=a)
         np.floor(a, out=a)
-        return a.astype(np.int64)
+        out = self._scratch(slot, v.shape[0], np.int64)
+        np.copyto(out, a, casting="unsafe")
+        return out
 
     def _flat_mixed(self, x: F64, y: F64, fp: F64
-                    ) -> tuple[NDArray[np.int64], NDArray[np.bool_], NDArray[np.int64]]:
+                    ) -> tuple[NDArray[np.int64], NDArray[np.bool_] | None, NDArray[np.int64]]:
         level = np.zeros(x.size, dtype=np.int64)
         for m in range(self.n_layers - 1):
             level += fp > self.r_finest * 2 ** m
@@ -384,8 +411,10 @@ class MultiResMap:
         inside = np.empty(x.size, dtype=bool)
         for k in np.unique(layer_of):
             m = layer_of == k
-            flat[m], inside[m] = self._flat_one_layer(x[m], y[m], int(k))
-        return flat, inside, layer_of
+            f, ins = self._flat_one_layer(x[m], y[m], int(k))
+            flat[m] = f
+            inside[m] = True if ins is None else ins
+        return flat, (None if inside.all() else inside), layer_of
 
     # --- pooling and export --------------------------------------------------------------
     def _pooled(self) -> list[tuple[F64, F64, NDArray[np.bool_]]]:
@@ -528,7 +557,11 @@ class MultiResMap:
                     raise DatasetError(path, f"has {a.shape} cells, config implies {m.n_cells}",
                                        field=name)
                 getattr(m, f"_{name}")[:] = a
-            m._set_origin(np.asarray(z["origin"], dtype=np.int64))
+            origin = np.asarray(z["origin"], dtype=np.int64).reshape(-1)
+            if origin.shape != (2,) or np.any(origin % (1 << (m.n_layers - 1))):
+                raise DatasetError(path, f"window origin {origin.tolist()} is not a whole "
+                                   "number of coarsest cells", field="origin")
+            m._set_origin(origin)
             m._n_max = int(m._n.max()) if m._n.size else 0
         except KeyError as e:
             raise DatasetError(path, "not a map state file (missing array)", field=str(e)) from e

@@ -90,6 +90,30 @@ def merge(Sa: F64, mua: F64, vara: F64, Sb: F64, mub: F64, varb: F64) -> tuple[F
     return S, np.where(has, mu, 0.0), np.where(has, var, 0.0)
 
 
+def merge_into(S: F64, mu: F64, var: F64, Sb: F64, mub: F64, varb: F64,
+               has: NDArray[np.bool_]) -> None:
+    """In place: (S, μ, σ²) ← merge with (Sb, μb, σb²) where ``has`` (the batch touched
+    the cell); elsewhere the state is left bit for bit. The same formula as :func:`merge`.
+    ``varb`` is used as scratch (overwritten)."""
+    S1 = S + Sb
+    inv = np.zeros_like(S1)
+    np.divide(1.0, S1, out=inv, where=has)
+    d = mub - mu
+    g = Sb * inv
+    new_var = S * var
+    np.multiply(varb, Sb, out=varb)
+    new_var += varb
+    step = g * d
+    np.multiply(d, d, out=d)
+    np.multiply(d, S, out=d)
+    np.multiply(d, g, out=d)
+    new_var += d
+    new_var *= inv
+    np.copyto(var, new_var, where=has)
+    np.add(mu, step, out=mu, where=has)
+    S += Sb  # + 0.0 leaves untouched cells exactly as they were
+
+
 def pool4(S: F64, mu: F64, var: F64) -> tuple[F64, F64, F64]:
     """Pool 2×2 blocks of a (2H, 2W) layer into (H, W) parents, each parent the mixture of
     its children (weights S). Empty children are ignored; a parent is empty when all are."""
