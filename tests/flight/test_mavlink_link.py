@@ -210,3 +210,45 @@ def test_geodetic_round_trip(x: float, y: float, z: float) -> None:
     o = GeoOrigin(18.44, 77.45, 10.0)
     back = o.to_enu(*o.to_geodetic(x, y, z))
     assert math.dist(back, (x, y, z)) < 1e-6
+
+
+def test_px4_mode_and_takeoff_encoding(lockstep) -> None:
+    v, _ = lockstep()
+    px4 = MavLink(v.client_url, clock=v.clock, autopilot="px4", source_system=245)
+    try:
+        pc = px4.set_mode("GUIDED")  # → OFFBOARD: main mode 6
+        assert pc.params[:3] == (mav2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
+        assert px4.set_mode("LAND").params[1:3] == (4, 6)  # AUTO.LAND
+        assert px4._mode_name(mav2.MAV_AUTOPILOT_PX4, 6 << 16) == "OFFBOARD"
+        assert px4._mode_name(mav2.MAV_AUTOPILOT_PX4, (4 << 16) | (6 << 24)) == "AUTO.LAND"
+        with pytest.raises(LinkError, match="HOME_POSITION"):
+            px4.takeoff(10)  # PX4 wants an AMSL altitude
+        run_lockstep(v, px4, 3.0)
+        px4.request_message("HOME_POSITION")
+        run_lockstep(v, px4, 0.5)
+        assert px4.takeoff(10).params[6] == pytest.approx(v.cfg.home_alt_amsl_m + 10)
+    finally:
+        px4.close()
+
+
+def test_kinematic_limits(lockstep) -> None:
+    v, link = lockstep()
+    run_lockstep(v, link, 0.5)
+    pcs = [link.set_mode("GUIDED"), link.arm(), link.takeoff(10)]
+    assert run_lockstep(v, link, 30, until=lambda: link.state.landed_state == LandedState.IN_AIR)
+    assert all(pc.accepted for pc in pcs)
+    cfg = v.cfg
+    vxy_max = vz_max = a_max = 0.0
+    prev = v.vel.copy()
+    for target in [(40, 0, 10), (40, 30, 25), (0, 0, 5)]:
+        link.goto_local_enu(*target)
+        for _ in range(int(40 / v.dt)):
+            v.step()
+            link.poll()
+            vxy_max = max(vxy_max, math.hypot(v.vel[0], v.vel[1]))
+            vz_max = max(vz_max, abs(v.vel[2]))
+            a_max = max(a_max, math.hypot(*(v.vel[:2] - prev[:2])) / v.dt)
+            prev = v.vel.copy()
+        assert math.dist(v.pos, target) < 0.2
+    assert vxy_max <= cfg.max_speed_xy_mps + 1e-6 and vz_max <= cfg.max_speed_up_mps + 1e-6
+    assert a_max <= cfg.max_accel_mps2 + 1e-6
