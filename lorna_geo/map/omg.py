@@ -20,6 +20,8 @@ the mixture (1/σx², x, σx²)) and equally the pooling of child cells into a p
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -114,17 +116,26 @@ def merge_into(S: F64, mu: F64, var: F64, Sb: F64, mub: F64, varb: F64,
     S += Sb  # + 0.0 leaves untouched cells exactly as they were
 
 
+def sum4(a: NDArray[Any]) -> NDArray[Any]:
+    """Sum of each 2×2 block of a (2H, 2W) array → (H, W) (strided adds: much faster than
+    a reduction over the axes of a 4-D reshape)."""
+    out = a[0::2, 0::2] + a[1::2, 0::2]
+    out += a[0::2, 1::2]
+    out += a[1::2, 1::2]
+    return out
+
+
 def pool4(S: F64, mu: F64, var: F64) -> tuple[F64, F64, F64]:
     """Pool 2×2 blocks of a (2H, 2W) layer into (H, W) parents, each parent the mixture of
     its children (weights S). Empty children are ignored; a parent is empty when all are."""
-    H2, W2 = S.shape
-    shp = (H2 // 2, 2, W2 // 2, 2)
-    Sr, mur, varr = S.reshape(shp), mu.reshape(shp), var.reshape(shp)
-    Sp = Sr.sum(axis=(1, 3))
+    Sp = sum4(S)
     has = Sp > 0
     inv = np.zeros_like(Sp)
     np.divide(1.0, Sp, out=inv, where=has)
-    mup = (Sr * mur).sum(axis=(1, 3)) * inv
-    d = mur - mup[:, None, :, None]
-    varp = (Sr * (varr + d * d)).sum(axis=(1, 3)) * inv
+    mup = sum4(S * mu) * inv
+    d = mu - np.repeat(np.repeat(mup, 2, axis=0), 2, axis=1)
+    d *= d
+    d += var
+    d *= S
+    varp = sum4(d) * inv
     return Sp, mup, varp
