@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -391,7 +392,8 @@ def load_challenge_terrain(raw_path: str | Path, resolution_m: float | None = No
                            f"got {data.size * 4} bytes")
     dem = data.reshape(500, 500).astype(np.float32)[::-1].copy()  # row 0 → south
     if image_path is None:
-        stem = raw_path.name.split("_500by500")[0]
+        # The sets name their DEMs NAME_500by500_dem.raw or NAME-500by500_dem.raw.
+        stem = re.split(r"[_-]500by500", raw_path.name)[0]
         image_path = raw_path.with_name(stem + ".pgm")
     image_path = Path(image_path)
     img = cv2.imread(str(image_path), cv2.IMREAD_GRAYSCALE) if image_path.is_file() else None

@@ -143,3 +143,20 @@ def test_orb_finds_500_keypoints_on_jezero_frames(jezero_renderer, scenario, alt
         assert np.isfinite(r.depth).all()  # the footprint stays on the terrain
         kps = orb.detect(r.image, None)
         assert len(kps) >= 500, (scenario, T[:3, 3], len(kps))
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize(("name", "sep"), [("terrainS0C0R10_100", "_"), ("terrainS4C4R10_100", "-")])
+def test_challenge_orientation_agrees_with_invhazard_truth(name, sep):
+    """Our exact whole-disk ground truth for the challenge lander agrees with the
+    challenge's own truth map in our orientation (and clearly less when flipped)."""
+    from lorna_geo.core.lander import load_lander
+    from lorna_geo.sim.ground_truth import hazard_maps
+
+    folder = shared_data("jpl_hazard_2015") / name
+    t = load_challenge_terrain(folder / f"{name}{sep}500by500_dem.raw")
+    safe = hazard_maps(t.dem, load_lander("jpl2015")).safe
+    inv = cv2.imread(str(folder / f"{name}.invHazard.pgm"), cv2.IMREAD_UNCHANGED)
+    truth = (inv[::-1] > 127).reshape(500, 2, 500, 2).all(axis=(1, 3))
+    acc, acc_flipped = (safe == truth).mean(), (safe == truth[::-1]).mean()
+    assert acc > 0.85 and acc > acc_flipped + 0.05
