@@ -382,6 +382,7 @@ class MavLink:
         self.state = VehicleState()
         self.statustexts: list[StatusText] = []
         self._pending: dict[int, list[PendingCommand]] = {}
+        self._stale_acks: dict[int, int] = {}  # ACKs still due for resent copies of done commands
         self._last_hb_sent: float | None = None
         self._setpoint: _Setpoint | None = None
         self.messages_received = 0
@@ -540,7 +541,12 @@ class MavLink:
         self.state = s
 
     def _on_ack(self, msg: Any) -> None:
-        # COMMAND_ACK names only the command: it answers the oldest one still open
+        # COMMAND_ACK names only the command. An autopilot answers every copy it got, so
+        # after a command resolved on attempt k, up to k-1 late ACKs of it may follow:
+        # they must not resolve a newer command with the same id.
+        if self._stale_acks.get(msg.command, 0) > 0:
+            self._stale_acks[msg.command] -= 1
+            return
         pc = next((p for p in self._pending.get(msg.command, []) if not p.done), None)
         if pc is None:
             return
@@ -551,6 +557,8 @@ class MavLink:
             return  # try again when the timeout passes
         pc.result = msg.result
         pc.acked_at = self.clock()
+        if pc.attempts > 1:
+            self._stale_acks[pc.command] = self._stale_acks.get(pc.command, 0) + pc.attempts - 1
         ok = msg.result == mav2.MAV_RESULT_ACCEPTED
         pc.status = CommandStatus.ACCEPTED if ok else CommandStatus.REJECTED
         log.debug("ack %s", pc.describe())

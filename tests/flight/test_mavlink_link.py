@@ -148,6 +148,12 @@ def test_command_timeouts_and_retries(lockstep) -> None:
     pc = link.set_mode("GUIDED")
     run_lockstep(v, link, 4.0, until=lambda: pc.done)
     assert pc.accepted and pc.attempts == 3 and pc.acked_at - pc.sent_at < 1.0  # answered on the 3rd try
+    # late ACKs of the resent copies must not answer the next command of the same id
+    t_send = v.t
+    land = link.set_mode("LAND")
+    run_lockstep(v, link, 6.0, until=lambda: land.done)
+    assert land.accepted and land.acked_at - t_send >= 2.4 and v.mode_name == "LAND"
+    run_lockstep(v, link, 3.0)  # let its own late copies drain
     v.inject(Fault("link_loss", v.t, 10.0))
     lost = link.arm()
     run_lockstep(v, link, 6.0, until=lambda: lost.done)
