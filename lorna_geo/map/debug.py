@@ -23,12 +23,12 @@ def plot_layers(dems: list[Dem], path: str | Path, title: str | None = None) -> 
     finite = [d.height[np.isfinite(d.height)] for d in dems]
     allh = np.concatenate(finite) if any(f.size for f in finite) else np.zeros(1)
     hlo, hhi = np.percentile(allh, [1, 99]) if allh.size else (0.0, 1.0)
-    sig = [d.sigma[np.isfinite(d.sigma)] for d in dems if d.sigma is not None]
-    alls = np.concatenate(sig) if sig and any(s.size for s in sig) else np.zeros(1)
-    smax = float(np.percentile(alls, 99)) if alls.size else 1.0
     for k, d in enumerate(dems):
         ext = d.extent
         obs = d.observed if d.observed is not None else np.isfinite(d.height)
+        # σ scale per layer (99th percentile of its observed cells): layers differ a lot.
+        s_obs = d.sigma[obs & np.isfinite(d.sigma)] if d.sigma is not None else np.zeros(0)
+        smax = float(np.percentile(s_obs, 99)) if s_obs.size else 1.0
         alpha = np.where(obs, 1.0, 0.45)
         for row, (arr, cmap, lo, hi, label) in enumerate((
             (d.height, "terrain", hlo, hhi, "height μ [m]"),
