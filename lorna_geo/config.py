@@ -11,6 +11,7 @@ from lorna_geo.core import config as _cfg
 from lorna_geo.flight.config import FlightConfig
 from lorna_geo.lsd.config import LsdConfig
 from lorna_geo.map.config import MapConfig
+from lorna_geo.pipeline.config import RunnerConfig
 from lorna_geo.sfm.config import SfmConfig
 from lorna_geo.sim.config import SimConfig
 
@@ -25,8 +26,10 @@ class LornaConfig:
     map: MapConfig = field(default_factory=MapConfig)
     lsd: LsdConfig = field(default_factory=LsdConfig)
     flight: FlightConfig = field(default_factory=FlightConfig)
+    runner: RunnerConfig = field(default_factory=RunnerConfig)
 
 
-def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> LornaConfig:
+def load_config(path: str | Path | None = None,
+                overrides: dict[str, Any] | None = None) -> LornaConfig:
     """Defaults, then the file at ``path`` (YAML/TOML), then ``overrides``; strict."""
     return _cfg.load(LornaConfig, path, overrides)

@@ -1,0 +1,69 @@
+"""Configuration of the live pipeline runner (composed into LornaConfig as ``runner``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class RunnerConfig:
+    """The closed loop of ``lorna-geo fly``: mission, camera, perception cadence, pose noise.
+
+    Lengths m, times s of the simulated (vehicle) clock, angles deg.
+
+    cruise_altitude_m: mission altitude above the take-off point (the thesis' 100 m).
+    start_xy / cruise_heading_deg / cruise_length_m: take-off point and the straight
+        survey leg flown at cruise altitude (world ENU).
+    camera_rate_hz: mono frames per second while cruising (SfM at altitude).
+    min_lateral_speed_mps: below this horizontal speed the mono camera is idle, since SfM
+        needs lateral motion (hover and vertical descents give it none).
+    detect_every_frames: landing-site detection on the map after this many fused frames.
+    detect_window_m: detection runs on a square window of this side around the vehicle (or
+        the verified target) rather than the whole map.
+    candidate_max_uncertainty_m: the lander's uncertainty limit for *candidate* sites
+        detected at altitude (SfM depth is coarse there); every candidate must then pass
+        the strict limit of the lander preset at the verification altitude.
+    stereo_frames: stereo rig frames fused per verification/descent request.
+    verification_margin: the verification altitude is this × the rig's z_max (eq. 5.4).
+    control_dt_s: lock-step period (vehicle advanced, then the autonomy ticks).
+    max_flight_s: the autonomy times out after this much simulated time.
+    pose_walk_m / pose_walk_yaw_deg / pose_walk_time_s: random walk of the pose estimate
+        (position m and yaw deg 1-σ reached after pose_walk_time_s) the perception sees.
+    camera_drop_prob: share of camera frames lost (fault injection).
+    terrain_size_m: override of the scenario's terrain size (None = the preset's).
+    image_scale: rendered image size × this (1 = the cameras' native 640×480).
+    """
+
+    cruise_altitude_m: float = 100.0
+    start_xy: tuple[float, float] = (-40.0, 0.0)
+    cruise_heading_deg: float = 0.0
+    cruise_length_m: float = 80.0
+    camera_rate_hz: float = 0.5
+    min_lateral_speed_mps: float = 0.5
+    detect_every_frames: int = 2
+    detect_window_m: float = 60.0
+    candidate_max_uncertainty_m: float = 0.6
+    stereo_frames: int = 2
+    verification_margin: float = 0.9
+    control_dt_s: float = 0.1
+    max_flight_s: float = 900.0
+    pose_walk_m: float = 0.5
+    pose_walk_yaw_deg: float = 1.0
+    pose_walk_time_s: float = 60.0
+    camera_drop_prob: float = 0.0
+    terrain_size_m: float | None = None
+    image_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not self.cruise_altitude_m > 0:
+            raise ValueError(f"cruise_altitude_m must be > 0, got {self.cruise_altitude_m}")
+        if not self.camera_rate_hz > 0:
+            raise ValueError(f"camera_rate_hz must be > 0, got {self.camera_rate_hz}")
+        if not 0 < self.control_dt_s <= 1:
+            raise ValueError(f"control_dt_s must be in (0, 1], got {self.control_dt_s}")
+        if not 0 <= self.camera_drop_prob < 1:
+            raise ValueError(f"camera_drop_prob must be in [0, 1), got {self.camera_drop_prob}")
+        if self.detect_every_frames < 1 or self.stereo_frames < 1:
+            raise ValueError("detect_every_frames and stereo_frames must be >= 1")
+        if not 0 < self.image_scale <= 1:
+            raise ValueError(f"image_scale must be in (0, 1], got {self.image_scale}")

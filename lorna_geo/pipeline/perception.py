@@ -1,0 +1,196 @@
+"""Live perception: camera frames → SfM (altitude) or stereo rig (near the ground) → the
+rolling map → landing-site detection → the landing-site manager; and the
+:class:`lorna_geo.flight.perception.Perception` interface the landing behaviours use.
+
+The runner calls :meth:`LivePerception.on_frame` at the camera rate with the pose the
+camera had (``wTc_true``, where the simulator renders) and the pose estimate perception
+is given (``wTc_est``, the navigation solution with drift). Requests from the behaviours
+are served on the next :meth:`service` call, so a request never blocks the autonomy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lorna_geo.core.camera import Camera
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.lander import Lander
+from lorna_geo.core.landing_site import LandingSite
+from lorna_geo.core.pointcloud import PointCloud
+from lorna_geo.flight.perception import DetectionRequest
+from lorna_geo.flight.site_manager import LandingSiteManager
+from lorna_geo.lsd.config import LsdConfig
+from lorna_geo.lsd.detect import Detection, detect_sites
+from lorna_geo.map.config import MapConfig
+from lorna_geo.map.multires import MultiResMap
+from lorna_geo.pipeline.config import RunnerConfig
+from lorna_geo.sfm.config import SfmConfig
+from lorna_geo.sfm.pipeline import KeyframeSfM
+from lorna_geo.sfm.stereo_rig import StereoRigNode
+
+log = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+# (camera, wTc) → (image (H, W) uint8, None) for mono; for a stereo camera (left, right)
+MonoRender = Callable[[Camera, F64], NDArray[np.uint8]]
+StereoRender = Callable[[Camera, F64], tuple[NDArray[np.uint8], NDArray[np.uint8]]]
+
+
+@dataclass
+class PerceptionLog:
+    """What perception did over a flight (for reports and plots)."""
+
+    mono_frames: int = 0
+    stereo_frames: int = 0
+    dropped_frames: int = 0
+    idle_frames: int = 0
+    sfm_clouds: int = 0
+    detections: int = 0
+    points_fused: int = 0
+    sites_detected: list[dict[str, Any]] = field(default_factory=list)
+    requests: list[dict[str, Any]] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=lambda: {
+        "render": 0.0, "sfm": 0.0, "stereo": 0.0, "map": 0.0, "detect": 0.0})
+    verification_detection: Detection | None = None
+    verification_dem: Dem | None = None
+
+
+class LivePerception:
+    """Implements :class:`lorna_geo.flight.perception.Perception` over real perception."""
+
+    def __init__(self, mono_camera: Camera, stereo_camera: Camera, render_mono: MonoRender,
+                 render_stereo: StereoRender, lander: Lander, sites: LandingSiteManager,
+                 map_cfg: MapConfig, sfm_cfg: SfmConfig, lsd_cfg: LsdConfig, cfg: RunnerConfig,
+                 rng: np.random.Generator, start_xy: tuple[float, float]) -> None:
+        self.mono_camera = mono_camera
+        self.stereo_camera = stereo_camera
+        self.render_mono = render_mono
+        self.render_stereo = render_stereo
+        self.lander = lander
+        self.candidate_lander = dataclasses.replace(
+            lander, max_uncertainty_m=max(lander.max_uncertainty_m, cfg.candidate_max_uncertainty_m))
+        self.sites = sites
+        self.lsd_cfg = lsd_cfg
+        self.cfg = cfg
+        self.rng = rng
+        self.map = MultiResMap(map_cfg, center_xy=start_xy)
+        self.sfm = KeyframeSfM(mono_camera, sfm_cfg, keep_history=False)
+        self.rig = StereoRigNode(stereo_camera, sfm_cfg.dense, sfm_cfg.stereo)
+        self.z_max = self.rig.max_useful_altitude_m()
+        self.log = PerceptionLog()
+        self._frames_since_detect = 0
+        self._request: DetectionRequest | None = None
+        self._result: list[LandingSite] | None = None
+        self._pending_pose: tuple[F64, F64] | None = None
+
+    # ------------------------------------------------------------------ the interface
+    def request_detection(self, request: DetectionRequest) -> None:
+        self._request = request
+        self._result = None
+        self.log.requests.append({"t": request.timestamp, "purpose": request.purpose,
+                                  "target": request.target, "altitude_m": request.altitude_m})
+
+    def poll_detection(self) -> list[LandingSite] | None:
+        res, self._result = self._result, None
+        return res
+
+    # ------------------------------------------------------------------ runner side
+    def on_frame(self, t: float, wTc_true: F64, wTc_est: F64, agl_m: float,
+                 lateral_speed_mps: float) -> None:
+        """One mono camera frame at the camera rate (SfM at altitude)."""
+        if self.rng.random() < self.cfg.camera_drop_prob:
+            self.log.dropped_frames += 1
+            return
+        if agl_m <= self.z_max or lateral_speed_mps < self.cfg.min_lateral_speed_mps:
+            # SfM needs lateral motion; the stereo rig serves requests near the ground
+            self.log.idle_frames += 1
+            return
+        t0 = time.perf_counter()
+        img = self.render_mono(self.mono_camera, wTc_true)
+        t1 = time.perf_counter()
+        res = self.sfm.add_frame(img, wTc_est, t)
+        t2 = time.perf_counter()
+        self.log.seconds["render"] += t1 - t0
+        self.log.seconds["sfm"] += t2 - t1
+        self.log.mono_frames += 1
+        if res.cloud is not None and len(res.cloud):
+            self.log.sfm_clouds += 1
+            self._fuse(res.cloud, t, wTc_est)
+            self._frames_since_detect += 1
+        if self._frames_since_detect >= self.cfg.detect_every_frames:
+            self._frames_since_detect = 0
+            det = self._detect((wTc_est[0, 3], wTc_est[1, 3]), wTc_est[2, 3], t,
+                               self.candidate_lander)
+            if det.sites:
+                ids = self.sites.add(det.sites)
+                for s, i in zip(det.sites, ids, strict=True):
+                    self.log.sites_detected.append({"t": t, "id": i, **s.to_dict()})
+
+    def service(self, t: float, wTc_true: F64, wTc_est: F64, agl_m: float) -> None:
+        """Serve a pending request from the behaviours (called every control step)."""
+        req = self._request
+        if req is None:
+            return
+        self._request = None
+        centre = (req.target[0], req.target[1]) if req.target is not None else \
+            (wTc_est[0, 3], wTc_est[1, 3])
+        if agl_m <= self.z_max * 1.05 and req.purpose in ("verify", "descent", "emergency"):
+            for _ in range(self.cfg.stereo_frames):
+                self._stereo_frame(t, wTc_true, wTc_est)
+        strict = req.purpose in ("verify", "descent")
+        det = self._detect(centre, wTc_est[2, 3], t, self.lander if strict else self.candidate_lander)
+        if req.purpose == "verify":
+            self.log.verification_detection = det
+            self.log.verification_dem = det.safe_map
+        if req.purpose in ("search", "emergency") and det.sites:
+            self.sites.add(det.sites)
+        self._result = list(det.sites)
+
+    # ------------------------------------------------------------------ internals
+    def _stereo_frame(self, t: float, wTc_true: F64, wTc_est: F64) -> None:
+        if self.rng.random() < self.cfg.camera_drop_prob:
+            self.log.dropped_frames += 1
+            return
+        t0 = time.perf_counter()
+        left, right = self.render_stereo(self.stereo_camera, wTc_true)
+        t1 = time.perf_counter()
+        cloud = self.rig.process(left, right, wTc_est, t)
+        t2 = time.perf_counter()
+        self.log.seconds["render"] += t1 - t0
+        self.log.seconds["stereo"] += t2 - t1
+        self.log.stereo_frames += 1
+        if len(cloud):
+            self._fuse(cloud, t, wTc_est)
+
+    def _fuse(self, cloud: PointCloud, t: float, wTc_est: F64) -> None:
+        t0 = time.perf_counter()
+        self.map.recenter((wTc_est[0, 3], wTc_est[1, 3]))
+        stats = self.map.fuse(cloud, t)
+        self.log.points_fused += int(getattr(stats, "accepted", len(cloud)))
+        self.log.seconds["map"] += time.perf_counter() - t0
+
+    def _detect(self, centre: tuple[float, float], altitude_z: float, t: float,
+                lander: Lander) -> Detection:
+        t0 = time.perf_counter()
+        h = 0.5 * self.cfg.detect_window_m
+        layers = []
+        for d in self.map.layer_dems():
+            try:
+                layers.append(d.crop(centre[0] - h, centre[0] + h, centre[1] - h, centre[1] + h))
+            except ValueError:
+                layers.append(d)
+        det = detect_sites(layers, lander, self.lsd_cfg, altitude_m=float(altitude_z),
+                           timestamp=t)
+        self.log.detections += 1
+        self.log.seconds["detect"] += time.perf_counter() - t0
+        if not det.sites:
+            log.debug("%.1f s: no sites (%s)", t, det.reason)
+        return det

@@ -1,0 +1,451 @@
+"""The closed loop (DESIGN §1.3, §2): the simulated camera renders at the vehicle's pose,
+perception (SfM at altitude, the stereo rig near the ground) feeds the map and detection,
+the landing-site manager and the autonomy fly the vehicle over MAVLink.
+
+Two ways to run:
+
+* **lock-step** (default): the simulated vehicle runs in this process on a loopback UDP
+  socket; each control step advances it by ``control_dt_s`` of simulated time, then the
+  autonomy ticks. Nothing waits on the wall clock, so a flight runs as fast as the CPU
+  allows and is reproducible for a seed.
+* **connect** (``connect="tcp:127.0.0.1:5760"`` …): fly whatever autopilot is there, in
+  real time on the autopilot's clock (its ``time_boot_ms``); the scenario's terrain is
+  placed under the autopilot's home and rendered at the reported pose.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lorna_geo.config import LornaConfig
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.errors import LornaError
+from lorna_geo.core.io import atomic_write_json, atomic_write_text
+from lorna_geo.core.lander import load_lander
+from lorna_geo.core.landing_site import save_sites
+from lorna_geo.core.poses import make_pose, nadir_wTc, rot_z
+from lorna_geo.core.progress import ProgressFn, null_progress
+from lorna_geo.core.run import prepare_run_dir, write_report
+from lorna_geo.flight.autonomy import Autonomy, FlightState
+from lorna_geo.flight.mavlink_link import MavLink
+from lorna_geo.flight.site_manager import LandingSiteManager
+from lorna_geo.flight.vehicle import Fault, SimVehicle
+from lorna_geo.pipeline.perception import LivePerception
+from lorna_geo.sim.ground_truth import hazard_maps
+from lorna_geo.sim.render import default_camera, stereo_camera
+from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
+from lorna_geo.sim.terrain import Terrain
+
+log = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+
+
+class PoseDrift:
+    """Random walk of a navigation solution: position (m) and yaw (rad) drift whose 1-σ
+    reaches ``walk_m`` / ``walk_yaw_deg`` after ``walk_time_s`` (σ ∝ √t)."""
+
+    def __init__(self, rng: np.random.Generator, walk_m: float, walk_yaw_deg: float,
+                 walk_time_s: float) -> None:
+        self.rng = rng
+        self.q_pos = walk_m / math.sqrt(walk_time_s)
+        self.q_yaw = math.radians(walk_yaw_deg) / math.sqrt(walk_time_s)
+        self.t = 0.0
+        self.dpos = np.zeros(3)
+        self.dyaw = 0.0
+
+    def advance(self, t: float) -> None:
+        dt = t - self.t
+        if dt <= 0:
+            return
+        self.t = t
+        self.dpos += self.rng.normal(0.0, self.q_pos * math.sqrt(dt), 3)
+        self.dyaw += float(self.rng.normal(0.0, self.q_yaw * math.sqrt(dt)))
+
+    def apply(self, wTc: F64) -> F64:
+        """The estimate of a true pose: yawed about world z and shifted by the drift."""
+        R = rot_z(self.dyaw) @ wTc[:3, :3]
+        return make_pose(R, wTc[:3, 3] + self.dpos)
+
+
+@dataclass
+class FlightRecord:
+    """Time series of a flight: t (s), true position, state name; and events."""
+
+    t: list[float] = field(default_factory=list)
+    pos: list[tuple[float, float, float]] = field(default_factory=list)
+    state: list[str] = field(default_factory=list)
+
+
+def faults_for(kind: str | None, rng: np.random.Generator) -> tuple[list[Fault], float]:
+    """Vehicle faults and a camera frame-drop probability for a Monte Carlo fault name.
+
+    The faults are transient or degraded-but-flyable conditions that a landing system must
+    come through safely; their defined behaviours are in the README's fault table."""
+    if kind is None or kind == "none":
+        return [], 0.0
+    t0 = float(rng.uniform(20.0, 90.0))
+    if kind == "heartbeat_loss":
+        return [Fault("heartbeat_loss", t0, float(rng.uniform(1.0, 2.5)))], 0.0
+    if kind == "command_reject":
+        # ArduCopter refusing to arm for a while (e.g. a pre-arm check settling)
+        return [Fault("reject_commands", 0.0, float(rng.uniform(1.0, 3.0)), commands=(400,))], 0.0
+    if kind == "command_delay":
+        return [Fault("delay_commands", 0.0, math.inf, value=float(rng.uniform(0.2, 0.8)))], 0.0
+    if kind == "battery_drop":
+        return [Fault("battery_drop", t0, value=float(rng.uniform(20.0, 29.0)))], 0.0
+    if kind == "camera_drop":
+        return [], float(rng.uniform(0.2, 0.4))
+    if kind == "estimator_fault":
+        return [Fault("estimator_fault", t0, math.inf)], 0.0
+    raise LornaError(f"unknown fault {kind!r}")
+
+
+def place_under_home(terrain: Terrain, home_xyz: tuple[float, float, float]) -> Terrain:
+    """The terrain shifted so that its centre lies under ``home`` and its height there
+    equals the home height (for flying a real autopilot over a simulated scenario)."""
+    d = terrain.dem
+    xmin, xmax, ymin, ymax = d.extent
+    cx, cy = 0.5 * (xmin + xmax), 0.5 * (ymin + ymax)
+    h0 = float(d.sample(cx, cy))
+    dx, dy, dz = home_xyz[0] - cx, home_xyz[1] - cy, home_xyz[2] - h0
+    dem = Dem(np.asarray(d.height) + np.float32(dz), d.x0 + dx, d.y0 + dy, d.resolution,
+              d.sigma, d.observed, d.safe)
+    return dataclasses.replace(terrain, dem=dem)
+
+
+def fly(
+    scenario: str,
+    out_dir: str | Path,
+    cfg: LornaConfig | None = None,
+    seed: int = 0,
+    connect: str | None = None,
+    faults: list[Fault] | None = None,
+    sun: tuple[float, float] | None = None,
+    progress: ProgressFn = null_progress,
+) -> dict[str, Any]:
+    """Fly ``scenario`` end to end and write the run folder; returns ``landing.json``.
+
+    cfg: the run's configuration (defaults if None); ``cfg.runner`` shapes the mission.
+    faults: vehicle faults to inject (lock-step mode only).
+    sun: (azimuth, elevation) in degrees overriding the scenario's.
+    """
+    wall0 = time.perf_counter()
+    cfg = cfg or LornaConfig()
+    rc = cfg.runner
+    out = prepare_run_dir(out_dir, cfg)
+    scn = load_scenario(scenario)
+    if sun is not None:
+        scn = dataclasses.replace(scn, sun_azimuth_deg=float(sun[0]), sun_elevation_deg=float(sun[1]))
+    progress(0, 100, "terrain")
+    terrain = build_terrain(scn, seed, size_m=rc.terrain_size_m)
+    lander = load_lander(scn.lander)
+
+    mono = default_camera()
+    stereo = stereo_camera()
+    if rc.image_scale != 1.0:
+        mono, stereo = mono.scaled(rc.image_scale), stereo.scaled(rc.image_scale)
+
+    vehicle: SimVehicle | None = None
+    if connect is None:
+        vcfg = dataclasses.replace(cfg.flight.vehicle, start_xy=tuple(rc.start_xy))
+        vehicle = SimVehicle(vcfg, listen="udpin:127.0.0.1:0", terrain=terrain.dem,
+                             faults=faults or [])
+        url, clock = vehicle.client_url, vehicle.clock
+        link = MavLink.from_config(cfg.flight.link, clock=clock, url=url,
+                                   tlog_path=out / "flight.tlog")
+    else:
+        if faults:
+            raise LornaError("--fault needs the built-in vehicle; a real autopilot gets no "
+                             "injected faults from us")
+        link = _connect(connect, cfg, out)
+        clock = link.clock
+    try:
+        if connect is not None:
+            home = _wait_home(link)
+            terrain = place_under_home(terrain, home)
+        progress(5, 100, "ground truth")
+        hz = hazard_maps(terrain.dem, lander)
+        truth = Dem(terrain.dem.height, terrain.dem.x0, terrain.dem.y0, terrain.dem.resolution,
+                    safe=hz.safe)
+        truth.save_npz(out / "ground_truth" / "dem.npz")
+        progress(10, 100, "scene")
+        renderer = make_renderer(scn, terrain)
+        render_rng = np.random.default_rng([seed, 1])
+
+        def render_mono(cam: Any, wTc: F64) -> NDArray[np.uint8]:
+            return renderer.render(cam, wTc, render_rng).image
+
+        def render_stereo(cam: Any, wTc: F64) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+            left, right = renderer.render_stereo(cam, wTc, render_rng)
+            return left.image, right.image
+
+        start = tuple(rc.start_xy) if vehicle is not None else tuple(link.state.position[:2])  # type: ignore[index]
+        sites = LandingSiteManager(dataclasses.replace(cfg.flight.sites,
+                                                       cruise_altitude_m=rc.cruise_altitude_m))
+        perception = LivePerception(mono, stereo, render_mono, render_stereo, lander, sites,
+                                    cfg.map, cfg.sfm, cfg.lsd, rc, np.random.default_rng([seed, 2]),
+                                    (float(start[0]), float(start[1])))
+        ground_z = float(terrain.dem.sample(start[0], start[1]))
+        if not math.isfinite(ground_z):
+            raise LornaError(f"start point {start} is outside the scenario's terrain")
+        h = math.radians(rc.cruise_heading_deg)
+        end = (start[0] + rc.cruise_length_m * math.cos(h), start[1] + rc.cruise_length_m * math.sin(h))
+        mission = [(float(end[0]), float(end[1]), ground_z + rc.cruise_altitude_m)]
+        acfg = dataclasses.replace(
+            cfg.flight.autonomy,
+            takeoff_altitude_m=min(cfg.flight.autonomy.takeoff_altitude_m, rc.cruise_altitude_m),
+            verification_altitude_m=rc.verification_margin * perception.z_max,
+            final_approach_altitude_m=min(cfg.flight.autonomy.final_approach_altitude_m,
+                                          0.6 * rc.verification_margin * perception.z_max),
+        )
+        autonomy = Autonomy(link, sites, perception, clock, acfg, mission,
+                            telemetry_rate_hz=cfg.flight.link.telemetry_rate_hz)
+        drift = PoseDrift(np.random.default_rng([seed, 3]), rc.pose_walk_m, rc.pose_walk_yaw_deg,
+                          rc.pose_walk_time_s)
+        rec = FlightRecord()
+        frame_period = 1.0 / rc.camera_rate_hz
+        next_frame = [0.0]
+        last_progress = [0.0]
+        rt_period = rc.control_dt_s
+
+        def true_pose() -> tuple[F64, float]:
+            if vehicle is not None:
+                p, yaw = vehicle.pos.copy(), float(vehicle.yaw)
+                speed = float(np.hypot(vehicle.vel[0], vehicle.vel[1]))
+            else:
+                s = link.state
+                p = np.array(s.position if s.position is not None else (0.0, 0.0, 0.0))
+                yaw = s.attitude.yaw if s.attitude is not None else 0.0
+                v = s.velocity or (0.0, 0.0, 0.0)
+                speed = float(np.hypot(v[0], v[1]))
+            return nadir_wTc(p, yaw), speed
+
+        def step() -> None:
+            if vehicle is not None:
+                vehicle.advance(rc.control_dt_s)
+            else:
+                time.sleep(rt_period)
+                link.poll()
+            t = clock()
+            drift.advance(t)
+            wTc, speed = true_pose()
+            est = drift.apply(wTc)
+            agl = float(wTc[2, 3] - terrain.dem.sample(wTc[0, 3], wTc[1, 3]))
+            if not math.isfinite(agl):
+                agl = float(wTc[2, 3] - ground_z)
+            if t >= next_frame[0]:
+                next_frame[0] = max(next_frame[0] + frame_period, t)
+                perception.on_frame(t, wTc, est, agl, speed)
+            perception.service(t, wTc, est, agl)
+            rec.t.append(t)
+            rec.pos.append((float(wTc[0, 3]), float(wTc[1, 3]), float(wTc[2, 3])))
+            rec.state.append(autonomy.state.value)
+            if t - last_progress[0] >= 5.0:
+                last_progress[0] = t
+                progress(10 + min(89, int(89 * t / rc.max_flight_s)), 100,
+                         f"t={t:5.0f}s {autonomy.state.value} alt={agl:5.1f}m sites={len(sites)}")
+
+        progress(12, 100, "flying")
+        autonomy.run(step, timeout_s=rc.max_flight_s)
+        # let the vehicle settle and report disarm/landed state
+        for _ in range(5):
+            step()
+        wall = time.perf_counter() - wall0
+        result = _landing_result(autonomy, vehicle, link, truth, lander, sites, clock(), wall)
+        _write_outputs(out, result, rec, perception, sites, autonomy, truth, terrain, scn.name, seed)
+        progress(100, 100, result["outcome"])
+        return result
+    finally:
+        link.close()
+        if vehicle is not None:
+            vehicle.close()
+
+
+def _connect(url: str, cfg: LornaConfig, out: Path) -> MavLink:
+    """A link whose clock is the autopilot's own (time_boot_ms of its telemetry)."""
+    holder: dict[str, MavLink] = {}
+    t_wall0 = time.monotonic()
+
+    def autopilot_clock() -> float:
+        link = holder.get("link")
+        if link is None or link.state.local is None:
+            return time.monotonic() - t_wall0
+        return float(link.state.local.time_boot_s)
+
+    link = MavLink.from_config(cfg.flight.link, clock=autopilot_clock, url=url,
+                               tlog_path=out / "flight.tlog")
+    holder["link"] = link
+    if not link.wait_heartbeat(timeout_s=cfg.flight.link.link_timeout_s * 3):
+        link.close()
+        raise LornaError(f"no MAVLink heartbeat from {url} (is the autopilot running?)")
+    link.set_telemetry_rates(cfg.flight.link.telemetry_rate_hz)
+    return link
+
+
+def _wait_home(link: MavLink, timeout_s: float = 15.0) -> tuple[float, float, float]:
+    t0 = time.monotonic()
+    link.request_message("HOME_POSITION")
+    while time.monotonic() - t0 < timeout_s:
+        link.poll()
+        if link.state.home is not None and link.state.position is not None:
+            return tuple(float(v) for v in link.state.home.position)  # type: ignore[return-value]
+        time.sleep(0.05)
+    raise LornaError("the autopilot reported no HOME_POSITION / LOCAL_POSITION_NED in time")
+
+
+def _landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLink, truth: Dem,
+                    lander: Any, sites: LandingSiteManager, t_end: float, wall: float) -> dict[str, Any]:
+    if vehicle is not None:
+        pos = tuple(float(v) for v in vehicle.pos)
+        on_ground = bool(vehicle.on_ground)
+    else:
+        p = link.state.position or (math.nan,) * 3
+        pos = tuple(float(v) for v in p)
+        on_ground = link.state.landed_state is not None and link.state.landed_state.name == "ON_GROUND"
+    outcome = autonomy.outcome or autonomy.state.value
+    landed = on_ground and autonomy.state is FlightState.TERMINATE and outcome.startswith("landed") \
+        and bool(autonomy.ctx.landed_sites)
+    i, j = truth.world_to_cell(pos[0], pos[1])
+    H, W = truth.shape
+    inside = 0 <= int(i) < H and 0 <= int(j) < W
+    safe = bool(inside and truth.safe is not None and truth.safe[int(i), int(j)])
+    target = autonomy.ctx.touchdown
+    miss = math.hypot(pos[0] - target[0], pos[1] - target[1]) if target is not None else math.nan
+    took_off = any(st in ("Takeoff", "Mission", "Land", "EmergencyLand")
+                   for _, st, _ in [(h[0], h[1].value, h[2]) for h in autonomy.history])
+    return {
+        "landed": bool(landed and took_off),
+        "position": list(pos),
+        "safe_in_ground_truth": bool(landed and took_off and safe),
+        "flight_seconds": float(t_end),
+        "wall_seconds": float(wall),
+        "sites_discarded": len(sites.discarded),
+        "outcome": outcome,
+        "miss_distance_m": miss,
+        "target": list(target) if target is not None else None,
+        "sites_known": len(sites),
+        "lander": lander.name,
+    }
+
+
+def _write_outputs(out: Path, result: dict[str, Any], rec: FlightRecord, perception: LivePerception,
+                   sites: LandingSiteManager, autonomy: Autonomy, truth: Dem, terrain: Terrain,
+                   scenario: str, seed: int) -> None:
+    from lorna_geo.lsd.output import write_detection
+    from lorna_geo.pipeline import plots
+
+    atomic_write_json(out / "landing.json", result)
+    m = perception.map
+    m.write_layers(out)
+    m.save(out / "map_state.npz")
+    try:
+        import open3d as o3d
+
+        from lorna_geo.core.io import atomic_path
+
+        cloud = m.export_cloud(-1)
+        with atomic_path(out / "cloud.ply") as tmp:
+            o3d.t.io.write_point_cloud(str(tmp), cloud)
+    except Exception as e:  # noqa: BLE001 - the cloud is a convenience export
+        log.warning("cloud.ply not written: %s", e)
+    ranked = [ms.site for _, ms in sites.ranked((result["position"][0], result["position"][1]))]
+    save_sites(out / "sites.json", ranked)
+    atomic_write_json(out / "sites_timeline.json", {
+        "frame": "enu", "detected": perception.log.sites_detected,
+        "discarded": [s.to_dict() for s in sites.discarded],
+        "requests": perception.log.requests})
+    if perception.log.verification_detection is not None:
+        write_detection(out / "verification", perception.log.verification_detection)
+    plots.trajectory_plot(out / "trajectory.png", truth, rec, perception.log.sites_detected,
+                          sites.discarded, result)
+    plots.altitude_plot(out / "altitude.png", rec, truth, autonomy.history)
+    if (out / "verification" / "debug.png").is_file():
+        (out / "verification_debug.png").write_bytes((out / "verification" / "debug.png").read_bytes())
+    lg = perception.log
+    report = {
+        "scenario": scenario, "seed": seed, "landing": result,
+        "perception": {"mono_frames": lg.mono_frames, "stereo_frames": lg.stereo_frames,
+                       "dropped_frames": lg.dropped_frames, "idle_frames": lg.idle_frames,
+                       "sfm_clouds": lg.sfm_clouds, "detections": lg.detections,
+                       "points_fused": lg.points_fused, "stereo_z_max_m": perception.z_max,
+                       "seconds": lg.seconds},
+        "states": [{"t": t, "state": s.value, "reason": r} for t, s, r in autonomy.history],
+        "events": [{"t": t, "text": x} for t, x in autonomy.ctx.events],
+    }
+    write_report(out, report, _report_md(report))
+
+
+def _report_md(r: dict[str, Any]) -> str:
+    L = r["landing"]
+    p = r["perception"]
+    lines = [
+        f"# Flight over `{r['scenario']}` (seed {r['seed']})", "",
+        f"- outcome: **{L['outcome']}**; landed: {L['landed']}; safe in ground truth: "
+        f"**{L['safe_in_ground_truth']}**",
+        f"- touchdown: ({L['position'][0]:.2f}, {L['position'][1]:.2f}, {L['position'][2]:.2f}) m; "
+        f"miss distance to the verified site: {L['miss_distance_m']:.2f} m",
+        f"- flight time {L['flight_seconds']:.1f} s simulated in {L['wall_seconds']:.1f} s wall "
+        f"({L['flight_seconds'] / max(L['wall_seconds'], 1e-9):.1f}× real time)",
+        f"- sites known at the end: {L['sites_known']}; discarded: {L['sites_discarded']}",
+        f"- perception: {p['mono_frames']} mono frames ({p['sfm_clouds']} SfM clouds), "
+        f"{p['stereo_frames']} stereo frames (z_max {p['stereo_z_max_m']:.2f} m), "
+        f"{p['detections']} detections, {p['points_fused']} points fused",
+        "- seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in p["seconds"].items()), "",
+        "## States", "",
+    ]
+    lines += [f"- {s['t']:.1f} s: {s['state']} ({s['reason']})" for s in r["states"]]
+    lines += ["", "Plots: `trajectory.png`, `altitude.png`, `verification_debug.png`."]
+    return "\n".join(lines) + "\n"
+
+
+def fly_trial(spec: Any, out: Path, quick: bool = False) -> dict[str, Any]:
+    """One Monte Carlo trial (:class:`lorna_geo.pipeline.montecarlo.TrialSpec`)."""
+    rng = np.random.default_rng([spec.seed, 7])
+    vfaults, drop = faults_for(spec.fault, rng)
+    cfg = LornaConfig()
+    rc = cfg.runner
+    base = quick_runner_config() if quick else rc
+    sx, sy = base.start_xy
+    rc = dataclasses.replace(
+        base, start_xy=(sx + spec.start_offset_m[0], sy + spec.start_offset_m[1]),
+        pose_walk_m=base.pose_walk_m * spec.pose_noise_scale,
+        pose_walk_yaw_deg=base.pose_walk_yaw_deg * spec.pose_noise_scale,
+        camera_drop_prob=drop)
+    cfg = dataclasses.replace(cfg, seed=spec.seed, runner=rc)
+    return fly(spec.scenario, out, cfg, seed=spec.seed, faults=vfaults,
+               sun=(spec.sun_azimuth_deg, spec.sun_elevation_deg))
+
+
+def quick_runner_config() -> Any:
+    """A small, fast mission for tests and smoke runs (not representative of the demo)."""
+    from lorna_geo.pipeline.config import RunnerConfig
+
+    return RunnerConfig(cruise_altitude_m=30.0, start_xy=(-12.0, 0.0), cruise_length_m=24.0,
+                        camera_rate_hz=1.0, terrain_size_m=60.0, image_scale=0.5,
+                        detect_window_m=40.0, max_flight_s=400.0)
+
+
+def write_summary(out: Path, result: dict[str, Any]) -> None:
+    """A short human summary (the demo's terminal text) as ``summary.txt``."""
+    atomic_write_text(out / "summary.txt", summary_text(result) + "\n")
+
+
+def summary_text(result: dict[str, Any]) -> str:
+    x, y, z = result["position"]
+    return (f"outcome: {result['outcome']}\n"
+            f"landed at ({x:.2f}, {y:.2f}, {z:.2f}) m ENU; safe in ground truth: "
+            f"{'YES' if result['safe_in_ground_truth'] else 'NO'}\n"
+            f"sites discarded: {result['sites_discarded']}; miss distance "
+            f"{result['miss_distance_m']:.2f} m\n"
+            f"flight time {result['flight_seconds']:.1f} s (simulated), wall time "
+            f"{result['wall_seconds']:.1f} s")
