@@ -13,7 +13,6 @@ OpenCV thread (the machine is shared).
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import time
@@ -60,8 +59,8 @@ def challenge_safe(raw: Path, lander_name: str = "jpl2015", cfg: LsdConfig | Non
     cfg = cfg or LsdConfig()
     lander = load_lander(lander_name)
     dem = ch.load_challenge_dem(raw)
-    c = dataclasses.replace(cfg, exact_band_m=max(cfg.exact_band_m, cfg.challenge_exact_band_m))
-    return ch.challenge_safe_image(compute_hazards(dem, lander, c), 2, cfg.challenge_border_px)
+    return ch.challenge_safe_image(compute_hazards(dem, lander, cfg), 2, cfg.challenge_border_px,
+                                   dem, lander)
 
 
 def challenge_table(lander_name: str = "jpl2015", repeats: int = 3,

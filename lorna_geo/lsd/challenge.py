@@ -21,7 +21,8 @@ from numpy.typing import NDArray
 from lorna_geo.core.dem import Dem
 from lorna_geo.core.errors import DatasetError
 from lorna_geo.core.io import atomic_write_bytes
-from lorna_geo.lsd.hazards import Hazards
+from lorna_geo.core.lander import Lander
+from lorna_geo.lsd.hazards import Hazards, refine_exact
 
 CHALLENGE_DEM_SIDE = 500
 CHALLENGE_TRUTH_SIDE = 1000
@@ -79,16 +80,25 @@ def find_truth(raw_path: str | Path) -> Path | None:
     return hits[0] if len(hits) == 1 else None
 
 
-def challenge_safe_image(hz: Hazards, factor: int = 2, border_px: int = 21) -> NDArray[np.bool_]:
+def challenge_safe_image(hz: Hazards, factor: int = 2, border_px: int = 21, dem: Dem | None = None,
+                         lander: Lander | None = None) -> NDArray[np.bool_]:
     """Safe map on the challenge's truth grid (``factor`` × the DEM's resolution), image
     orientation (row 0 = north): slope and roughness are interpolated bilinearly to the
     finer pixel centres (cell-centre aligned) and thresholded with the lander limits; an
     unknown/incomplete cell, an uncertain one, and the ``border_px`` border are hazard.
 
-    The roughness map is exact only near the limit (see :mod:`hazards`); elsewhere it is an
-    upper bound, so the interpolated decision can only be more conservative than exact.
+    Bilinear interpolation of four values that are all on one side of the limit stays on
+    that side, so exact roughness is needed only where the coarse roughness decision
+    changes between neighbouring cells: with ``dem`` and ``lander`` those cells are made
+    exact first (:func:`refine_exact`) and the result equals interpolating exact maps.
+    Without them, the bounds elsewhere make the decision only more conservative.
     """
     H, W = hz.safe.shape
+    if dem is not None and lander is not None:
+        ok_r = np.where(hz.complete, hz.roughness_m <= hz.max_roughness_m, False).astype(np.uint8)
+        k = np.ones((3, 3), np.uint8)
+        edge = cv2.dilate(ok_r, k) != cv2.erode(ok_r, k)
+        refine_exact(hz, dem, lander, edge)
     size = (W * factor, H * factor)
     big = np.float32(1e6)
     slope = np.where(hz.complete, hz.slope_deg, big).astype(np.float32)

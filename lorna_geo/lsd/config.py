@@ -41,8 +41,6 @@ class LsdConfig:
         min_p_safe: candidates below are dropped.
     Challenge:
         challenge_border_px: border of the 0.1 m challenge grid that is always hazard.
-        challenge_exact_band_m: ``exact_band_m`` used for the challenge map, whose roughness
-            is interpolated to the finer truth grid and so must be exact near the limit.
     """
 
     plane_model: Literal["disk", "footpads"] = "disk"
@@ -66,4 +64,3 @@ class LsdConfig:
     sigma_floor_m: float = 0.0
     min_p_safe: float = 0.0
     challenge_border_px: int = 21
-    challenge_exact_band_m: float = 0.05

@@ -127,13 +127,13 @@ def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: flo
 
 
 def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], lander: Lander,
-                cfg: LsdConfig) -> tuple[int, int]:
+                cfg: LsdConfig, dmax: float) -> tuple[int, int]:
     """Refine a site towards the weighted centre of the safe cells around it; weights
     favour room (distance map), low roughness and low uncertainty. A step that would leave
     the safe area is not taken."""
     H, W = hz.safe.shape
     res = hz.resolution
-    dmax = float(dist.max()) or 1.0
+    dmax = dmax or 1.0
     for _ in range(cfg.mean_shift_iterations):
         w = max(1, int(round(max(dist[i, j], res) * cfg.mean_shift_radius_factor / res)))
         i0, i1, j0, j1 = max(0, i - w), min(H, i + w + 1), max(0, j - w), min(W, j + w + 1)
@@ -174,13 +174,13 @@ def _site_stats(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int, hz: Ha
     at cell (i, j): heights with independent N(0, σ²) errors; the plane gradient has per
     axis σ_g = σ̄/√Σdx²; the roughness the σ of its highest cell plus the plane's;
     p_safe = P(|g| ≤ tan θmax) · P(r ≤ rmax) with normal approximations."""
-    h = np.asarray(dem.height, dtype=np.float64)
+    h = np.asarray(dem.height)
     di, dj = disk_offsets(lander.envelope_radius_m, dem.resolution)
     ii, jj = i + di, j + dj
     H, W = h.shape
     if ii.min() < 0 or jj.min() < 0 or ii.max() >= H or jj.max() >= W:
         return None
-    z = h[ii, jj]
+    z = h[ii, jj].astype(np.float64)
     if not np.isfinite(z).all():
         return None
     dx, dy = dj * dem.resolution, di * dem.resolution
@@ -192,7 +192,7 @@ def _site_stats(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int, hz: Ha
     r = float(above[k])
     g = math.hypot(gx, gy)
     if dem.sigma is not None:
-        sig = np.nan_to_num(np.asarray(dem.sigma, np.float64)[ii, jj], nan=np.inf)
+        sig = np.nan_to_num(np.asarray(dem.sigma)[ii, jj].astype(np.float64), nan=np.inf)
     else:
         sig = np.zeros(len(di))
     sig = np.maximum(sig, cfg.sigma_floor_m)
@@ -292,11 +292,12 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
     t["distance_nms"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     finest = next((lay for lay in reversed(layers) if _known(lay).any()), d)
-    fk = _known(finest)
-    fh = np.where(fk, np.asarray(finest.height, np.float64), -np.inf)
+    fh = np.asarray(finest.height)
+    fobs = None if finest.observed is None else np.asarray(finest.observed, bool)
     scored: list[tuple[float, int, int, LandingSite]] = []
+    dmax = float(dist.max())
     for ci, cj in cands:
-        i, j = _mean_shift(ci, cj, hz, dist, lander, cfg)
+        i, j = _mean_shift(ci, cj, hz, dist, lander, cfg, dmax)
         st = _site_stats(d, lander, cfg, i, j, hz)
         if st is None or st.p_safe < cfg.min_p_safe:
             continue
@@ -311,7 +312,9 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
             yy = finest.y0 + (np.arange(fi0, fi1) + 0.5) * finest.resolution
             xx = finest.x0 + (np.arange(fj0, fj1) + 0.5) * finest.resolution
             near = (yy[:, None] - y) ** 2 + (xx[None, :] - x) ** 2 <= ro * ro
-            win = np.where(near, fh[fi0:fi1, fj0:fj1], -np.inf)
+            if fobs is not None:
+                near &= fobs[fi0:fi1, fj0:fj1]
+            win = np.where(near & np.isfinite(fh[fi0:fi1, fj0:fj1]), fh[fi0:fi1, fj0:fj1], -np.inf)
             if np.isfinite(win).any():
                 top = max(top, float(win.max()))
         site = LandingSite(
@@ -344,7 +347,7 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
                 xyz = pts[sel & np.isfinite(pts).all(axis=1)]
             else:
                 di, dj = disk_offsets(R, res)
-                zz = np.asarray(d.height, np.float64)[i + di, j + dj]
+                zz = np.asarray(d.height)[i + di, j + dj].astype(np.float64)
                 xyz = np.column_stack([d.x0 + (j + dj + 0.5) * res, d.y0 + (i + di + 0.5) * res, zz])
             ok, rs, rr = _ransac_ok(xyz, lander, hz, cfg)
             if not ok:

@@ -34,6 +34,7 @@ What is exact and what is a bound:
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -122,6 +123,13 @@ def _partition(di: NDArray[np.int64], dj: NDArray[np.int64], m: int, bmax: int
     side = 2 * m + 1
     inside = np.zeros((side, side), bool)
     inside[di + m, dj + m] = True
+    return list(_partition_cached(inside.tobytes(), side, bmax))
+
+
+@functools.lru_cache(maxsize=64)
+def _partition_cached(mask: bytes, side: int, bmax: int) -> tuple[tuple[int, int, int], ...]:
+    m = side // 2
+    inside = np.frombuffer(mask, dtype=bool).reshape(side, side)
     used = np.zeros_like(inside)
     out = []
     b = bmax
@@ -132,7 +140,7 @@ def _partition(di: NDArray[np.int64], dj: NDArray[np.int64], m: int, bmax: int
                     used[oi:oi + b, oj:oj + b] = True
                     out.append((oi - m, oj - m, b))
         b //= 2
-    return out
+    return tuple(out)
 
 
 class _DiskBlocks:
@@ -322,6 +330,34 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     return Hazards(slope, rough.astype(np.float32), exact & complete, unc.astype(np.float32),
                    (a + np.float32(ref)).astype(np.float32), gx, gy, complete, safe, res, R,
                    slim, rlim, n_exact)
+
+
+def refine_exact(hz: Hazards, dem: Dem, lander: Lander, where: NDArray[np.bool_]) -> int:
+    """Make ``hz.roughness_m`` exact (in place) at the complete cells of ``where`` that
+    hold only a bound (same envelope and plane as :func:`compute_hazards`). Returns the
+    number of cells evaluated."""
+    todo = where & hz.complete & ~hz.roughness_exact
+    idx = np.flatnonzero(todo)
+    if idx.size == 0:
+        return 0
+    # Relative to the plane height at the centre, so float32 keeps sub-mm precision.
+    h = np.asarray(dem.height, dtype=np.float32).ravel()
+    W = dem.shape[1]
+    di, dj = disk_offsets(lander.envelope_radius_m, dem.resolution)
+    gx = hz.gx.ravel()[idx]
+    gy = hz.gy.ravel()[idx]
+    pz = hz.plane_z.ravel()[idx]
+    res = np.float32(dem.resolution)
+    best = np.full(idx.size, -np.inf, dtype=np.float32)
+    for a, b in zip(di, dj, strict=True):
+        v = h[idx + (a * W + b)]
+        v -= pz
+        v -= gx * (np.float32(b) * res)
+        v -= gy * (np.float32(a) * res)
+        np.maximum(best, v, out=best)
+    hz.roughness_m.ravel()[idx] = best
+    hz.roughness_exact.ravel()[idx] = True
+    return int(idx.size)
 
 
 def exact_roughness_at(dem: Dem, lander: Lander, i: int, j: int) -> tuple[float, float, float]:

@@ -64,11 +64,9 @@ def run(args: argparse.Namespace) -> int:
             "note": "truth safe mask as stored (computed for the dataset's own lander)",
         }
     if inp.kind == "challenge DEM":
-        hz = compute_hazards(inp.layers[0], lander,
-                             dataclasses.replace(cfg, exact_band_m=max(cfg.exact_band_m,
-                                                                      cfg.challenge_exact_band_m)))
+        hz = det.hazards if det.hazards is not None else compute_hazards(inp.layers[0], lander, cfg)
         img = ch.challenge_safe_image(hz, factor=max(1, round(inp.layers[0].resolution / 0.1)),
-                                      border_px=cfg.challenge_border_px)
+                                      border_px=cfg.challenge_border_px, dem=inp.layers[0], lander=lander)
         ch.write_pgm(out / "safe_map.pgm", (img * 255).astype("uint8"))
         if inp.challenge_truth is not None and inp.challenge_truth.shape == img.shape:
             report["challenge_scores"] = {"truth": str(inp.truth_path),
