@@ -259,9 +259,9 @@ class MultiResMap:
         # Fast path: NaN/inf propagate through a sum and through min/max, so five
         # reductions prove a batch clean; only a dirty batch pays for the per-point mask.
         with np.errstate(invalid="ignore", over="ignore"):
-            s_lo, f_lo = float(sig.min()), float(fp.min())
+            s_lo, f_lo, f_hi = float(sig.min()), float(fp.min()), float(fp.max())
             clean = (np.isfinite(xyz.sum()) and s_lo > 0 and f_lo > 0
-                     and np.isfinite(float(sig.max())) and np.isfinite(float(fp.max())))
+                     and np.isfinite(float(sig.max())) and np.isfinite(f_hi))
         if not clean:
             # NaN compares False, so the comparisons also reject NaN; isfinite catches ±inf.
             valid = (sig > 0) & (fp > 0)
@@ -273,7 +273,8 @@ class MultiResMap:
             x, y, z, sig, fp = x[valid], y[valid], z[valid], sig[valid], fp[valid]
             if x.size == 0:
                 return dataclasses.replace(empty, rejected_invalid=n_invalid)
-        lo, hi = self._level(float(fp.min())), self._level(float(fp.max()))
+            f_lo, f_hi = float(fp.min()), float(fp.max())
+        lo, hi = self._level(f_lo), self._level(f_hi)
         if lo == hi:
             k = L - 1 - lo
             flat, inside = self._flat_one_layer(x, y, k)
@@ -396,9 +397,8 @@ class MultiResMap:
         (x = 0.3, r = 0.1) lands where ``math.floor(x / r)`` puts it."""
         a = self._scratch(slot, v.shape[0])
         np.divide(v, r, out=a)
-        np.floor(a, out=a)
         out = self._scratch(slot, v.shape[0], np.int64)
-        np.copyto(out, a, casting="unsafe")
+        np.floor(a, out=out, casting="unsafe")
         return out
 
     def _flat_mixed(self, x: F64, y: F64, fp: F64
