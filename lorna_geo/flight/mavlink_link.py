@@ -373,8 +373,8 @@ class MavLink:
         self.command_timeout_s = command_timeout_s
         self.command_retries = command_retries
         self._autopilot_pref = autopilot
-        self.conn = open_connection(url, source_system, source_component)
         self._key = parse_signing_key(signing_key)
+        self.conn = open_connection(url, source_system, source_component)
         if self._key is not None:
             # Unsigned messages from the vehicle are refused too: a signed link both ways.
             self.conn.setup_signing(self._key, sign_outgoing=True, link_id=signing_link_id)

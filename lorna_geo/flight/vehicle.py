@@ -159,8 +159,8 @@ class SimVehicle:
         self.cfg = cfg or VehicleConfig()
         self.listen = listen or self.cfg.listen
         self.sysid = self.cfg.system_id
+        key = parse_signing_key(signing_key)  # before the socket exists: nothing to leak
         self.conn = open_connection(self.listen, self.sysid, mav2.MAV_COMP_ID_AUTOPILOT1)
-        key = parse_signing_key(signing_key)
         if key is not None:
             # ArduPilot with a key set refuses unsigned and badly signed packets alike
             self.conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=None, link_id=0)
@@ -345,7 +345,7 @@ class SimVehicle:
         while not stop.is_set() and self.t < t_end:
             target = s0 + (time.monotonic() - r0) * self.speedup
             n = 0
-            while self.t + self.dt <= target and n < 2000:
+            while self.t + self.dt <= min(target, t_end) + 1e-9 and n < 2000:
                 self.step()
                 n += 1
             if n == 2000:  # too slow for this speed-up: drop the backlog rather than spiral

@@ -8,7 +8,8 @@ import threading
 from pathlib import Path
 
 from lorna_geo.config import load_config
-from lorna_geo.flight.vehicle import FAULT_KINDS, SimVehicle, parse_fault, run_vehicle_process
+from lorna_geo.flight.config import VehicleConfig
+from lorna_geo.flight.vehicle import FAULT_KINDS, Fault, SimVehicle, parse_fault, run_vehicle_process
 
 NAME = "vehicle"
 HELP = "run the simulated MAVLink 2 vehicle (ArduCopter semantics) on a UDP/TCP port"
@@ -31,9 +32,15 @@ def run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config).flight.vehicle
     faults = [parse_fault(f) for f in args.fault]
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _run(args, cfg, faults, stop)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
+
+def _run(args: argparse.Namespace, cfg: VehicleConfig, faults: list[Fault], stop: threading.Event) -> int:
     def ready(v: SimVehicle) -> None:
         scheme, host, _ = v.listen.split(":")
         print(f"vehicle listening on {scheme}:{host}:{v.port} (connect with {v.client_url}), "
