@@ -8,10 +8,10 @@ events drive the transitions (see docs/flight.md for the fault → safe-behaviou
 ========================  =====================================  ============================
 event                     on the ground (Idle/Init/PreChecks)    airborne
 ========================  =====================================  ============================
-LINK_LOST                 Terminate (never arm)                  EmergencyLand in place
-ESTIMATOR_FAULT           Terminate (never arm)                  EmergencyLand in place
-BATTERY_CRITICAL          Terminate (never arm)                  EmergencyLand in place
-BATTERY_LOW               Terminate (never arm)                  Takeoff/Mission → Land
+LINK_LOST                 PreChecks waits; Terminate at timeout  EmergencyLand in place
+ESTIMATOR_FAULT           PreChecks waits; Terminate at timeout  EmergencyLand in place
+BATTERY_CRITICAL          PreChecks waits; Terminate at timeout  EmergencyLand in place
+BATTERY_LOW               PreChecks waits; Terminate at timeout  Takeoff/Mission → Land
 ========================  =====================================  ============================
 
 Everything is timed by the ``clock`` given (vehicle time in lock-step runs); :meth:`tick`
@@ -135,9 +135,7 @@ class Autonomy:
         self.ctx.note(f"healthguard: {ev.value}")
         st = self.state
         if st in _GROUND:
-            if st is not FlightState.IDLE:
-                self._terminate(f"{ev.value} before takeoff: not arming")
-            return
+            return  # PreChecks' conditions cover every event: it waits, never arms meanwhile
         if st in _AIRBORNE:
             if ev is HealthEvent.BATTERY_LOW:
                 if st is not FlightState.LAND:

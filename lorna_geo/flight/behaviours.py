@@ -335,7 +335,8 @@ class SearchPattern(_Base):
 
     def initialise(self) -> None:
         p = self.ctx.position() or (0.0, 0.0, 0.0)
-        z = self.ctx.home_z() + self.ctx.cfg.search_altitude_m
+        # never lower than now: the terrain under the pattern is unknown
+        z = max(p[2], self.ctx.home_z() + self.ctx.cfg.search_altitude_m)
         s = self.ctx.cfg.search_spacing_m
         x, y, k = p[0], p[1], 1
         dirs = [(1, 0), (0, 1), (-1, 0), (0, -1)]
