@@ -92,11 +92,17 @@ def _write_small_dataset(root: Path, jezero_frames, n: int = 5, depth_folder: bo
                          true_depth=depth, depth=depth if depth_folder else None, true_dem=truth)
 
 
+def _small_map_config(tmp_path: Path) -> str:
+    p = tmp_path / "cfg.yaml"
+    p.write_text("map:\n  size_m: 30.0\n")  # a 30 m map keeps the outputs small
+    return str(p)
+
+
 def test_fuse_command_writes_run_outputs(tmp_path: Path, jezero_frames) -> None:  # noqa: ANN001
     ds = _write_small_dataset(tmp_path / "ds", jezero_frames)
     out = tmp_path / "run"
     assert main(["-q", "fuse", str(ds), "--out", str(out), "--true-depth",
-                 "--depth-noise", "0.05"]) == 0
+                 "--depth-noise", "0.05", "--config", _small_map_config(tmp_path)]) == 0
     for name in ("dem_layer0.npz", "dem_layer3.npz", "cloud.ply", "mesh.ply", "debug.png",
                  "report.json", "report.md", "config.yaml", "map_state.npz"):
         assert (out / name).is_file(), name
@@ -106,7 +112,8 @@ def test_fuse_command_writes_run_outputs(tmp_path: Path, jezero_frames) -> None:
     assert e["rmse_m"] < 0.03 and 0.8 < e["share_within_2sigma"] <= 1.0
     d3 = Dem.load_npz(out / "dem_layer3.npz")
     assert d3.resolution == pytest.approx(0.1) and d3.observed.any()
-    assert "depth_noise_m: 0.05" in (out / "config.yaml").read_text()
+    cfg_text = (out / "config.yaml").read_text()
+    assert "depth_noise_m: 0.05" in cfg_text and "size_m: 30.0" in cfg_text
     import open3d as o3d
 
     pcd = o3d.t.io.read_point_cloud(str(out / "cloud.ply"))
@@ -119,7 +126,8 @@ def test_fuse_command_writes_run_outputs(tmp_path: Path, jezero_frames) -> None:
 def test_fuse_command_sensor_depth_and_errors(tmp_path: Path, jezero_frames,  # noqa: ANN001
                                              capsys: pytest.CaptureFixture[str]) -> None:
     ds = _write_small_dataset(tmp_path / "ds", jezero_frames, n=3, depth_folder=True)
-    assert main(["-q", "fuse", str(ds), "--out", str(tmp_path / "run")]) == 0
+    assert main(["-q", "fuse", str(ds), "--out", str(tmp_path / "run"),
+                 "--config", _small_map_config(tmp_path)]) == 0
     rep = json.loads((tmp_path / "run" / "report.json").read_text())
     assert rep["points"]["accepted"] > 50000 and rep["dem_error_finest"]["rmse_m"] < 0.03
     no_depth = _write_small_dataset(tmp_path / "nodepth", jezero_frames, n=2)
