@@ -90,3 +90,9 @@ def test_fault_before_takeoff_never_arms(lockstep) -> None:
     assert auto.state is FlightState.TERMINATE and FlightState.TAKEOFF not in states(auto)
     assert "before takeoff" in (auto.outcome or "") or "prechecks failed" in (auto.outcome or "")
     assert not v.armed and v.commands_handled <= 10
+
+
+def test_prechecks_wait_for_a_fault_to_clear(lockstep) -> None:
+    v, auto, _ = fly(lockstep, [Fault("gps_loss", 0.0, 5.0)])
+    takeoff_at = next(t for t, s, _ in auto.history if s is FlightState.TAKEOFF)
+    assert takeoff_at >= 5.0 and auto.outcome == "landed"
