@@ -160,3 +160,25 @@ def test_challenge_orientation_agrees_with_invhazard_truth(name, sep):
     truth = (inv[::-1] > 127).reshape(500, 2, 500, 2).all(axis=(1, 3))
     acc, acc_flipped = (safe == truth).mean(), (safe == truth[::-1]).mean()
     assert acc > 0.85 and acc > acc_flipped + 0.05
+
+
+def test_orb_matches_between_frames_are_true_correspondences(jezero_renderer):
+    """The texture is view-consistent: cross-checked ORB matches between two frames 3 m
+    apart at 30 m land within 2 px of where the true geometry puts them."""
+    from lorna_geo.core.poses import inverse, nadir_wTc, transform_points
+
+    cam = default_camera()
+    rng = np.random.default_rng(1)
+    T1, T2 = nadir_wTc([0.0, 0.0, 30.0], 0.0), nadir_wTc([3.0, 0.5, 30.0], 0.05)
+    a, b = jezero_renderer.render(cam, T1, rng), jezero_renderer.render(cam, T2, rng)
+    orb = cv2.ORB_create(2000)
+    k1, d1 = orb.detectAndCompute(a.image, None)
+    k2, d2 = orb.detectAndCompute(b.image, None)
+    m = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d1, d2)
+    assert len(m) > 500
+    p1 = np.array([k1[x.queryIdx].pt for x in m])
+    p2 = np.array([k2[x.trainIdx].pt for x in m])
+    iu = np.clip(np.rint(p1).astype(int), 0, [cam.width - 1, cam.height - 1])
+    pred = cam.project(transform_points(inverse(T2), a.points[iu[:, 1], iu[:, 0]]))
+    err = np.linalg.norm(pred - p2, axis=1)
+    assert np.mean(err < 2.0) > 0.75
