@@ -273,6 +273,36 @@ def test_rolling_map_equals_map_built_at_final_position(rng: np.random.Generator
         assert not back.observed.any() and np.isnan(back.height).all()
 
 
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.lists(st.tuples(st.floats(-6, 6), st.floats(-6, 6)),
+                                           min_size=1, max_size=12))
+def test_rolling_any_path_keeps_exactly_what_never_left(seed: int, steps: list) -> None:  # noqa: ANN001
+    """Any path (back and forth too): a cell holds a cloud's point iff the cell was inside
+    the window when the point arrived and at every later window — built explicitly as the
+    reference, fused into a map at the final window."""
+    rng = np.random.default_rng(seed)
+    cfg = MapConfig(n_layers=2, finest_resolution_m=0.5, size_m=12.0, gate=False)
+    rolling = MultiResMap(cfg)
+    path = np.cumsum(np.array([(0.0, 0.0), *steps]), axis=0)
+    clouds = [_cloud_at(c, rng, n=150) for c in path]
+    windows = []
+    for c, cl in zip(path, clouds, strict=True):
+        rolling.recenter(c)
+        windows.append(rolling.layer_origin(0))
+        rolling.fuse_arrays(*cl)
+    ref = MultiResMap(cfg, center_xy=path[-1])
+    r0, n0 = rolling.resolutions[0], rolling.sizes[0]
+    for a, (xyz, sig, fp) in enumerate(clouds):
+        i = np.floor(xyz[:, 1] / r0).astype(int)  # base-cell index = window granularity
+        j = np.floor(xyz[:, 0] / r0).astype(int)
+        keep = np.ones(len(xyz), dtype=bool)
+        for o_r, o_c in windows[a:]:
+            keep &= (i >= o_r) & (i < o_r + n0) & (j >= o_c) & (j < o_c + n0)
+        ref.fuse_arrays(xyz[keep], sig[keep], fp[keep])
+    for a in STATE[:4]:
+        np.testing.assert_allclose(getattr(rolling, a), getattr(ref, a), rtol=1e-12, atol=1e-12)
+
+
 def test_recenter_clears_only_rows_that_scroll_out() -> None:
     m = MultiResMap(_cfg(gate=False))  # 8 m window, base cell 1 m
     xs = np.arange(-3.9, 4.0, 0.25)
