@@ -46,6 +46,10 @@ def test_parameter_protocol(lockstep) -> None:
     link.param_set("NO_SUCH_PARAM", 1)
     run_lockstep(v, link, 0.5)
     assert link.state.params["WPNAV_SPEED"] == 300 and "NO_SUCH_PARAM" not in link.state.params
+    v.params["LAND_SPEED"] = 40.0  # changed on the vehicle: a read fetches the new value
+    link.param_request("LAND_SPEED")
+    run_lockstep(v, link, 0.2)
+    assert link.state.params["LAND_SPEED"] == 40.0
     airborne(v, link, 10)
     link.goto_local_enu(60, 0, 10)
     vmax = 0.0
