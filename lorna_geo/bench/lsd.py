@@ -45,12 +45,21 @@ def _data_dir(data: str | Path | None = None) -> Path:
 
 
 def _median_time(fn: Any, repeats: int) -> tuple[float, Any]:
-    ts, out = [], None
+    """(median wall seconds, last result)."""
+    t, _, out = _median_times(fn, repeats)
+    return t, out
+
+
+def _median_times(fn: Any, repeats: int) -> tuple[float, float, Any]:
+    """(median wall s, median CPU s of this process, last result). On the shared machine
+    the CPU time is the steadier single-core figure."""
+    ts, cs, out = [], [], None
     for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         out = fn()
         ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), out
+        cs.append(time.process_time() - c0)
+    return float(np.median(ts)), float(np.median(cs)), out
 
 
 def challenge_safe(raw: Path, lander_name: str = "jpl2015", cfg: LsdConfig | None = None
@@ -125,8 +134,9 @@ def sim_table(scenarios: Iterable[str], seeds: Iterable[int], size_m: float | No
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    """Figures: detection ms on 1000×1000 maps vs the brute-force exact reference, and on
-    the challenge DEMs (pydem: 1.6–2.0 s)."""
+    """Figures (wall and CPU ms, medians): full detection on 1000×1000 maps beside the
+    brute-force exact hazard maps of the same map, and the challenge maps (pydem's
+    published 1.6–2.0 s for the same 500×500 → 1000×1000 job)."""
     from lorna_geo.sim.ground_truth import hazard_maps
     from lorna_geo.sim.scenarios import build_terrain, load_scenario
 
@@ -138,21 +148,28 @@ def run(quick: bool = False) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name in ("jezero", "rocky"):
         dem = build_terrain(load_scenario(name), seed=0, size_m=size).dem
-        t_det, det = _median_time(lambda d=dem: detect_sites(d, lander, cfg), repeats)
-        t_ref, _ = _median_time(lambda d=dem: hazard_maps(d, lander), max(1, repeats // 3))
-        out[f"{name}_{dem.shape[0]}x{dem.shape[1]}_detect_ms"] = 1e3 * t_det
-        out[f"{name}_hazards_ms"] = 1e3 * float(det.timings_s.get("hazards", math.nan))
-        out[f"{name}_bruteforce_exact_hazards_ms"] = 1e3 * t_ref
-        out[f"{name}_speedup_vs_bruteforce"] = t_ref / t_det
+        tag = f"{name}_{dem.shape[0]}x{dem.shape[1]}"
+        t_det, c_det, det = _median_times(lambda d=dem: detect_sites(d, lander, cfg), repeats)
+        t_ref, c_ref, _ = _median_times(lambda d=dem: hazard_maps(d, lander), max(1, repeats // 3))
+        out[f"{tag}_detect_wall_ms"] = 1e3 * t_det
+        out[f"{tag}_detect_cpu_ms"] = 1e3 * c_det
+        out[f"{tag}_bruteforce_hazards_cpu_ms"] = 1e3 * c_ref
+        out[f"{tag}_speedup_cpu_vs_bruteforce"] = c_ref / c_det
+        out[f"{tag}_exact_cells"] = det.hazards.n_exact if det.hazards is not None else 0
     d = _data_dir()
     raws = sorted(d.glob("terrain*/*.raw")) if d.is_dir() else []
+    jl = load_lander("jpl2015")
     for raw in raws[: 1 if quick else None]:
-        t, _ = _median_time(lambda r=raw: challenge_safe(r), repeats)
-        out[f"challenge_{raw.parent.name}_map_ms"] = 1e3 * t
+        tag = f"challenge_{raw.parent.name}"
+        t, c, _ = _median_times(lambda r=raw: challenge_safe(r), repeats)
+        out[f"{tag}_safe_map_1000x1000_wall_ms"] = 1e3 * t
+        out[f"{tag}_safe_map_1000x1000_cpu_ms"] = 1e3 * c
         dem = ch.load_challenge_dem(raw)
-        jl = load_lander("jpl2015")
-        t, _ = _median_time(lambda dm=dem, lnd=jl: detect_sites(dm, lnd, cfg), repeats)
-        out[f"challenge_{raw.parent.name}_detect_ms"] = 1e3 * t
+        t, c, _ = _median_times(lambda dm=dem: detect_sites(dm, jl, cfg), repeats)
+        out[f"{tag}_detect_sites_wall_ms"] = 1e3 * t
+        out[f"{tag}_detect_sites_cpu_ms"] = 1e3 * c
+        t, c, _ = _median_times(lambda dm=dem: hazard_maps(dm, jl), 1)
+        out[f"{tag}_bruteforce_hazards_cpu_ms"] = 1e3 * c
     if raws:
-        out["pydem_challenge_ms_published"] = "1600-2000"
+        out["pydem_challenge_ms_published"] = "1600-2000 (other machine)"
     return out

@@ -99,3 +99,18 @@ def test_challenge_raw(tmp_path, capsys):
     # 0.1 m does not fit: 500 cells would cover 50 m, the truth covers 100 m.
     assert main(["detect", str(raw), "--out", str(tmp_path / "o2"), "--resolution", "0.1"]) == 2
     assert "does not fit" in capsys.readouterr().err
+
+
+def test_saved_map_state(tmp_path, terrain_dem):
+    """A saved MultiResMap (all layers) fused from the true terrain's cell centres."""
+    from lorna_geo.map import MapConfig, MultiResMap
+
+    m = MultiResMap(MapConfig(n_layers=3, finest_resolution_m=0.1, size_m=20.0))
+    xs, ys = terrain_dem.cell_centers()
+    X, Y = np.meshgrid(xs, ys)
+    Z = np.asarray(terrain_dem.height, np.float64)
+    m.fuse_arrays(np.c_[X.ravel(), Y.ravel(), Z.ravel()], np.full(Z.size, 0.01), np.full(Z.size, 0.1))
+    m.save(tmp_path / "map.npz")
+    assert main(["detect", str(tmp_path / "map.npz"), "--out", str(tmp_path / "o")]) == 0
+    rep = _outputs_ok(tmp_path / "o")
+    assert rep["kind"] == "saved map" and rep["layer"] == 2 and rep["n_sites"] > 0
