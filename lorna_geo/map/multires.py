@@ -259,9 +259,10 @@ class MultiResMap:
         # Fast path: NaN/inf propagate through a sum and through min/max, so five
         # reductions prove a batch clean; only a dirty batch pays for the per-point mask.
         with np.errstate(invalid="ignore", over="ignore"):
-            s_lo, f_lo, f_hi = float(sig.min()), float(fp.min()), float(fp.max())
+            s_lo, s_hi = float(sig.min()), float(sig.max())
+            f_lo, f_hi = float(fp.min()), float(fp.max())
             clean = (np.isfinite(xyz.sum()) and s_lo > 0 and f_lo > 0
-                     and np.isfinite(float(sig.max())) and np.isfinite(f_hi))
+                     and np.isfinite(s_hi) and np.isfinite(f_hi))
         if not clean:
             # NaN compares False, so the comparisons also reject NaN; isfinite catches ±inf.
             valid = (sig > 0) & (fp > 0)
@@ -274,6 +275,7 @@ class MultiResMap:
             if x.size == 0:
                 return dataclasses.replace(empty, rejected_invalid=n_invalid)
             f_lo, f_hi = float(fp.min()), float(fp.max())
+            s_lo, s_hi = float(sig.min()), float(sig.max())
         lo, hi = self._level(f_lo), self._level(f_hi)
         if lo == hi:
             k = L - 1 - lo
@@ -298,8 +300,12 @@ class MultiResMap:
         rel = flat
         if fmin:
             rel -= fmin
-        w = np.multiply(sig, sig, out=self._scratch(5, sig.size))
-        np.reciprocal(w, out=w)
+        w: F64 | float
+        if s_lo == s_hi:
+            w = 1.0 / (s_lo * s_lo)  # one σ for the whole batch (depth sensors, true depth)
+        else:
+            w = np.multiply(sig, sig, out=self._scratch(5, sig.size))
+            np.reciprocal(w, out=w)
         n_gate = 0
         gmin = self.cfg.gate_min_fusions
         if self.cfg.gate and self._n_max >= gmin:
@@ -315,7 +321,9 @@ class MultiResMap:
             n_gate = int(np.count_nonzero(bad))
             if n_gate:
                 keep = ~bad
-                rel, z, w = rel[keep], z[keep], w[keep]
+                rel, z = rel[keep], z[keep]
+                if not isinstance(w, float):
+                    w = w[keep]
                 if layer_of is not None:
                     layer_of = layer_of[keep]
         touched = 0

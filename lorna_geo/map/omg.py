@@ -51,28 +51,39 @@ def omg_update_literal(S: float, mu: float, var: float, x: float, sigma: float) 
     return S1, mu1, var1
 
 
-def batch_stats(flat: NDArray[np.int64], x: F64, w: F64, n_cells: int,
+def batch_stats(flat: NDArray[np.int64], x: F64, w: F64 | float, n_cells: int,
                 scratch: tuple[F64, F64] | None = None) -> tuple[F64, F64, F64, NDArray[np.int64]]:
     """Per-cell OMG state of a batch of measurements (two-pass, order independent).
 
-    flat: (N,) cell index in [0, n_cells); x: (N,) heights (m); w: (N,) weights 1/σx².
+    flat: (N,) cell index in [0, n_cells); x: (N,) heights (m); w: (N,) weights 1/σx², or
+    one float when every point has the same σ (fewer passes: S = w·count).
     ``scratch``: optional two (≥ N,) float64 work buffers (avoids page faults of fresh
     temporaries in the hot path). Returns (S, μ, σ², count), each (n_cells,);
     μ = σ² = 0 where count = 0."""
     n = flat.shape[0]
     a, b = (np.empty(n), np.empty(n)) if scratch is None else (scratch[0][:n], scratch[1][:n])
-    S = np.bincount(flat, weights=w, minlength=n_cells)
     cnt = np.bincount(flat, minlength=n_cells)
-    np.multiply(w, x, out=a)
-    wx = np.bincount(flat, weights=a, minlength=n_cells)
+    const = np.ndim(w) == 0
+    if const:
+        S = cnt * float(w)  # type: ignore[arg-type]
+        wx = np.bincount(flat, weights=x, minlength=n_cells)
+        wx *= float(w)  # type: ignore[arg-type]
+    else:
+        S = np.bincount(flat, weights=w, minlength=n_cells)
+        np.multiply(w, x, out=a)
+        wx = np.bincount(flat, weights=a, minlength=n_cells)
     has = S > 0
     mu = np.zeros(n_cells)
     np.divide(wx, S, out=mu, where=has)
     np.take(mu, flat, out=b)
     np.subtract(x, b, out=b)
     np.multiply(b, b, out=b)
-    np.multiply(b, w, out=b)
-    q = np.bincount(flat, weights=b, minlength=n_cells)
+    if const:
+        q = np.bincount(flat, weights=b, minlength=n_cells)
+        q *= float(w)  # type: ignore[arg-type]
+    else:
+        np.multiply(b, w, out=b)
+        q = np.bincount(flat, weights=b, minlength=n_cells)
     q += cnt
     var = np.zeros(n_cells)
     np.divide(q, S, out=var, where=has)

@@ -84,3 +84,12 @@ def test_pool4_equals_fusing_children_measurements(rng: np.random.Generator) -> 
     np.testing.assert_allclose(Sp.ravel(), S2, rtol=1e-12)
     np.testing.assert_allclose(mup.ravel(), mu2, rtol=1e-12)
     np.testing.assert_allclose(varp.ravel(), var2, rtol=1e-10)
+
+
+def test_constant_weight_fast_path_equals_weight_array(rng: np.random.Generator) -> None:
+    flat = rng.integers(0, 50, 2000)
+    x = rng.normal(-3.0, 0.2, 2000)
+    a = omg.batch_stats(flat, x, 400.0, 50)
+    b = omg.batch_stats(flat, x, np.full(2000, 400.0), 50)
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-12)
