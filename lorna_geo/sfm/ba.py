@@ -19,12 +19,14 @@ import logging
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 from numpy.typing import ArrayLike, NDArray
 
 from lorna_geo.core.camera import Camera
+from lorna_geo.core.poses import inverse
 from lorna_geo.sfm.config import BAConfig
 from lorna_geo.sfm.tracks import Tracks
 
@@ -106,6 +108,66 @@ class BAResult:
     n_points_in_graph: int = 0
     seconds: float = 0.0
     stats: dict[str, float] = field(default_factory=dict)
+    joint_cov: dict[tuple[int, int], F64] = field(default_factory=dict)
+    _graph: object | None = field(default=None, repr=False)
+    _values: object | None = field(default=None, repr=False)
+    _marg: object | None = field(default=None, repr=False)
+
+    def _marginals(self) -> gtsam.Marginals | None:
+        if self._marg is None and self._graph is not None:
+            try:
+                self._marg = gtsam.Marginals(self._graph, self._values)
+            except RuntimeError as e:
+                log.warning("bundle_adjust: marginal covariances not computable: %s", e)
+                self._graph = None
+        return self._marg  # type: ignore[return-value]
+
+    def marginal(self, i: int) -> F64:
+        """(6, 6) marginal covariance of pose i (computed on first use; NaN if singular)."""
+        if np.isfinite(self.pose_cov[i]).all():
+            return self.pose_cov[i]
+        m = self._marginals()
+        if m is None:
+            return np.full((6, 6), np.nan)
+        self.pose_cov[i] = np.asarray(m.marginalCovariance(X(int(i))), dtype=float)
+        return self.pose_cov[i]
+
+    def joint_marginal(self, i: int, j: int) -> F64:
+        """(12, 12) joint marginal covariance of poses i and j (order X(i), X(j))."""
+        key = (int(i), int(j))
+        if key not in self.joint_cov:
+            m = self._marginals()
+            if m is None:
+                return np.full((12, 12), np.nan)
+            kv = gtsam.KeyVector([X(key[0]), X(key[1])])
+            self.joint_cov[key] = np.asarray(m.jointMarginalCovariance(kv).fullMatrix(), dtype=float)
+        return self.joint_cov[key]
+
+
+def relative_pose_sigmas(joint_cov: ArrayLike, wTc_ref: ArrayLike, wTc_other: ArrayLike
+                         ) -> tuple[float, float]:
+    """1-σ of a pair's relative pose where it matters for stereo depth, from the (12, 12)
+    joint marginal (GTSAM order: ω_ref, v_ref, ω_other, v_other; body frames).
+
+    Returns (σ_b, σ_θ): σ_b (m) of the baseline length (the camera centres' difference
+    along the baseline — it scales every depth, δz/z = δb/b) and σ_θ (rad) of the relative
+    rotation about the axis perpendicular to the baseline and the reference optical axis
+    (it shifts every disparity by f·δθ)."""
+    C = np.asarray(joint_cov, dtype=float)
+    A, B = np.asarray(wTc_ref, dtype=float), np.asarray(wTc_other, dtype=float)
+    Ra, Rb = A[:3, :3], B[:3, :3]
+    u = B[:3, 3] - A[:3, 3]
+    u /= np.linalg.norm(u)
+    J_c = np.zeros((3, 12))
+    J_c[:, 3:6], J_c[:, 9:12] = -Ra, Rb  # δc = R·δv for GTSAM's Pose3 retraction
+    J_w = np.zeros((3, 12))
+    J_w[:, 0:3], J_w[:, 6:9] = -Ra, Rb  # world-frame rotation perturbations
+    a = np.cross(Ra[:, 2], u)
+    na = np.linalg.norm(a)
+    a = a / na if na > 1e-9 else Ra[:, 1]
+    s_b = float(np.sqrt(max(u @ (J_c @ C @ J_c.T) @ u, 0.0)))
+    s_t = float(np.sqrt(max(a @ (J_w @ C @ J_w.T) @ a, 0.0)))
+    return s_b, s_t
 
 
 def _as_camera_list(cameras: Camera | list[Camera], n: int) -> list[Camera]:
@@ -154,12 +216,18 @@ def triangulate_tracks(
     min_track_length: int = 2,
     min_angle_deg: float = 0.5,
     n_tracks: int | None = None,
+    method: str = "two_view",
 ) -> tuple[F64, NDArray[np.bool_]]:
-    """Triangulate every track from the given poses (GTSAM DLT, ``triangulatePoint3``).
+    """Triangulate every track from the given poses.
+
+    method "two_view": linear triangulation (cv2.triangulatePoints, batched per frame pair)
+    from the two observations of the track whose frames are farthest apart — a starting
+    point for the bundle adjustment, fast for thousands of tracks. "gtsam": the DLT over
+    all observations (gtsam.triangulatePoint3), one call per track.
 
     Returns points (J, 3) world (NaN where not triangulated) and a (J,) valid mask: the
-    track has ≥ ``min_track_length`` observations, a ray angle ≥ ``min_angle_deg`` and lies
-    in front of every camera that sees it.
+    track has ≥ ``min_track_length`` observations in two or more frames, a ray angle
+    ≥ ``min_angle_deg`` and lies in front of every camera that sees it.
     """
     cams = _as_camera_list(cameras, len(wTcs))
     J = tracks.n_tracks if n_tracks is None else n_tracks
@@ -168,36 +236,53 @@ def triangulate_tracks(
     if not len(tracks):
         return pts, ok
     uv = undistorted_uv(cams, tracks)
-    gcams = [gtsam.PinholeCameraCal3_S2(gtsam.Pose3(np.asarray(T, dtype=float)), _cal(c))
-             for T, c in zip(wTcs, cams, strict=True)]
-    centres = np.array([np.asarray(T, dtype=float)[:3, 3] for T in wTcs])
-    cos_min = np.cos(np.radians(min_angle_deg))
-    for j, rows in enumerate(tracks.by_track()):
-        if len(rows) < min_track_length:
-            continue
-        fr = tracks.frame_idx[rows]
-        if np.unique(fr).size < 2:
-            continue
-        cset = gtsam.CameraSetCal3_S2([gcams[int(i)] for i in fr])
-        meas = [uv[r].reshape(2, 1) for r in rows]
-        try:
-            p = np.asarray(gtsam.triangulatePoint3(cset, meas, 1e-9, False)).reshape(3)
-        except RuntimeError:
-            continue
-        if not np.isfinite(p).all():
-            continue
-        rays = p - centres[fr]
-        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-        # the widest pair of rays decides how well depth is constrained
-        if float((rays @ rays.T).min()) > cos_min:
-            continue
-        front = all(
-            (np.asarray(wTcs[int(i)])[:3, :3].T @ (p - centres[int(i)]))[2] > 0 for i in fr
-        )
-        if not front:
-            continue
-        pts[j] = p
-        ok[j] = True
+    T = [np.asarray(x, dtype=float) for x in wTcs]
+    centres = np.array([x[:3, 3] for x in T])
+    lengths = tracks.track_lengths(J)
+    # first and last observing frame of each track (by frame index)
+    order = np.lexsort((tracks.frame_idx, tracks.track_idx))
+    tr_s, fr_s = tracks.track_idx[order], tracks.frame_idx[order]
+    first = np.full(J, -1)
+    last = np.full(J, -1)
+    r_first = np.full(J, -1)
+    r_last = np.full(J, -1)
+    first[tr_s[::-1]], r_first[tr_s[::-1]] = fr_s[::-1], order[::-1]
+    last[tr_s], r_last[tr_s] = fr_s, order
+    cand = np.flatnonzero((lengths >= min_track_length) & (first >= 0) & (first != last))
+    if method == "gtsam":
+        rows_by_track = tracks.by_track()
+        gcams = [gtsam.PinholeCameraCal3_S2(gtsam.Pose3(x), _cal(c)) for x, c in zip(T, cams, strict=True)]
+        for j in cand:
+            rows = rows_by_track[j]
+            cset = gtsam.CameraSetCal3_S2([gcams[int(i)] for i in tracks.frame_idx[rows]])
+            try:
+                p = np.asarray(gtsam.triangulatePoint3(
+                    cset, [uv[r].reshape(2, 1) for r in rows], 1e-9, False)).reshape(3)
+            except RuntimeError:
+                continue
+            pts[j] = p
+    else:
+        P = [c.K @ inverse(x)[:3, :] for x, c in zip(T, cams, strict=True)]
+        pair_key = first[cand] * (len(T) + 1) + last[cand]
+        for key in np.unique(pair_key):
+            sel = cand[pair_key == key]
+            a, b = int(first[sel[0]]), int(last[sel[0]])
+            X = cv2.triangulatePoints(P[a], P[b], uv[r_first[sel]].T.copy(), uv[r_last[sel]].T.copy())
+            with np.errstate(divide="ignore", invalid="ignore"):
+                pts[sel] = (X[:3] / X[3]).T
+    fin = np.isfinite(pts).all(axis=1)
+    # ray angle between the two farthest-apart views, and cheirality in every view
+    j = np.flatnonzero(fin)
+    ra = pts[j] - centres[first[j]]
+    rb = pts[j] - centres[last[j]]
+    cosang = np.einsum("ij,ij->i", ra, rb) / (np.linalg.norm(ra, axis=1) * np.linalg.norm(rb, axis=1))
+    good = np.zeros(J, dtype=bool)
+    good[j] = cosang <= np.cos(np.radians(min_angle_deg))
+    depth = np.einsum("ij,ij->i", pts[tracks.track_idx] - centres[tracks.frame_idx],
+                      np.array([x[:3, 2] for x in T])[tracks.frame_idx])
+    behind = np.bincount(tracks.track_idx, weights=(~(depth > 0)).astype(float), minlength=J) > 0
+    ok = fin & good & ~behind
+    pts[~ok] = np.nan
     return pts, ok
 
 
@@ -226,6 +311,8 @@ def bundle_adjust(
     tracks: Tracks,
     points_init: ArrayLike | None,
     cfg: BAConfig | None = None,
+    wTc_init: list[F64] | None = None,
+    joint_pairs: list[tuple[int, int]] | None = None,
 ) -> BAResult:
     """Refine poses and points by a GTSAM bundle adjustment with pose priors.
 
@@ -235,6 +322,10 @@ def bundle_adjust(
     ``points_init`` if larger.
     points_init: (J, 3) world initial points, NaN rows (or None for all) are triangulated
     from the prior poses.
+    wTc_init: optional initial poses (default: the priors' poses), e.g. a warm start from
+    an earlier solve; tracks are triangulated from these.
+    joint_pairs: frame pairs (i, j) whose joint marginal covariance (12, 12) (order X(i),
+    X(j)) is wanted in ``BAResult.joint_cov``.
     Returns a :class:`BAResult`. Frames without observations keep their prior (with the
     prior covariance as marginal).
     """
@@ -257,7 +348,9 @@ def bundle_adjust(
     else:
         pts = np.full((J, 3), np.nan)
 
-    wTc0 = [p.wTc for p in priors]
+    if wTc_init is not None and len(wTc_init) != n:
+        raise ValueError(f"bundle_adjust: {len(wTc_init)} initial poses for {n} priors")
+    wTc0 = [p.wTc for p in priors] if wTc_init is None else [np.asarray(T, float) for T in wTc_init]
     uv = undistorted_uv(cams, tracks)
     lengths = tracks.track_lengths(J)
     need = ~np.isfinite(pts).all(axis=1)
@@ -271,9 +364,9 @@ def bundle_adjust(
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for i, pr in enumerate(priors):
-        T = gtsam.Pose3(pr.wTc)
-        graph.add(gtsam.PriorFactorPose3(X(i), T, gtsam.noiseModel.Gaussian.Covariance(pr.covariance())))
-        values.insert(X(i), T)
+        cov = gtsam.noiseModel.Gaussian.Covariance(pr.covariance())
+        graph.add(gtsam.PriorFactorPose3(X(i), gtsam.Pose3(pr.wTc), cov))
+        values.insert(X(i), gtsam.Pose3(wTc0[i]))
     base = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma_px)
     noise = gtsam.noiseModel.Robust.Create(
         gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k_px / cfg.pixel_sigma_px), base)
@@ -310,20 +403,19 @@ def bundle_adjust(
     keep = valid[sub.track_idx]
 
     pose_cov = [np.full((6, 6), np.nan) for _ in range(n)]
-    if cfg.compute_covariance:
-        try:
-            marg = gtsam.Marginals(graph, result)
-            pose_cov = [np.asarray(marg.marginalCovariance(X(i)), dtype=float) for i in range(n)]
-        except RuntimeError as e:  # indeterminate system: report NaN rather than fail
-            log.warning("bundle_adjust: marginal covariances not computable: %s", e)
-
     res = BAResult(
         wTc=wTc, pose_cov=pose_cov, points=out_pts, point_valid=valid,
         reproj_rmse_px=_rmse(err[keep]), initial_error=initial_error, final_error=final_error,
         reproj_rmse_initial_px=_rmse(err0[keep]), iterations=int(optimizer.iterations()),
         n_observations=int(obs.size), n_points_in_graph=int(in_graph.sum()),
-        seconds=time.perf_counter() - t0,
+        _graph=graph, _values=result,
     )
+    if cfg.compute_covariance:
+        for i in range(n):
+            res.marginal(i)
+    for i, j in joint_pairs or []:
+        res.joint_marginal(i, j)
+    res.seconds = time.perf_counter() - t0
     log.debug("BA: %d frames, %d points, %d obs, %d it, error %.4g -> %.4g, rmse %.3f px",
               n, res.n_points_in_graph, res.n_observations, res.iterations, initial_error,
               final_error, res.reproj_rmse_px)

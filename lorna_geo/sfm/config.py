@@ -88,20 +88,35 @@ class DenseConfig:
 class KeyframeConfig:
     """Keyframe buffer and pair selection.
 
-    buffer_size: keyframes kept (N of DESIGN §5). A new keyframe is made when the share of
-    the latest keyframe's features still tracked drops below min_retention, or the image
-    overlap below min_overlap. A dense pair needs baseline/depth in
-    [min_baseline_ratio, max_baseline_ratio] and overlap ≥ pair_min_overlap.
+    buffer_size: keyframes kept (N of DESIGN §5). A frame becomes a keyframe when its
+    baseline/depth to the latest keyframe reaches keyframe_ratio, or the share of that
+    keyframe's features still tracked drops below min_retention, or the image overlap
+    below min_overlap. A dense pair needs baseline/depth in [min_baseline_ratio,
+    max_baseline_ratio] and overlap ≥ pair_min_overlap; among those the ratio closest to
+    pair_target_ratio wins. max_ba_tracks: tracks per sliding-window solve (the longest).
+    prior_sigma_*: 1-σ of the input pose priors (the dataset
+    carries no covariance): position (isotropic), tilt (roll/pitch about the world's
+    horizontal axes — a gravity-aligned IMU knows these well) and yaw (about world up).
     """
 
     buffer_size: int = 6
-    min_retention: float = 0.6
-    min_overlap: float = 0.7
+    keyframe_ratio: float = 0.1
+    min_retention: float = 0.5
+    min_overlap: float = 0.6
     pair_min_overlap: float = 0.5
     min_baseline_ratio: float = 0.03
-    max_baseline_ratio: float = 0.4
+    max_baseline_ratio: float = 0.5
+    pair_target_ratio: float = 0.25
+    max_ba_tracks: int = 400
     prior_sigma_pos_m: float = 0.5
-    prior_sigma_rot_deg: float = 1.0
+    prior_sigma_tilt_deg: float = 0.3
+    prior_sigma_yaw_deg: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.buffer_size < 1:
+            raise ValueError(f"keyframes.buffer_size must be >= 1, got {self.buffer_size}")
+        if not 0 < self.min_baseline_ratio < self.max_baseline_ratio:
+            raise ValueError("keyframes: need 0 < min_baseline_ratio < max_baseline_ratio")
 
 
 @dataclass(frozen=True)

@@ -41,7 +41,8 @@ class DenseResult:
     ref: 0 if the first image of the call was the reference (left) view, 1 otherwise.
     points_cam: (N, 3) the same points in the reference camera frame (OpenCV optical,
     unrectified), for evaluation against a depth image of that camera.
-    depth: (N,) depth along the rectified optical axis (m); sigma_z: (N,) m.
+    depth: (N,) depth along the rectified optical axis (m); sigma_z: (N,) m, the cloud's
+    sigma; sigma_z_disparity: (N,) m, eq. 5.3 alone (disparity error only).
     baseline_m, focal_px: b and f of the rectified pair (f in processed pixels).
     disparity: rectified disparity image (px, NaN invalid), rows along the baseline.
     n_candidates: pixels SGBM was asked about (inside the search band).
@@ -52,6 +53,7 @@ class DenseResult:
     points_cam: F64
     depth: F64
     sigma_z: F64
+    sigma_z_disparity: F64
     baseline_m: float
     focal_px: float
     disparity: NDArray[np.float32]
@@ -81,6 +83,16 @@ def _matcher(cfg: DenseConfig, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
     )
 
 
+def _rotate(R: F64, p: F64, t: F64 | None = None) -> F64:
+    """R·p (+ t) for points (N, 3) via cv2.transform (one pass; a BLAS call on a thin
+    (N, 3) matrix is slow when other processes hold the cores)."""
+    m = np.zeros((3, 4))
+    m[:, :3] = R
+    if t is not None:
+        m[:, 3] = t
+    return cv2.transform(np.ascontiguousarray(p, dtype=np.float64).reshape(-1, 1, 3), m).reshape(-1, 3)
+
+
 def relative_baseline(wTc_a: ArrayLike, wTc_b: ArrayLike) -> F64:
     """Position (3,) of camera b in camera a's frame (m)."""
     return (inverse(wTc_a) @ np.asarray(wTc_b, dtype=float))[:3, 3]
@@ -96,6 +108,7 @@ def dense_pair(
     cfg: DenseConfig | None = None,
     depth_range_m: tuple[float, float] | None = None,
     timestamp: float | None = None,
+    pose_sigmas: tuple[float, float] | None = None,
 ) -> DenseResult:
     """Dense depth of a calibrated pair with known poses → world cloud.
 
@@ -105,6 +118,10 @@ def dense_pair(
     depth_range_m: (z_min, z_max) expected depths; sets the SGBM search band (else
     [0, cfg.num_disparities) px). Raises :class:`DegeneratePairError` when the pair has no
     lateral baseline.
+    pose_sigmas: (σ_b m, σ_θ rad) of the pair's relative pose (see
+    :func:`lorna_geo.sfm.ba.relative_pose_sigmas`). Without them σ_z is eq. 5.3 alone
+    (a calibrated rig); with them σ_z² = (z²/(f·b))²·(σ_d² + (f·σ_θ)²) + (z·σ_b/b)², since
+    a baseline error scales depth and a rotation error shifts disparity.
     """
     t0 = time.perf_counter()
     cfg = cfg or DenseConfig()
@@ -201,15 +218,21 @@ def dense_pair(
     if cfg.max_points and z.size > cfg.max_points:
         sel = np.linspace(0, z.size - 1, cfg.max_points).astype(np.int64)
         p_rect, z, grey = p_rect[sel], z[sel], grey[sel]
-    p_cam = p_rect @ R1  # R1 maps unrectified → rectified, so R1ᵀ back
+    p_cam = _rotate(R1.T, p_rect)  # R1 maps unrectified → rectified, so R1ᵀ back
     wTc_ref = poses[0]
-    p_w = p_cam @ wTc_ref[:3, :3].T + wTc_ref[:3, 3]
-    sigma_z = z * z / (f * b) * cfg.sigma_d_px
-    cloud, _ = PointCloud.from_arrays(
-        p_w, sigma_z, z / f, np.repeat(grey[:, None], 3, axis=1), baseline_m=b,
-        timestamp=timestamp)
+    p_w = _rotate(wTc_ref[:3, :3], p_cam, wTc_ref[:3, 3])
+    sigma_zd = z * z / (f * b) * cfg.sigma_d_px
+    if pose_sigmas is not None:
+        s_b, s_t = pose_sigmas
+        sigma_z = np.sqrt((z * z / (f * b)) ** 2 * (cfg.sigma_d_px**2 + (f * s_t) ** 2)
+                          + (z * s_b / b) ** 2)
+    else:
+        sigma_z = sigma_zd
+    # every point is finite with z > 0, so sigma and footprint are positive: no filtering
+    cloud = PointCloud(p_w, sigma_z, z / f, np.repeat(grey[:, None], 3, axis=1), baseline_m=b,
+                       timestamp=timestamp)
     res = DenseResult(cloud=cloud, ref=1 if swap else 0, points_cam=p_cam, depth=z,
-                      sigma_z=sigma_z, baseline_m=b, focal_px=f, disparity=disp,
+                      sigma_z=sigma_z, sigma_z_disparity=sigma_zd, baseline_m=b, focal_px=f, disparity=disp,
                       n_candidates=n_cand, seconds=time.perf_counter() - t0)
     log.debug("dense: b=%.3f m f=%.1f px, disparities [%d, %d), %d points, %.3f s", b, f,
               min_disp, min_disp + num, len(cloud), res.seconds)

@@ -111,3 +111,29 @@ def test_bad_input() -> None:
         Tracks.from_arrays([0], [0], [[np.nan, 1.0]])
     with pytest.raises(ValueError, match="huber"):
         BAConfig(huber_k_px=0.0)
+
+
+def test_gtsam_and_two_view_triangulation_agree() -> None:
+    rng = np.random.default_rng(6)
+    pts, wTcs, cams = orbit_scene(rng, n=5)
+    tr = observe(pts, wTcs, cams, rng, noise_px=0.3)
+    a, oka = triangulate_tracks(cams, wTcs, tr, method="two_view")
+    b, okb = triangulate_tracks(cams, wTcs, tr, method="gtsam")
+    both = oka & okb
+    assert both.mean() > 0.9
+    assert np.median(np.linalg.norm(a[both] - pts[both], axis=1)) < 0.05
+    assert np.median(np.linalg.norm(b[both] - pts[both], axis=1)) < 0.05
+
+
+def test_lazy_marginals_match_eager() -> None:
+    rng = np.random.default_rng(8)
+    pts, wTcs, cams = orbit_scene(rng, n=4)
+    tr = observe(pts, wTcs, cams, rng, noise_px=0.5)
+    pri = perturbed_priors(wTcs, rng, sigma_pos=0.2, sigma_rot_deg=0.5)
+    eager = bundle_adjust(cams, pri, tr, None, BAConfig(compute_covariance=True))
+    lazy = bundle_adjust(cams, pri, tr, None, BAConfig(compute_covariance=False))
+    assert np.isnan(lazy.pose_cov[2]).all()
+    assert np.allclose(lazy.marginal(2), eager.pose_cov[2], rtol=1e-6, atol=1e-12)
+    J = lazy.joint_marginal(1, 2)
+    assert J.shape == (12, 12)
+    assert np.allclose(J[:6, :6], eager.pose_cov[1], rtol=1e-6, atol=1e-12)

@@ -1,0 +1,65 @@
+"""OpenCV features for the keyframe buffer: Shi–Tomasi corners (cv2.goodFeaturesToTrack)
+tracked frame to frame by pyramidal Lucas–Kanade (cv2.calcOpticalFlowPyrLK) with a
+forward–backward consistency check."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from lorna_geo.sfm.config import FeatureConfig
+
+F32 = NDArray[np.float32]
+
+
+def to_grey(img: ArrayLike) -> NDArray[np.uint8]:
+    """(H, W) uint8 grey from grey or RGB input (uint8 or float in [0, 1])."""
+    a = np.asarray(img)
+    if a.ndim == 3:
+        a = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY if a.shape[2] == 3 else cv2.COLOR_RGBA2GRAY)
+    if a.dtype != np.uint8:
+        scale = 255.0 if a.dtype.kind == "f" and float(np.nanmax(a, initial=0.0)) <= 1.0 else 1.0
+        a = np.clip(np.nan_to_num(a * scale), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(a)
+
+
+def detect(img: NDArray[np.uint8], cfg: FeatureConfig, n_max: int | None = None,
+           avoid: ArrayLike | None = None) -> F32:
+    """Corners (N, 2) float32 px. ``avoid``: (K, 2) existing features — no new corner
+    within cfg.min_distance_px of them (keeps the buffer evenly spread)."""
+    n = cfg.max_features if n_max is None else n_max
+    if n <= 0:
+        return np.zeros((0, 2), np.float32)
+    mask = None
+    if avoid is not None and len(np.asarray(avoid)):
+        mask = np.full(img.shape[:2], 255, np.uint8)
+        r = max(1, round(cfg.min_distance_px))
+        for x, y in np.asarray(avoid, dtype=np.float32).reshape(-1, 2):
+            cv2.circle(mask, (round(float(x)), round(float(y))), r, 0, -1)
+    pts = cv2.goodFeaturesToTrack(img, maxCorners=int(n), qualityLevel=cfg.quality_level,
+                                  minDistance=cfg.min_distance_px, mask=mask,
+                                  blockSize=cfg.block_size)
+    if pts is None:
+        return np.zeros((0, 2), np.float32)
+    return pts.reshape(-1, 2).astype(np.float32)
+
+
+def track(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: ArrayLike,
+          cfg: FeatureConfig) -> tuple[F32, NDArray[np.bool_]]:
+    """Track ``pts`` (N, 2) from ``prev`` to ``cur``. Returns new positions (N, 2) and a
+    (N,) mask of tracks that converged both ways within cfg.fb_max_px and stay inside
+    the image."""
+    p0 = np.asarray(pts, dtype=np.float32).reshape(-1, 1, 2)
+    if p0.shape[0] == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    lk = dict(winSize=(cfg.lk_window_px, cfg.lk_window_px), maxLevel=cfg.lk_levels,
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **lk)
+    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, **lk)
+    fb = np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
+    p1 = p1.reshape(-1, 2)
+    h, w = cur.shape[:2]
+    ok = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb <= cfg.fb_max_px) \
+        & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1)
+    return p1, ok

@@ -1,0 +1,430 @@
+"""Keyframe structure from motion (DESIGN §5): the library behind ``lorna-geo reconstruct``.
+
+Every frame: features are tracked from the previous frame (Lucas–Kanade); a GTSAM bundle
+adjustment over the keyframe buffer and the new frame refines the poses, with priors from
+the input poses. The frame becomes a keyframe when the baseline/depth to the last keyframe
+reaches ``keyframes.keyframe_ratio``, or the share of its features still tracked
+(retention) or the image overlap falls below the configured minimum. A new keyframe is
+paired with the buffered keyframe whose overlap is enough and whose baseline/depth ratio is
+in the band (closest to ``keyframes.pair_target_ratio``), and the pair gives a dense cloud
+(rectification from the refined relative pose, SGBM) with σ_z from eq. 5.3 plus the BA
+uncertainty of the relative pose.
+
+Degenerate input never stops the pipeline: a frame with too few features is skipped and
+counted; without lateral motion (hover) no pair qualifies and the result says why.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from lorna_geo.core.camera import Camera
+from lorna_geo.core.pointcloud import PointCloud
+from lorna_geo.core.poses import inverse
+from lorna_geo.core.progress import ProgressFn, null_progress
+from lorna_geo.sfm import features
+from lorna_geo.sfm.ba import BAResult, PosePrior, bundle_adjust, project_points, relative_pose_sigmas
+from lorna_geo.sfm.config import SfmConfig
+from lorna_geo.sfm.dense import DegeneratePairError, DenseResult, dense_pair
+from lorna_geo.sfm.tracks import Tracks
+
+log = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(eq=False)
+class FrameResult:
+    """What :meth:`KeyframeSfM.add_frame` did with one frame.
+
+    cloud: world cloud of the dense pair made at this frame, or None (``reason`` says why).
+    wTc: refined pose (the prior when the frame was skipped); pose_cov: its (6, 6) marginal
+    covariance (GTSAM order) or None. pair_index: frame index of the keyframe paired with.
+    seconds: wall time per step ("track", "ba", "dense", "total").
+    """
+
+    index: int
+    timestamp: float
+    wTc_prior: F64
+    wTc: F64
+    cloud: PointCloud | None = None
+    reason: str = ""
+    skipped: bool = False
+    is_keyframe: bool = False
+    pose_cov: F64 | None = None
+    n_tracked: int = 0
+    pair_index: int | None = None
+    baseline_ratio: float = float("nan")
+    ba: BAResult | None = None
+    dense: DenseResult | None = None
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(eq=False)
+class _Keyframe:
+    index: int
+    timestamp: float
+    image: NDArray[np.uint8]
+    prior: F64
+    wTc: F64
+    ids: NDArray[np.int64]
+    uv: NDArray[np.float32]
+
+
+@dataclass(frozen=True)
+class PairPlan:
+    """A dense pair chosen while tracking: keyframe ``index`` with keyframe ``pair_index``,
+    expected depth range (m)."""
+
+    index: int
+    pair_index: int
+    timestamp: float
+    depth_range_m: tuple[float, float]
+
+
+@dataclass(eq=False)
+class GlobalResult:
+    """:meth:`KeyframeSfM.finalize`: a bundle adjustment over every keyframe of the run.
+
+    wTc: refined pose per keyframe index; clouds: (keyframe index, DenseResult) of the
+    pairs made with these poses; ba: the solve (None with fewer than two keyframes)."""
+
+    wTc: dict[int, F64]
+    ba: BAResult | None
+    clouds: list[tuple[int, DenseResult]] = field(default_factory=list)
+    reasons: list[str] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class SfmStats:
+    """Counts over a run of :class:`KeyframeSfM`."""
+
+    n_frames: int = 0
+    n_skipped: int = 0
+    n_keyframes: int = 0
+    n_clouds: int = 0
+    n_points: int = 0
+    n_restarts: int = 0
+    reasons: collections.Counter = field(default_factory=collections.Counter)
+    seconds: dict[str, float] = field(default_factory=lambda: collections.defaultdict(float))
+
+
+class KeyframeSfM:
+    """Incremental keyframe SfM for one monocular camera.
+
+    ``add_frame(image, wTc_prior, timestamp)`` → :class:`FrameResult`. Keyframe poses are
+    re-refined every frame while in the buffer; :attr:`keyframe_poses` holds the latest
+    estimate of every keyframe ever made and :attr:`pair_poses` the latest joint estimate
+    of each pair of consecutive keyframes (for relative-error evaluation).
+    """
+
+    def __init__(self, camera: Camera, cfg: SfmConfig | None = None, dense_online: bool = True,
+                 keep_history: bool = True) -> None:
+        self.camera = camera
+        self.cfg = cfg or SfmConfig()
+        kc = self.cfg.keyframes
+        t, y = np.radians(kc.prior_sigma_tilt_deg), np.radians(kc.prior_sigma_yaw_deg)
+        self._rot_cov_world = np.diag([t * t, t * t, y * y])
+        self._sig_pos = np.full(3, kc.prior_sigma_pos_m)
+        self.dense_online = dense_online
+        # per-frame solves skip the marginals; keyframes ask for the ones they need
+        self._ba_cfg = dataclasses.replace(self.cfg.ba, compute_covariance=False)
+        self.keep_history = keep_history
+        self.history: list[_Keyframe] = []
+        self.pair_plans: list[PairPlan] = []
+        self.keyframes: collections.deque[_Keyframe] = collections.deque(maxlen=kc.buffer_size)
+        self.stats = SfmStats()
+        self.keyframe_poses: dict[int, F64] = {}
+        self.keyframe_priors: dict[int, F64] = {}
+        self.pair_poses: dict[tuple[int, int], tuple[F64, F64]] = {}
+        self._points: dict[int, F64] = {}
+        self._prev: NDArray[np.uint8] | None = None
+        self._prev_uv = np.zeros((0, 2), np.float32)
+        self._prev_ids = np.zeros(0, np.int64)
+        self._next_id = 0
+        self._last_wTc: F64 | None = None
+        self._last_prior: F64 | None = None
+        self._index = -1
+
+    # ------------------------------------------------------------------------------------
+    def add_frame(self, image: ArrayLike, wTc_prior: ArrayLike, timestamp: float = 0.0) -> FrameResult:
+        """Process one frame: image (H, W) grey or RGB of ``camera``; wTc_prior (4, 4)."""
+        t0 = time.perf_counter()
+        self._index += 1
+        self.stats.n_frames += 1
+        prior = np.asarray(wTc_prior, dtype=float)
+        if prior.shape != (4, 4) or not np.isfinite(prior).all():
+            raise ValueError(f"frame {self._index}: wTc_prior must be a finite (4, 4) pose")
+        img = features.to_grey(image)
+        if img.shape != (self.camera.height, self.camera.width):
+            raise ValueError(f"frame {self._index}: image is {img.shape[1]}x{img.shape[0]}, the "
+                             f"camera is {self.camera.width}x{self.camera.height}")
+        res = FrameResult(self._index, float(timestamp), prior, prior)
+        fc = self.cfg.features
+        try:
+            if self._prev is None:
+                self._start(img, prior, res)
+                return res
+            ts = time.perf_counter()
+            uv, ok = features.track(self._prev, img, self._prev_uv, fc)
+            res.seconds["track"] = time.perf_counter() - ts
+            uv, ids = uv[ok], self._prev_ids[ok]
+            res.n_tracked = int(ids.size)
+            if ids.size < fc.min_features:
+                n_det = len(features.detect(img, fc, n_max=fc.min_features))
+                if n_det < fc.min_features:
+                    return self._skip(res, f"too few features ({n_det} < {fc.min_features})")
+                # a textured frame that could not be tracked: start a new segment
+                self.stats.n_restarts += 1
+                self.keyframes.clear()
+                self._start(img, prior, res, why=f"tracking lost ({ids.size} tracked), restarted")
+                return res
+            self._step(img, prior, uv, ids, res)
+            return res
+        finally:
+            res.seconds["total"] = time.perf_counter() - t0
+            for k, v in res.seconds.items():
+                self.stats.seconds[k] += v
+            if res.reason:
+                self.stats.reasons[res.reason.split(" (")[0].split(":")[0]] += 1
+
+    # ------------------------------------------------------------------------------------
+    def _skip(self, res: FrameResult, why: str) -> FrameResult:
+        res.skipped, res.reason = True, why
+        self.stats.n_skipped += 1
+        log.info("frame %d skipped: %s", res.index, why)
+        return res
+
+    def _start(self, img: NDArray[np.uint8], prior: F64, res: FrameResult,
+               why: str = "first keyframe: no pair yet") -> None:
+        fc = self.cfg.features
+        pts = features.detect(img, fc)
+        if len(pts) < fc.min_features:
+            self._skip(res, f"too few features ({len(pts)} < {fc.min_features})")
+            return
+        ids = np.arange(self._next_id, self._next_id + len(pts), dtype=np.int64)
+        self._next_id += len(pts)
+        kf = _Keyframe(res.index, res.timestamp, img, prior, prior, ids, pts)
+        self._add_keyframe(kf)
+        self._prev, self._prev_uv, self._prev_ids = img, pts, ids
+        self._last_wTc, self._last_prior = prior, prior
+        res.is_keyframe, res.reason, res.n_tracked = True, why, len(pts)
+
+    def _add_keyframe(self, kf: _Keyframe) -> None:
+        self.keyframes.append(kf)
+        if self.keep_history:
+            self.history.append(kf)
+        live = set(np.concatenate([k.ids for k in self.keyframes]).tolist())
+        self._points = {t: p for t, p in self._points.items() if t in live}
+        self.stats.n_keyframes += 1
+        self.keyframe_poses[kf.index] = kf.wTc
+        self.keyframe_priors[kf.index] = kf.prior
+
+    def _prior(self, T: F64) -> PosePrior:
+        # rotation covariance given about world axes (tilt, tilt, yaw), moved to the body
+        # frame of GTSAM's Pose3 tangent: ω_world = R·ω_body
+        R = T[:3, :3]
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = R.T @ self._rot_cov_world @ R
+        cov[3:, 3:] = np.diag(self._sig_pos**2)
+        sr = np.sqrt(np.clip(np.diag(cov[:3, :3]), 1e-12, None))
+        return PosePrior(T, sr, self._sig_pos, cov=cov)
+
+    def _step(self, img: NDArray[np.uint8], prior: F64, uv: NDArray[np.float32],
+              ids: NDArray[np.int64], res: FrameResult) -> None:
+        cfg, kc = self.cfg, self.cfg.keyframes
+        kfs = list(self.keyframes)
+        nk = len(kfs)
+        # --- bundle adjustment over the buffer + the new frame ---------------------------
+        ts = time.perf_counter()
+        obs_f = [np.full(k.ids.size, i) for i, k in enumerate(kfs)] + [np.full(ids.size, nk)]
+        obs_id = np.concatenate([k.ids for k in kfs] + [ids])
+        obs_uv = np.concatenate([k.uv for k in kfs] + [uv]).astype(float)
+        uniq, tidx, counts = np.unique(obs_id, return_inverse=True, return_counts=True)
+        usable = counts >= 2
+        if usable.sum() > kc.max_ba_tracks:
+            # the longest tracks, those seen by the new frame first: they tie the most
+            # frames together and fix the new pose; the rest adds time, not accuracy
+            score = counts + 1000 * np.isin(uniq, ids)
+            order = np.argsort(-score, kind="stable")
+            usable = np.zeros_like(usable)
+            usable[order[: kc.max_ba_tracks]] = True
+        keep = usable[tidx]
+        uniq_kept, tidx = np.unique(obs_id[keep], return_inverse=True)
+        tracks = Tracks(np.concatenate(obs_f)[keep], tidx, obs_uv[keep])
+        # warm start: the new frame moves from the last refined pose by the prior's motion
+        guess = self._last_wTc @ inverse(self._last_prior) @ prior
+        init = [k.wTc for k in kfs] + [guess]
+        pts0 = np.array([self._points.get(int(t), (np.nan,) * 3) for t in uniq_kept]).reshape(-1, 3)
+        ba = bundle_adjust(self.camera, [self._prior(k.prior) for k in kfs] + [self._prior(prior)],
+                           tracks, pts0, self._ba_cfg, wTc_init=init)
+        res.seconds["ba"] = time.perf_counter() - ts
+        res.ba = ba
+        for k, T in zip(kfs, ba.wTc[:nk], strict=True):
+            k.wTc = T
+            self.keyframe_poses[k.index] = T
+        for a, b in zip(kfs[:-1], kfs[1:], strict=True):
+            self.pair_poses[(a.index, b.index)] = (a.wTc, b.wTc)
+        for t, p, v in zip(uniq_kept, ba.points, ba.point_valid, strict=True):
+            if v:
+                self._points[int(t)] = p
+            else:
+                self._points.pop(int(t), None)
+        wTc = ba.wTc[nk]
+        res.wTc = wTc
+        self._last_wTc, self._last_prior = wTc, prior
+        self._prev, self._prev_uv, self._prev_ids = img, uv, ids
+
+        # --- scene depth and the geometry of every buffered keyframe to the new frame ---
+        vis = np.isin(uniq_kept, ids) & ba.point_valid
+        if vis.sum() < 8:
+            res.reason = ("no triangulated structure: no lateral motion (hover?)"
+                          f" ({int(vis.sum())} points)")
+            return
+        p_new = (ba.points[vis] - wTc[:3, 3]) @ wTc[:3, :3]
+        z_med = float(np.median(p_new[:, 2]))
+        z_lo, z_hi = np.percentile(p_new[:, 2], [1, 99])
+        geo = [self._geometry(k, wTc, ids, z_med) for k in kfs]
+        ratio_last, retention_last, overlap_last = geo[-1]
+        res.baseline_ratio = ratio_last
+        make_kf = (ratio_last >= kc.keyframe_ratio or retention_last < kc.min_retention
+                   or overlap_last < kc.min_overlap)
+        if not make_kf:
+            best = max(g[0] for g in geo)
+            if best < kc.min_baseline_ratio:
+                res.reason = (f"no lateral motion: largest baseline/depth {best:.3g} < "
+                              f"{kc.min_baseline_ratio} (hover?)")
+            else:
+                res.reason = "not a keyframe"
+            return
+        # --- dense pair for the new keyframe --------------------------------------------
+        cand = [(abs(np.log(g[0] / kc.pair_target_ratio)), i) for i, g in enumerate(geo)
+                if kc.min_baseline_ratio <= g[0] <= kc.max_baseline_ratio
+                and g[2] >= kc.pair_min_overlap]
+        new_kf = _Keyframe(res.index, res.timestamp, img, prior, wTc, ids.copy(), uv.copy())
+        res.is_keyframe = True
+        if not cand:
+            res.reason = ("no keyframe pair with baseline/depth in "
+                          f"[{kc.min_baseline_ratio}, {kc.max_baseline_ratio}] and overlap ≥ "
+                          f"{kc.pair_min_overlap}")
+            if max(g[0] for g in geo) < kc.min_baseline_ratio:
+                res.reason = (f"no lateral motion: largest baseline/depth "
+                              f"{max(g[0] for g in geo):.3g} < {kc.min_baseline_ratio} (hover?)")
+                res.is_keyframe = False
+        elif not self.dense_online:
+            _, i = min(cand)
+            res.pair_index = kfs[i].index
+            self.pair_plans.append(PairPlan(res.index, kfs[i].index, res.timestamp,
+                                            (0.8 * max(z_lo, 1e-3), 1.25 * z_hi)))
+            res.reason = "dense deferred to finalize"
+        else:
+            _, i = min(cand)
+            k = kfs[i]
+            res.pair_index = k.index
+            ts = time.perf_counter()
+            sig = None
+            C = ba.joint_marginal(nk, i)
+            if np.isfinite(C).all():
+                sig = relative_pose_sigmas(C, wTc, k.wTc)
+            try:
+                d = dense_pair(img, k.image, self.camera, self.camera, wTc, k.wTc, cfg.dense,
+                               depth_range_m=(0.8 * max(z_lo, 1e-3), 1.25 * z_hi),
+                               timestamp=res.timestamp, pose_sigmas=sig)
+            except DegeneratePairError as e:
+                res.reason = f"pair degenerate: {e}"
+            else:
+                res.dense, res.cloud = d, d.cloud
+                self.stats.n_clouds += 1
+                self.stats.n_points += len(d.cloud)
+                res.reason = ""
+            res.seconds["dense"] = time.perf_counter() - ts
+        if res.is_keyframe:
+            res.pose_cov = ba.marginal(nk)
+            self._replenish(new_kf)
+            self._add_keyframe(new_kf)
+
+    def _geometry(self, k: _Keyframe, wTc: F64, ids: NDArray[np.int64], z: float
+                  ) -> tuple[float, float, float]:
+        """(baseline/depth, feature retention, image overlap) of keyframe ``k`` to the new
+        frame at scene depth ``z``."""
+        c = self.camera
+        b = float(np.linalg.norm(wTc[:3, 3] - k.wTc[:3, 3]))
+        retention = float(np.isin(k.ids, ids).mean()) if k.ids.size else 0.0
+        gu, gv = np.meshgrid(np.linspace(0, c.width - 1, 8), np.linspace(0, c.height - 1, 6))
+        g = np.stack([gu.ravel(), gv.ravel()], axis=1)
+        p_w = c.backproject(g, np.full(len(g), z)) @ wTc[:3, :3].T + wTc[:3, 3]
+        uv, front = project_points(c, k.wTc, p_w)
+        inside = front & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= c.width - 1) \
+            & (uv[:, 1] <= c.height - 1)
+        return b / z, retention, float(inside.mean())
+
+    def _replenish(self, kf: _Keyframe) -> None:
+        """Top the tracked features of a new keyframe up to cfg.features.max_features."""
+        fc = self.cfg.features
+        n_new = fc.max_features - kf.ids.size
+        if n_new < fc.max_features // 10:
+            return
+        pts = features.detect(kf.image, fc, n_max=n_new, avoid=kf.uv)
+        if not len(pts):
+            return
+        new_ids = np.arange(self._next_id, self._next_id + len(pts), dtype=np.int64)
+        self._next_id += len(pts)
+        kf.ids = np.concatenate([kf.ids, new_ids])
+        kf.uv = np.concatenate([kf.uv, pts]).astype(np.float32)
+        self._prev_uv, self._prev_ids = kf.uv, kf.ids
+
+    # ------------------------------------------------------------------------------------
+    def finalize(self, dense: bool = True, progress: ProgressFn = null_progress) -> GlobalResult:
+        """Bundle-adjust every keyframe of the run together (needs ``keep_history``) and,
+        with ``dense``, make the dense cloud of every planned pair from those poses
+        (``dense_online=False``: tracking only plans them). The longer span pins the scale
+        and heading of the whole flight better than any one buffer."""
+        t0 = time.perf_counter()
+        kfs = self.history
+        out = GlobalResult({k.index: k.wTc for k in kfs}, None)
+        if len(kfs) < 2:
+            out.reasons.append(f"global BA needs two keyframes, have {len(kfs)}")
+            return out
+        pos = {k.index: i for i, k in enumerate(kfs)}
+        obs_f = np.concatenate([np.full(k.ids.size, i) for i, k in enumerate(kfs)])
+        obs_id = np.concatenate([k.ids for k in kfs])
+        obs_uv = np.concatenate([k.uv for k in kfs]).astype(float)
+        _, tidx, counts = np.unique(obs_id, return_inverse=True, return_counts=True)
+        keep = counts[tidx] >= 2
+        _, tidx = np.unique(obs_id[keep], return_inverse=True)
+        tracks = Tracks(obs_f[keep], tidx, obs_uv[keep])
+        plans = [p for p in self.pair_plans if p.index in pos and p.pair_index in pos]
+        pairs = [(pos[p.index], pos[p.pair_index]) for p in plans] if dense else []
+        ba = bundle_adjust(self.camera, [self._prior(k.prior) for k in kfs], tracks, None,
+                           self._ba_cfg, wTc_init=[k.wTc for k in kfs])
+        out.ba = ba
+        out.wTc = {k.index: T for k, T in zip(kfs, ba.wTc, strict=True)}
+        out.seconds["ba"] = time.perf_counter() - t0
+        if not dense:
+            return out
+        td = time.perf_counter()
+        for n, (p, (i, j)) in enumerate(zip(plans, pairs, strict=True)):
+            a, b = kfs[i], kfs[j]
+            C = ba.joint_marginal(i, j)
+            sig = relative_pose_sigmas(C, ba.wTc[i], ba.wTc[j]) if np.isfinite(C).all() else None
+            try:
+                d = dense_pair(a.image, b.image, self.camera, self.camera, ba.wTc[i], ba.wTc[j],
+                               self.cfg.dense, depth_range_m=p.depth_range_m,
+                               timestamp=p.timestamp, pose_sigmas=sig)
+            except DegeneratePairError as e:
+                out.reasons.append(f"keyframe {p.index}: pair degenerate: {e}")
+            else:
+                out.clouds.append((p.index, d))
+                self.stats.n_clouds += 1
+                self.stats.n_points += len(d.cloud)
+            progress(n + 1, len(plans), f"dense {p.index}-{p.pair_index}")
+        out.seconds["dense"] = time.perf_counter() - td
+        return out

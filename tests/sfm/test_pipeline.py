@@ -1,0 +1,118 @@
+"""Keyframe SfM on rendered flights (lorna_geo.sim), with drifting pose priors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lorna_geo.core.poses import nadir_wTc
+from lorna_geo.sfm.dense import depth_errors
+from lorna_geo.sfm.pipeline import KeyframeSfM
+from lorna_geo.sim.render import Renderer, default_camera
+from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
+from lorna_geo.sim.trajectory import cruise, drift_priors
+
+CAM = default_camera().scaled(0.5)  # 320×240, f = 250 px: fast and still textured
+ALT = 20.0
+N = 16
+
+
+@pytest.fixture(scope="module")
+def renderer() -> Renderer:
+    scn = load_scenario("jezero")
+    return make_renderer(scn, build_terrain(scn, seed=3, size_m=70.0))
+
+
+@pytest.fixture(scope="module")
+def flight(renderer: Renderer) -> dict:
+    rng = np.random.default_rng(11)
+    z0 = float(np.nanmedian(renderer.dem.height))
+    traj = cruise((-12.0, 0.0), 0.0, z0 + ALT, 3.0, N, 2.0)
+    true = [T for _, T in traj]
+    priors = drift_priors(true, rng, 0.5 / np.sqrt(N - 1), 1.0 / np.sqrt(N - 1))
+    renders = [renderer.render(CAM, T, rng) for T in true]
+    return {"t": [t for t, _ in traj], "true": true, "priors": priors, "renders": renders}
+
+
+def _disp_err(A: np.ndarray, B: np.ndarray, TA: np.ndarray, TB: np.ndarray) -> float:
+    return float(np.linalg.norm((B[:3, 3] - A[:3, 3]) - (TB[:3, 3] - TA[:3, 3])))
+
+
+def test_flight_ba_and_dense_accuracy(flight: dict, renderer: Renderer) -> None:
+    sfm = KeyframeSfM(CAM, dense_online=False)
+    results = [sfm.add_frame(r.image, P, t) for r, P, t in
+               zip(flight["renders"], flight["priors"], flight["t"], strict=True)]
+    assert sfm.stats.n_skipped == 0
+    assert sfm.stats.n_keyframes >= 4
+    assert all(r.ba is not None and r.ba.reproj_rmse_px < 0.5 for r in results[1:])
+    g = sfm.finalize()
+    true, pri = flight["true"], flight["priors"]
+    ks = sorted(g.wTc)
+    e_prior = [_disp_err(pri[i], pri[j], true[i], true[j]) for i, j in zip(ks[:-1], ks[1:], strict=True)]
+    e_ba = [_disp_err(g.wTc[i], g.wTc[j], true[i], true[j]) for i, j in zip(ks[:-1], ks[1:], strict=True)]
+    assert np.median(e_ba) * 3 <= np.median(e_prior)
+    # dense depth against the true depth of the reference keyframe
+    assert len(g.clouds) >= 3
+    errs, sigs = [], []
+    for idx, d in g.clouds:
+        plan = next(p for p in sfm.pair_plans if p.index == idx)
+        ref = idx if d.ref == 0 else plan.pair_index
+        e, s = depth_errors(d, CAM, flight["renders"][ref].depth)
+        errs.append(e)
+        sigs.append(s)
+        assert len(d.cloud) > 0.3 * CAM.width * CAM.height
+    e, s = np.concatenate(errs), np.concatenate(sigs)
+    assert np.median(np.abs(e)) <= 1.5 * np.median(s)
+    # marginal covariances came out and are sane
+    assert np.isfinite(g.ba.marginal(0)).all()
+
+
+def test_online_dense_clouds_and_refined_poses(flight: dict) -> None:
+    sfm = KeyframeSfM(CAM)
+    clouds = []
+    for r, P, t in list(zip(flight["renders"], flight["priors"], flight["t"], strict=True))[:10]:
+        res = sfm.add_frame(r.image, P, t)
+        if res.cloud is not None:
+            clouds.append(res)
+            assert res.is_keyframe and res.pair_index is not None
+            assert res.pose_cov is not None and np.isfinite(res.pose_cov).all()
+            assert res.cloud.timestamp == t
+            assert res.dense is not None and (res.dense.sigma_z >= res.dense.sigma_z_disparity).all()
+    assert len(clouds) >= 2
+    assert sfm.stats.n_clouds == len(clouds)
+
+
+def test_hover_gives_no_cloud_and_a_reason(renderer: Renderer) -> None:
+    rng = np.random.default_rng(5)
+    sfm = KeyframeSfM(CAM)
+    T = nadir_wTc([0.0, 0.0, ALT])
+    out = [sfm.add_frame(renderer.render(CAM, T, rng).image, T, 0.5 * k) for k in range(6)]
+    assert all(r.cloud is None for r in out)
+    assert all("hover" in r.reason or "first keyframe" in r.reason for r in out)
+    assert sfm.stats.n_clouds == 0 and sfm.stats.n_skipped == 0
+
+
+def test_blank_frame_is_skipped_and_counted(flight: dict) -> None:
+    sfm = KeyframeSfM(CAM)
+    frames = list(zip(flight["renders"], flight["priors"], flight["t"], strict=True))[:8]
+    out = []
+    for k, (r, P, t) in enumerate(frames):
+        img = np.full_like(r.image, 90) if k == 3 else r.image
+        out.append(sfm.add_frame(img, P, t))
+    assert out[3].skipped and "too few features" in out[3].reason
+    assert np.allclose(out[3].wTc, frames[3][1])
+    assert sfm.stats.n_skipped == 1
+    assert all(not r.skipped for k, r in enumerate(out) if k != 3)
+    assert sfm.stats.n_clouds >= 1  # the pipeline kept running past the blank frame
+    # a blank first frame is skipped too
+    sfm2 = KeyframeSfM(CAM)
+    r0 = sfm2.add_frame(np.zeros((CAM.height, CAM.width), np.uint8), frames[0][1], 0.0)
+    assert r0.skipped and sfm2.stats.n_skipped == 1
+
+
+def test_bad_input(flight: dict) -> None:
+    sfm = KeyframeSfM(CAM)
+    with pytest.raises(ValueError, match="image is"):
+        sfm.add_frame(np.zeros((10, 10), np.uint8), np.eye(4), 0.0)
+    with pytest.raises(ValueError, match="wTc_prior"):
+        sfm.add_frame(flight["renders"][0].image, np.full((4, 4), np.nan), 0.0)
