@@ -1,7 +1,8 @@
 """Benchmark of the map: points fused per second (batched numpy fusion of a 1,000,000-point
-cloud into the default map) beside a straightforward per-point Python loop on a
-10,000-point subset in the same run, the ratio, the time to export a pooled layer, and the
-map's memory. Medians over repeats (the machine is shared)."""
+cloud into the default map: one σ for the cloud, per-point σ, and per-point σ in random
+order) beside a straightforward per-point Python loop on a 10,000-point subset in the same
+run, the ratio, the time to pool and export the finest layer, and the map's memory.
+Medians over repeats, wall and process-CPU time (the machine is shared)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,8 @@ log = logging.getLogger(__name__)
 def synthetic_cloud(n_side: int, rng: np.random.Generator, pixel_m: float = 0.06,
                     sigma_m: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A depth-image-like cloud: n_side² points on a pixel_m grid in image (row-major)
-    order over gently undulating terrain with σ-noise; footprint = pixel_m."""
+    order over gently undulating terrain with σ-noise; one σ for all points (a depth
+    sensor), footprint = pixel_m."""
     u, v = np.meshgrid(np.arange(n_side), np.arange(n_side))
     x = (u.ravel() - n_side / 2) * pixel_m
     y = (n_side / 2 - v.ravel()) * pixel_m
@@ -88,8 +90,13 @@ def run(quick: bool = False) -> dict[str, Any]:
     m = MultiResMap(MapConfig())
     m.fuse_arrays(xyz, sig, fp, 0.0)  # warm-up; later repeats fuse into a populated map
     t_batch, c_batch = _median_time(lambda: m.fuse_arrays(xyz, sig, fp, 1.0), repeats)
+    # Per-point σ (as from SGBM, σ_z ∝ z²): the general weighted path.
+    sig_var = sig * rng.uniform(0.8, 1.2, n)
+    m_var = MultiResMap(MapConfig())
+    m_var.fuse_arrays(xyz, sig_var, fp, 0.0)
+    t_var, c_var = _median_time(lambda: m_var.fuse_arrays(xyz, sig_var, fp, 1.0), repeats)
     perm = rng.permutation(n)
-    xs, ss, fs = xyz[perm], sig[perm], fp[perm]
+    xs, ss, fs = xyz[perm], sig_var[perm], fp[perm]
     m_rand = MultiResMap(MapConfig())
     m_rand.fuse_arrays(xs, ss, fs, 0.0)
     t_rand, c_rand = _median_time(lambda: m_rand.fuse_arrays(xs, ss, fs, 1.0), repeats)
@@ -115,6 +122,8 @@ def run(quick: bool = False) -> dict[str, Any]:
         "fuse_points_per_s": n / t_batch,
         "fuse_points_per_cpu_s": n / c_batch,
         "fuse_ms": 1e3 * t_batch,
+        "fuse_per_point_sigma_points_per_s": n / t_var,
+        "fuse_per_point_sigma_points_per_cpu_s": n / c_var,
         "fuse_random_order_points_per_s": n / t_rand,
         "fuse_random_order_points_per_cpu_s": n / c_rand,
         "naive_points": n_naive,
