@@ -328,13 +328,15 @@ class MultiResMap:
                     layer_of = layer_of[keep]
         touched = 0
         if rel.size:
-            Sb, mub, varb, cnt = omg.batch_stats(rel, z, w, M, (self._scratch(0, rel.size),
-                                                               self._scratch(1, rel.size)))
+            Sb, mub, varb, cnt = omg.batch_stats(
+                rel, z, w, M, (self._scratch(0, rel.size), self._scratch(1, rel.size)),
+                (self._scratch(9, M), self._scratch(10, M)))
             has = cnt > 0
             ts = float(timestamp)
             if 4 * rel.size >= M:
                 # Dense batch: merge in place over the slices, no gather/scatter.
-                omg.merge_into(self._S[sl], self._mu[sl], self._var[sl], Sb, mub, varb, has)
+                omg.merge_into(self._S[sl], self._mu[sl], self._var[sl], Sb, mub, varb, has,
+                               (self._scratch(6, M), self._scratch(7, M), self._scratch(8, M)))
                 n_sl = self._n[sl]
                 n_sl += cnt
                 t_sl = self._t[sl]

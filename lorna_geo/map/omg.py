@@ -52,14 +52,15 @@ def omg_update_literal(S: float, mu: float, var: float, x: float, sigma: float) 
 
 
 def batch_stats(flat: NDArray[np.int64], x: F64, w: F64 | float, n_cells: int,
-                scratch: tuple[F64, F64] | None = None) -> tuple[F64, F64, F64, NDArray[np.int64]]:
+                scratch: tuple[F64, F64] | None = None,
+                out: tuple[F64, F64] | None = None) -> tuple[F64, F64, F64, NDArray[np.int64]]:
     """Per-cell OMG state of a batch of measurements (two-pass, order independent).
 
     flat: (N,) cell index in [0, n_cells); x: (N,) heights (m); w: (N,) weights 1/σx², or
     one float when every point has the same σ (fewer passes: S = w·count).
     ``scratch``: optional two (≥ N,) float64 work buffers (avoids page faults of fresh
-    temporaries in the hot path). Returns (S, μ, σ², count), each (n_cells,);
-    μ = σ² = 0 where count = 0."""
+    temporaries in the hot path); ``out``: optional two (n_cells,) buffers that receive μ
+    and σ². Returns (S, μ, σ², count), each (n_cells,); μ = σ² = 0 where count = 0."""
     n = flat.shape[0]
     a, b = (np.empty(n), np.empty(n)) if scratch is None else (scratch[0][:n], scratch[1][:n])
     cnt = np.bincount(flat, minlength=n_cells)
@@ -73,7 +74,8 @@ def batch_stats(flat: NDArray[np.int64], x: F64, w: F64 | float, n_cells: int,
         np.multiply(w, x, out=a)
         wx = np.bincount(flat, weights=a, minlength=n_cells)
     has = S > 0
-    mu = np.zeros(n_cells)
+    mu, var = (np.empty(n_cells), np.empty(n_cells)) if out is None else out
+    mu.fill(0.0)
     np.divide(wx, S, out=mu, where=has)
     np.take(mu, flat, out=b)
     np.subtract(x, b, out=b)
@@ -85,7 +87,7 @@ def batch_stats(flat: NDArray[np.int64], x: F64, w: F64 | float, n_cells: int,
         np.multiply(b, w, out=b)
         q = np.bincount(flat, weights=b, minlength=n_cells)
     q += cnt
-    var = np.zeros(n_cells)
+    var.fill(0.0)
     np.divide(q, S, out=var, where=has)
     return S, mu, var, cnt
 
@@ -104,19 +106,21 @@ def merge(Sa: F64, mua: F64, vara: F64, Sb: F64, mub: F64, varb: F64) -> tuple[F
 
 
 def merge_into(S: F64, mu: F64, var: F64, Sb: F64, mub: F64, varb: F64,
-               has: NDArray[np.bool_]) -> None:
+               has: NDArray[np.bool_], work: tuple[F64, F64, F64] | None = None) -> None:
     """In place: (S, μ, σ²) ← merge with (Sb, μb, σb²) where ``has`` (the batch touched
     the cell); elsewhere the state is left bit for bit. The same formula as :func:`merge`.
-    ``varb`` is used as scratch (overwritten)."""
-    S1 = S + Sb
-    inv = np.zeros_like(S1)
-    np.divide(1.0, S1, out=inv, where=has)
-    d = mub - mu
-    g = Sb * inv
-    new_var = S * var
+    ``mub`` and ``varb`` are used as scratch (overwritten); ``work``: optional three
+    float64 buffers of the same length (no fresh temporaries in the hot path)."""
+    n = S.shape[0]
+    inv, g, new_var = (np.empty(n), np.empty(n), np.empty(n)) if work is None else work
+    np.add(S, Sb, out=inv)
+    np.divide(1.0, inv, out=inv, where=has)
+    d = np.subtract(mub, mu, out=mub)
+    np.multiply(Sb, inv, out=g)
+    np.multiply(S, var, out=new_var)
     np.multiply(varb, Sb, out=varb)
     new_var += varb
-    step = g * d
+    step = np.multiply(g, d, out=varb)
     np.multiply(d, d, out=d)
     np.multiply(d, S, out=d)
     np.multiply(d, g, out=d)
