@@ -157,6 +157,7 @@ class _DiskBlocks:
                  m: int, res: float, splits: int) -> None:
         self.di, self.dj, self.m, self.res = di, dj, m, res
         W = hm.shape[1]
+        self.omin = -(m * W + m)  # smallest flat offset of any block or cell
         self.M = cv2.dilate(hm, _kernel(di, dj, m, dtype=np.uint8),
                             borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
         self.rho_all = float(np.sqrt((di ** 2 + dj ** 2).max())) * res
@@ -205,13 +206,19 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
         ai = a.ravel()[idx]
         up = np.full(idx.size, -np.inf, dtype=np.float32)
         lo = np.full(idx.size, -np.inf, dtype=np.float32)
+        # Gathers as np.take from a shifted view (no index array per offset).
+        idx0 = idx + blocks.omin
+        t = np.empty(idx.size, np.float32)
+        tmp = np.empty(idx.size, np.float32)
         for D, offs, cx, cy, rho in groups:
             Df = D.ravel()
             tmax = np.full(idx.size, -np.inf, dtype=np.float32)
             for o, x, y in zip(offs, cx, cy, strict=True):
-                t = Df[idx + o]
-                t -= gxi * x
-                t -= gyi * y
+                np.take(Df[o - blocks.omin:], idx0, out=t)
+                np.multiply(gxi, x, out=tmp)
+                t -= tmp
+                np.multiply(gyi, y, out=tmp)
+                t -= tmp
                 np.maximum(tmax, t, out=tmax)
             rg = gni * np.float32(rho)
             np.maximum(up, tmax + rg, out=up)
@@ -228,10 +235,15 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
     best = np.full(idx.size, -np.inf, dtype=np.float32)
     flat = hz.ravel()
     res = np.float32(blocks.res)
+    idx0 = idx + blocks.omin
+    v = np.empty(idx.size, np.float32)
+    tmp = np.empty(idx.size, np.float32)
     for di, dj in zip(blocks.di, blocks.dj, strict=True):
-        v = flat[idx + (di * W + dj)]
-        v -= gxi * (np.float32(dj) * res)
-        v -= gyi * (np.float32(di) * res)
+        np.take(flat[int(di * W + dj) - blocks.omin:], idx0, out=v)
+        np.multiply(gxi, np.float32(dj) * res, out=tmp)
+        v -= tmp
+        np.multiply(gyi, np.float32(di) * res, out=tmp)
+        v -= tmp
         np.maximum(best, v, out=best)
     vflat[idx] = best - a.ravel()[idx]
     exact.ravel()[idx] = True
