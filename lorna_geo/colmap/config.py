@@ -30,19 +30,32 @@ class PycolmapConfig:
 class OursConfig:
     """Our pipeline on the same images: OpenCV SIFT features, ratio-test matching of the
     pairs chosen from the priors (exhaustive up to ``exhaustive_max_images``, else a
-    sequential window plus the ``spatial_neighbors`` nearest priors), essential-matrix
+    sequential window plus the ``spatial_neighbors`` nearest priors; FLANN k-d tree with
+    ``flann_checks`` > 0, else brute force), essential-matrix
     RANSAC (known K), union-find tracks, then the GTSAM bundle adjustment with pose priors
     (:func:`lorna_geo.sfm.ba.bundle_adjust`).
 
     prior_sigma_rot_deg / prior_sigma_pos_m: used when the dataset has no
     ``priors_sigma.csv``. min_inliers: verified matches a pair needs. min_points_registered:
     valid BA points an image needs to count as registered (otherwise it only keeps its prior).
+    detect_scale: SIFT runs on the image scaled by this (OpenCV's SIFT upsamples ×2 first;
+    0.75 costs ~half with the same accuracy on fountain-P11 at 1024 px). refine_lk:
+    optional Lucas–Kanade refinement of each observation against its track's first one
+    (off: it did not help consistently). first_pass_*/last_pass_tol: LM stopping of the
+    outlier-exposing pass and of the final pass. detector "orb" exists for experiments
+    (0.2° on fountain vs 0.03° for SIFT).
     fix_prior_yaw: on nadir sets, correct prior yaws that the essential matrices contradict
     by ≥ ``yaw_fix_min_deg`` (a flipped DJI gimbal yaw) before the BA; listed in the notes.
     """
 
+    detector: Literal["sift", "orb"] = "sift"
     max_features: int = 3000
+    detect_scale: float = 0.75
+    refine_lk: bool = False
+    lk_window_px: int = 15
     ratio: float = 0.8
+    flann_trees: int = 1
+    flann_checks: int = 32
     ransac_px: float = 1.0
     min_inliers: int = 30
     exhaustive_max_images: int = 0
@@ -54,7 +67,8 @@ class OursConfig:
     outlier_px: float = 3.0
     refine_passes: int = 2
     first_pass_tol: float = 1e-3
-    first_pass_iterations: int = 15
+    first_pass_iterations: int = 10
+    last_pass_tol: float = 1e-3
     fix_prior_yaw: bool = True
     yaw_fix_min_deg: float = 20.0
 

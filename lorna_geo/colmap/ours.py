@@ -60,11 +60,18 @@ def _features(ds: Dataset, cfg: OursConfig) -> tuple[list[F64], list[NDArray[np.
     images are processed in a small thread pool."""
 
     def one(i: int) -> tuple[F64, NDArray[np.float32]]:
-        sift = cv2.SIFT_create(nfeatures=cfg.max_features)
+        det = (cv2.ORB_create(nfeatures=cfg.max_features, fastThreshold=10)
+               if cfg.detector == "orb" else cv2.SIFT_create(nfeatures=cfg.max_features))
         img = ds.load_image(i, grayscale=True)
-        k, d = sift.detectAndCompute(img, None)
-        return (np.array([p.pt for p in k], float).reshape(-1, 2),
-                d if d is not None else np.zeros((0, 128), np.float32))
+        s = cfg.detect_scale
+        if s != 1.0:
+            # OpenCV's SIFT upsamples ×2 first (first octave −1); detecting on a half-size
+            # image makes its finest octave the original resolution (VLFeat's default
+            # first octave 0) at a quarter of the cost.
+            img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        k, d = det.detectAndCompute(img, None)
+        uv = (np.array([p.pt for p in k], float).reshape(-1, 2) + 0.5) / s - 0.5
+        return uv, d if d is not None else np.zeros((0, 128), np.float32)
 
     with ThreadPoolExecutor(_workers()) as ex:
         out = list(ex.map(one, range(len(ds.frames))))
@@ -76,12 +83,20 @@ _NONE = (np.zeros((0, 2), np.int64), None)
 
 def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64,
                 cfg: OursConfig) -> tuple[NDArray[np.int64], F64 | None]:
-    """Verified matches (Q, 2) of keypoint indices (brute force, ratio test, essential
+    """Verified matches (Q, 2) of keypoint indices (FLANN k-d tree or brute force, ratio test, essential
     matrix RANSAC) and the relative rotation c2_R_c1 of the essential matrix (None when it
     was not recovered)."""
     if len(d1) < 8 or len(d2) < 8:
         return _NONE
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
+    if d1.dtype == np.uint8:
+        knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(d1, d2, k=2)
+    elif cfg.flann_checks > 0:
+        # approximate k-d tree search: ~7x faster than brute force at 3000 SIFT features
+        # with a negligible loss of ratio-test matches
+        knn = cv2.FlannBasedMatcher({"algorithm": 1, "trees": cfg.flann_trees},
+                                    {"checks": cfg.flann_checks}).knnMatch(d1, d2, k=2)
+    else:
+        knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(d1, d2, k=2)
     m = np.array([(a.queryIdx, a.trainIdx) for a, b in (p for p in knn if len(p) == 2)
                   if a.distance < cfg.ratio * b.distance], np.int64).reshape(-1, 2)
     if len(m) < max(cfg.min_inliers, 8):
@@ -179,6 +194,46 @@ def build_tracks(kps: list[F64], matches: dict[tuple[int, int], NDArray[np.int64
     return Tracks(img.astype(np.int64), track.astype(np.int64), uv)
 
 
+def refine_tracks_lk(images: list[NDArray[np.uint8]], tracks: Tracks, window_px: int = 15,
+                     max_shift_px: float = 1.5, fb_max_px: float = 0.2) -> tuple[Tracks, int]:
+    """Sub-pixel refinement of every observation against its track's first observation by
+    pyramidal Lucas–Kanade on the full-size grey images (one level, started at the matched
+    position; forward–backward checked). Observations that move more than
+    ``max_shift_px`` or fail the check keep their detected position. Returns the refined
+    tracks and the number of observations moved."""
+    if not len(tracks):
+        return tracks, 0
+    uv = tracks.uv.copy()
+    order = np.lexsort((tracks.frame_idx, tracks.track_idx))
+    t_sorted = tracks.track_idx[order]
+    first = np.r_[True, t_sorted[1:] != t_sorted[:-1]]
+    ref_row = np.empty(len(tracks), np.int64)
+    ref_row[order] = order[np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))]
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.01)
+    win = (window_px, window_px)
+    moved = 0
+    rows = np.flatnonzero(ref_row != np.arange(len(tracks)))
+    ref_f = tracks.frame_idx[ref_row[rows]]
+    tgt_f = tracks.frame_idx[rows]
+    for a, b in {(int(x), int(y)) for x, y in zip(ref_f, tgt_f, strict=True)}:
+        sel = rows[(ref_f == a) & (tgt_f == b)]
+        p0 = tracks.uv[ref_row[sel]].astype(np.float32).reshape(-1, 1, 2)
+        p1 = tracks.uv[sel].astype(np.float32).reshape(-1, 1, 2)
+        q1, st, _ = cv2.calcOpticalFlowPyrLK(images[a], images[b], p0, p1.copy(), winSize=win,
+                                             maxLevel=0, criteria=crit,
+                                             flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        q0, st2, _ = cv2.calcOpticalFlowPyrLK(images[b], images[a], q1, p0.copy(), winSize=win,
+                                              maxLevel=0, criteria=crit,
+                                              flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        q1, q0 = q1.reshape(-1, 2), q0.reshape(-1, 2)
+        ok = (st.ravel() == 1) & (st2.ravel() == 1)
+        ok &= np.linalg.norm(q1 - p1.reshape(-1, 2), axis=1) <= max_shift_px
+        ok &= np.linalg.norm(q0 - p0.reshape(-1, 2), axis=1) <= fb_max_px
+        uv[sel[ok]] = q1[ok]
+        moved += int(ok.sum())
+    return Tracks(tracks.frame_idx, tracks.track_idx, uv), moved
+
+
 def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None = None,
              progress: ProgressFn = null_progress) -> SfmRun:
     """Priors + features + GTSAM BA on ``ds``. Returns an :class:`SfmRun` named "ours" in
@@ -207,6 +262,12 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
            if len(m) and R is not None}
     tracks = build_tracks(kps, matches)
     run.stages["matching"] = time.perf_counter() - ts
+    if cfg.refine_lk and len(tracks):
+        ts = time.perf_counter()
+        grey = [ds.load_image(i, grayscale=True) for i in range(n)]
+        tracks, moved = refine_tracks_lk(grey, tracks, cfg.lk_window_px)
+        run.stages["refine_lk"] = time.perf_counter() - ts
+        log.info("ours: LK refined %d of %d observations", moved, len(tracks))
     log.info("ours: %d pairs verified of %d, %d tracks, %d observations", len(matches),
              len(pairs), tracks.n_tracks, len(tracks))
 
@@ -233,7 +294,7 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
     # Pass 1 stops early (it only has to expose the outliers); the last pass converges.
     ba_first = BAConfig(compute_covariance=False, relative_error_tol=cfg.first_pass_tol,
                         max_iterations=cfg.first_pass_iterations)
-    ba_cfg = ba_cfg or BAConfig(compute_covariance=False, relative_error_tol=1e-4)
+    ba_cfg = ba_cfg or BAConfig(compute_covariance=False, relative_error_tol=cfg.last_pass_tol)
     progress(2, 4, "ours: bundle adjustment")
     ts = time.perf_counter()
     res = None

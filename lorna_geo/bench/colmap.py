@@ -1,0 +1,82 @@
+"""Benchmark of the COLMAP comparison (issue 7 acceptance): fountain-P11 with priors = true
+poses + noise (0.5 m, 2°); our priors + features + GTSAM BA against pycolmap on the same
+images in the same process, both measured against the truth after Sim(3). Timings are
+medians over interleaved repeats (the machine is shared)."""
+
+from __future__ import annotations
+
+import logging
+import statistics
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lorna_geo.colmap.align import align_sim3
+from lorna_geo.colmap.compare import _scene_depth
+from lorna_geo.colmap.metrics import pose_metrics
+from lorna_geo.colmap.ours import run_ours
+from lorna_geo.colmap.pipeline import run_pycolmap
+from lorna_geo.dataset.contract import read_dataset
+from lorna_geo.dataset.strecha import import_strecha
+
+log = logging.getLogger(__name__)
+
+SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def run(quick: bool = False, width: int | None = None, repeats: int | None = None,
+        data: Path | None = None) -> dict[str, Any]:
+    """Figures: per pipeline seconds (median), registered images, median rotation and
+    position errors after Sim(3), AUC@1/5, position error as % of the scene depth; the
+    COLMAP/ours time ratio and the ours/COLMAP error ratios."""
+    root = Path(data) if data else SHARED / "strecha_fountain_p11"
+    if not root.is_dir():
+        return {"skipped": f"{root} is absent"}
+    width = width or (512 if quick else 1024)
+    repeats = repeats or (1 if quick else 3)
+    out: dict[str, Any] = {"dataset": "strecha_fountain_p11", "width_px": width,
+                           "repeats": repeats, "prior_noise": "0.5 m, 2 deg per axis"}
+    with tempfile.TemporaryDirectory() as tmp:
+        ds_dir = import_strecha(root, Path(tmp) / "ds", width=width, noise_pos_m=0.5,
+                                noise_rot_deg=2.0, rng=np.random.default_rng(0))
+        ds = read_dataset(ds_dir)
+        names = [f.image for f in ds.frames]
+        gt = {f.image: f.wTc for f in ds.true_frames}
+        times: dict[str, list[float]] = {"ours": [], "colmap": []}
+        runs: dict[str, Any] = {}
+        for k in range(repeats):
+            o = run_ours(ds)
+            c = run_pycolmap(ds, Path(tmp) / f"colmap{k}", seed=k)
+            times["ours"].append(o.seconds)
+            times["colmap"].append(c.seconds)
+            runs.setdefault("ours", o)
+            runs.setdefault("colmap", c)
+            log.info("repeat %d: ours %.2f s, colmap %.2f s", k, o.seconds, c.seconds)
+        pm = pose_metrics({f.image: f.wTc for f in ds.frames}, gt, names)
+        out["priors_rotation_error_deg"] = pm["rotation_angle_error_deg"]["median"]
+        out["priors_position_error_m"] = pm["translation_error_distance"]["median"]
+        for name, r in runs.items():
+            s = align_sim3(r.wTc, gt)
+            a = s.apply(r) if s is not None else r
+            m = pose_metrics(a.wTc, gt, names)
+            depth = _scene_depth(a)
+            out[f"{name}_seconds_median"] = statistics.median(times[name])
+            out[f"{name}_seconds_all"] = [round(t, 3) for t in times[name]]
+            out[f"{name}_registered_images"] = len(r.registered)
+            out[f"{name}_rotation_error_deg"] = m["rotation_angle_error_deg"].get("median")
+            out[f"{name}_position_error_m"] = m["translation_error_distance"].get("median")
+            out[f"{name}_position_error_pct_depth"] = 100 * out[f"{name}_position_error_m"] / depth
+            out[f"{name}_pose_auc_1"] = m["pose_auc_@1_deg"]
+            out[f"{name}_pose_auc_5"] = m["pose_auc_@5_deg"]
+            out[f"{name}_stages"] = {k: round(v, 3) for k, v in r.stages.items()}
+        out["scene_depth_m"] = depth
+        out["speedup_colmap_over_ours"] = out["colmap_seconds_median"] / out["ours_seconds_median"]
+        out["speedup_per_repeat"] = [round(c / o, 2) for o, c in
+                                     zip(times["ours"], times["colmap"], strict=True)]
+        out["rotation_error_ratio_ours_over_colmap"] = (out["ours_rotation_error_deg"]
+                                                         / out["colmap_rotation_error_deg"])
+        out["position_error_ratio_ours_over_colmap"] = (out["ours_position_error_m"]
+                                                         / out["colmap_position_error_m"])
+    return out
