@@ -460,14 +460,19 @@ class MultiResMap:
         for k in range(L):
             S, mu, var = mix[k]
             observed = S > 0
+            fill = ~observed
             mu_v = np.where(observed, mu, np.nan)
             mix_v = np.where(observed, var, np.nan)
-            exp_v = np.where(observed, est[k][2], np.nan)
+            exp_v = np.where(observed, est[k][2], np.nan) if mean_mode else mix_v.copy()
             if k > 0:
-                fill = ~observed
-                mu_v[fill] = _up2(out[k - 1][0])[fill]
-                mix_v[fill] = f * _up2(mix_parent)[fill]  # type: ignore[arg-type]
-                exp_v[fill] = mix_v[fill]
+                # Each child takes its parent's values: four strided views, no upsampling.
+                pmu, pmix = out[k - 1][0], f * mix_parent  # type: ignore[operator]
+                for a in (0, 1):
+                    for b in (0, 1):
+                        w = fill[a::2, b::2]
+                        np.copyto(mu_v[a::2, b::2], pmu, where=w)
+                        np.copyto(mix_v[a::2, b::2], pmix, where=w)
+                        np.copyto(exp_v[a::2, b::2], pmix, where=w)
             out.append((mu_v, exp_v, observed))
             mix_parent = mix_v
         self._cache = out
@@ -590,5 +595,3 @@ def _scrolled_out(old: int, new: int, n: int) -> NDArray[np.int64]:
     return np.arange(new + n, old + n) % n
 
 
-def _up2(a: NDArray[Any]) -> NDArray[Any]:
-    return np.repeat(np.repeat(a, 2, axis=0), 2, axis=1)

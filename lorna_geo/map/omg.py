@@ -147,10 +147,15 @@ def pool4(S: F64, mu: F64, var: F64) -> tuple[F64, F64, F64]:
     has = Sp > 0
     inv = np.zeros_like(Sp)
     np.divide(1.0, Sp, out=inv, where=has)
-    mup = sum4(S * mu) * inv
-    d = mu - np.repeat(np.repeat(mup, 2, axis=0), 2, axis=1)
-    d *= d
-    d += var
-    d *= S
-    varp = sum4(d) * inv
+    mup = sum4(S * mu)
+    mup *= inv
+    varp = np.zeros_like(Sp)
+    for a in (0, 1):
+        for b in (0, 1):
+            d = mu[a::2, b::2] - mup
+            d *= d
+            d += var[a::2, b::2]
+            d *= S[a::2, b::2]
+            varp += d
+    varp *= inv
     return Sp, mup, varp
