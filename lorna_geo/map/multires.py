@@ -4,11 +4,11 @@ Geometry
 --------
 Layer k (0 = coarsest … L−1 = finest) has resolution r_k = r_f·2^(L−1−k) and N_k = N_0·2^k
 cells a side, so every layer spans the same square window and each cell of layer k is
-2×2 cells of layer k+1. World cell indices are anchored at the world origin:
-finest cell (i, j) covers x ∈ [j·r_f, (j+1)·r_f), y ∈ [i·r_f, (i+1)·r_f) (row i grows
-north, column j east — the DESIGN §4 convention), and the layer-k index of a point is its
-finest index shifted right by L−1−k bits, so the layers nest exactly (no float rounding
-can put a point in a parent that does not contain its child).
+2×2 cells of layer k+1. World cell indices are anchored at the world origin: cell (i, j)
+of layer k covers x ∈ [j·r_k, (j+1)·r_k), y ∈ [i·r_k, (i+1)·r_k) (row i grows north,
+column j east — the DESIGN §4 convention); a point's index in the one layer it goes to is
+(⌊y / r_k⌋, ⌊x / r_k⌋). Parent/child relations are integer arithmetic on indices
+(parent = child // 2), so the layers nest exactly.
 
 Rolling buffer
 --------------
