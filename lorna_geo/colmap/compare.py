@@ -88,7 +88,7 @@ def is_nadir(ds: Dataset, min_cos: float = 0.8) -> bool:
 
 def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | None = None,
                    reference_cloud: str | Path | None = None,
-                   ours_run: str | Path | None = None,
+                   ours_run: str | Path | None = None, dense_sites: bool = False,
                    progress: ProgressFn = null_progress) -> Comparison:
     """Run both pipelines on ``dataset``, align, measure, and write the run folder ``out``:
     ``report.json``, ``report.md``, plots, ``ours_model/`` and ``colmap_model/`` (COLMAP
@@ -96,7 +96,8 @@ def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | No
     differences (nadir sets). ``reference_cloud``: LAS/LAZ in UTM (e.g. ODM's model.laz),
     mapped to ENU via the dataset's ``import_report.json``. ``ours_run``: a
     ``lorna-geo reconstruct`` run folder whose finest DEM layer and debug.png join the
-    report."""
+    report. ``dense_sites`` (nadir sets, without ``ours_run``): make that run folder here
+    (``ours_dense/``) from our refined poses with :mod:`lorna_geo.colmap.nadir`."""
     cfg = cfg or CompareConfig()
     out = prepare_run_dir(out, cfg)
     ds = read_dataset(dataset, check_images=False)
@@ -180,6 +181,17 @@ def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | No
             rep[name]["vs_priors"] = {
                 "translation_error_distance": m["translation_error_distance"],
                 "rotation_angle_error_deg": m["rotation_angle_error_deg"]}
+
+    if dense_sites and ours_run is None and ours is not None and is_nadir(ds) \
+            and len(ours.registered) >= 2:
+        from lorna_geo.colmap.nadir import nadir_map_and_sites
+
+        t0 = time.perf_counter()
+        gz = float(np.median(ours.points[:, 2])) if len(ours.points) else 0.0
+        ours_run = out / "ours_dense"
+        rep["dense_sites"] = nadir_map_and_sites(ds, ours.wTc, ours_run, ground_z=gz,
+                                                 progress=progress)
+        rep["dense_sites"]["seconds"] = time.perf_counter() - t0
 
     # Point clouds and DEMs.
     ref_cloud = None

@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ours-run", default=None,
                    help="a 'lorna-geo reconstruct' run folder of the same dataset: its DEM, "
                         "debug.png and sites join the report")
+    p.add_argument("--dense-sites", action="store_true",
+                   help="nadir sets without --ours-run: dense pairs from our refined poses → "
+                        "map → landing sites (ours_dense/), drawn on an image mosaic")
     p.add_argument("--no-colmap", action="store_true", help="skip pycolmap (ours only)")
     p.add_argument("--seed", type=int, default=None)
 
@@ -42,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
         over["seed"] = args.seed
     cfg = core_config.load(CompareConfig, args.config, over)
     comp = compare_colmap(args.dataset, args.out, cfg, reference_cloud=args.reference_cloud,
-                          ours_run=args.ours_run, progress=TerminalProgress("compare-colmap"))
+                          ours_run=args.ours_run, dense_sites=args.dense_sites,
+                          progress=TerminalProgress("compare-colmap"))
     print(f"{args.out}: report.md, report.json")
     for line in headline(comp.report):
         print(f"  {line}")
