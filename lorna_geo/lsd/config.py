@@ -19,6 +19,8 @@ class LsdConfig:
         exact_band_m: roughness is evaluated exactly wherever its conservative bounds do
             not decide ``roughness < limit − band`` or ``> limit + band``; a band > 0 keeps
             the roughness map exact near the limit (needed when it is interpolated).
+        max_filled_fraction: share of the envelope's cells that may be filled from a parent
+            map layer (finite height and σ, not observed); the rest must be observed.
         block_splits: the envelope disk is split into block_splits² blocks for the
             second, tighter bound level of the coarse-to-fine roughness.
     Layer choice (list of map layers):
@@ -46,6 +48,7 @@ class LsdConfig:
     plane_model: Literal["disk", "footpads"] = "disk"
     footpad_yaws_deg: tuple[float, ...] = (0.0, 22.5, 45.0, 67.5)
     exact_band_m: float = 0.0
+    max_filled_fraction: float = 0.25
     block_splits: int = 4
     min_cells_per_radius: float = 4.0
     altitude_cell_ratio: float = 1.0 / 256.0

@@ -66,8 +66,10 @@ def choose_layer(layers: Sequence[Dem], lander: Lander, cfg: LsdConfig,
     """The finest layer that (1) resolves the hazard size — envelope radius ≥
     ``min_cells_per_radius`` cells, (2) is not finer than the camera resolves from the
     altitude — cell ≥ (altitude above the terrain) × ``altitude_cell_ratio``, and (3) has
-    ≥ ``min_observed_fraction`` known cells. Falls back to the layer with most known cells
-    that fits the footprint. Returns (k, reason); k = -1 when no layer has a known cell."""
+    ≥ ``min_observed_fraction`` observed cells. Without such a layer the hazard-size rule
+    is dropped (the finest layer the altitude allows), then the layer with most observed
+    cells that holds the footprint is taken. Returns (k, reason); k = -1 when no layer
+    has a known cell."""
     counts = [int(_known(d).sum()) for d in layers]
     if sum(counts) == 0:
         return -1, "the map has no observed cells"
@@ -75,21 +77,31 @@ def choose_layer(layers: Sequence[Dem], lander: Lander, cfg: LsdConfig,
     if altitude_m is not None:
         k_best = int(np.argmax(counts))
         ground = float(np.median(np.asarray(layers[k_best].height)[_known(layers[k_best])]))
-    for k in range(len(layers) - 1, -1, -1):
+
+    def fits(k: int) -> bool:
         d = layers[k]
-        if lander.envelope_radius_m / d.resolution < cfg.min_cells_per_radius:
-            continue
-        if (ground is not None and altitude_m is not None
-                and d.resolution < (altitude_m - ground) * cfg.altitude_cell_ratio):
-            continue
-        if counts[k] / max(1, d.height.size) < cfg.min_observed_fraction:
-            continue
-        return k, ""
-    fits = [k for k, d in enumerate(layers)
-            if 2 * lander.envelope_radius_m / d.resolution + 1 <= min(d.shape) and counts[k] > 0]
-    if not fits:
+        return 2 * lander.envelope_radius_m / d.resolution + 1 <= min(d.shape) and counts[k] > 0
+
+    def seen_from_altitude(k: int) -> bool:
+        return (ground is None or altitude_m is None
+                or layers[k].resolution >= (altitude_m - ground) * cfg.altitude_cell_ratio)
+
+    def enough_data(k: int) -> bool:
+        return counts[k] / max(1, layers[k].height.size) >= cfg.min_observed_fraction
+
+    finest_first = range(len(layers) - 1, -1, -1)
+    for k in finest_first:
+        if (lander.envelope_radius_m / layers[k].resolution >= cfg.min_cells_per_radius
+                and seen_from_altitude(k) and enough_data(k) and fits(k)):
+            return k, ""
+    # No layer meets all three: drop the hazard-size rule, then take the most data.
+    for k in finest_first:
+        if seen_from_altitude(k) and enough_data(k) and fits(k):
+            return k, ""
+    ok = [k for k in range(len(layers)) if fits(k)]
+    if not ok:
         return -1, "no layer is large enough to hold the lander footprint"
-    return max(fits, key=lambda k: counts[k]), ""
+    return max(ok, key=lambda k: counts[k]), ""
 
 
 def _distance_m(safe: NDArray[np.bool_], res: float) -> NDArray[np.float32]:

@@ -3,8 +3,9 @@
 For every cell centre c the lander's *envelope* is the disk of cell centres within
 ``lander.envelope_radius_m`` of c (the footprint circle plus footpads centred on it; the
 same disk convention as :mod:`lorna_geo.sim.ground_truth`). A cell is safe when its
-envelope lies wholly inside the grid on known cells (finite height, ``observed`` where
-given), the slope of the plane fitted over it is ≤ ``lander.detector_max_slope_deg``, the
+envelope lies wholly inside the grid on known cells (:func:`usable_cells`; at most
+``cfg.max_filled_fraction`` of them filled from a parent layer rather than observed), the
+slope of the plane fitted over it is ≤ ``lander.detector_max_slope_deg``, the
 highest terrain above that plane inside it (roughness) is ≤
 ``lander.detector_max_roughness_m`` and the largest height 1-σ inside it is ≤
 ``lander.max_uncertainty_m``.
@@ -280,15 +281,28 @@ def _footpad_planes(hm: NDArray[np.float32], lander: Lander, res: float, yaws_de
     return out
 
 
+def usable_cells(dem: Dem) -> NDArray[np.bool_]:
+    """Cells whose height may be used: finite, and observed — or, in a map, filled from a
+    parent layer (finite but not observed) *with* a finite σ, which then enters the
+    uncertainty limit and p_safe. Everything else is unknown and never safe."""
+    ok = np.isfinite(np.asarray(dem.height))
+    if dem.observed is not None:
+        obs = np.asarray(dem.observed, dtype=bool)
+        if dem.sigma is not None:
+            ok &= obs | np.isfinite(np.asarray(dem.sigma))
+        else:
+            ok &= obs
+    return ok
+
+
 def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> Hazards:
     """Hazard maps of ``dem`` for ``lander`` (see the module doc for what is exact)."""
     cfg = cfg or LsdConfig()
     h = np.asarray(dem.height, dtype=np.float64)
     H, W = h.shape
     res = dem.resolution
-    valid = np.isfinite(h)
-    if dem.observed is not None:
-        valid &= np.asarray(dem.observed, dtype=bool)
+    valid = usable_cells(dem)
+    filled = valid & ~np.asarray(dem.observed, dtype=bool) if dem.observed is not None else None
     ref = float(np.median(h[valid])) if valid.any() else 0.0
     # Heights relative to the median keep float32 moments accurate on high terrain.
     hz = np.where(valid, h - ref, 0.0).astype(np.float32)
@@ -308,6 +322,9 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
                           borderType=cv2.BORDER_CONSTANT, borderValue=1) == 0
     dx, dy = dj * res, di * res
     n = float(len(di))
+    if filled is not None and filled.any():
+        (nf,) = _disk_moments(filled.astype(np.float32), di, dj, (np.ones(len(di)),))
+        complete &= nf <= np.float32(cfg.max_filled_fraction * n + 0.5)
     a, sx, sy = _disk_moments(hz, di, dj, (np.ones(len(di)), dx, dy))
     a /= np.float32(n)
     gx = sx / np.float32(np.sum(dx * dx))
@@ -382,7 +399,7 @@ def exact_roughness_at(dem: Dem, lander: Lander, i: int, j: int) -> tuple[float,
     if ii.min() < 0 or jj.min() < 0 or ii.max() >= H or jj.max() >= W:
         return math.nan, math.nan, math.nan
     z = h[ii, jj]
-    if dem.observed is not None and not np.asarray(dem.observed)[ii, jj].all():
+    if not usable_cells(dem)[ii, jj].all():
         return math.nan, math.nan, math.nan
     if not np.isfinite(z).all():
         return math.nan, math.nan, math.nan

@@ -110,3 +110,22 @@ def test_bound_and_exact_property(seed, offset, band):
         assert hz.roughness_m[i, j] >= r - 1e-5
         assert hz.safe[i, j] == (r <= lander.max_roughness_m + 1e-6 and s <= lander.max_slope_deg + 1e-4) or \
             abs(r - lander.max_roughness_m) < 1e-5
+
+
+def test_cells_filled_from_a_parent_layer_count_with_their_sigma(terrains):
+    """A map layer's filled cells (finite height and σ, not observed) may make up part of
+    a footprint; without σ an unobserved cell is unknown."""
+    dem = terrains["cratered"]
+    lander = load_lander("default")
+    rng = np.random.default_rng(0)
+    observed = rng.random(dem.shape) > 0.05
+    sigma = np.where(observed, 0.01, 0.04).astype(np.float32)
+    with_sigma = compute_hazards(Dem(dem.height, dem.x0, dem.y0, dem.resolution, sigma=sigma,
+                                     observed=observed), lander)
+    without = compute_hazards(Dem(dem.height, dem.x0, dem.y0, dem.resolution, observed=observed), lander)
+    full = compute_hazards(dem, lander)
+    assert not without.safe.any()
+    assert with_sigma.safe.sum() > 0.9 * full.safe.sum()
+    strict = compute_hazards(Dem(dem.height, dem.x0, dem.y0, dem.resolution, sigma=sigma, observed=observed),
+                             lander, LsdConfig(max_filled_fraction=0.0))
+    assert not strict.safe.any()
