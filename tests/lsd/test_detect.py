@@ -116,3 +116,22 @@ def test_multilayer_detection_uses_finest_for_obstacles(cases):
     det = detect_sites([coarse, dem], lander, LsdConfig())
     assert det.layer == 1 and det.sites
     assert all(math.isfinite(s.obstacle_altitude_m) for s in det.sites)
+
+
+def test_ransac_recheck_rejects_a_site_the_points_contradict(cases):
+    """Points (e.g. the latest cloud) showing a rock the map does not hold: the RANSAC
+    re-check discards that candidate and the next one takes its place."""
+    lander = load_lander("default")
+    _, _, dem, _ = cases[4]
+    cfg = LsdConfig(max_sites=5)
+    first = detect_sites(dem, lander, cfg)
+    top = first.sites[0]
+    xs, ys = dem.cell_centers()
+    X, Y = np.meshgrid(xs, ys)
+    pts = np.c_[X.ravel(), Y.ravel(), np.asarray(dem.height, np.float64).ravel()]
+    rock = np.hypot(pts[:, 0] - top.position[0], pts[:, 1] - top.position[1]) < 0.15
+    pts[rock, 2] += 0.5
+    det = detect_sites(dem, lander, cfg, points=pts)
+    assert det.rejected_ransac == 1
+    assert all(s.distance_xy(top.position[0], top.position[1]) > 0.1 for s in det.sites)
+    assert len(det.sites) == len(first.sites)
