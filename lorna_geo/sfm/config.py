@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -63,25 +64,31 @@ class DenseConfig:
     sigma_d_px: disparity error σ_d of eq. 5.3 (px). num_disparities is rounded up to a
     multiple of 16. uniqueness/speckle/disp12 are the OpenCV parameters of the same name
     (disp12_max_diff is the left-right check in px). SGBM's smoothness penalties are
-    P1 = p1_per_area·block², P2 = p2_per_area·block²; a quarter of OpenCV's customary 8/32
-    keeps slanted ground from locking to whole pixels (measured: sub-pixel errors halve).
+    P1 = p1_per_area·block², P2 = p2_per_area·block²; far below OpenCV's customary 8/32, with
+    a 3×3 block: slanted ground does not lock to whole pixels (sub-pixel errors halve) and
+    rocks a few pixels wide keep ~65 % of their height instead of ~35 % (5×5, 8/32).
     min_disparity_px rejects far, poorly
     resolved depths. downscale: process images scaled by this factor (1 = full size).
+    max_points: keep at most this many points per pair (evenly spaced; 0 = all).
+    sigma_model: the cloud's per-point sigma — "disparity" = eq. 5.3 (DESIGN §5);
+    "disparity+pose" adds the BA uncertainty of the pair's relative pose, which is the
+    same for every point of the pair (see DenseResult.sigma_z).
     """
 
     sigma_d_px: float = 0.25
     num_disparities: int = 128
-    block_size: int = 5
+    block_size: int = 3
     uniqueness_ratio: int = 10
     speckle_window: int = 100
     speckle_range: int = 2
     disp12_max_diff: int = 1
     pre_filter_cap: int = 31
-    p1_per_area: float = 2.0
-    p2_per_area: float = 8.0
+    p1_per_area: float = 0.5
+    p2_per_area: float = 2.0
     min_disparity_px: float = 2.0
     downscale: float = 1.0
     max_points: int = 0
+    sigma_model: Literal["disparity", "disparity+pose"] = "disparity"
 
 
 @dataclass(frozen=True)

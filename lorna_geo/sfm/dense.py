@@ -37,12 +37,16 @@ class DegeneratePairError(ValueError):
 class DenseResult:
     """Depth of one pair.
 
-    cloud: world points (ENU) with sigma = σ_z (eq. 5.3) and footprint z/f.
+    cloud: world points (ENU) with footprint z/f and sigma = eq. 5.3 (cfg.sigma_model
+    "disparity", the default: per-point noise as DESIGN §5) or sigma_z
+    ("disparity+pose").
     ref: 0 if the first image of the call was the reference (left) view, 1 otherwise.
     points_cam: (N, 3) the same points in the reference camera frame (OpenCV optical,
     unrectified), for evaluation against a depth image of that camera.
-    depth: (N,) depth along the rectified optical axis (m); sigma_z: (N,) m, the cloud's
-    sigma; sigma_z_disparity: (N,) m, eq. 5.3 alone (disparity error only).
+    depth: (N,) depth along the rectified optical axis (m); sigma_z: (N,) m, the predicted
+    depth error including the pair's relative-pose uncertainty (a baseline error scales
+    all depths of the pair alike: common-mode, not per-point noise); sigma_z_disparity:
+    (N,) m, eq. 5.3 alone.
     baseline_m, focal_px: b and f of the rectified pair (f in processed pixels).
     disparity: rectified disparity image (px, NaN invalid), rows along the baseline.
     n_candidates: pixels SGBM was asked about (inside the search band).
@@ -229,7 +233,8 @@ def dense_pair(
     else:
         sigma_z = sigma_zd
     # every point is finite with z > 0, so sigma and footprint are positive: no filtering
-    cloud = PointCloud(p_w, sigma_z, z / f, np.repeat(grey[:, None], 3, axis=1), baseline_m=b,
+    sig_cloud = sigma_z if cfg.sigma_model == "disparity+pose" else sigma_zd
+    cloud = PointCloud(p_w, sig_cloud, z / f, np.repeat(grey[:, None], 3, axis=1), baseline_m=b,
                        timestamp=timestamp)
     res = DenseResult(cloud=cloud, ref=1 if swap else 0, points_cam=p_cam, depth=z,
                       sigma_z=sigma_z, sigma_z_disparity=sigma_zd, baseline_m=b, focal_px=f, disparity=disp,

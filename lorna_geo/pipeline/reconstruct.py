@@ -1,0 +1,333 @@
+"""``lorna-geo reconstruct DATASET --out RUN``: images → depth → map → landing sites.
+
+A monocular dataset goes through keyframe SfM (:class:`lorna_geo.sfm.pipeline.KeyframeSfM`:
+tracking with a sliding-window bundle adjustment, then one bundle adjustment over every
+keyframe and the dense pairs from those poses); a stereo dataset (``camera.stereo``) through
+the stereo rig node, frame by frame, with the input poses. The clouds are fused into the
+multi-resolution map, landing sites are detected on its layers, and the run folder gets
+the outputs of DESIGN §4 plus a report: pose error against ground truth before and after
+the bundle adjustment, DEM error, site precision, the time of every stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lorna_geo.config import LornaConfig
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.errors import DatasetError
+from lorna_geo.core.lander import Lander, load_lander
+from lorna_geo.core.pointcloud import PointCloud
+from lorna_geo.core.poses import inverse, relative_rotation_error_deg
+from lorna_geo.core.progress import ProgressFn, null_progress
+from lorna_geo.core.run import StageTimer, prepare_run_dir, write_report
+from lorna_geo.dataset.contract import Dataset, read_dataset
+
+log = logging.getLogger(__name__)
+
+F64 = NDArray[np.float64]
+
+
+# --- pose metrics -----------------------------------------------------------------------
+def pose_errors(est: dict[int, F64], truth: list[F64]) -> dict[str, float]:
+    """Errors of poses ``est`` (frame index → wTc) against ``truth`` (all frames):
+    absolute position (median / RMSE, m), rotation (median, deg), and between consecutive
+    entries: the relative displacement error |Δc_est − Δc_true| and the RPE translation
+    (TUM: translation of (T_i⁻¹T_j)_true⁻¹ · (T_i⁻¹T_j)_est), medians (m)."""
+    ks = sorted(est)
+    if not ks:
+        return {}
+    pos = np.array([np.linalg.norm(est[k][:3, 3] - truth[k][:3, 3]) for k in ks])
+    rot = np.array([relative_rotation_error_deg(truth[k][:3, :3], est[k][:3, :3]) for k in ks])
+    out = {"n": len(ks), "position_median_m": float(np.median(pos)),
+           "position_rmse_m": float(np.sqrt(np.mean(pos**2))),
+           "rotation_median_deg": float(np.median(rot))}
+    if len(ks) >= 2:
+        disp, rpe = [], []
+        for i, j in zip(ks[:-1], ks[1:], strict=True):
+            disp.append(np.linalg.norm((est[j][:3, 3] - est[i][:3, 3])
+                                       - (truth[j][:3, 3] - truth[i][:3, 3])))
+            E = inverse(inverse(truth[i]) @ truth[j]) @ (inverse(est[i]) @ est[j])
+            rpe.append(np.linalg.norm(E[:3, 3]))
+        out["relative_displacement_median_m"] = float(np.median(disp))
+        out["rpe_translation_median_m"] = float(np.median(rpe))
+    return out
+
+
+def _ratio(a: dict[str, float], b: dict[str, float], key: str) -> float | None:
+    if key in a and key in b and b[key] > 0:
+        return float(a[key] / b[key])
+    return None
+
+
+# --- truth for site precision ------------------------------------------------------------
+def resolvable_truth(dem: Dem, rocks: list[Any], lander: Lander, gsd_m: float,
+                     at_xy: NDArray[np.floating] | None = None) -> NDArray[np.bool_]:
+    """True safe mask (on the grid of ``dem``) counting only hazards a camera with ground
+    sample distance ``gsd_m`` can resolve: rocks no taller or no wider than two ground
+    pixels are taken out of the true DEM (their cells replaced by the ground around them,
+    a normalised Gaussian convolution) before the exact hazard maps are recomputed.
+    ``at_xy`` (N, 2): evaluate only around these points (the rest of the mask is False) —
+    enough for site precision and much faster than the whole DEM."""
+    import cv2
+
+    from lorna_geo.sim.ground_truth import hazard_maps
+
+    h = np.asarray(dem.height, dtype=np.float32)
+    r = dem.resolution
+    mask = np.zeros(h.shape, np.uint8)
+    for rk in rocks:
+        if rk.height <= 2 * gsd_m or rk.diameter <= 2 * gsd_m:
+            i = int((rk.y - dem.y0) / r)
+            j = int((rk.x - dem.x0) / r)
+            cv2.circle(mask, (j, i), max(1, int(np.ceil(0.65 * rk.diameter / r))), 1, -1)
+    keep = (mask == 0).astype(np.float32)
+    sig = max(1.0, 1.0 / r)  # 1 m: wider than the rocks taken out
+    num = cv2.GaussianBlur(np.where(keep > 0, h, 0).astype(np.float32), (0, 0), sig)
+    den = cv2.GaussianBlur(keep, (0, 0), sig)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        bg = num / den
+    hr = np.where((mask > 0) & (den > 1e-3), np.minimum(h, bg), h).astype(np.float32)
+    if at_xy is None:
+        return hazard_maps(Dem(hr, dem.x0, dem.y0, r), lander).safe
+    out = np.zeros(h.shape, bool)
+    half = int(np.ceil((lander.envelope_radius_m + 1.0) / r)) + 2
+    for x, y in np.asarray(at_xy, dtype=float).reshape(-1, 2):
+        i, j = int((y - dem.y0) / r), int((x - dem.x0) / r)
+        i0, j0 = max(0, i - half), max(0, j - half)
+        i1, j1 = min(h.shape[0], i + half + 1), min(h.shape[1], j + half + 1)
+        if i1 <= i0 or j1 <= j0:
+            continue
+        sub = Dem(hr[i0:i1, j0:j1], dem.x0 + j0 * r, dem.y0 + i0 * r, r)
+        safe = hazard_maps(sub, lander).safe
+        out[i0:i1, j0:j1] |= safe
+    return out
+
+
+def _scenario_terrain(ds: Dataset) -> Any | None:
+    """The simulated terrain of a dataset made by ``lorna-geo simulate`` (from its
+    scenario.json), or None."""
+    p = ds.root / "scenario.json"
+    if not p.is_file():
+        return None
+    try:
+        from lorna_geo.core import config as cfgmod
+        from lorna_geo.sim.scenarios import ScenarioConfig, build_terrain
+
+        meta = json.loads(p.read_text())
+        scn = cfgmod.from_dict(ScenarioConfig, meta["scenario"])
+        return build_terrain(scn, int(meta.get("seed", 0)))
+    except Exception as e:  # noqa: BLE001 - the resolvable-hazard score is optional
+        log.warning("cannot rebuild the scenario terrain from %s: %s", p, e)
+        return None
+
+
+# --- the run -----------------------------------------------------------------------------
+def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
+                 report: dict[str, Any]) -> tuple[list[PointCloud], dict[int, F64], dict[int, F64]]:
+    from lorna_geo.sfm.pipeline import KeyframeSfM
+
+    sfm = KeyframeSfM(ds.camera, cfg.sfm, dense_online=False, keep_history=True)
+    n = len(ds.frames)
+    frames_out = []
+    for k, fr in enumerate(ds.frames):
+        with timer("load"):
+            img = ds.load_image(k, grayscale=True)
+        with timer("sfm_tracking"):
+            r = sfm.add_frame(img, fr.wTc, fr.timestamp)
+        frames_out.append({"image": fr.image, "keyframe": r.is_keyframe, "skipped": r.skipped,
+                           "reason": r.reason, "tracked": r.n_tracked,
+                           "reproj_rmse_px": None if r.ba is None else r.ba.reproj_rmse_px})
+        progress(k + 1, n, f"tracking {fr.image}")
+    with timer("sfm_global_ba_and_dense"):
+        g = sfm.finalize(dense=True, progress=progress)
+    st = sfm.stats
+    report["sfm"] = {
+        "frames": st.n_frames, "skipped": st.n_skipped, "keyframes": st.n_keyframes,
+        "restarts": st.n_restarts, "clouds": len(g.clouds),
+        "points": int(sum(len(d.cloud) for _, d in g.clouds)),
+        "reasons": dict(st.reasons), "finalize_reasons": g.reasons,
+        "global_ba": None if g.ba is None else {
+            "reproj_rmse_px": g.ba.reproj_rmse_px, "reproj_rmse_initial_px": g.ba.reproj_rmse_initial_px,
+            "iterations": g.ba.iterations, "points": g.ba.n_points_in_graph,
+            "observations": g.ba.n_observations, "seconds": g.ba.seconds},
+        "median_sigma_z_m": float(np.median(np.concatenate([d.sigma_z for _, d in g.clouds])))
+        if g.clouds else None,
+        "median_sigma_z_disparity_m": float(np.median(np.concatenate(
+            [d.sigma_z_disparity for _, d in g.clouds]))) if g.clouds else None,
+        "frames_detail": frames_out,
+    }
+    if not g.clouds:
+        report["sfm"]["no_cloud_reason"] = (g.reasons[0] if g.reasons else
+                                            st.reasons.most_common(1)[0][0] if st.reasons else "")
+    priors = {k: ds.frames[k].wTc for k in g.wTc}
+    return [d.cloud for _, d in g.clouds], g.wTc, priors
+
+
+def _stereo_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
+                   report: dict[str, Any]) -> list[PointCloud]:
+    from lorna_geo.sfm.stereo_rig import StereoRigNode
+
+    node = StereoRigNode(ds.camera, cfg.sfm.dense, cfg.sfm.stereo)
+    clouds: list[PointCloud] = []
+    empty: dict[str, int] = {}
+    n = len(ds.frames)
+    for k, fr in enumerate(ds.frames):
+        with timer("load"):
+            left = ds.load_image(k, grayscale=True)
+            right = ds.load_image(k, right=True, grayscale=True)
+        with timer("stereo"):
+            c = node.process(left, right, fr.wTc, fr.timestamp)
+        if len(c):
+            clouds.append(c)
+        else:
+            empty[node.last.reason] = empty.get(node.last.reason, 0) + 1
+        progress(k + 1, n, f"stereo {fr.image}")
+    report["stereo"] = {"frames": n, "clouds": len(clouds),
+                        "points": int(sum(len(c) for c in clouds)),
+                        "max_useful_altitude_m": node.max_useful_altitude_m(),
+                        "empty_frames": empty}
+    return clouds
+
+
+def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaConfig | None = None,
+                lander: Lander | str = "default", progress: ProgressFn = null_progress
+                ) -> dict[str, Any]:
+    """Run the whole offline pipeline on a dataset and write the run folder ``out``.
+    Returns the report (also written as report.json / report.md)."""
+    from lorna_geo.lsd.detect import detect_sites
+    from lorna_geo.lsd.output import write_detection
+    from lorna_geo.lsd.scoring import site_precision
+    from lorna_geo.map import open3d_io
+    from lorna_geo.map.fuse import dem_error
+    from lorna_geo.map.multires import MultiResMap
+
+    cfg = config or LornaConfig()
+    t_start = time.perf_counter()
+    timer = StageTimer()
+    with timer("load"):
+        ds = dataset if isinstance(dataset, Dataset) else read_dataset(dataset, check_images=True)
+    if not ds.frames:
+        raise DatasetError(ds.root / "frames.csv", "the dataset has no frames")
+    lander_obj = lander if isinstance(lander, Lander) else load_lander(lander)
+    run = prepare_run_dir(out, cfg)
+    report: dict[str, Any] = {"command": "reconstruct", "dataset": str(ds.root),
+                              "mode": "stereo" if ds.is_stereo else "sfm",
+                              "frames": len(ds.frames), "lander": dataclasses.asdict(lander_obj)}
+    truth = [f.wTc for f in ds.true_frames] if ds.true_frames is not None else None
+
+    if ds.is_stereo:
+        clouds = _stereo_clouds(ds, cfg, timer, progress, report)
+    else:
+        clouds, refined, priors = _mono_clouds(ds, cfg, timer, progress, report)
+        if truth is not None and refined:
+            before, after = pose_errors(priors, truth), pose_errors(refined, truth)
+            report["pose_error_keyframes"] = {
+                "before_ba": before, "after_ba": after,
+                "relative_displacement_ratio": _ratio(before, after, "relative_displacement_median_m"),
+                "rpe_ratio": _ratio(before, after, "rpe_translation_median_m")}
+
+    # --- map ---------------------------------------------------------------------------
+    with timer("map"):
+        cams = np.array([f.wTc[:3, 3] for f in ds.frames])
+        centre = cams[:, :2].mean(axis=0)
+        m = MultiResMap(cfg.map, center_xy=centre)
+        span = float(np.ptp(cams[:, :2], axis=0).max()) if len(cams) > 1 else 0.0
+        if span > m.extent_m:
+            log.warning("the flight spans %.0f m but the map window is %.0f m: the ends fall "
+                        "outside (raise map.size_m)", span, m.extent_m)
+        fused = {"accepted": 0, "rejected_invalid": 0, "rejected_gate": 0}
+        for c in clouds:
+            st = m.fuse(c, timestamp=c.timestamp or 0.0)
+            d = st.to_dict()
+            for key in fused:
+                fused[key] += int(d.get(key, 0))
+        layers = m.layer_dems()
+    report["map"] = {"n_layers": m.n_layers, "resolutions_m": list(m.resolutions),
+                     "extent_m": m.extent_m, "observed_cells": list(m.n_observed()),
+                     "points": fused}
+    with timer("write_map"):
+        m.write_layers(run)
+        if clouds:
+            open3d_io.write_cloud_ply(run / "cloud.ply", m.export_cloud(cfg.map.export_layer))
+
+    # --- landing sites -------------------------------------------------------------------
+    alt = float(np.median(cams[:, 2]))
+    with timer("detect"):
+        det = detect_sites(layers, lander_obj, cfg.lsd, altitude_m=alt,
+                           timestamp=float(ds.frames[-1].timestamp))
+    with timer("write_sites"):
+        write_detection(run, det, layers[det.layer] if det.layer >= 0 else layers[-1])
+    report["sites"] = {"n": len(det.sites), "layer": det.layer, "reason": det.reason,
+                       "best": [s.to_dict() for s in det.sites[:5]]}
+
+    # --- against ground truth -------------------------------------------------------------
+    if ds.has_true_dem:
+        tdem = ds.true_dem()
+        report["dem_error"] = {f"layer{k}": dem_error(layers[k], tdem) for k in range(len(layers))}
+        if tdem.safe is not None:
+            report["sites"]["precision_all_hazards"] = site_precision(det.sites, tdem) if det.sites else None
+            if not ds.is_stereo and det.sites:
+                ter = _scenario_terrain(ds)
+                if ter is not None:
+                    gsd = (alt - float(np.nanmedian(tdem.height))) / ds.camera.focal_px
+                    xy = np.array([s.position[:2] for s in det.sites])
+                    safe_r = resolvable_truth(tdem, ter.rocks, lander_obj, gsd, at_xy=xy)
+                    report["sites"]["precision_resolvable_hazards"] = site_precision(
+                        det.sites, tdem, safe_r)
+                    report["sites"]["resolvable_gsd_m"] = gsd
+    report["timings_s"] = dict(timer.seconds)
+    report["timings_s"]["total"] = time.perf_counter() - t_start
+    write_report(run, report, _markdown(report))
+    return report
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def _markdown(r: dict[str, Any]) -> str:
+    lines = [f"# reconstruct {r['dataset']}", "", f"- mode: {r['mode']}, {r['frames']} frames"]
+    if "sfm" in r:
+        s = r["sfm"]
+        lines.append(f"- SfM: {s['keyframes']} keyframes, {s['skipped']} frames skipped, "
+                     f"{s['clouds']} dense clouds, {s['points']} points")
+        if s.get("no_cloud_reason"):
+            lines.append(f"- no SfM cloud: {s['no_cloud_reason']}")
+    if "stereo" in r:
+        s = r["stereo"]
+        lines.append(f"- stereo rig: {s['clouds']} clouds, {s['points']} points, "
+                     f"z_max (eq. 5.4) {s['max_useful_altitude_m']:.2f} m")
+    if "pose_error_keyframes" in r:
+        p = r["pose_error_keyframes"]
+        lines += ["", "## Pose error of the keyframes (vs ground truth)", "",
+                  "| | before BA | after BA |", "|---|---|---|"]
+        for k in ("position_median_m", "rotation_median_deg", "relative_displacement_median_m",
+                  "rpe_translation_median_m"):
+            lines.append(f"| {k} | {_fmt(p['before_ba'].get(k))} | {_fmt(p['after_ba'].get(k))} |")
+        lines.append(f"\nrelative displacement error ratio (prior / BA): "
+                     f"{_fmt(p['relative_displacement_ratio'])}; RPE ratio {_fmt(p['rpe_ratio'])}")
+    if "dem_error" in r:
+        lines += ["", "## DEM error (observed cells)", "", "| layer | cells | RMSE m | p95 m |",
+                  "|---|---|---|---|"]
+        for k, e in r["dem_error"].items():
+            lines.append(f"| {k} | {e.get('n_cells')} | {_fmt(e.get('rmse_m'))} | "
+                         f"{_fmt(e.get('p95_abs_m'))} |")
+    s = r["sites"]
+    lines += ["", "## Landing sites", "", f"- {s['n']} sites on layer {s['layer']}"
+              + (f" ({s['reason']})" if s["reason"] else "")]
+    for k in ("precision_all_hazards", "precision_resolvable_hazards"):
+        if k in s:
+            lines.append(f"- {k}: {_fmt(s[k])}")
+    lines += ["", "## Time per stage (s)", ""] + [f"- {k}: {v:.3f}" for k, v in r["timings_s"].items()]
+    return "\n".join(lines) + "\n"
