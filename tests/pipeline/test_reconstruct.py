@@ -1,0 +1,100 @@
+"""``reconstruct`` end to end on small rendered datasets: mono SfM, stereo rig, hover."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lorna_geo.config import load_config
+from lorna_geo.core.camera import StereoRig
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.poses import nadir_wTc
+from lorna_geo.dataset.contract import Frame, write_dataset
+from lorna_geo.pipeline.reconstruct import pose_errors, reconstruct
+from lorna_geo.sim.render import default_camera, right_wTc
+from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
+from lorna_geo.sim.trajectory import cruise, drift_priors
+
+CAM = default_camera().scaled(0.5)
+
+
+@pytest.fixture(scope="module")
+def scene() -> tuple:
+    scn = load_scenario("jezero")
+    ter = build_terrain(scn, seed=5, size_m=60.0)
+    return ter, make_renderer(scn, ter)
+
+
+def _dataset(root: Path, scene: tuple, poses: list[np.ndarray], stereo: bool = False,
+             seed: int = 0) -> Path:
+    ter, ren = scene
+    rng = np.random.default_rng(seed)
+    cam = CAM if not stereo else type(CAM)(CAM.width, CAM.height, CAM.fx, CAM.fy, CAM.cx,
+                                          CAM.cy, stereo=StereoRig(0.10))
+    priors = drift_priors(poses, rng, 0.02, 0.05) if len(poses) > 1 else poses
+    imgs, right, frames, true = {}, {}, [], []
+    for k, (T, P) in enumerate(zip(poses, priors, strict=True)):
+        name = f"{k:04d}.png"
+        imgs[name] = ren.render(cam, T, rng).image
+        if stereo:
+            right[name] = ren.render(cam, right_wTc(cam, T), rng).image
+        frames.append(Frame(name, 0.5 * k, P))
+        true.append(Frame(name, 0.5 * k, T))
+    d = ter.dem
+    # a coarse truth is enough for the report's DEM error; no safe mask (no site precision)
+    truth = Dem(np.asarray(d.height)[::2, ::2], d.x0, d.y0, 2 * d.resolution)
+    return write_dataset(root, cam, frames, imgs, images_right=right if stereo else None,
+                         true_frames=true, true_dem=truth)
+
+
+def test_reconstruct_mono(tmp_path: Path, scene: tuple) -> None:
+    z0 = float(np.nanmedian(scene[0].dem.height))
+    poses = [T for _, T in cruise((-8.0, 0.0), 0.0, z0 + 15.0, 3.0, 10, 2.0)]
+    ds = _dataset(tmp_path / "ds", scene, poses)
+    cfg = load_config(None, {"map": {"size_m": 40.0}})
+    rep = reconstruct(ds, tmp_path / "run", cfg)
+    run = tmp_path / "run"
+    for f in ("report.json", "report.md", "config.yaml", "sites.json", "safe_map.npz",
+              "debug.png", "cloud.ply", "dem_layer0.npz", "dem_layer3.npz"):
+        assert (run / f).is_file(), f
+    assert rep["mode"] == "sfm" and rep["sfm"]["clouds"] >= 2 and rep["sfm"]["skipped"] == 0
+    pe = rep["pose_error_keyframes"]
+    key = "relative_displacement_median_m"
+    assert pe["after_ba"][key] < pe["before_ba"][key]
+    e = rep["dem_error"]["layer2"]
+    assert e["n_cells"] > 1000 and e["rmse_m"] < 0.3
+    for stage in ("sfm_tracking", "sfm_global_ba_and_dense", "map", "detect", "total"):
+        assert stage in rep["timings_s"]
+    assert json.loads((run / "report.json").read_text())["command"] == "reconstruct"
+
+
+def test_reconstruct_stereo(tmp_path: Path, scene: tuple) -> None:
+    z0 = float(np.nanmedian(scene[0].dem.height))
+    poses = [nadir_wTc([x, 0.0, z0 + 3.0]) for x in (0.0, 1.0)]
+    ds = _dataset(tmp_path / "ds", scene, poses, stereo=True)
+    rep = reconstruct(ds, tmp_path / "run", load_config(None, {"map": {"size_m": 20.0}}))
+    assert rep["mode"] == "stereo"
+    assert rep["stereo"]["clouds"] == 2 and rep["stereo"]["points"] > 10000
+    assert rep["stereo"]["max_useful_altitude_m"] == pytest.approx(
+        np.sqrt(0.3 * 0.10 * CAM.focal_px / 0.25))
+    assert rep["dem_error"]["layer3"]["rmse_m"] < 0.1
+
+
+def test_reconstruct_hover_says_why(tmp_path: Path, scene: tuple) -> None:
+    z0 = float(np.nanmedian(scene[0].dem.height))
+    poses = [nadir_wTc([0.0, 0.0, z0 + 15.0])] * 5
+    ds = _dataset(tmp_path / "ds", scene, poses)
+    rep = reconstruct(ds, tmp_path / "run", load_config(None, {"map": {"size_m": 40.0}}))
+    assert rep["sfm"]["clouds"] == 0
+    assert "hover" in rep["sfm"]["no_cloud_reason"] or "two keyframes" in rep["sfm"]["no_cloud_reason"]
+    assert rep["sites"]["n"] == 0 and rep["sites"]["reason"]
+    assert (tmp_path / "run" / "report.md").is_file()
+
+
+def test_pose_errors_identity() -> None:
+    T = [nadir_wTc([x, 0.0, 10.0]) for x in range(4)]
+    e = pose_errors(dict(enumerate(T)), T)
+    assert e["position_median_m"] == 0.0 and e["rpe_translation_median_m"] < 1e-12
