@@ -4,6 +4,7 @@ cell (i, j) has its centre at (x0 + (j + 0.5)·r, y0 + (i + 0.5)·r); row i grow
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -68,6 +69,17 @@ class Dem:
         """Bilinear height at world (x, y); NaN outside the grid."""
         H, W = self.shape
         r = self.resolution
+        if np.ndim(x) == 0 and np.ndim(y) == 0:  # the per-step call of simulators: no arrays
+            fxs, fys = (float(x) - self.x0) / r - 0.5, (float(y) - self.y0) / r - 0.5
+            j0s, i0s = math.floor(fxs), math.floor(fys)
+            if not (0 <= j0s < W - 1 and 0 <= i0s < H - 1):
+                return np.float64(np.nan)  # type: ignore[return-value]
+            a_, b_ = fxs - j0s, fys - i0s
+            hh = self.height
+            return np.float64((1 - a_) * (1 - b_) * float(hh[i0s, j0s])
+                              + a_ * (1 - b_) * float(hh[i0s, j0s + 1])
+                              + (1 - a_) * b_ * float(hh[i0s + 1, j0s])
+                              + a_ * b_ * float(hh[i0s + 1, j0s + 1]))  # type: ignore[return-value]
         fx = (np.asarray(x, dtype=float) - self.x0) / r - 0.5
         fy = (np.asarray(y, dtype=float) - self.y0) / r - 0.5
         j0 = np.floor(fx).astype(int)
@@ -75,10 +87,14 @@ class Dem:
         ax, ay = fx - j0, fy - i0
         out = np.full(np.broadcast(fx, fy).shape, np.nan)
         inside = (j0 >= 0) & (i0 >= 0) & (j0 < W - 1) & (i0 < H - 1)
-        h = np.asarray(self.height, dtype=float)
+        h = self.height  # index first, convert after: never copy the whole grid per call
         a, b, jj, ii = ax[inside], ay[inside], j0[inside], i0[inside]
-        out[inside] = ((1 - a) * (1 - b) * h[ii, jj] + a * (1 - b) * h[ii, jj + 1]
-                       + (1 - a) * b * h[ii + 1, jj] + a * b * h[ii + 1, jj + 1])
+
+        def at(di: int, dj: int) -> NDArray[np.float64]:
+            return np.asarray(h[ii + di, jj + dj], dtype=np.float64)
+
+        out[inside] = ((1 - a) * (1 - b) * at(0, 0) + a * (1 - b) * at(0, 1)
+                       + (1 - a) * b * at(1, 0) + a * b * at(1, 1))
         return out
 
     def crop(self, xmin: float, xmax: float, ymin: float, ymax: float) -> Dem:

@@ -142,11 +142,17 @@ class LivePerception:
         self._request = None
         centre = (req.target[0], req.target[1]) if req.target is not None else \
             (wTc_est[0, 3], wTc_est[1, 3])
-        if agl_m <= self.z_max * 1.05 and req.purpose in ("verify", "descent", "emergency"):
+        # verification looks at the target's neighbourhood only: the best site there is the
+        # target itself when it is still safe (a wide window would rank far sites first)
+        window = self.cfg.verify_window_m if req.purpose in ("verify", "descent") else None
+        # the rig itself drops depths beyond its z_max (eq. 5.4): no altitude gate here, the
+        # map's height at the target may be off by the SfM error at cruise altitude
+        if req.purpose in ("verify", "descent", "emergency") and agl_m <= 3.0 * self.z_max:
             for _ in range(self.cfg.stereo_frames):
                 self._stereo_frame(t, wTc_true, wTc_est)
         strict = req.purpose in ("verify", "descent")
-        det = self._detect(centre, wTc_est[2, 3], t, self.lander if strict else self.candidate_lander)
+        det = self._detect(centre, wTc_est[2, 3], t, self.lander if strict else self.candidate_lander,
+                           window)
         if req.purpose == "verify":
             self.log.verification_detection = det
             self.log.verification_dem = det.safe_map
@@ -178,9 +184,9 @@ class LivePerception:
         self.log.seconds["map"] += time.perf_counter() - t0
 
     def _detect(self, centre: tuple[float, float], altitude_z: float, t: float,
-                lander: Lander) -> Detection:
+                lander: Lander, window_m: float | None = None) -> Detection:
         t0 = time.perf_counter()
-        h = 0.5 * self.cfg.detect_window_m
+        h = 0.5 * (window_m or self.cfg.detect_window_m)
         layers = []
         for d in self.map.layer_dems():
             try:

@@ -77,6 +77,37 @@ class PoseDrift:
         return make_pose(R, wTc[:3, 3] + self.dpos)
 
 
+class DriftingNavVehicle(SimVehicle):
+    """The simulated vehicle with a drifting navigation solution: its telemetry reports
+    ``pos + drift`` and position targets are flown in that estimated frame, as an autopilot
+    flying on a drifting VIO/EKF estimate does. Perception is given the same estimate, so
+    the map, the sites and the autonomy share one frame; ground truth uses ``pos``."""
+
+    def __init__(self, *args: Any, drift: PoseDrift, **kwargs: Any) -> None:
+        self.drift = drift
+        super().__init__(*args, **kwargs)
+
+    def _send(self, name: str) -> None:
+        true = self.pos
+        self.pos = true + self.drift.dpos
+        try:
+            super()._send(name)
+        finally:
+            self.pos = true
+
+    def _position_target_local(self, msg: Any) -> None:
+        before = self.target
+        super()._position_target_local(msg)
+        if self.target is not None and self.target is not before:
+            self.target = self.target - self.drift.dpos
+
+    def _position_target_global(self, msg: Any) -> None:
+        before = self.target
+        super()._position_target_global(msg)
+        if self.target is not None and self.target is not before:
+            self.target = self.target - self.drift.dpos
+
+
 @dataclass
 class FlightRecord:
     """Time series of a flight: t (s), true position, state name; and events."""
@@ -155,11 +186,13 @@ def fly(
     if rc.image_scale != 1.0:
         mono, stereo = mono.scaled(rc.image_scale), stereo.scaled(rc.image_scale)
 
+    drift = PoseDrift(np.random.default_rng([seed, 3]), rc.pose_walk_m, rc.pose_walk_yaw_deg,
+                      rc.pose_walk_time_s)
     vehicle: SimVehicle | None = None
     if connect is None:
         vcfg = dataclasses.replace(cfg.flight.vehicle, start_xy=tuple(rc.start_xy))
-        vehicle = SimVehicle(vcfg, listen="udpin:127.0.0.1:0", terrain=terrain.dem,
-                             faults=faults or [])
+        vehicle = DriftingNavVehicle(vcfg, listen="udpin:127.0.0.1:0", terrain=terrain.dem,
+                                     faults=faults or [], drift=drift)
         url, clock = vehicle.client_url, vehicle.clock
         link = MavLink.from_config(cfg.flight.link, clock=clock, url=url,
                                    tlog_path=out / "flight.tlog")
@@ -210,8 +243,6 @@ def fly(
         )
         autonomy = Autonomy(link, sites, perception, clock, acfg, mission,
                             telemetry_rate_hz=cfg.flight.link.telemetry_rate_hz)
-        drift = PoseDrift(np.random.default_rng([seed, 3]), rc.pose_walk_m, rc.pose_walk_yaw_deg,
-                          rc.pose_walk_time_s)
         rec = FlightRecord()
         frame_period = 1.0 / rc.camera_rate_hz
         next_frame = [0.0]
@@ -237,9 +268,11 @@ def fly(
                 time.sleep(rt_period)
                 link.poll()
             t = clock()
-            drift.advance(t)
+            if vehicle is not None:
+                drift.advance(t)
             wTc, speed = true_pose()
-            est = drift.apply(wTc)
+            # the navigation solution: drifting in lock-step runs, the autopilot's own otherwise
+            est = drift.apply(wTc) if vehicle is not None else wTc
             agl = float(wTc[2, 3] - terrain.dem.sample(wTc[0, 3], wTc[1, 3]))
             if not math.isfinite(agl):
                 agl = float(wTc[2, 3] - ground_z)
