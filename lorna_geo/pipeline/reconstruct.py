@@ -130,6 +130,22 @@ def _scenario_terrain(ds: Dataset) -> Any | None:
         return None
 
 
+def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64]) -> dict[str, float]:
+    """Depth error of dense points against the true depth of their reference frame."""
+    if not errs:
+        return {}
+    e, s, sd = np.concatenate(errs), np.concatenate(sig), np.concatenate(sig_d)
+    a = np.abs(e)
+    return {"n_points": int(e.size), "median_abs_error_m": float(np.median(a)),
+            "mean_error_m": float(e.mean()),
+            "median_sigma_z_m": float(np.median(s)),
+            "median_sigma_z_disparity_m": float(np.median(sd)),
+            "ratio_median_error_to_sigma": float(np.median(a) / np.median(s)),
+            "ratio_median_error_to_sigma_disparity": float(np.median(a) / np.median(sd)),
+            "share_within_sigma": float(np.mean(a <= s)),
+            "share_within_sigma_disparity": float(np.mean(a <= sd))}
+
+
 # --- the run -----------------------------------------------------------------------------
 def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
                  report: dict[str, Any]) -> tuple[list[PointCloud], dict[int, F64], dict[int, F64]]:
@@ -168,6 +184,20 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
     if not g.clouds:
         report["sfm"]["no_cloud_reason"] = (g.reasons[0] if g.reasons else
                                             st.reasons.most_common(1)[0][0] if st.reasons else "")
+    if ds.has_true_depth and g.clouds:
+        from lorna_geo.sfm.dense import depth_errors
+
+        errs, sig, sig_d = [], [], []
+        for idx, d in g.clouds:
+            plan = next(p for p in sfm.pair_plans if p.index == idx)
+            ref = idx if d.ref == 0 else plan.pair_index
+            e, sz = depth_errors(d, ds.camera, ds.load_depth(ref, true=True))
+            _, szd = depth_errors(dataclasses.replace(d, sigma_z=d.sigma_z_disparity), ds.camera,
+                                  ds.load_depth(ref, true=True))
+            errs.append(e)
+            sig.append(sz)
+            sig_d.append(szd)
+        report["depth_error"] = _depth_stats(errs, sig, sig_d)
     priors = {k: ds.frames[k].wTc for k in g.wTc}
     return [d.cloud for _, d in g.clouds], g.wTc, priors
 
@@ -176,8 +206,12 @@ def _stereo_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: P
                    report: dict[str, Any]) -> list[PointCloud]:
     from lorna_geo.sfm.stereo_rig import StereoRigNode
 
+    from lorna_geo.sfm.dense import depth_errors
+
     node = StereoRigNode(ds.camera, cfg.sfm.dense, cfg.sfm.stereo)
     clouds: list[PointCloud] = []
+    errs: list[F64] = []
+    sig: list[F64] = []
     empty: dict[str, int] = {}
     n = len(ds.frames)
     for k, fr in enumerate(ds.frames):
@@ -188,6 +222,15 @@ def _stereo_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: P
             c = node.process(left, right, fr.wTc, fr.timestamp)
         if len(c):
             clouds.append(c)
+            res = node.last_result
+            if ds.has_true_depth and res is not None:
+                zmax = node.max_useful_altitude_m()
+                keep = res.depth <= zmax
+                sub = dataclasses.replace(res, points_cam=res.points_cam[keep],
+                                          sigma_z=res.sigma_z[keep])
+                e, s = depth_errors(sub, ds.camera, ds.load_depth(k, true=True))
+                errs.append(e)
+                sig.append(s)
         else:
             empty[node.last.reason] = empty.get(node.last.reason, 0) + 1
         progress(k + 1, n, f"stereo {fr.image}")
@@ -195,6 +238,8 @@ def _stereo_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: P
                         "points": int(sum(len(c) for c in clouds)),
                         "max_useful_altitude_m": node.max_useful_altitude_m(),
                         "empty_frames": empty}
+    if errs:
+        report["depth_error"] = _depth_stats(errs, sig, sig)
     return clouds
 
 
