@@ -112,6 +112,12 @@ def run(quick: bool = False) -> dict[str, Any]:
     agree = bool(np.allclose(a._mu, b._mu, rtol=1e-9, atol=1e-12)
                  and np.allclose(a._var, b._var, rtol=1e-6, atol=1e-12))
 
+    # One 640×480 camera frame at 30 m (0.06 m pixels): the live runner's map update.
+    fx, fs_, ff = synthetic_cloud(554, rng)  # 554² ≈ 307k points
+    m_frame = MultiResMap(MapConfig())
+    m_frame.fuse_arrays(fx, fs_, ff, 0.0)
+    t_frame, _ = _median_time(lambda: m_frame.fuse_arrays(fx, fs_, ff, 1.0), repeats)
+
     def export() -> None:
         m._cache = None
         m.layer_dem(m.n_layers - 1)
@@ -132,6 +138,7 @@ def run(quick: bool = False) -> dict[str, Any]:
         "speedup_vs_naive": (n / t_batch) / (n_naive / t_naive),
         "speedup_vs_naive_cpu": (n / c_batch) / (n_naive / c_naive),
         "naive_agrees": agree,
+        "frame_307k_points_fuse_ms": 1e3 * t_frame,
         "pool_and_export_finest_ms": 1e3 * t_export,
         "map_cells": m.n_cells,
         "map_state_mb": m.memory_bytes() / 1e6,
