@@ -35,10 +35,11 @@ def _dataset(root: Path, scene: tuple, poses: list[np.ndarray], stereo: bool = F
     cam = CAM if not stereo else type(CAM)(CAM.width, CAM.height, CAM.fx, CAM.fy, CAM.cx,
                                           CAM.cy, stereo=StereoRig(0.10))
     priors = drift_priors(poses, rng, 0.02, 0.05) if len(poses) > 1 else poses
-    imgs, right, frames, true = {}, {}, [], []
+    imgs, right, frames, true, depth = {}, {}, [], [], {}
     for k, (T, P) in enumerate(zip(poses, priors, strict=True)):
         name = f"{k:04d}.png"
-        imgs[name] = ren.render(cam, T, rng).image
+        r = ren.render(cam, T, rng)
+        imgs[name], depth[name] = r.image, r.depth
         if stereo:
             right[name] = ren.render(cam, right_wTc(cam, T), rng).image
         frames.append(Frame(name, 0.5 * k, P))
@@ -47,7 +48,7 @@ def _dataset(root: Path, scene: tuple, poses: list[np.ndarray], stereo: bool = F
     # a coarse truth is enough for the report's DEM error; no safe mask (no site precision)
     truth = Dem(np.asarray(d.height)[::2, ::2], d.x0, d.y0, 2 * d.resolution)
     return write_dataset(root, cam, frames, imgs, images_right=right if stereo else None,
-                         true_frames=true, true_dem=truth)
+                         true_frames=true, true_depth=depth, true_dem=truth)
 
 
 def test_reconstruct_mono(tmp_path: Path, scene: tuple) -> None:
@@ -66,6 +67,8 @@ def test_reconstruct_mono(tmp_path: Path, scene: tuple) -> None:
     assert pe["after_ba"][key] < pe["before_ba"][key]
     e = rep["dem_error"]["layer2"]
     assert e["n_cells"] > 1000 and e["rmse_m"] < 0.3
+    de = rep["depth_error"]
+    assert de["n_points"] > 10000 and de["ratio_median_error_to_sigma"] <= 1.5
     for stage in ("sfm_tracking", "sfm_global_ba_and_dense", "map", "detect", "total"):
         assert stage in rep["timings_s"]
     assert json.loads((run / "report.json").read_text())["command"] == "reconstruct"
@@ -81,6 +84,7 @@ def test_reconstruct_stereo(tmp_path: Path, scene: tuple) -> None:
     assert rep["stereo"]["max_useful_altitude_m"] == pytest.approx(
         np.sqrt(0.3 * 0.10 * CAM.focal_px / 0.25))
     assert rep["dem_error"]["layer3"]["rmse_m"] < 0.1
+    assert rep["depth_error"]["share_within_sigma"] >= 0.9
 
 
 def test_reconstruct_hover_says_why(tmp_path: Path, scene: tuple) -> None:
