@@ -254,7 +254,10 @@ class MultiResMap:
         empty = FuseStats(0, 0, 0, 0, (0,) * L)
         if N == 0:
             return empty
-        x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+        x, y = xyz[:, 0], xyz[:, 1]
+        # z is read four times (gate, sums, bincount weights copy strided input): one
+        # contiguous copy is cheaper.
+        z = np.ascontiguousarray(xyz[:, 2])
         n_invalid = 0
         # Fast path: NaN/inf propagate through a sum and through min/max, so five
         # reductions prove a batch clean; only a dirty batch pays for the per-point mask.
