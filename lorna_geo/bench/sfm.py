@@ -176,6 +176,9 @@ def _summary(rep: dict[str, Any]) -> dict[str, Any]:
         s["rpe_prior_m"] = pe["before_ba"].get("rpe_translation_median_m")
         s["rpe_ba_m"] = pe["after_ba"].get("rpe_translation_median_m")
         s["rpe_ratio"] = pe["rpe_ratio"]
+    if "pose_error_keyframes_window" in rep:
+        s["rel_disp_ratio_sliding_window"] = rep["pose_error_keyframes_window"][
+            "relative_displacement_ratio"]
     if "depth_error" in rep:
         s["depth"] = rep["depth_error"]
     if "dem_error" in rep:

@@ -198,15 +198,32 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
             sig.append(sz)
             sig_d.append(szd)
         report["depth_error"] = _depth_stats(errs, sig, sig_d)
+    if ds.true_frames is not None and sfm.pair_poses:
+        # the live (sliding-window) estimate: consecutive keyframes as last solved together
+        T = [f.wTc for f in ds.true_frames]
+        disp, rpe, disp0 = [], [], []
+        for (i, j), (A, B) in sorted(sfm.pair_poses.items()):
+            if (i, j) not in set(zip(sorted(g.wTc)[:-1], sorted(g.wTc)[1:], strict=True)):
+                continue
+            e2 = pose_errors({0: A, 1: B}, [T[i], T[j]])
+            e0 = pose_errors({0: ds.frames[i].wTc, 1: ds.frames[j].wTc}, [T[i], T[j]])
+            disp.append(e2["relative_displacement_median_m"])
+            rpe.append(e2["rpe_translation_median_m"])
+            disp0.append(e0["relative_displacement_median_m"])
+        if disp:
+            report["pose_error_keyframes_window"] = {
+                "pairs": len(disp), "relative_displacement_median_m": float(np.median(disp)),
+                "rpe_translation_median_m": float(np.median(rpe)),
+                "prior_relative_displacement_median_m": float(np.median(disp0)),
+                "relative_displacement_ratio": float(np.median(disp0) / np.median(disp))}
     priors = {k: ds.frames[k].wTc for k in g.wTc}
     return [d.cloud for _, d in g.clouds], g.wTc, priors
 
 
 def _stereo_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
                    report: dict[str, Any]) -> list[PointCloud]:
-    from lorna_geo.sfm.stereo_rig import StereoRigNode
-
     from lorna_geo.sfm.dense import depth_errors
+    from lorna_geo.sfm.stereo_rig import StereoRigNode
 
     node = StereoRigNode(ds.camera, cfg.sfm.dense, cfg.sfm.stereo)
     clouds: list[PointCloud] = []
