@@ -45,32 +45,40 @@ def run(quick: bool = False, width: int | None = None, repeats: int | None = Non
         names = [f.image for f in ds.frames]
         gt = {f.image: f.wTc for f in ds.true_frames}
         times: dict[str, list[float]] = {"ours": [], "colmap": []}
-        runs: dict[str, Any] = {}
+        acc: dict[str, list[dict[str, float]]] = {"ours": [], "colmap": []}
+        depth = float("nan")
         for k in range(repeats):
             o = run_ours(ds)
             c = run_pycolmap(ds, Path(tmp) / f"colmap{k}", seed=k)
-            times["ours"].append(o.seconds)
-            times["colmap"].append(c.seconds)
-            runs.setdefault("ours", o)
-            runs.setdefault("colmap", c)
+            for name, r in (("ours", o), ("colmap", c)):
+                times[name].append(r.seconds)
+                s = align_sim3(r.wTc, gt)
+                a = s.apply(r) if s is not None else r
+                m = pose_metrics(a.wTc, gt, names)
+                depth = _scene_depth(a)
+                acc[name].append({
+                    "registered": len(r.registered),
+                    "rot": m["rotation_angle_error_deg"].get("median", float("nan")),
+                    "pos": m["translation_error_distance"].get("median", float("nan")),
+                    "auc1": m["pose_auc_@1_deg"], "auc5": m["pose_auc_@5_deg"],
+                    "depth": depth, "stages": {k2: round(v, 3) for k2, v in r.stages.items()}})
             log.info("repeat %d: ours %.2f s, colmap %.2f s", k, o.seconds, c.seconds)
         pm = pose_metrics({f.image: f.wTc for f in ds.frames}, gt, names)
         out["priors_rotation_error_deg"] = pm["rotation_angle_error_deg"]["median"]
         out["priors_position_error_m"] = pm["translation_error_distance"]["median"]
-        for name, r in runs.items():
-            s = align_sim3(r.wTc, gt)
-            a = s.apply(r) if s is not None else r
-            m = pose_metrics(a.wTc, gt, names)
-            depth = _scene_depth(a)
-            out[f"{name}_seconds_median"] = statistics.median(times[name])
+        for name in ("ours", "colmap"):
+            A = acc[name]
+            med = statistics.median
+            out[f"{name}_seconds_median"] = med(times[name])
             out[f"{name}_seconds_all"] = [round(t, 3) for t in times[name]]
-            out[f"{name}_registered_images"] = len(r.registered)
-            out[f"{name}_rotation_error_deg"] = m["rotation_angle_error_deg"].get("median")
-            out[f"{name}_position_error_m"] = m["translation_error_distance"].get("median")
-            out[f"{name}_position_error_pct_depth"] = 100 * out[f"{name}_position_error_m"] / depth
-            out[f"{name}_pose_auc_1"] = m["pose_auc_@1_deg"]
-            out[f"{name}_pose_auc_5"] = m["pose_auc_@5_deg"]
-            out[f"{name}_stages"] = {k: round(v, 3) for k, v in r.stages.items()}
+            out[f"{name}_registered_images"] = min(a["registered"] for a in A)
+            out[f"{name}_rotation_error_deg"] = med(a["rot"] for a in A)
+            out[f"{name}_rotation_error_deg_all"] = [round(a["rot"], 4) for a in A]
+            out[f"{name}_position_error_m"] = med(a["pos"] for a in A)
+            out[f"{name}_position_error_pct_depth"] = med(100 * a["pos"] / a["depth"] for a in A)
+            out[f"{name}_pose_auc_1"] = med(a["auc1"] for a in A)
+            out[f"{name}_pose_auc_5"] = med(a["auc5"] for a in A)
+            out[f"{name}_stages_first_repeat"] = A[0]["stages"]
         out["scene_depth_m"] = depth
         out["speedup_colmap_over_ours"] = out["colmap_seconds_median"] / out["ours_seconds_median"]
         out["speedup_per_repeat"] = [round(c / o, 2) for o, c in

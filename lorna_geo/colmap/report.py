@@ -232,6 +232,35 @@ def plot_sites_on_mosaic(comp: Comparison, run_dir: Path, path: Path) -> dict[st
                                                "size_m": s.get("size_m")} for k, s in enumerate(sites)]}
 
 
+def plot_site_closeups(comp: Comparison, sites: list[dict[str, Any]], path: Path,
+                       half_m: float = 6.0, n_max: int = 10) -> bool:
+    """Close-ups (±``half_m``) of the mosaic at 3 cm around each site, for checking what
+    the sites fell on (lawn, road, rocks, trees, water)."""
+    from lorna_geo.core.dem import Dem
+
+    sites = sites[:n_max]
+    if not sites:
+        return False
+    plt = _plt()
+    cols = min(5, len(sites))
+    rows = (len(sites) + cols - 1) // cols
+    fig, axs = plt.subplots(rows, cols, figsize=(4 * cols, 4.2 * rows), squeeze=False)
+    for ax in axs.ravel():
+        ax.axis("off")
+    for k, (ax, st) in enumerate(zip(axs.ravel(), sites, strict=False)):
+        x, y, z = st["position"]
+        n = int(2 * half_m / 0.2)
+        d = Dem(np.full((n, n), z, np.float32), x - half_m, y - half_m, 0.2)
+        img, ext = mosaic(comp, d, resolution=0.03)
+        ax.axis("on")
+        ax.imshow(img, origin="lower", extent=ext)
+        r = 0.5 * float(st.get("size_m", 1.0))
+        ax.add_patch(plt.Circle((x, y), r, fill=False, color="red", lw=2))
+        ax.set_title(f"site {k + 1} ({x:.1f}, {y:.1f}) {2 * r:.1f} m", fontsize=9)
+    _save(fig, path)
+    return True
+
+
 def make_plots(comp: Comparison, out: Path, ours_run: str | Path | None = None) -> dict[str, str]:
     """All plots into ``out``; returns {what: file name}."""
     plots: dict[str, str] = {}
@@ -253,6 +282,9 @@ def make_plots(comp: Comparison, out: Path, ours_run: str | Path | None = None) 
         if drawn is not None:
             plots["sites_on_mosaic"] = "sites_on_mosaic.png"
             comp.report["sites_drawn"] = drawn
+            sites = json.loads((rd / "sites.json").read_text()).get("sites", [])
+            if plot_site_closeups(comp, sites, out / "sites_closeups.png"):
+                plots["sites_closeups"] = "sites_closeups.png"
     return plots
 
 
