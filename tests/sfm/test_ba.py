@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import nadir_wTc, rotation_angle_deg
@@ -11,6 +13,7 @@ from lorna_geo.sfm.ba import PosePrior, bundle_adjust, triangulate_tracks
 from lorna_geo.sfm.config import BAConfig
 from lorna_geo.sfm.tracks import Tracks
 from tests.sfm.synth import (
+    look_at,
     observe,
     orbit_scene,
     perturbed_priors,
@@ -137,3 +140,32 @@ def test_lazy_marginals_match_eager() -> None:
     J = lazy.joint_marginal(1, 2)
     assert J.shape == (12, 12)
     assert np.allclose(J[:6, :6], eager.pose_cov[1], rtol=1e-6, atol=1e-12)
+
+
+@given(st.integers(0, 2**32 - 1))
+@settings(max_examples=25, deadline=None)
+def test_triangulation_is_exact_for_any_pose_pair(seed: int) -> None:
+    """Noise-free observations from two arbitrary views triangulate to the true points."""
+    rng = np.random.default_rng(seed)
+    cam = Camera(320, 240, 250, 260, 160, 120)
+    target = rng.uniform(-1, 1, 3)
+    c0 = target + np.array([0.0, -6.0, 2.0])
+    c1 = c0 + np.r_[rng.uniform(1.0, 3.0) * rng.choice([-1, 1]), rng.normal(0, 0.5, 2)]
+    wTcs = [look_at(c0, target), look_at(c1, target)]
+    pts = target + rng.uniform(-1, 1, (50, 3))
+    tr = observe(pts, wTcs, [cam, cam], rng)
+    tri, ok = triangulate_tracks(cam, wTcs, tr)
+    assert ok.sum() >= 0.5 * (tr.track_lengths(50) >= 2).sum()
+    assert np.abs(tri[ok] - pts[ok]).max() < 1e-6
+
+
+def test_tracks_by_track_partitions_rows() -> None:
+    rng = np.random.default_rng(9)
+    tr = Tracks.from_arrays(rng.integers(0, 5, 200), rng.integers(0, 30, 200), rng.random((200, 2)))
+    rows = tr.by_track()
+    assert len(rows) == tr.n_tracks
+    allr = np.sort(np.concatenate(rows))
+    assert np.array_equal(allr, np.arange(len(tr)))
+    for j, r in enumerate(rows):
+        assert (tr.track_idx[r] == j).all()
+        assert np.all(np.diff(tr.frame_idx[r]) >= 0)
