@@ -80,6 +80,17 @@ def _median_time(fn: Any, repeats: int) -> tuple[float, float]:
     return float(np.median(wall)), float(np.median(cpu))
 
 
+def _median_pair(fa: Any, fb: Any, repeats: int) -> tuple[tuple[float, float], tuple[float, float]]:
+    """:func:`_median_time` of two functions, run alternately."""
+    ra: list[tuple[float, float]] = []
+    rb: list[tuple[float, float]] = []
+    for _ in range(repeats):
+        ra.append(_median_time(fa, 1))
+        rb.append(_median_time(fb, 1))
+    med = lambda r: (float(np.median([x[0] for x in r])), float(np.median([x[1] for x in r])))  # noqa: E731
+    return med(ra), med(rb)
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     rng = np.random.default_rng(0)
     n_side = 316 if quick else 1000          # ≈ 100k or 1,000,000 points
@@ -89,7 +100,13 @@ def run(quick: bool = False) -> dict[str, Any]:
     n = xyz.shape[0]
     m = MultiResMap(MapConfig())
     m.fuse_arrays(xyz, sig, fp, 0.0)  # warm-up; later repeats fuse into a populated map
-    t_batch, c_batch = _median_time(lambda: m.fuse_arrays(xyz, sig, fp, 1.0), repeats)
+    sub = rng.choice(n, n_naive, replace=False)
+    sub.sort()
+    m_naive = MultiResMap(MapConfig())
+    # Interleaved, so that the batched fusion and its reference see the same machine load.
+    (t_batch, c_batch), (t_naive, c_naive) = _median_pair(
+        lambda: m.fuse_arrays(xyz, sig, fp, 1.0),
+        lambda: naive_fuse(m_naive, xyz[sub], sig[sub], fp[sub], 1.0), repeats)
     # Per-point σ (as from SGBM, σ_z ∝ z²): the general weighted path.
     sig_var = sig * rng.uniform(0.8, 1.2, n)
     m_var = MultiResMap(MapConfig())
@@ -100,11 +117,6 @@ def run(quick: bool = False) -> dict[str, Any]:
     m_rand = MultiResMap(MapConfig())
     m_rand.fuse_arrays(xs, ss, fs, 0.0)
     t_rand, c_rand = _median_time(lambda: m_rand.fuse_arrays(xs, ss, fs, 1.0), repeats)
-    sub = rng.choice(n, n_naive, replace=False)
-    sub.sort()
-    m_naive = MultiResMap(MapConfig())
-    t_naive, c_naive = _median_time(
-        lambda: naive_fuse(m_naive, xyz[sub], sig[sub], fp[sub], 1.0), max(1, repeats // 2))
     # Same-run check that the reference does the same thing (first pass, gate idle).
     a, b = MultiResMap(MapConfig()), MultiResMap(MapConfig())
     a.fuse_arrays(xyz[sub], sig[sub], fp[sub])
