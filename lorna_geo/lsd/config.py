@@ -21,6 +21,8 @@ class LsdConfig:
             the roughness map exact near the limit (needed when it is interpolated).
         max_filled_fraction: share of the envelope's cells that may be filled from a parent
             map layer (finite height and σ, not observed); the rest must be observed.
+        sectors: angular sectors (× 2 rings) of the first bound level after the whole disk
+            (0 = skip it: on the benchmark maps it costs more than it saves).
         block_splits: the envelope disk is split into block_splits² blocks for the
             second, tighter bound level of the coarse-to-fine roughness.
     Layer choice (list of map layers):
@@ -50,6 +52,7 @@ class LsdConfig:
     exact_band_m: float = 0.0
     max_filled_fraction: float = 0.25
     block_splits: int = 4
+    sectors: int = 0
     min_cells_per_radius: float = 4.0
     altitude_cell_ratio: float = 1.0 / 256.0
     min_observed_fraction: float = 0.02

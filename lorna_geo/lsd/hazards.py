@@ -155,7 +155,7 @@ class _DiskBlocks:
     """
 
     def __init__(self, hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
-                 m: int, res: float, splits: int) -> None:
+                 m: int, res: float, splits: int, sectors: int = 8) -> None:
         self.di, self.dj, self.m, self.res = di, dj, m, res
         W = hm.shape[1]
         self.omin = -(m * W + m)  # smallest flat offset of any block or cell
@@ -163,6 +163,30 @@ class _DiskBlocks:
                             borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
         self.rho_all = float(np.sqrt((di ** 2 + dj ** 2).max())) * res
         dil: dict[int, NDArray[np.float32]] = {1: hm}
+        # Annular sectors: (D, r0, r1) per ring, grouped by sector with its edge directions.
+        self.sectors: list[tuple[float, float, float, float,
+                                 list[tuple[NDArray[np.float32], float, float]]]] = []
+        if sectors > 0 and m >= 2:
+            ang = np.arctan2(di, dj)
+            rad = np.hypot(di, dj)
+            sec = np.floor((ang + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
+            edges = [0.0, math.ceil(m / 2.0), m + 1.0]
+            for k in range(sectors):
+                p0 = -math.pi + 2 * math.pi * k / sectors
+                p1 = -math.pi + 2 * math.pi * (k + 1) / sectors
+                rings = []
+                for r0, r1 in zip(edges[:-1], edges[1:], strict=True):
+                    sel = (sec == k) & (rad >= r0) & (rad < r1)
+                    if r0 == 0:
+                        sel |= (rad == 0) & (k == 0)
+                        sel &= (rad > 0) | (k == 0)
+                    if not sel.any():
+                        continue
+                    Dk = cv2.dilate(hm, _kernel(di[sel], dj[sel], m, dtype=np.uint8),
+                                    borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
+                    lo_r = float(rad[sel].min()) if r0 > 0 else 0.0
+                    rings.append((Dk, lo_r * res, float(rad[sel].max()) * res))
+                self.sectors.append((math.cos(p0), math.sin(p0), math.cos(p1), math.sin(p1), rings))
         # level: list of (D, flat offsets, centre dx, centre dy, rho) per block size
         self.levels: list[list[tuple[NDArray[np.float32], NDArray[np.int64], NDArray[np.float32],
                                      NDArray[np.float32], float]]] = []
@@ -200,6 +224,8 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
     exact = np.zeros(hz.shape, dtype=bool)
     idx = np.flatnonzero(consider & (up0 > limit - band) & (lo0 <= limit + band))
     lo_t, up_t = np.float32(limit + band), np.float32(limit - band)
+    if blocks.sectors and idx.size:
+        idx = _sector_level(blocks, idx, a, gx, gy, gn, vflat, up_t, lo_t)
     for groups in blocks.levels:
         if idx.size == 0:
             return value, exact, 0
@@ -249,6 +275,36 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
     vflat[idx] = best - a.ravel()[idx]
     exact.ravel()[idx] = True
     return value, exact, int(idx.size)
+
+
+def _sector_level(blocks: _DiskBlocks, idx: NDArray[np.int64], a: NDArray[np.float32],
+                  gx: NDArray[np.float32], gy: NDArray[np.float32], gn: NDArray[np.float32],
+                  vflat: NDArray[np.float32], up_t: np.float32, lo_t: np.float32) -> NDArray[np.int64]:
+    """Annular-sector bounds at the cells ``idx``: over a piece (radii [r0, r1], angles
+    [φ0, φ1]) the tilt term −g·d ranges over |g|·r·cos(φ − ψ), ψ the direction of −g, whose
+    extremes are analytic (1 / −1 when ±g points into the wedge, else the edge values).
+    Exact extremes over a region containing the piece's cells, so the bounds are sound.
+    Updates the upper bounds in ``vflat``; returns the cells still undecided."""
+    gxi, gyi, gni, ai = gx.ravel()[idx], gy.ravel()[idx], gn.ravel()[idx], a.ravel()[idx]
+    up = np.full(idx.size, -np.inf, np.float32)
+    lo = np.full(idx.size, -np.inf, np.float32)
+    for c0, s0, c1, s1, rings in blocks.sectors:
+        e0 = -(gxi * np.float32(c0) + gyi * np.float32(s0))  # |g|·cos(φ0 − ψ)
+        e1 = -(gxi * np.float32(c1) + gyi * np.float32(s1))
+        x0 = gxi * np.float32(s0) - gyi * np.float32(c0)     # cross(u0, −g)
+        x1 = gyi * np.float32(c1) - gxi * np.float32(s1)     # cross(−g, u1)
+        cmax = np.where((x0 >= 0) & (x1 >= 0), gni, np.maximum(e0, e1))
+        cmin = np.where((x0 <= 0) & (x1 <= 0), -gni, np.minimum(e0, e1))
+        for D, r0, r1 in rings:
+            t = D.ravel()[idx]
+            mx = np.where(cmax >= 0, cmax * np.float32(r1), cmax * np.float32(r0))
+            mn = np.where(cmin <= 0, cmin * np.float32(r1), cmin * np.float32(r0))
+            np.maximum(up, t + mx, out=up)
+            np.maximum(lo, t + mn, out=lo)
+    up -= ai
+    lo -= ai
+    vflat[idx] = np.minimum(up, vflat[idx])
+    return idx[(up > up_t) & (lo <= lo_t)]
 
 
 def _footpad_planes(hm: NDArray[np.float32], lander: Lander, res: float, yaws_deg: tuple[float, ...]
@@ -337,13 +393,13 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     else:
         unc = np.zeros((H, W), np.float32)
     base_ok = complete & (unc <= lander.max_uncertainty_m)
-    blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits)
+    blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors)
     consider = base_ok & (slope <= slim)
     rough, exact, n_exact = _clearance(hz, blocks, a, gx, gy, consider, rlim, cfg.exact_band_m)
     if cfg.plane_model == "footpads" and lander.n_footpads >= 3:
         pdi, pdj = disk_offsets(lander.footprint_radius_m, res)
         pm = int(max(np.abs(pdi).max(), np.abs(pdj).max()))
-        plate = _DiskBlocks(hm, pdi, pdj, pm, res, cfg.block_splits)
+        plate = _DiskBlocks(hm, pdi, pdj, pm, res, cfg.block_splits, cfg.sectors)
         for pa, pgx, pgy in _footpad_planes(hm, lander, res, cfg.footpad_yaws_deg):
             ps = np.degrees(np.arctan(np.hypot(pgx, pgy))).astype(np.float32)
             slope = np.fmax(slope, ps)

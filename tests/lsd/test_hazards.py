@@ -25,7 +25,7 @@ def terrains() -> dict[str, Dem]:
 def test_matches_exact_ground_truth(terrains, name):
     dem = terrains[name]
     lander = load_lander("default")
-    hz = compute_hazards(dem, lander, LsdConfig())
+    hz = compute_hazards(dem, lander, LsdConfig(sectors=8 if name == "slope" else 0))
     gt = hazard_maps(dem, lander)
     # The landing map is exactly the ground truth's: coarse-to-fine bounds decide only
     # where they are sure, the rest is evaluated exactly.
@@ -93,8 +93,9 @@ def test_footprint_larger_than_map_gives_nothing_safe():
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10_000), offset=st.floats(-500, 500), band=st.sampled_from([0.0, 0.02]))
-def test_bound_and_exact_property(seed, offset, band):
+@given(seed=st.integers(0, 10_000), offset=st.floats(-500, 500), band=st.sampled_from([0.0, 0.02]),
+       sectors=st.sampled_from([0, 8]))
+def test_bound_and_exact_property(seed, offset, band, sectors):
     """Any terrain: safe is what exact evaluation gives, the map never under-states the
     roughness, and a constant height offset changes nothing."""
     rng = np.random.default_rng(seed)
@@ -102,8 +103,9 @@ def test_bound_and_exact_property(seed, offset, band):
     h += (rng.random((40, 40)) < 0.02) * rng.uniform(0, 0.3, (40, 40)).astype(np.float32)
     lander = Lander(footprint_radius_m=0.5, max_roughness_m=0.05, max_slope_deg=10)
     dem = Dem(h, 0, 0, 0.1)
-    hz = compute_hazards(dem, lander, LsdConfig(exact_band_m=band))
-    hz2 = compute_hazards(Dem(h + np.float32(offset), 0, 0, 0.1), lander, LsdConfig(exact_band_m=band))
+    cfg = LsdConfig(exact_band_m=band, sectors=sectors)
+    hz = compute_hazards(dem, lander, cfg)
+    hz2 = compute_hazards(Dem(h + np.float32(offset), 0, 0, 0.1), lander, cfg)
     assert np.array_equal(hz.safe, hz2.safe)
     for i, j in zip(*np.nonzero(hz.complete), strict=True):
         r, s, _ = exact_roughness_at(dem, lander, int(i), int(j))
