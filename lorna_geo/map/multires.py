@@ -280,29 +280,29 @@ class MultiResMap:
             f_lo, f_hi = float(fp.min()), float(fp.max())
             s_lo, s_hi = float(sig.min()), float(sig.max())
         lo, hi = self._level(f_lo), self._level(f_hi)
+        # rel: each point's cell as an index into a compact range [0, M) of cells, which
+        # is the concatenation of the buffer segments ``segs`` [(start, length), ...].
         if lo == hi:
-            k = L - 1 - lo
-            flat, inside = self._flat_one_layer(x, y, k)
+            rel, inside, segs, M = self._rel_one_layer(x, y, L - 1 - lo)
             layer_of = None
         else:
             flat, inside, layer_of = self._flat_mixed(x, y, fp)
+            rel = flat
         n_outside = 0
         if inside is not None:
             n_outside = int(inside.size - np.count_nonzero(inside))
-            flat, z, sig = flat[inside], z[inside], sig[inside]
+            z, sig = z[inside], sig[inside]
             if layer_of is not None:
-                layer_of = layer_of[inside]
+                rel, layer_of = rel[inside], layer_of[inside]
         per_layer = [0] * L
-        if flat.size == 0:
+        if z.size == 0:
             return FuseStats(0, n_invalid, 0, n_outside, tuple(per_layer), 0)
-        # Everything below works on the index range the batch spans (a frame covers a
-        # patch of the window): rel = flat − fmin indexes the slices [fmin, fmax].
-        fmin, fmax = int(flat.min()), int(flat.max())
-        M = fmax - fmin + 1
-        sl = slice(fmin, fmax + 1)
-        rel = flat
-        if fmin:
-            rel -= fmin
+        if layer_of is not None:
+            fmin, fmax = int(rel.min()), int(rel.max())
+            M = fmax - fmin + 1
+            segs = [(fmin, M)]
+            if fmin:
+                rel -= fmin
         w: F64 | float
         if s_lo == s_hi:
             w = 1.0 / (s_lo * s_lo)  # one σ for the whole batch (depth sensors, true depth)
@@ -314,10 +314,18 @@ class MultiResMap:
         if self.cfg.gate and self._n_max >= gmin:
             # Against the cell state before this call (module docstring). Per-cell
             # threshold g²·σ² (∞ for young cells), then one comparison per point.
-            thr_cell = np.multiply(self._var[sl], self.cfg.gate_sigmas ** 2,
-                                   out=self._scratch(4, M))
-            np.copyto(thr_cell, np.inf, where=self._n[sl] < gmin)
-            d = np.take(self._mu[sl], rel, out=self._scratch(0, rel.size))
+            thr_cell = self._scratch(4, M)
+            mu_cell = self._mu[segs[0][0]:segs[0][0] + M] if len(segs) == 1 else \
+                self._scratch(11, M)
+            p = 0
+            for a, ln in segs:
+                t = thr_cell[p:p + ln]
+                np.multiply(self._var[a:a + ln], self.cfg.gate_sigmas ** 2, out=t)
+                np.copyto(t, np.inf, where=self._n[a:a + ln] < gmin)
+                if len(segs) > 1:
+                    mu_cell[p:p + ln] = self._mu[a:a + ln]
+                p += ln
+            d = np.take(mu_cell, rel, out=self._scratch(0, rel.size))
             np.subtract(z, d, out=d)
             np.multiply(d, d, out=d)
             bad = d > np.take(thr_cell, rel, out=self._scratch(1, rel.size))
@@ -336,19 +344,28 @@ class MultiResMap:
                 (self._scratch(9, M), self._scratch(10, M)))
             has = cnt > 0
             ts = float(timestamp)
+            n_max = 0
             if 4 * rel.size >= M:
-                # Dense batch: merge in place over the slices, no gather/scatter.
-                omg.merge_into(self._S[sl], self._mu[sl], self._var[sl], Sb, mub, varb, has,
-                               (self._scratch(6, M), self._scratch(7, M), self._scratch(8, M)))
-                n_sl = self._n[sl]
-                n_sl += cnt
-                t_sl = self._t[sl]
-                np.maximum(t_sl, ts, out=t_sl, where=has)
+                # Dense batch: merge in place over the segments, no gather/scatter.
+                work = (self._scratch(6, M), self._scratch(7, M), self._scratch(8, M))
+                p = 0
+                for a, ln in segs:
+                    q = slice(p, p + ln)
+                    omg.merge_into(self._S[a:a + ln], self._mu[a:a + ln], self._var[a:a + ln],
+                                   Sb[q], mub[q], varb[q], has[q], tuple(wk[q] for wk in work))
+                    n_sl = self._n[a:a + ln]
+                    n_sl += cnt[q]
+                    t_sl = self._t[a:a + ln]
+                    np.maximum(t_sl, ts, out=t_sl, where=has[q])
+                    n_max = max(n_max, int(n_sl.max()))
+                    p += ln
                 touched = int(np.count_nonzero(has))
-                self._n_max = max(self._n_max, int(n_sl.max()))
             else:
                 sel = np.flatnonzero(has)
-                cells = sel + fmin
+                cells = sel + segs[0][0]
+                if len(segs) > 1:
+                    second = sel >= segs[0][1]
+                    cells[second] = sel[second] - segs[0][1] + segs[1][0]
                 touched = int(cells.size)
                 S0, mu0, v0 = self._S[cells], self._mu[cells], self._var[cells]
                 omg.merge_into(S0, mu0, v0, Sb[sel], mub[sel], varb[sel],
@@ -356,8 +373,9 @@ class MultiResMap:
                 self._S[cells], self._mu[cells], self._var[cells] = S0, mu0, v0
                 n_new = self._n[cells] + cnt[sel]
                 self._n[cells] = n_new
-                self._n_max = max(self._n_max, int(n_new.max()))
+                n_max = int(n_new.max())
                 self._t[cells] = np.maximum(self._t[cells], ts)
+            self._n_max = max(self._n_max, n_max)
             if layer_of is None:
                 per_layer[L - 1 - lo] = int(rel.size)
             else:
@@ -369,6 +387,41 @@ class MultiResMap:
         """Halvings of resolution below the finest layer a footprint needs (0 = finest),
         capped at the coarsest layer; the same comparisons as :meth:`_flat_mixed`."""
         return int(sum(fp > self.r_finest * 2 ** m for m in range(self.n_layers - 1)))
+
+    def _rel_one_layer(self, x: F64, y: F64, k: int
+                       ) -> tuple[NDArray[np.int64], NDArray[np.bool_] | None,
+                                  list[tuple[int, int]], int]:
+        """Compact cell indices of world points in layer k: (rel of the points inside the
+        window, inside mask or None when all are, segments, M). The rows a batch spans in
+        window order are contiguous; in storage they wrap at most once, so rel counts rows
+        from the batch's first row and the range is one or two buffer segments."""
+        n = self.sizes[k]
+        o_r, o_c = self.layer_origin(k)
+        li = self._floor_int(y, self.resolutions[k], 2)
+        li -= o_r
+        lj = self._floor_int(x, self.resolutions[k], 3)
+        lj -= o_c
+        r0, r1 = int(li.min()), int(li.max())
+        if r0 >= 0 and r1 < n and lj.min() >= 0 and lj.max() < n:
+            inside = None
+        else:
+            inside = li.view(np.uint64) < n
+            inside &= lj.view(np.uint64) < n
+            li, lj = li[inside], lj[inside]
+            if li.size == 0:
+                return li, inside, [(int(self._offsets[k]), 1)], 1
+            r0, r1 = int(li.min()), int(li.max())
+        R = r1 - r0 + 1
+        rel = li - r0
+        rel *= n
+        rel += np.take((np.arange(n) + o_c) % n, lj)
+        s0 = (r0 + o_r) % n  # storage row of the batch's first row
+        off = int(self._offsets[k])
+        len1 = min(R, n - s0) * n
+        segs = [(off + s0 * n, len1)]
+        if R * n > len1:
+            segs.append((off, R * n - len1))
+        return rel, inside, segs, R * n
 
     def _flat_one_layer(self, x: F64, y: F64, k: int
                         ) -> tuple[NDArray[np.int64], NDArray[np.bool_] | None]:
