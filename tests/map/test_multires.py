@@ -364,3 +364,16 @@ def test_default_map_geometry() -> None:
     assert m.n_layers == 4 and m.resolutions == (0.8, 0.4, 0.2, 0.1)
     assert m.extent_m == pytest.approx(100.0) and m.sizes[-1] == 1000
     assert m.memory_bytes() == m.n_cells * 40
+
+
+def test_points_outside_the_window_are_counted_and_dropped() -> None:
+    m = MultiResMap(_cfg())
+    far = np.array([[100.0, 0.0, 1.0], [0.0, -100.0, 1.0]])
+    for fp in (0.1, [0.1, 0.9]):  # one layer and mixed layers
+        st_ = m.fuse_arrays(far, 0.1, fp)
+        assert (st_.accepted, st_.rejected_outside, st_.cells_touched) == (0, 2, 0)
+    st_ = m.fuse_arrays(np.array([[100.0, 0, 1], [0.2, 0.2, 1], [np.nan, 0, 0]]), 0.1,
+                        [0.1, 0.9, 0.1])
+    assert (st_.accepted, st_.rejected_invalid, st_.rejected_outside) == (1, 1, 1)
+    assert st_.per_layer == (1, 0, 0) and st_.total == 3
+    assert m._n.sum() == 1
