@@ -229,24 +229,11 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
     for groups in blocks.levels:
         if idx.size == 0:
             return value, exact, 0
-        gxi, gyi, gni = gx.ravel()[idx], gy.ravel()[idx], gn.ravel()[idx]
-        ai = a.ravel()[idx]
+        gni, ai = gn.ravel()[idx], a.ravel()[idx]
         up = np.full(idx.size, -np.inf, dtype=np.float32)
         lo = np.full(idx.size, -np.inf, dtype=np.float32)
-        # Gathers as np.take from a shifted view (no index array per offset).
-        idx0 = idx + blocks.omin
-        t = np.empty(idx.size, np.float32)
-        tmp = np.empty(idx.size, np.float32)
         for D, offs, cx, cy, rho in groups:
-            Df = D.ravel()
-            tmax = np.full(idx.size, -np.inf, dtype=np.float32)
-            for o, x, y in zip(offs, cx, cy, strict=True):
-                np.take(Df[o - blocks.omin:], idx0, out=t)
-                np.multiply(gxi, x, out=tmp)
-                t -= tmp
-                np.multiply(gyi, y, out=tmp)
-                t -= tmp
-                np.maximum(tmax, t, out=tmax)
+            tmax = _tilted_max(D.ravel(), offs, cx, cy, idx, gx, gy, blocks.omin)
             rg = gni * np.float32(rho)
             np.maximum(up, tmax + rg, out=up)
             np.maximum(lo, tmax - rg, out=lo)
@@ -258,23 +245,47 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
     if idx.size == 0:
         return value, exact, 0
     W = hz.shape[1]
-    gxi, gyi = gx.ravel()[idx], gy.ravel()[idx]
-    best = np.full(idx.size, -np.inf, dtype=np.float32)
-    flat = hz.ravel()
     res = np.float32(blocks.res)
-    idx0 = idx + blocks.omin
-    v = np.empty(idx.size, np.float32)
-    tmp = np.empty(idx.size, np.float32)
-    for di, dj in zip(blocks.di, blocks.dj, strict=True):
-        np.take(flat[int(di * W + dj) - blocks.omin:], idx0, out=v)
-        np.multiply(gxi, np.float32(dj) * res, out=tmp)
-        v -= tmp
-        np.multiply(gyi, np.float32(di) * res, out=tmp)
-        v -= tmp
-        np.maximum(best, v, out=best)
+    best = _tilted_max(hz.ravel(), blocks.di * W + blocks.dj, (blocks.dj * res).astype(np.float32),
+                       (blocks.di * res).astype(np.float32), idx, gx, gy, blocks.omin)
     vflat[idx] = best - a.ravel()[idx]
     exact.ravel()[idx] = True
     return value, exact, int(idx.size)
+
+
+_CHUNK = 1 << 16
+
+
+def _tilted_max(src: NDArray[np.float32], offs: NDArray[np.int64], x: NDArray[np.float32],
+                y: NDArray[np.float32], idx: NDArray[np.int64], gx: NDArray[np.float32],
+                gy: NDArray[np.float32], omin: int) -> NDArray[np.float32]:
+    """max_k [src(c + o_k) − gx(c)·x_k − gy(c)·y_k] at the flat cells ``idx``. Chunked
+    for the cache; entries grouped by y (one gy·y per row) and gx·x kept per distinct x,
+    so each entry costs one gather, one subtraction and one maximum."""
+    out = np.empty(idx.size, np.float32)
+    rows: dict[float, list[tuple[int, float]]] = {}
+    for o, xx, yy in zip(offs.tolist(), x.tolist(), y.tolist(), strict=True):
+        rows.setdefault(yy, []).append((o, xx))
+    xs = sorted({xx for r in rows.values() for _, xx in r})
+    for c0 in range(0, idx.size, _CHUNK):
+        ic = idx[c0:c0 + _CHUNK]
+        n = ic.size
+        i0 = ic + omin
+        gxc, gyc = gx.ravel()[ic], gy.ravel()[ic]
+        gxx = {xx: gxc * np.float32(xx) for xx in xs}
+        best = np.full(n, -np.inf, np.float32)
+        rmax = np.empty(n, np.float32)
+        t = np.empty(n, np.float32)
+        for yy, entries in rows.items():
+            rmax.fill(-np.inf)
+            for o, xx in entries:
+                np.take(src[o - omin:], i0, out=t)
+                t -= gxx[xx]
+                np.maximum(rmax, t, out=rmax)
+            rmax -= gyc * np.float32(yy)
+            np.maximum(best, rmax, out=best)
+        out[c0:c0 + n] = best
+    return out
 
 
 def _sector_level(blocks: _DiskBlocks, idx: NDArray[np.int64], a: NDArray[np.float32],
