@@ -99,7 +99,8 @@ class KeyframeConfig:
     baseline/depth to the latest keyframe reaches keyframe_ratio, or the share of that
     keyframe's features still tracked drops below min_retention, or the image overlap
     below min_overlap. A dense pair needs baseline/depth in [min_baseline_ratio,
-    max_baseline_ratio] and overlap ≥ pair_min_overlap; among those the ratio closest to
+    max_baseline_ratio], overlap ≥ pair_min_overlap and a share ≥ pair_min_retention of
+    the keyframe's features still tracked; among those the ratio closest to
     pair_target_ratio wins. max_ba_tracks: tracks per sliding-window solve (the longest).
     prior_sigma_*: 1-σ of the input pose priors (the dataset
     carries no covariance): position (isotropic), tilt (roll/pitch about the world's
@@ -111,6 +112,7 @@ class KeyframeConfig:
     min_retention: float = 0.5
     min_overlap: float = 0.6
     pair_min_overlap: float = 0.5
+    pair_min_retention: float = 0.1
     min_baseline_ratio: float = 0.03
     max_baseline_ratio: float = 0.5
     pair_target_ratio: float = 0.25

@@ -308,13 +308,13 @@ class KeyframeSfM:
         # --- dense pair for the new keyframe --------------------------------------------
         cand = [(abs(np.log(g[0] / kc.pair_target_ratio)), i) for i, g in enumerate(geo)
                 if kc.min_baseline_ratio <= g[0] <= kc.max_baseline_ratio
-                and g[2] >= kc.pair_min_overlap]
+                and g[2] >= kc.pair_min_overlap and g[1] >= kc.pair_min_retention]
         new_kf = _Keyframe(res.index, res.timestamp, img, prior, wTc, ids.copy(), uv.copy())
         res.is_keyframe = True
         if not cand:
             res.reason = ("no keyframe pair with baseline/depth in "
-                          f"[{kc.min_baseline_ratio}, {kc.max_baseline_ratio}] and overlap ≥ "
-                          f"{kc.pair_min_overlap}")
+                          f"[{kc.min_baseline_ratio}, {kc.max_baseline_ratio}], overlap ≥ "
+                          f"{kc.pair_min_overlap} and feature retention ≥ {kc.pair_min_retention}")
             if max(g[0] for g in geo) < kc.min_baseline_ratio:
                 res.reason = (f"no lateral motion: largest baseline/depth "
                               f"{max(g[0] for g in geo):.3g} < {kc.min_baseline_ratio} (hover?)")
