@@ -4,7 +4,6 @@ cell (i, j) has its centre at (x0 + (j + 0.5)·r, y0 + (i + 0.5)·r); row i grow
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -66,35 +65,40 @@ class Dem:
         return i, j
 
     def sample(self, x: ArrayLike, y: ArrayLike) -> NDArray[np.float64]:
-        """Bilinear height at world (x, y); NaN outside the grid."""
+        """Bilinear height at world (x, y) between cell centres; in the outer half cell of
+        the grid the edge value is held. NaN outside the grid's extent."""
         H, W = self.shape
         r = self.resolution
-        if np.ndim(x) == 0 and np.ndim(y) == 0:  # the per-step call of simulators: no arrays
-            fxs, fys = (float(x) - self.x0) / r - 0.5, (float(y) - self.y0) / r - 0.5
-            j0s, i0s = math.floor(fxs), math.floor(fys)
-            if not (0 <= j0s < W - 1 and 0 <= i0s < H - 1):
-                return np.float64(np.nan)  # type: ignore[return-value]
-            a_, b_ = fxs - j0s, fys - i0s
-            hh = self.height
-            return np.float64((1 - a_) * (1 - b_) * float(hh[i0s, j0s])
-                              + a_ * (1 - b_) * float(hh[i0s, j0s + 1])
-                              + (1 - a_) * b_ * float(hh[i0s + 1, j0s])
-                              + a_ * b_ * float(hh[i0s + 1, j0s + 1]))  # type: ignore[return-value]
-        fx = (np.asarray(x, dtype=float) - self.x0) / r - 0.5
-        fy = (np.asarray(y, dtype=float) - self.y0) / r - 0.5
-        j0 = np.floor(fx).astype(int)
-        i0 = np.floor(fy).astype(int)
-        ax, ay = fx - j0, fy - i0
-        out = np.full(np.broadcast(fx, fy).shape, np.nan)
-        inside = (j0 >= 0) & (i0 >= 0) & (j0 < W - 1) & (i0 < H - 1)
         h = self.height  # index first, convert after: never copy the whole grid per call
-        a, b, jj, ii = ax[inside], ay[inside], j0[inside], i0[inside]
+        if np.ndim(x) == 0 and np.ndim(y) == 0:  # the per-step call of simulators: no arrays
+            fxs, fys = (float(x) - self.x0) / r, (float(y) - self.y0) / r
+            if not (0.0 <= fxs <= W and 0.0 <= fys <= H):
+                return np.float64(np.nan)  # type: ignore[return-value]
+            fxs = min(max(fxs - 0.5, 0.0), W - 1.0)
+            fys = min(max(fys - 0.5, 0.0), H - 1.0)
+            j0s, i0s = min(int(fxs), max(W - 2, 0)), min(int(fys), max(H - 2, 0))
+            a_, b_ = fxs - j0s, fys - i0s
+            j1s, i1s = min(j0s + 1, W - 1), min(i0s + 1, H - 1)
+            return np.float64((1 - a_) * (1 - b_) * float(h[i0s, j0s]) + a_ * (1 - b_) * float(h[i0s, j1s])
+                              + (1 - a_) * b_ * float(h[i1s, j0s])
+                              + a_ * b_ * float(h[i1s, j1s]))  # type: ignore[return-value]
+        gx = (np.asarray(x, dtype=float) - self.x0) / r
+        gy = (np.asarray(y, dtype=float) - self.y0) / r
+        gx, gy = np.broadcast_arrays(gx, gy)
+        out = np.full(gx.shape, np.nan)
+        inside = (gx >= 0) & (gx <= W) & (gy >= 0) & (gy <= H)
+        fx = np.clip(gx[inside] - 0.5, 0.0, W - 1.0)
+        fy = np.clip(gy[inside] - 0.5, 0.0, H - 1.0)
+        j0 = np.minimum(fx.astype(np.int64), max(W - 2, 0))
+        i0 = np.minimum(fy.astype(np.int64), max(H - 2, 0))
+        a, b = fx - j0, fy - i0
+        j1, i1 = np.minimum(j0 + 1, W - 1), np.minimum(i0 + 1, H - 1)
 
-        def at(di: int, dj: int) -> NDArray[np.float64]:
-            return np.asarray(h[ii + di, jj + dj], dtype=np.float64)
+        def at(ii: NDArray[np.int64], jj: NDArray[np.int64]) -> NDArray[np.float64]:
+            return np.asarray(h[ii, jj], dtype=np.float64)
 
-        out[inside] = ((1 - a) * (1 - b) * at(0, 0) + a * (1 - b) * at(0, 1)
-                       + (1 - a) * b * at(1, 0) + a * b * at(1, 1))
+        out[inside] = ((1 - a) * (1 - b) * at(i0, j0) + a * (1 - b) * at(i0, j1)
+                       + (1 - a) * b * at(i1, j0) + a * b * at(i1, j1))
         return out
 
     def crop(self, xmin: float, xmax: float, ymin: float, ymax: float) -> Dem:

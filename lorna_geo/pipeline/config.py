@@ -20,6 +20,9 @@ class RunnerConfig:
     detect_every_frames: landing-site detection on the map after this many fused frames.
     detect_window_m: detection runs on a square window of this side around the vehicle (or
         the verified target) rather than the whole map.
+    landing_margin_m: a site is verified only if its safe area extends this far around it
+        (the landing map marks safe footprint *centres*), covering navigation drift and
+        the touchdown error.
     verify_window_m: side of the square around the target searched when verifying.
     candidate_max_uncertainty_m: the lander's uncertainty limit for *candidate* sites
         detected at altitude (SfM depth is coarse there); every candidate must then pass
@@ -45,6 +48,7 @@ class RunnerConfig:
     detect_window_m: float = 60.0
     candidate_max_uncertainty_m: float = 0.6
     verify_window_m: float = 10.0
+    landing_margin_m: float = 0.8
     stereo_frames: int = 2
     verification_margin: float = 0.9
     control_dt_s: float = 0.1

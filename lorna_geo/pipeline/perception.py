@@ -29,6 +29,7 @@ from lorna_geo.flight.perception import DetectionRequest
 from lorna_geo.flight.site_manager import LandingSiteManager
 from lorna_geo.lsd.config import LsdConfig
 from lorna_geo.lsd.detect import Detection, detect_sites
+from lorna_geo.lsd.detect import _site_stats as lsd_site_stats
 from lorna_geo.map.config import MapConfig
 from lorna_geo.map.multires import MultiResMap
 from lorna_geo.pipeline.config import RunnerConfig
@@ -153,6 +154,17 @@ class LivePerception:
         strict = req.purpose in ("verify", "descent")
         det = self._detect(centre, wTc_est[2, 3], t, self.lander if strict else self.candidate_lander,
                            window)
+        if req.purpose in ("verify", "descent"):
+            # the safe area around a site must cover the navigation error of the touchdown:
+            # the safe map is of footprint centres, so a centre within size_m stays safe
+            det.sites[:] = [s for s in det.sites if s.size_m >= self.cfg.landing_margin_m]
+        if req.purpose in ("verify", "descent") and req.target is not None:
+            here = self._site_at_target(det, req.target, lander=self.lander, t=t,
+                                        altitude_z=wTc_est[2, 3])
+            if here is not None:
+                # the question is whether the target's footprint is still safe; where the
+                # detector's mean shift put its maximum this time does not matter
+                det.sites.insert(0, here)
         if req.purpose == "verify":
             self.log.verification_detection = det
             self.log.verification_dem = det.safe_map
@@ -161,6 +173,27 @@ class LivePerception:
         self._result = list(det.sites)
 
     # ------------------------------------------------------------------ internals
+    def _site_at_target(self, det: Detection, target: tuple[float, float, float], lander: Lander,
+                        t: float, altitude_z: float) -> LandingSite | None:
+        """A site at the target itself when the fresh landing map says its cell is safe."""
+        sm = det.safe_map
+        if sm.safe is None or det.hazards is None:
+            return None
+        i, j = sm.world_to_cell(target[0], target[1])
+        H, W = sm.shape
+        if not (0 <= i < H and 0 <= j < W) or not sm.safe[i, j] \
+                or det.distance_m[i, j] < self.cfg.landing_margin_m:
+            return None
+        st = lsd_site_stats(sm, lander, self.lsd_cfg, int(i), int(j), det.hazards)
+        if st is None:
+            return None
+        xs, ys = sm.cell_centers()
+        return LandingSite(
+            position=(float(xs[j]), float(ys[i]), float(st.z)), size_m=float(det.distance_m[i, j]),
+            roughness_m=float(st.roughness), slope_deg=float(st.slope_deg),
+            uncertainty_m=float(st.uncertainty), obstacle_altitude_m=0.0, p_safe=float(st.p_safe),
+            layer=int(det.layer), detection_altitude_m=float(altitude_z - st.z), timestamp=float(t))
+
     def _stereo_frame(self, t: float, wTc_true: F64, wTc_est: F64) -> None:
         if self.rng.random() < self.cfg.camera_drop_prob:
             self.log.dropped_frames += 1

@@ -42,3 +42,16 @@ def test_crop_keeps_the_grid():
     np.testing.assert_array_equal(c.safe, h[3:5, 2:5] > 300)
     with pytest.raises(ValueError, match="outside"):
         dem.crop(50, 60, 0, 1)
+
+
+def test_sample_scalar_equals_vector_and_holds_edges():
+    rng = np.random.default_rng(1)
+    dem = Dem(rng.normal(size=(7, 9)).astype(np.float32), -1.0, 2.0, 0.5)
+    xs, ys = rng.uniform(-1.2, 3.7, 300), rng.uniform(1.8, 5.7, 300)
+    v = dem.sample(xs, ys)
+    for x, y, want in zip(xs, ys, v, strict=True):
+        got = float(dem.sample(float(x), float(y)))
+        assert (np.isnan(got) and np.isnan(want)) or abs(got - want) < 1e-12
+    # outer half cell holds the edge cell's value; beyond the extent is unknown
+    assert float(dem.sample(-0.9, 2.1)) == pytest.approx(float(dem.height[0, 0]))
+    assert np.isnan(dem.sample(-1.01, 3.0))

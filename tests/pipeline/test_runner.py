@@ -1,0 +1,89 @@
+"""The closed loop on a small jezero terrain: it must land on a spot that is safe in the
+ground truth, and leave a complete run folder (tlog readable by pymavlink's mavlogdump)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.landing_site import load_sites
+from lorna_geo.pipeline.runner import PoseDrift, faults_for, fly, summary_text
+
+LANDING_KEYS = {"landed", "position", "safe_in_ground_truth", "flight_seconds", "wall_seconds",
+                "sites_discarded", "outcome"}
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory, quick_cfg):
+    out = tmp_path_factory.mktemp("fly") / "run"
+    result = fly("jezero", out, quick_cfg, seed=3)
+    return out, result
+
+
+def test_lands_safely_in_ground_truth(flight):
+    out, r = flight
+    assert set(r) >= LANDING_KEYS
+    assert r["landed"] and r["outcome"].startswith("landed")
+    assert r["safe_in_ground_truth"], f"touchdown {r['position']} is a hazard in ground truth"
+    truth = Dem.load_npz(out / "ground_truth" / "dem.npz")
+    i, j = truth.world_to_cell(r["position"][0], r["position"][1])
+    assert truth.safe[int(i), int(j)]
+    # touched down on the terrain, near the site it verified
+    assert abs(r["position"][2] - truth.sample(r["position"][0], r["position"][1])) < 0.1
+    assert r["miss_distance_m"] < 1.0
+    assert r["flight_seconds"] > r["wall_seconds"]  # lock-step runs faster than real time
+
+
+def test_run_folder_is_complete(flight):
+    out, r = flight
+    for name in ("landing.json", "sites.json", "sites_timeline.json", "trajectory.png",
+                 "altitude.png", "flight.tlog", "config.yaml", "report.json", "report.md",
+                 "dem_layer0.npz", "dem_layer3.npz", "ground_truth/dem.npz", "cloud.ply"):
+        assert (out / name).is_file(), name
+    assert json.loads((out / "landing.json").read_text())["position"] == r["position"]
+    load_sites(out / "sites.json")
+    layer = Dem.load_npz(out / "dem_layer3.npz")
+    assert layer.observed is not None and layer.observed.any()
+    assert not list(out.rglob("*.tmp*")), "temporary files left behind"
+
+
+def test_tlog_reads_with_mavlogdump(flight):
+    out, _ = flight
+    tool = shutil.which("mavlogdump.py") or str(Path(sys.executable).parent / "mavlogdump.py")
+    r = subprocess.run([sys.executable, tool, "--types", "HEARTBEAT,EXTENDED_SYS_STATE",
+                        str(out / "flight.tlog")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "HEARTBEAT" in r.stdout and "EXTENDED_SYS_STATE" in r.stdout
+    assert "MAV_LANDED_STATE_ON_GROUND" in r.stdout or "landed_state : 1" in r.stdout \
+        or "'landed_state': 1" in r.stdout or "landed_state=1" in r.stdout.replace(" ", "")
+
+
+def test_summary_text_names_the_outcome(flight):
+    _, r = flight
+    text = summary_text(r)
+    assert "safe in ground truth: YES" in text and "wall time" in text
+
+
+def test_pose_drift_grows_like_a_random_walk():
+    finals = []
+    for s in range(200):
+        d = PoseDrift(np.random.default_rng(s), 0.5, 1.0, 60.0)
+        for t in np.arange(0.5, 240.01, 0.5):
+            d.advance(float(t))
+        finals.append(d.dpos[0])
+    # σ after 240 s = 0.5 m · √(240/60) = 1.0 m
+    assert 0.8 < float(np.std(finals)) < 1.2
+
+
+def test_unknown_fault_is_a_user_error():
+    from lorna_geo.core.errors import LornaError
+
+    with pytest.raises(LornaError, match="unknown fault"):
+        faults_for("gremlins", np.random.default_rng(0))
