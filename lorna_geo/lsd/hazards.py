@@ -101,7 +101,8 @@ def _disk_moments(img: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[n
                   weights: tuple[NDArray[np.floating], ...]) -> list[NDArray[np.float32]]:
     """Correlations Σ_d w(d)·img(c+d) over the offsets, zero outside the grid, one per
     weight vector: one real FFT of the image, one product and inverse FFT per weight
-    (the grid is zero-padded by the kernel radius, so nothing wraps around)."""
+    (the grid is zero-padded by the kernel radius, so nothing wraps around). Kernel
+    spectra are cached per grid size and kernel."""
     H, W = img.shape
     m = int(max(np.abs(di).max(), np.abs(dj).max()))
     NH = sfft.next_fast_len(H + 2 * m, real=True)
@@ -109,11 +110,22 @@ def _disk_moments(img: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[n
     F = sfft.rfft2(img, (NH, NW), workers=1)
     out = []
     for w in weights:
-        k = np.zeros((NH, NW), np.float32)
-        k[(-di) % NH, (-dj) % NW] = w
-        r = sfft.irfft2(F * sfft.rfft2(k, workers=1), (NH, NW), workers=1)
+        w32 = np.ascontiguousarray(w, dtype=np.float32)
+        K = _kernel_spectrum(NH, NW, di.tobytes(), dj.tobytes(), w32.tobytes())
+        r = sfft.irfft2(F * K, (NH, NW), workers=1)
         out.append(np.ascontiguousarray(r[:H, :W], dtype=np.float32))
     return out
+
+
+@functools.lru_cache(maxsize=12)
+def _kernel_spectrum(NH: int, NW: int, di_b: bytes, dj_b: bytes, w_b: bytes) -> NDArray[np.complexfloating]:
+    di = np.frombuffer(di_b, dtype=np.int64)
+    dj = np.frombuffer(dj_b, dtype=np.int64)
+    k = np.zeros((NH, NW), np.float32)
+    k[(-di) % NH, (-dj) % NW] = np.frombuffer(w_b, dtype=np.float32)
+    K = sfft.rfft2(k, workers=1)
+    K.setflags(write=False)
+    return K
 
 
 def _partition(di: NDArray[np.int64], dj: NDArray[np.int64], m: int, bmax: int
