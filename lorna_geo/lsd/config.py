@@ -18,13 +18,13 @@ class LsdConfig:
         footpad_yaws_deg: lander orientations evaluated by the footpad model.
         exact_band_m: roughness is evaluated exactly wherever its conservative bounds do
             not decide ``roughness < limit − band`` or ``> limit + band``; a band > 0 keeps
-            the roughness map exact near the limit (needed when it is interpolated).
+            the roughness map exact near the limit.
         max_filled_fraction: share of the envelope's cells that may be filled from a parent
             map layer (finite height and σ, not observed); the rest must be observed.
         sectors: angular sectors (× 2 rings) of the first bound level after the whole disk
             (0 = skip it: on the benchmark maps it costs more than it saves).
-        block_splits: the envelope disk is split into block_splits² blocks for the
-            second, tighter bound level of the coarse-to-fine roughness.
+        block_splits: largest square side (a power of two) of the exact disk partitions of
+            the roughness bound levels (4 → levels of side 4 and 2).
     Layer choice (list of map layers):
         min_cells_per_radius: a layer must resolve the footprint radius with this many
             cells (hazard size).

@@ -14,13 +14,18 @@ What is exact and what is a bound:
 
 - **Plane** (exact, to float32 rounding): the disk is symmetric, so the least-squares plane
   z = a + gx·dx + gy·dy has a = mean z, gx = Σ dx·z / Σ dx², gy = Σ dy·z / Σ dy²; the three
-  moments are disk-kernel correlations (``cv2.filter2D``). ``slope_deg`` is exact.
-- **Roughness** r(c) = max_d [z(c+d) − a − g·d] is evaluated coarse to fine:
-  level 0: with M = max_d z(c+d) (grey dilation, ``cv2.dilate`` with the disk) and
-  ρ = max |d|, M − a − |g|ρ ≤ r ≤ M − a + |g|ρ;
-  level 1: the disk is split into blocks B_k with centre d_k and radius ρ_k, D_k = max over
-  B_k (a dilation with the block's kernel); max_k(D_k − g·d_k) − a ∓ |g|·ρ_k bound r;
-  level 2: exact, offset by offset, only where the bounds do not decide r ≤ limit
+  moments are disk-kernel correlations done with one real FFT of the heights and one
+  inverse per moment (``scipy.fft``). ``slope_deg`` is exact.
+- **Roughness** r(c) = max_d [z(c+d) − a − g·d] is evaluated coarse to fine, each level
+  only on the cells the previous one left undecided:
+  level 0 (every cell): with M = max_d z(c+d) (grey dilation, ``cv2.dilate`` with the
+  disk) and ρ = max |d|, M − a − |g|ρ ≤ r ≤ M − a + |g|ρ;
+  optional sector level (``cfg.sectors``): annular sectors with analytic tilt extremes;
+  levels 1, 2: the disk is partitioned exactly into squares (largest side 4, then 2; the
+  rim into single cells); a square B_k of centre d_k and half-diagonal ρ_k has
+  D_k = max over B_k (a b×b dilation read at c + corner), and
+  max_k(D_k − g·d_k ∓ |g|·ρ_k) − a bound r;
+  exact: offset by offset, only where the bounds do not decide r ≤ limit
   (± ``cfg.exact_band_m``). ``roughness_m`` holds the exact value where
   ``roughness_exact`` and the tightest *upper* bound elsewhere, so the map is
   conservative and ``safe`` is exactly what exact roughness would give.
