@@ -120,21 +120,28 @@ def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64,
     return (m, R) if len(m) >= cfg.min_inliers else _NONE
 
 
-def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple[F64, int]]) -> F64:
+def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple[F64, int]],
+                    max_tilt_deg: float = 10.0) -> F64:
     """Yaw corrections ψ (N,) rad about world +z such that Rz(ψ_i)·R_i agrees with the
     image geometry: each verified pair gives ψ_i − ψ_j from its essential-matrix rotation
-    c_j R c_i vs the priors'; propagated along the maximum-inlier spanning tree, gauge by
+    c_j R c_i vs the priors' (pairs whose discrepancy is not about the vertical, by more
+    than ``max_tilt_deg``, are ignored); propagated along the maximum-inlier spanning
+    tree, then each image re-voted by its neighbours (outlier pairs outvoted); gauge by
     the circular mean (so the majority of the priors' yaws is kept). Meant for nadir sets,
     where a flipped gimbal yaw is the gross prior error that breaks a BA."""
     n = len(wTc)
     psi = np.full(n, np.nan)
     delta: dict[tuple[int, int], float] = {}
-    for (i, j), (R_meas, _) in rel.items():
+    for (i, j), (R_meas, _) in list(rel.items()):
         Ri, Rj = wTc[i][:3, :3], wTc[j][:3, :3]
         D = R_meas @ (Rj.T @ Ri).T  # camera-j frame discrepancy
         w = cv2.Rodrigues(D)[0].ravel()
         u = Rj.T @ np.array([0.0, 0.0, 1.0])
+        tilt = np.linalg.norm(w - (w @ u) * u)
+        if tilt > np.radians(max_tilt_deg):
+            continue  # not a yaw-only discrepancy: a wrong essential matrix, ignore the pair
         delta[(i, j)] = float(w @ u)  # = ψ_i − ψ_j
+    rel = {e: rel[e] for e in delta}
     # maximum spanning tree by inliers, from every component's first node
     order = sorted(rel, key=lambda e: -rel[e][1])
     adj: dict[int, list[tuple[int, float]]] = {}
@@ -156,6 +163,21 @@ def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple[F64, int]])
             for k, d2 in adj.get(b, []):
                 if np.isnan(psi[k]):
                     heapq.heappush(heap, (-rel[(min(b, k), max(b, k))][1], b, k, d2))
+    # Robust refinement: each image takes the circular mean of its neighbours' predictions
+    # that agree with its current value within 15° (a wrong pair in the tree is outvoted).
+    for _ in range(10):
+        for i in range(n):
+            if i not in adj or np.isnan(psi[i]):
+                continue
+            pred = np.array([psi[k] - d for k, d in adj[i] if np.isfinite(psi[k])])
+            if pred.size < 2:
+                continue
+            z = np.exp(1j * pred)
+            ref = np.exp(1j * psi[i])
+            # start from the neighbours' circular median-like consensus
+            best = pred[np.argmin([np.abs(np.angle(z / zk)).sum() for zk in z])]
+            near = np.abs(np.angle(z / np.exp(1j * best))) < np.radians(15.0)
+            psi[i] = float(np.angle(z[near].mean())) if near.any() else float(np.angle(ref))
     ok = np.isfinite(psi)
     if ok.any():
         gauge = np.arctan2(np.sin(psi[ok]).mean(), np.cos(psi[ok]).mean())

@@ -139,9 +139,13 @@ def plot_dems(comp: Comparison, path: Path) -> bool:
         return False
     plt = _plt()
     items = list(comp.dem_diffs.items())
-    fig, axs = plt.subplots(1, len(items), figsize=(5 * len(items), 4.4), squeeze=False)
+    cols = min(3, len(items))
+    rows = (len(items) + cols - 1) // cols
+    fig, axs = plt.subplots(rows, cols, figsize=(5.5 * cols, 4.6 * rows), squeeze=False)
+    for ax in axs.ravel()[len(items):]:
+        ax.axis("off")
     any_dem = next(iter(comp.dems.values()))
-    for ax, (k, d) in zip(axs[0], items, strict=True):
+    for ax, (k, d) in zip(axs.ravel(), items, strict=False):
         a_name = k.split("-")[0]
         dem = comp.dems.get(a_name, any_dem)
         x0, x1, y0, y1 = dem.extent
