@@ -91,8 +91,9 @@ TrialFn = Callable[[TrialSpec, dict[str, Any]], dict[str, Any]]
 
 def run_trial(spec: TrialSpec, options: dict[str, Any]) -> dict[str, Any]:
     """A full closed-loop flight for ``spec`` (the default trial function; runs on a
-    worker). ``options`` may hold ``out_dir`` (keep the trial's run folder there) and
-    ``quick`` (small terrain and images, for tests)."""
+    worker). ``options`` may hold ``out_dir`` (keep the trial's run folder there),
+    ``quick`` (small terrain and images, for tests) and ``max_flight_s`` (cap on the
+    simulated time of a flight)."""
     import tempfile
 
     from lorna_geo.pipeline.runner import fly_trial
@@ -100,7 +101,8 @@ def run_trial(spec: TrialSpec, options: dict[str, Any]) -> dict[str, Any]:
     keep = options.get("out_dir")
     with tempfile.TemporaryDirectory(prefix=f"lorna-{spec.name}-") as tmp:
         out = Path(keep) / spec.name if keep else Path(tmp)
-        return fly_trial(spec, out, quick=bool(options.get("quick", False)))
+        return fly_trial(spec, out, quick=bool(options.get("quick", False)),
+                         max_flight_s=options.get("max_flight_s"))
 
 
 def _trial_path(out: Path, spec: TrialSpec) -> Path:

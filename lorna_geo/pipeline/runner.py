@@ -441,8 +441,10 @@ def _report_md(r: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def fly_trial(spec: Any, out: Path, quick: bool = False) -> dict[str, Any]:
-    """One Monte Carlo trial (:class:`lorna_geo.pipeline.montecarlo.TrialSpec`)."""
+def fly_trial(spec: Any, out: Path, quick: bool = False,
+              max_flight_s: float | None = None) -> dict[str, Any]:
+    """One Monte Carlo trial (:class:`lorna_geo.pipeline.montecarlo.TrialSpec`);
+    ``max_flight_s`` caps its simulated time (the autonomy then times out)."""
     rng = np.random.default_rng([spec.seed, 7])
     vfaults, drop = faults_for(spec.fault, rng)
     cfg = LornaConfig()
@@ -453,7 +455,8 @@ def fly_trial(spec: Any, out: Path, quick: bool = False) -> dict[str, Any]:
         base, start_xy=(sx + spec.start_offset_m[0], sy + spec.start_offset_m[1]),
         pose_walk_m=base.pose_walk_m * spec.pose_noise_scale,
         pose_walk_yaw_deg=base.pose_walk_yaw_deg * spec.pose_noise_scale,
-        camera_drop_prob=drop)
+        camera_drop_prob=drop,
+        max_flight_s=float(max_flight_s) if max_flight_s is not None else base.max_flight_s)
     cfg = dataclasses.replace(cfg, seed=spec.seed, runner=rc)
     return fly(spec.scenario, out, cfg, seed=spec.seed, faults=vfaults,
                sun=(spec.sun_azimuth_deg, spec.sun_elevation_deg))

@@ -25,6 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true",
                    help="small terrain and images (for smoke tests; not representative)")
     p.add_argument("--keep-runs", action="store_true", help="keep every trial's run folder")
+    p.add_argument("--max-flight-s", type=float, help="cap on each flight's simulated time (s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,7 +34,9 @@ def run(args: argparse.Namespace) -> int:
     scenarios = tuple(s.strip() for s in args.scenarios.split(",") if s.strip())
     cfg = MonteCarloConfig(seed=args.seed, scenarios=scenarios,
                            faults=(None,) if args.no_faults else MonteCarloConfig.faults)
-    options = {"quick": args.quick}
+    options: dict[str, object] = {"quick": args.quick}
+    if args.max_flight_s is not None:
+        options["max_flight_s"] = args.max_flight_s
     if args.keep_runs:
         options["out_dir"] = str(args.out) + "/runs"
     s = run_montecarlo(args.trials, args.out, cfg, workers=args.workers, scheduler=args.scheduler,
