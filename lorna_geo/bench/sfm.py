@@ -52,7 +52,8 @@ def run(quick: bool = False) -> dict[str, Any]:
     n = 8 if quick else 16
     repeats = 2 if quick else 3
     cam, imgs, pri, ts = _flight(n, 30.0, seed=1)
-    per_frame: dict[str, list[float]] = {"track": [], "ba": [], "dense": [], "total": []}
+    per_frame: dict[str, list[float]] = {"track": [], "ba": [], "marginals": [], "dense": [],
+                                         "total": []}
     cpu_total, points, dense_s = [], 0, 0.0
     windows: list[Any] = []
     dense_frames: list[Any] = []
@@ -65,7 +66,7 @@ def run(quick: bool = False) -> dict[str, Any]:
             r = sfm.add_frame(img, P, t)
             tot.append(r.seconds.get("total", 0.0))
             if rep == 0:
-                for k in ("track", "ba", "dense"):
+                for k in ("track", "ba", "marginals", "dense"):
                     if k in r.seconds:
                         per_frame[k].append(r.seconds[k])
                 if r.dense is not None:
@@ -101,12 +102,13 @@ def run(quick: bool = False) -> dict[str, Any]:
             dense_pair(imgs[i], imgs[j], cam, cam, T, Tj, stock)
             ref_dense.append(time.perf_counter() - t0)
     med = lambda v: float(np.median(v)) if len(v) else float("nan")  # noqa: E731
-    kfs = max(1, sum(1 for _ in per_frame["dense"]))
+    kfs = max(1, len(per_frame["dense"]))
     return {
         "frames": n, "repeats": repeats, "image": f"{cam.width}x{cam.height}",
         "track_s_per_frame": med(per_frame["track"]),
         "ba_s_per_frame": med(per_frame["ba"]),
         "ba_ref_all_tracks_s_per_frame": med(t_ref),
+        "marginals_s_per_keyframe": med(per_frame["marginals"]),
         "dense_s_per_pair": med(per_frame["dense"]),
         "dense_pairs_per_frame": kfs / n,
         "dense_ref_stock_sgbm_full_band_s_per_pair": med(ref_dense),

@@ -334,6 +334,8 @@ class KeyframeSfM:
             C = ba.joint_marginal(nk, i)
             if np.isfinite(C).all():
                 sig = relative_pose_sigmas(C, wTc, k.wTc)
+            res.seconds["marginals"] = time.perf_counter() - ts
+            ts = time.perf_counter()
             try:
                 d = dense_pair(img, k.image, self.camera, self.camera, wTc, k.wTc, cfg.dense,
                                depth_range_m=(0.8 * max(z_lo, 1e-3), 1.25 * z_hi),
