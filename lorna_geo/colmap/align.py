@@ -79,17 +79,19 @@ def align_sim3(src: dict[str, F64], ref: dict[str, F64], max_error_ratio: float 
                 ref_fit = _umeyama(A[inl], B[inl])
                 cand = ref_fit or cand
             best, ninl = cand, int(inl.sum())
-    # Pose hypotheses: each camera's rotation, scale from the spreads, best by inliers.
+    # Pose hypotheses: each camera's rotation, scale from the spreads, best by inliers
+    # (then Umeyama on its inliers when there are three or more).
     sA = float(np.sqrt(np.mean(np.sum((A - A.mean(0)) ** 2, axis=1))))
     if sA > 0:
         for n in names:
             R = ref[n][:3, :3] @ src[n][:3, :3].T
             s = spread / sA
             t = B.mean(0) - s * R @ A.mean(0)
-            res = np.linalg.norm(s * A @ R.T + t - B, axis=1)
-            k = int((res <= thr).sum())
+            inl = np.linalg.norm(s * A @ R.T + t - B, axis=1) <= thr
+            k = int(inl.sum())
             if best is None or k > ninl:
-                best, ninl = (s, R, t), k
+                fit = _umeyama(A[inl], B[inl]) if k >= 3 else None
+                best, ninl = fit or (s, R, t), k
     if best is None:
         return None
     return Sim3(best[0], best[1], best[2], ninl, len(names))
