@@ -44,7 +44,10 @@ class FeatureConfig:
     """OpenCV features tracked across the keyframe buffer.
 
     Corners (cv2.goodFeaturesToTrack) tracked by pyramidal Lucas–Kanade from each
-    keyframe, with a forward–backward check (px).
+    keyframe, with a forward–backward check (px). When too few survive a step (photos,
+    dropped frames), match_fallback matches SIFT features of the latest keyframe and the
+    new frame instead (ratio test, mutual best, within match_gate_px of the motion the
+    priors predict, fundamental-matrix RANSAC).
     """
 
     max_features: int = 800
@@ -55,6 +58,10 @@ class FeatureConfig:
     lk_levels: int = 3
     fb_max_px: float = 1.0
     min_features: int = 40
+    match_fallback: bool = True
+    match_features: int = 3000
+    match_ratio: float = 0.8
+    match_gate_px: float = 150.0
 
 
 @dataclass(frozen=True)
@@ -102,6 +109,8 @@ class KeyframeConfig:
     max_baseline_ratio], overlap ≥ pair_min_overlap and a share ≥ pair_min_retention of
     the keyframe's features still tracked; among those the ratio closest to
     pair_target_ratio wins. max_ba_tracks: tracks per sliding-window solve (the longest).
+    ground_z_guess_m: world height of the ground assumed to predict where features move
+    before any structure is known (big steps between frames, e.g. photos).
     prior_sigma_*: 1-σ of the input pose priors (the dataset
     carries no covariance): position (isotropic), tilt (roll/pitch about the world's
     horizontal axes — a gravity-aligned IMU knows these well) and yaw (about world up).
@@ -112,11 +121,12 @@ class KeyframeConfig:
     min_retention: float = 0.5
     min_overlap: float = 0.6
     pair_min_overlap: float = 0.5
-    pair_min_retention: float = 0.1
+    pair_min_retention: float = 0.03
     min_baseline_ratio: float = 0.03
     max_baseline_ratio: float = 0.5
     pair_target_ratio: float = 0.25
     max_ba_tracks: int = 400
+    ground_z_guess_m: float = 0.0
     prior_sigma_pos_m: float = 0.5
     prior_sigma_tilt_deg: float = 0.3
     prior_sigma_yaw_deg: float = 1.0

@@ -46,16 +46,23 @@ def detect(img: NDArray[np.uint8], cfg: FeatureConfig, n_max: int | None = None,
 
 
 def track(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: ArrayLike,
-          cfg: FeatureConfig) -> tuple[F32, NDArray[np.bool_]]:
-    """Track ``pts`` (N, 2) from ``prev`` to ``cur``. Returns new positions (N, 2) and a
-    (N,) mask of tracks that converged both ways within cfg.fb_max_px and stay inside
-    the image."""
+          cfg: FeatureConfig, predicted: ArrayLike | None = None) -> tuple[F32, NDArray[np.bool_]]:
+    """Track ``pts`` (N, 2) from ``prev`` to ``cur``. ``predicted`` (N, 2): where the
+    points are expected in ``cur`` (e.g. from the pose priors) — the search starts there,
+    so motions far beyond the pyramid's reach are tracked. Returns new positions (N, 2)
+    and a (N,) mask of tracks that converged both ways within cfg.fb_max_px and stay
+    inside the image."""
     p0 = np.asarray(pts, dtype=np.float32).reshape(-1, 1, 2)
     if p0.shape[0] == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     lk = dict(winSize=(cfg.lk_window_px, cfg.lk_window_px), maxLevel=cfg.lk_levels,
               criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **lk)
+    if predicted is not None:
+        guess = np.asarray(predicted, dtype=np.float32).reshape(-1, 1, 2).copy()
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, guess, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                              **lk)
+    else:
+        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **lk)
     p0b, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, **lk)
     fb = np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
     p1 = p1.reshape(-1, 2)
@@ -63,3 +70,42 @@ def track(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: ArrayLike,
     ok = (st1.reshape(-1) == 1) & (st2.reshape(-1) == 1) & (fb <= cfg.fb_max_px) \
         & (p1[:, 0] >= 0) & (p1[:, 1] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] <= h - 1)
     return p1, ok
+
+
+def match_pair(img_a: NDArray[np.uint8], img_b: NDArray[np.uint8], cfg: FeatureConfig,
+               predicted_shift: ArrayLike | None = None) -> tuple[F32, F32]:
+    """Wide-baseline correspondences between two images (SIFT, Lowe ratio test, mutual
+    best, fundamental-matrix RANSAC) for steps too big to track. Returns matched pixels
+    (K, 2) in a and (K, 2) in b. ``predicted_shift`` (2,): expected median image motion
+    a → b (from the pose priors); matches farther than cfg.match_gate_px from it are
+    dropped before RANSAC."""
+    sift = cv2.SIFT_create(nfeatures=cfg.match_features)
+    ka, da = sift.detectAndCompute(img_a, None)
+    kb, db = sift.detectAndCompute(img_b, None)
+    empty = (np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32))
+    if da is None or db is None or len(ka) < 8 or len(kb) < 8:
+        return empty
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    fwd = bf.knnMatch(da, db, k=2)
+    back = {m.queryIdx: m.trainIdx for m in bf.match(db, da)}
+    pa, pb = [], []
+    for pair in fwd:
+        if len(pair) < 2:
+            continue
+        m, n = pair
+        if m.distance < cfg.match_ratio * n.distance and back.get(m.trainIdx) == m.queryIdx:
+            pa.append(ka[m.queryIdx].pt)
+            pb.append(kb[m.trainIdx].pt)
+    if len(pa) < 8:
+        return empty
+    a, b = np.array(pa, np.float32), np.array(pb, np.float32)
+    if predicted_shift is not None:
+        near = np.linalg.norm((b - a) - np.asarray(predicted_shift, np.float32), axis=1) <= cfg.match_gate_px
+        a, b = a[near], b[near]
+        if len(a) < 8:
+            return empty
+    _, inl = cv2.findFundamentalMat(a, b, cv2.FM_RANSAC, 1.5, 0.999)
+    if inl is None:
+        return empty
+    keep = inl.reshape(-1) > 0
+    return a[keep], b[keep]

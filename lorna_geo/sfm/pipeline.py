@@ -150,6 +150,7 @@ class KeyframeSfM:
         self._prev_uv = np.zeros((0, 2), np.float32)
         self._prev_ids = np.zeros(0, np.int64)
         self._next_id = 0
+        self._match_id0 = 1 << 62  # first track id of the latest wide-baseline match
         self._last_wTc: F64 | None = None
         self._last_prior: F64 | None = None
         self._index = -1
@@ -175,10 +176,27 @@ class KeyframeSfM:
                 return res
             ts = time.perf_counter()
             uv, ok = features.track(self._prev, img, self._prev_uv, fc)
+            if ok.sum() < max(fc.min_features, 0.5 * ok.size):
+                # a big step (photos, dropped frames): start the search where the pose
+                # priors put the points, on the scene depth seen so far
+                pred = self._predict(prior)
+                if pred is not None:
+                    uv2, ok2 = features.track(self._prev, img, self._prev_uv, fc, pred)
+                    if ok2.sum() > ok.sum():
+                        uv, ok = uv2, ok2
             res.seconds["track"] = time.perf_counter() - ts
             uv, ids = uv[ok], self._prev_ids[ok]
+            if ids.size < fc.min_features and fc.match_fallback and self.keyframes:
+                ts = time.perf_counter()
+                got = self._match_to_keyframe(img, prior)
+                res.seconds["match"] = time.perf_counter() - ts
+                if got is not None and got[1].size > ids.size:
+                    uv, ids = got
             res.n_tracked = int(ids.size)
-            if ids.size < fc.min_features:
+            # verified wide-baseline matches are fewer than tracks but each is reliable
+            need = fc.min_features if ids.size == 0 or ids[0] < self._match_id0 else \
+                max(15, fc.min_features // 2)
+            if ids.size < need:
                 n_det = len(features.detect(img, fc, n_max=fc.min_features))
                 if n_det < fc.min_features:
                     return self._skip(res, f"too few features ({n_det} < {fc.min_features})")
@@ -197,6 +215,51 @@ class KeyframeSfM:
                 self.stats.reasons[res.reason.split(" (")[0].split(":")[0]] += 1
 
     # ------------------------------------------------------------------------------------
+    def _predict(self, prior: F64) -> NDArray[np.float32] | None:
+        """Pixels in the new frame of the previous frame's features, from the refined last
+        pose moved by the priors' motion, at each feature's triangulated depth (else the
+        median scene depth, else the ground plane z = keyframes.ground_z_guess_m)."""
+        if self._last_wTc is None or self._last_prior is None or not self._prev_ids.size:
+            return None
+        A = self._last_wTc
+        B = A @ inverse(self._last_prior) @ prior
+        pts = np.array([self._points.get(int(t), (np.nan,) * 3) for t in self._prev_ids])
+        known = np.isfinite(pts).all(axis=1)
+        if known.sum() >= 8:
+            z = float(np.median(((pts[known] - A[:3, 3]) @ A[:3, :3])[:, 2]))
+        else:
+            ray_z = (A[:3, :3] @ np.array([0.0, 0.0, 1.0]))[2]
+            if ray_z > -1e-3:  # not looking down: no ground-plane guess
+                return None
+            z = (self.cfg.keyframes.ground_z_guess_m - A[2, 3]) / ray_z
+        if not (np.isfinite(z) and z > 0):
+            return None
+        p = self.camera.backproject(self._prev_uv, np.full(len(self._prev_uv), z))
+        p_w = p @ A[:3, :3].T + A[:3, 3]
+        p_w[known] = pts[known]
+        uv, front = project_points(self.camera, B, p_w)
+        uv[~front] = self._prev_uv[~front]
+        return uv.astype(np.float32)
+
+    def _match_to_keyframe(self, img: NDArray[np.uint8], prior: F64
+                           ) -> tuple[NDArray[np.float32], NDArray[np.int64]] | None:
+        """Wide-baseline fallback: SIFT matches between the latest keyframe and ``img``
+        become new tracks (their keyframe observations are added to that keyframe)."""
+        kf = self.keyframes[-1]
+        shift = None
+        pred = self._predict(prior) if self._prev_uv.size else None
+        if pred is not None:
+            shift = np.median(pred - self._prev_uv, axis=0)
+        a, b = features.match_pair(kf.image, img, self.cfg.features, shift)
+        if len(a) < max(15, self.cfg.features.min_features // 2):
+            return None
+        self._match_id0 = self._next_id
+        new_ids = np.arange(self._next_id, self._next_id + len(a), dtype=np.int64)
+        self._next_id += len(a)
+        kf.ids = np.concatenate([kf.ids, new_ids])
+        kf.uv = np.concatenate([kf.uv, a]).astype(np.float32)
+        return b.astype(np.float32), new_ids
+
     def _skip(self, res: FrameResult, why: str) -> FrameResult:
         res.skipped, res.reason = True, why
         self.stats.n_skipped += 1
@@ -291,7 +354,9 @@ class KeyframeSfM:
             return
         p_new = (ba.points[vis] - wTc[:3, 3]) @ wTc[:3, :3]
         z_med = float(np.median(p_new[:, 2]))
-        z_lo, z_hi = np.percentile(p_new[:, 2], [1, 99])
+        z_lo, z_hi = np.percentile(p_new[:, 2], [2, 98])
+        # a few badly triangulated points must not open the search band to the horizon
+        z_lo, z_hi = max(float(z_lo), 0.5 * z_med), min(float(z_hi), 2.0 * z_med)
         geo = [self._geometry(k, wTc, ids, z_med) for k in kfs]
         ratio_last, retention_last, overlap_last = geo[-1]
         res.baseline_ratio = ratio_last

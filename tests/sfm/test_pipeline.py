@@ -116,3 +116,31 @@ def test_bad_input(flight: dict) -> None:
         sfm.add_frame(np.zeros((10, 10), np.uint8), np.eye(4), 0.0)
     with pytest.raises(ValueError, match="wTc_prior"):
         sfm.add_frame(flight["renders"][0].image, np.full((4, 4), np.nan), 0.0)
+
+
+def test_big_steps_are_bridged_by_prediction_or_matching(flight: dict) -> None:
+    """Every fifth frame only (7.5 m steps at 20 m, a third of the image): tracking from
+    the priors' prediction or the SIFT fallback keeps the segment together."""
+    idx = [0, 5, 10, 15]
+    sfm = KeyframeSfM(CAM)
+    out = [sfm.add_frame(flight["renders"][k].image, flight["priors"][k], flight["t"][k])
+           for k in idx]
+    assert sfm.stats.n_restarts == 0 and sfm.stats.n_skipped == 0
+    assert all(r.n_tracked >= 15 for r in out)
+    assert sfm.stats.n_clouds >= 1
+
+
+def test_match_pair_finds_verified_correspondences(flight: dict) -> None:
+    from lorna_geo.sfm.config import FeatureConfig
+    from lorna_geo.sfm.features import match_pair
+
+    a, b = flight["renders"][0], flight["renders"][5]
+    pa, pb = match_pair(a.image, b.image, FeatureConfig())
+    assert len(pa) >= 30
+    # true correspondence: back-project a's pixels with its true depth, project into b
+    Ta, Tb = flight["true"][0], flight["true"][5]
+    z = a.depth[np.rint(pa[:, 1]).astype(int), np.rint(pa[:, 0]).astype(int)]
+    p_w = CAM.backproject(pa, z) @ Ta[:3, :3].T + Ta[:3, 3]
+    p_b = (p_w - Tb[:3, 3]) @ Tb[:3, :3]
+    err = np.linalg.norm(CAM.project(p_b) - pb, axis=1)
+    assert np.median(err) < 1.0
