@@ -48,6 +48,7 @@ class OursConfig:
     by ≥ ``yaw_fix_min_deg`` (a flipped DJI gimbal yaw) before the BA; listed in the notes.
     """
 
+    seed: int = 0
     detector: Literal["sift", "orb"] = "sift"
     max_features: int = 3000
     detect_scale: float = 0.75

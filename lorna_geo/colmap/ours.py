@@ -82,12 +82,15 @@ _NONE = (np.zeros((0, 2), np.int64), None)
 
 
 def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64,
-                cfg: OursConfig) -> tuple[NDArray[np.int64], F64 | None]:
+                cfg: OursConfig, seed: int = 0) -> tuple[NDArray[np.int64], F64 | None]:
     """Verified matches (Q, 2) of keypoint indices (FLANN k-d tree or brute force, ratio test, essential
     matrix RANSAC) and the relative rotation c2_R_c1 of the essential matrix (None when it
     was not recovered)."""
     if len(d1) < 8 or len(d2) < 8:
         return _NONE
+    # OpenCV's RNG (FLANN's random k-d tree, RANSAC) is per thread: seed it here so runs
+    # are reproducible whatever thread a pair lands on.
+    cv2.setRNGSeed(seed)
     if d1.dtype == np.uint8:
         knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(d1, d2, k=2)
     elif cfg.flann_checks > 0:
@@ -278,7 +281,9 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
     kps_u = [ds.camera.undistort_pixels(k) if ds.camera.has_distortion and len(k) else k for k in kps]
     with ThreadPoolExecutor(_workers()) as ex:
         found = list(ex.map(lambda p: _match_pair(descs[p[0]], descs[p[1]], kps_u[p[0]],
-                                                  kps_u[p[1]], K, cfg), pairs))
+                                                  kps_u[p[1]], K, cfg,
+                                                  cfg.seed * 1_000_003 + p[0] * n + p[1]),
+                            pairs))
     matches = {p: m for p, (m, _) in zip(pairs, found, strict=True) if len(m)}
     rel = {p: (R, len(m)) for p, (m, R) in zip(pairs, found, strict=True)
            if len(m) and R is not None}
