@@ -89,22 +89,43 @@ class _Base(py_trees.behaviour.Behaviour):
 
 
 class SendCommand(_Base):
-    """Send a COMMAND_LONG in ``initialise``; SUCCESS when acknowledged ACCEPTED."""
+    """Send a COMMAND_LONG in ``initialise``; SUCCESS when acknowledged ACCEPTED.
 
-    def __init__(self, name: str, ctx: FlightContext, send: Callable[[MavLink], PendingCommand]) -> None:
+    ``retries``: a refused command (e.g. ArduCopter's pre-arm checks still settling) is
+    sent again after ``retry_delay_s`` of the autonomy clock, up to this many times."""
+
+    def __init__(self, name: str, ctx: FlightContext, send: Callable[[MavLink], PendingCommand],
+                 retries: int = 0, retry_delay_s: float = 1.0) -> None:
         super().__init__(name, ctx)
         self.send = send
         self.pending: PendingCommand | None = None
+        self.retries = retries
+        self.retry_delay_s = retry_delay_s
+        self.attempts = 0
+        self.resend_at: float | None = None
 
     def initialise(self) -> None:
+        self.attempts = 1
+        self.resend_at = None
         self.pending = self.send(self.ctx.link)
 
     def update(self) -> Status:
+        if self.resend_at is not None:
+            if self.ctx.clock() < self.resend_at:
+                return Status.RUNNING
+            self.resend_at = None
+            self.attempts += 1
+            self.pending = self.send(self.ctx.link)
         pc = self.pending
         if pc is None or not pc.done:
             return Status.RUNNING
         if pc.accepted:
             return Status.SUCCESS
+        if self.attempts <= self.retries:
+            self.ctx.note(f"{self.name} refused ({pc.describe()}): retry {self.attempts} of "
+                          f"{self.retries} in {self.retry_delay_s:.1f} s")
+            self.resend_at = self.ctx.clock() + self.retry_delay_s
+            return Status.RUNNING
         self.ctx.note(f"{self.name} failed: {pc.describe()}")
         return Status.FAILURE
 
@@ -457,8 +478,10 @@ def takeoff_tree(ctx: FlightContext) -> py_trees.behaviour.Behaviour:
                 and p[2] >= c.home_z() + alt - 1.0)
 
     return py_trees.composites.Sequence("Takeoff", memory=True, children=[
-        SendCommand("SetGuided", ctx, lambda link: link.set_mode("GUIDED")),
-        SendCommand("Arm", ctx, lambda link: link.arm()),
+        SendCommand("SetGuided", ctx, lambda link: link.set_mode("GUIDED"),
+                    retries=ctx.cfg.arm_retries, retry_delay_s=ctx.cfg.arm_retry_delay_s),
+        SendCommand("Arm", ctx, lambda link: link.arm(),
+                    retries=ctx.cfg.arm_retries, retry_delay_s=ctx.cfg.arm_retry_delay_s),
         SendCommand("TakeoffCommand", ctx, lambda link: link.takeoff(alt)),
         WaitUntil("ReachTakeoffAltitude", ctx, airborne, alt / 1.0 + ctx.cfg.goto_timeout_margin_s),
     ])

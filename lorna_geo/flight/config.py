@@ -101,6 +101,8 @@ class AutonomyConfig:
     battery_low_pct: float = 30.0
     battery_critical_pct: float = 15.0
     emergency_retry_limit: int = 5
+    arm_retries: int = 5  # GUIDED / arm refused on the ground: try again (pre-arm checks settle)
+    arm_retry_delay_s: float = 1.0
 
 
 @dataclass(frozen=True)

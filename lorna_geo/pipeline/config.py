@@ -23,6 +23,8 @@ class RunnerConfig:
     landing_margin_m: a site is verified only if its safe area extends this far around it
         (the landing map marks safe footprint *centres*), covering navigation drift and
         the touchdown error.
+    verify_roughness_margin_m: roughness margin of the verification (the stereo DEM
+        flattens rock tops between its samples).
     verify_window_m: side of the square around the target searched when verifying.
     candidate_max_uncertainty_m: the lander's uncertainty limit for *candidate* sites
         detected at altitude (SfM depth is coarse there); every candidate must then pass
@@ -49,6 +51,7 @@ class RunnerConfig:
     candidate_max_uncertainty_m: float = 0.6
     verify_window_m: float = 10.0
     landing_margin_m: float = 0.8
+    verify_roughness_margin_m: float = 0.02
     stereo_frames: int = 2
     verification_margin: float = 0.9
     control_dt_s: float = 0.1

@@ -76,6 +76,11 @@ class LivePerception:
         self.render_mono = render_mono
         self.render_stereo = render_stereo
         self.lander = lander
+        # verification trusts only cells the rig measured itself, with a margin for what
+        # a stereo DEM flattens (rock tops between samples)
+        self.verify_lander = dataclasses.replace(
+            lander, roughness_margin_m=max(lander.roughness_margin_m, cfg.verify_roughness_margin_m))
+        self.verify_lsd_cfg = dataclasses.replace(lsd_cfg, max_filled_fraction=0.0)
         self.candidate_lander = dataclasses.replace(
             lander, max_uncertainty_m=max(lander.max_uncertainty_m, cfg.candidate_max_uncertainty_m))
         self.sites = sites
@@ -90,7 +95,7 @@ class LivePerception:
         self._frames_since_detect = 0
         self._request: DetectionRequest | None = None
         self._result: list[LandingSite] | None = None
-        self._pending_pose: tuple[F64, F64] | None = None
+        self.last_offset = np.zeros(3)
 
     # ------------------------------------------------------------------ the interface
     def request_detection(self, request: DetectionRequest) -> None:
@@ -141,6 +146,9 @@ class LivePerception:
         if req is None:
             return
         self._request = None
+        # where the estimate stood against the truth when this map was seen: a site's true
+        # position is its map position minus this offset (for ground-truth scoring only)
+        self.last_offset = (wTc_est[:3, 3] - wTc_true[:3, 3]).copy()
         centre = (req.target[0], req.target[1]) if req.target is not None else \
             (wTc_est[0, 3], wTc_est[1, 3])
         # verification looks at the target's neighbourhood only: the best site there is the
@@ -152,14 +160,15 @@ class LivePerception:
             for _ in range(self.cfg.stereo_frames):
                 self._stereo_frame(t, wTc_true, wTc_est)
         strict = req.purpose in ("verify", "descent")
-        det = self._detect(centre, wTc_est[2, 3], t, self.lander if strict else self.candidate_lander,
-                           window)
+        det = self._detect(centre, wTc_est[2, 3], t,
+                           self.verify_lander if strict else self.candidate_lander, window,
+                           self.verify_lsd_cfg if strict else None)
         if req.purpose in ("verify", "descent"):
             # the safe area around a site must cover the navigation error of the touchdown:
             # the safe map is of footprint centres, so a centre within size_m stays safe
             det.sites[:] = [s for s in det.sites if s.size_m >= self.cfg.landing_margin_m]
         if req.purpose in ("verify", "descent") and req.target is not None:
-            here = self._site_at_target(det, req.target, lander=self.lander, t=t,
+            here = self._site_at_target(det, req.target, lander=self.verify_lander, t=t,
                                         altitude_z=wTc_est[2, 3])
             if here is not None:
                 # the question is whether the target's footprint is still safe; where the
@@ -217,7 +226,8 @@ class LivePerception:
         self.log.seconds["map"] += time.perf_counter() - t0
 
     def _detect(self, centre: tuple[float, float], altitude_z: float, t: float,
-                lander: Lander, window_m: float | None = None) -> Detection:
+                lander: Lander, window_m: float | None = None,
+                lsd_cfg: LsdConfig | None = None) -> Detection:
         t0 = time.perf_counter()
         h = 0.5 * (window_m or self.cfg.detect_window_m)
         layers = []
@@ -226,7 +236,7 @@ class LivePerception:
                 layers.append(d.crop(centre[0] - h, centre[0] + h, centre[1] - h, centre[1] + h))
             except ValueError:
                 layers.append(d)
-        det = detect_sites(layers, lander, self.lsd_cfg, altitude_m=float(altitude_z),
+        det = detect_sites(layers, lander, lsd_cfg or self.lsd_cfg, altitude_m=float(altitude_z),
                            timestamp=t)
         self.log.detections += 1
         self.log.seconds["detect"] += time.perf_counter() - t0

@@ -294,7 +294,8 @@ def fly(
         for _ in range(5):
             step()
         wall = time.perf_counter() - wall0
-        result = _landing_result(autonomy, vehicle, link, truth, lander, sites, clock(), wall)
+        result = _landing_result(autonomy, vehicle, link, truth, lander, sites, perception,
+                                 clock(), wall)
         _write_outputs(out, result, rec, perception, sites, autonomy, truth, terrain, scn.name, seed)
         progress(100, 100, result["outcome"])
         return result
@@ -337,7 +338,8 @@ def _wait_home(link: MavLink, timeout_s: float = 15.0) -> tuple[float, float, fl
 
 
 def _landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLink, truth: Dem,
-                    lander: Any, sites: LandingSiteManager, t_end: float, wall: float) -> dict[str, Any]:
+                    lander: Any, sites: LandingSiteManager, perception: LivePerception,
+                    t_end: float, wall: float) -> dict[str, Any]:
     if vehicle is not None:
         pos = tuple(float(v) for v in vehicle.pos)
         on_ground = bool(vehicle.on_ground)
@@ -353,7 +355,11 @@ def _landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLin
     inside = 0 <= int(i) < H and 0 <= int(j) < W
     safe = bool(inside and truth.safe is not None and truth.safe[int(i), int(j)])
     target = autonomy.ctx.touchdown
-    miss = math.hypot(pos[0] - target[0], pos[1] - target[1]) if target is not None else math.nan
+    # the verified site lies, in truth, at its map position minus the navigation offset of
+    # the moment it was seen; the miss is measured against that
+    off = perception.last_offset
+    miss = math.hypot(pos[0] - (target[0] - off[0]), pos[1] - (target[1] - off[1])) \
+        if target is not None else math.nan
     took_off = any(st in ("Takeoff", "Mission", "Land", "EmergencyLand")
                    for _, st, _ in [(h[0], h[1].value, h[2]) for h in autonomy.history])
     return {
@@ -366,6 +372,7 @@ def _landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLin
         "outcome": outcome,
         "miss_distance_m": miss,
         "target": list(target) if target is not None else None,
+        "navigation_error_m": float(np.hypot(*perception.last_offset[:2])),
         "sites_known": len(sites),
         "lander": lander.name,
     }
@@ -448,8 +455,7 @@ def fly_trial(spec: Any, out: Path, quick: bool = False,
     rng = np.random.default_rng([spec.seed, 7])
     vfaults, drop = faults_for(spec.fault, rng)
     cfg = LornaConfig()
-    rc = cfg.runner
-    base = quick_runner_config() if quick else rc
+    base = quick_runner_config() if quick else montecarlo_runner_config()
     sx, sy = base.start_xy
     rc = dataclasses.replace(
         base, start_xy=(sx + spec.start_offset_m[0], sy + spec.start_offset_m[1]),
@@ -469,6 +475,16 @@ def quick_runner_config() -> Any:
     return RunnerConfig(cruise_altitude_m=30.0, start_xy=(-12.0, 0.0), cruise_length_m=24.0,
                         camera_rate_hz=1.0, terrain_size_m=60.0, image_scale=0.5,
                         detect_window_m=40.0, max_flight_s=400.0)
+
+
+def montecarlo_runner_config() -> Any:
+    """The Monte Carlo mission: the demo's cameras and perception at full image size, over
+    a 90 m terrain with a 40 m survey leg at 40 m, so that a trial takes about a minute."""
+    from lorna_geo.pipeline.config import RunnerConfig
+
+    return RunnerConfig(cruise_altitude_m=40.0, start_xy=(-20.0, 0.0), cruise_length_m=40.0,
+                        camera_rate_hz=0.5, terrain_size_m=90.0, detect_window_m=50.0,
+                        max_flight_s=600.0)
 
 
 def write_summary(out: Path, result: dict[str, Any]) -> None:

@@ -79,6 +79,13 @@ def test_rejected_commands_terminate_on_the_ground(lockstep) -> None:
     assert not v.armed and v.on_ground and v.t < 30
 
 
+def test_arming_refused_for_a_while_is_retried_and_the_flight_completes(lockstep) -> None:
+    v, auto, _ = fly(lockstep, [Fault("reject_commands", 0.0, 2.5, commands=(400,))])
+    assert auto.outcome == "landed"
+    assert any("retry" in text for _, text in auto.ctx.events)
+    assert math.hypot(v.pos[0] - SITE[0], v.pos[1] - SITE[1]) < 0.6
+
+
 def test_delayed_commands_are_retried_and_the_flight_completes(lockstep) -> None:
     v, auto, _ = fly(lockstep, [Fault("delay_commands", 0.0, value=2.5)])
     assert auto.outcome == "landed"

@@ -37,7 +37,7 @@ def test_lands_safely_in_ground_truth(flight):
     assert truth.safe[int(i), int(j)]
     # touched down on the terrain, near the site it verified
     assert abs(r["position"][2] - truth.sample(r["position"][0], r["position"][1])) < 0.1
-    assert r["miss_distance_m"] < 1.0
+    assert r["miss_distance_m"] < 0.5
     assert r["flight_seconds"] > r["wall_seconds"]  # lock-step runs faster than real time
 
 

@@ -29,6 +29,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import logging
+
+    import distributed  # noqa: F401 - its import resets its loggers to INFO: quieten after
+
+    if getattr(args, "verbose", 0) == 0:
+        for name in ("distributed", "distributed.scheduler", "distributed.nanny",
+                     "distributed.core", "distributed.worker", "distributed.http.proxy"):
+            logging.getLogger(name).setLevel(logging.WARNING)
     if args.workers is not None and args.workers < 1:
         raise LornaError(f"--workers must be at least 1, got {args.workers}")
     scenarios = tuple(s.strip() for s in args.scenarios.split(",") if s.strip())
