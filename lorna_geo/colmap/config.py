@@ -39,7 +39,8 @@ class OursConfig:
     ``priors_sigma.csv``. min_inliers: verified matches a pair needs. min_points_registered:
     valid BA points an image needs to count as registered (otherwise it only keeps its prior).
     detect_scale: SIFT runs on the image scaled by this (OpenCV's SIFT upsamples ×2 first;
-    0.75 costs ~half with the same accuracy on fountain-P11 at 1024 px). refine_lk:
+    0.75 costs ~half with the same accuracy on fountain-P11 at 1024 px), but never below
+    ``detect_min_width_px`` columns (at 512 px the scaled detection lost accuracy). refine_lk:
     optional Lucas–Kanade refinement of each observation against its track's first one
     (off: it did not help consistently). first_pass_*/last_pass_tol: LM stopping of the
     outlier-exposing pass and of the final pass. detector "orb" exists for experiments
@@ -52,6 +53,7 @@ class OursConfig:
     detector: Literal["sift", "orb"] = "sift"
     max_features: int = 3000
     detect_scale: float = 0.75
+    detect_min_width_px: int = 768
     refine_lk: bool = False
     lk_window_px: int = 15
     ratio: float = 0.8

@@ -63,7 +63,8 @@ def _features(ds: Dataset, cfg: OursConfig) -> tuple[list[F64], list[NDArray[np.
         det = (cv2.ORB_create(nfeatures=cfg.max_features, fastThreshold=10)
                if cfg.detector == "orb" else cv2.SIFT_create(nfeatures=cfg.max_features))
         img = ds.load_image(i, grayscale=True)
-        s = cfg.detect_scale
+        # never detect on fewer than detect_min_width_px columns: small images keep full size
+        s = min(1.0, max(cfg.detect_scale, cfg.detect_min_width_px / img.shape[1]))
         if s != 1.0:
             # OpenCV's SIFT upsamples ×2 first (first octave −1); detecting on a half-size
             # image makes its finest octave the original resolution (VLFeat's default
