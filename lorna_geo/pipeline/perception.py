@@ -135,6 +135,9 @@ class LivePerception:
             self._frames_since_detect = 0
             det = self._detect((wTc_est[0, 3], wTc_est[1, 3]), wTc_est[2, 3], t,
                                self.candidate_lander)
+            # a candidate whose safe area cannot hold the landing margin would fail its
+            # verification anyway: do not spend a descent on it
+            det.sites[:] = [s for s in det.sites if s.size_m >= self.cfg.landing_margin_m]
             if det.sites:
                 ids = self.sites.add(det.sites)
                 for s, i in zip(det.sites, ids, strict=True):

@@ -473,8 +473,8 @@ def quick_runner_config() -> Any:
     from lorna_geo.pipeline.config import RunnerConfig
 
     return RunnerConfig(cruise_altitude_m=30.0, start_xy=(-12.0, 0.0), cruise_length_m=24.0,
-                        camera_rate_hz=1.0, terrain_size_m=60.0, image_scale=0.5,
-                        detect_window_m=40.0, max_flight_s=400.0)
+                        camera_rate_hz=0.5, terrain_size_m=60.0, detect_window_m=40.0,
+                        max_flight_s=400.0)
 
 
 def montecarlo_runner_config() -> Any:

@@ -23,7 +23,7 @@ LANDING_KEYS = {"landed", "position", "safe_in_ground_truth", "flight_seconds", 
 @pytest.fixture(scope="module")
 def flight(tmp_path_factory, quick_cfg):
     out = tmp_path_factory.mktemp("fly") / "run"
-    result = fly("jezero", out, quick_cfg, seed=3)
+    result = fly("jezero", out, quick_cfg, seed=4)
     return out, result
 
 
