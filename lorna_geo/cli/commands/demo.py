@@ -7,10 +7,6 @@ import argparse
 import dataclasses
 
 from lorna_geo.cli.commands.fly import add_common
-from lorna_geo.cli.progress import TerminalProgress
-from lorna_geo.config import load_config
-from lorna_geo.flight.vehicle import parse_fault
-from lorna_geo.pipeline.runner import fly, summary_text, write_summary
 
 NAME = "demo"
 HELP = "the simulated landing end to end over the jezero scenario (the README's main job)"
@@ -22,6 +18,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lorna_geo.cli.progress import TerminalProgress
+    from lorna_geo.config import load_config
+    from lorna_geo.flight.vehicle import parse_fault
+    from lorna_geo.pipeline.runner import fly, summary_text, write_summary
+
     cfg = dataclasses.replace(load_config(args.config), seed=args.seed)
     faults = [parse_fault(f) for f in args.fault]
     result = fly("jezero", args.out, cfg, seed=args.seed, faults=faults,

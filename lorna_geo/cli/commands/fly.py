@@ -5,11 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
-from lorna_geo.cli.progress import TerminalProgress
-from lorna_geo.config import load_config
-from lorna_geo.flight.vehicle import parse_fault
-from lorna_geo.pipeline.runner import fly, summary_text, write_summary
-
 NAME = "fly"
 HELP = "fly a scenario closed-loop: camera → SfM/stereo → map → sites → autonomy → MAVLink"
 
@@ -32,6 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from lorna_geo.cli.progress import TerminalProgress
+    from lorna_geo.config import load_config
+    from lorna_geo.flight.vehicle import parse_fault
+    from lorna_geo.pipeline.runner import fly, summary_text, write_summary
+
     cfg = load_config(args.config)
     cfg = dataclasses.replace(cfg, seed=args.seed)
     out = args.out or f"runs/fly-{args.scenario}"

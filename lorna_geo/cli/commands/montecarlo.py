@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from lorna_geo.cli.progress import TerminalProgress
 from lorna_geo.core.errors import LornaError
-from lorna_geo.pipeline.montecarlo import DEFAULT_SCENARIOS, MonteCarloConfig, run_montecarlo
+from lorna_geo.pipeline.montecarlo import DEFAULT_SCENARIOS, MonteCarloConfig
 
 NAME = "montecarlo"
 HELP = "randomized closed-loop landings on dask.distributed; success statistics and plots"
@@ -32,6 +31,9 @@ def run(args: argparse.Namespace) -> int:
     import logging
 
     import distributed  # noqa: F401 - its import resets its loggers to INFO: quieten after
+
+    from lorna_geo.cli.progress import TerminalProgress
+    from lorna_geo.pipeline.montecarlo import run_montecarlo
 
     if getattr(args, "verbose", 0) == 0:
         for name in ("distributed", "distributed.scheduler", "distributed.nanny",
