@@ -487,9 +487,9 @@ def montecarlo_runner_config() -> Any:
                         max_flight_s=600.0)
 
 
-def write_summary(out: Path, result: dict[str, Any]) -> None:
+def write_summary(out: str | Path, result: dict[str, Any]) -> None:
     """A short human summary (the demo's terminal text) as ``summary.txt``."""
-    atomic_write_text(out / "summary.txt", summary_text(result) + "\n")
+    atomic_write_text(Path(out) / "summary.txt", summary_text(result) + "\n")
 
 
 def summary_text(result: dict[str, Any]) -> str:

@@ -87,3 +87,16 @@ def test_unknown_fault_is_a_user_error():
 
     with pytest.raises(LornaError, match="unknown fault"):
         faults_for("gremlins", np.random.default_rng(0))
+
+
+def test_demo_and_fly_commands_parse_and_write_summary(flight, tmp_path):
+    from lorna_geo.cli.main import build_parser
+    from lorna_geo.pipeline.runner import write_summary
+
+    _, r = flight
+    write_summary(str(tmp_path), r)  # a str path, as the CLI passes it
+    assert "safe in ground truth" in (tmp_path / "summary.txt").read_text()
+    args = build_parser().parse_args(["demo", "--out", str(tmp_path / "d"), "--seed", "2"])
+    assert args.command == "demo" and args.seed == 2
+    args = build_parser().parse_args(["fly", "--scenario", "rocky", "--fault", "battery_drop@30,value=25"])
+    assert args.fault == ["battery_drop@30,value=25"]
