@@ -51,7 +51,7 @@ class RunnerConfig:
     candidate_max_uncertainty_m: float = 0.6
     verify_window_m: float = 10.0
     landing_margin_m: float = 0.6
-    verify_roughness_margin_m: float = 0.0
+    verify_roughness_margin_m: float = 0.02
     stereo_frames: int = 2
     verification_margin: float = 0.9
     control_dt_s: float = 0.1

@@ -1,5 +1,5 @@
-"""The closed loop on a small jezero terrain: it must land on a spot that is safe in the
-ground truth, and leave a complete run folder (tlog readable by pymavlink's mavlogdump)."""
+"""The closed loop of the demo (jezero, 100 m cruise): it must land on a spot that is safe in
+the ground truth, and leave a complete run folder (tlog readable by pymavlink's mavlogdump)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lorna_geo.config import LornaConfig
 from lorna_geo.core.dem import Dem
 from lorna_geo.core.landing_site import load_sites
 from lorna_geo.pipeline.runner import PoseDrift, faults_for, fly, summary_text
@@ -21,9 +22,10 @@ LANDING_KEYS = {"landed", "position", "safe_in_ground_truth", "flight_seconds", 
 
 
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory, quick_cfg):
+def flight(tmp_path_factory):
+    # the demo's own mission: 100 m cruise over the 150 m jezero terrain, seed 0
     out = tmp_path_factory.mktemp("fly") / "run"
-    result = fly("jezero", out, quick_cfg, seed=4)
+    result = fly("jezero", out, LornaConfig(), seed=0)
     return out, result
 
 
