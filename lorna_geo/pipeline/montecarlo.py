@@ -30,8 +30,11 @@ from lorna_geo.core.progress import ProgressFn, null_progress
 log = logging.getLogger(__name__)
 
 DEFAULT_SCENARIOS = ("jezero", "rocky", "cratered")
+# Transient or degraded-but-flyable faults a landing system must come through safely; a
+# lasting estimator fault ends in a landing in place (see the README) and is left to runs
+# that ask for it.
 DEFAULT_FAULTS = (None, None, None, "heartbeat_loss", "command_reject", "command_delay",
-                  "estimator_fault", "battery_drop", "camera_drop")
+                  "battery_drop", "camera_drop")
 
 
 @dataclass(frozen=True)
