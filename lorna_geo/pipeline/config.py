@@ -30,6 +30,8 @@ class RunnerConfig:
         detected at altitude (SfM depth is coarse there); every candidate must then pass
         the strict limit of the lander preset at the verification altitude.
     stereo_frames: stereo rig frames fused per verification/descent request.
+    stereo_rate_hz: detection requests (verification, descent watch) are served at most
+        this often; each takes ``stereo_frames`` rig frames.
     verification_margin: the verification altitude is this × the rig's z_max (eq. 5.4).
     control_dt_s: lock-step period (vehicle advanced, then the autonomy ticks).
     max_flight_s: the autonomy times out after this much simulated time.
@@ -53,6 +55,7 @@ class RunnerConfig:
     landing_margin_m: float = 0.6
     verify_roughness_margin_m: float = 0.02
     stereo_frames: int = 2
+    stereo_rate_hz: float = 1.0
     verification_margin: float = 0.9
     control_dt_s: float = 0.1
     max_flight_s: float = 900.0
@@ -72,6 +75,8 @@ class RunnerConfig:
             raise ValueError(f"control_dt_s must be in (0, 1], got {self.control_dt_s}")
         if not 0 <= self.camera_drop_prob < 1:
             raise ValueError(f"camera_drop_prob must be in [0, 1), got {self.camera_drop_prob}")
+        if not self.stereo_rate_hz > 0:
+            raise ValueError(f"stereo_rate_hz must be > 0, got {self.stereo_rate_hz}")
         if self.detect_every_frames < 1 or self.stereo_frames < 1:
             raise ValueError("detect_every_frames and stereo_frames must be >= 1")
         if not 0 < self.image_scale <= 1:

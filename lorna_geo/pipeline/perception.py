@@ -96,6 +96,7 @@ class LivePerception:
         self._request: DetectionRequest | None = None
         self._result: list[LandingSite] | None = None
         self.last_offset = np.zeros(3)
+        self._last_served = -np.inf
 
     # ------------------------------------------------------------------ the interface
     def request_detection(self, request: DetectionRequest) -> None:
@@ -148,6 +149,9 @@ class LivePerception:
         req = self._request
         if req is None:
             return
+        if t - self._last_served < 1.0 / self.cfg.stereo_rate_hz:
+            return  # the rig runs at its frame rate; the answer simply comes a little later
+        self._last_served = t
         self._request = None
         # where the estimate stood against the truth when this map was seen: a site's true
         # position is its map position minus this offset (for ground-truth scoring only)
