@@ -221,6 +221,14 @@ def _site_stats(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int, hz: Ha
     return _SiteStats(r, math.degrees(math.atan(g)), a, g, float(np.mean(sig)), float(min(max(p, 0.0), 1.0)))
 
 
+def site_stats_at(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int,
+                  hz: Hazards) -> _SiteStats | None:
+    """Exact plane, roughness, mean σ and p_safe of a lander centred on cell (i, j) of
+    ``dem`` (None when its footprint leaves the grid or holds unknown cells): how a caller
+    evaluates one given position, e.g. a site being verified."""
+    return _site_stats(dem, lander, cfg, i, j, hz)
+
+
 def _ransac_ok(xyz: NDArray[np.float64], lander: Lander, hz: Hazards, cfg: LsdConfig
                ) -> tuple[bool, float, float]:
     """Open3D ``segment_plane`` on the points of the envelope: (ok, slope_deg, roughness_m)

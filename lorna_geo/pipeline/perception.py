@@ -28,8 +28,7 @@ from lorna_geo.core.pointcloud import PointCloud
 from lorna_geo.flight.perception import DetectionRequest
 from lorna_geo.flight.site_manager import LandingSiteManager
 from lorna_geo.lsd.config import LsdConfig
-from lorna_geo.lsd.detect import Detection, detect_sites
-from lorna_geo.lsd.detect import _site_stats as lsd_site_stats
+from lorna_geo.lsd.detect import Detection, detect_sites, site_stats_at
 from lorna_geo.map.config import MapConfig
 from lorna_geo.map.multires import MultiResMap
 from lorna_geo.pipeline.config import RunnerConfig
@@ -200,7 +199,7 @@ class LivePerception:
         if not (0 <= i < H and 0 <= j < W) or not sm.safe[i, j] \
                 or det.distance_m[i, j] < self.cfg.landing_margin_m:
             return None
-        st = lsd_site_stats(sm, lander, self.lsd_cfg, int(i), int(j), det.hazards)
+        st = site_stats_at(sm, lander, self.lsd_cfg, int(i), int(j), det.hazards)
         if st is None:
             return None
         xs, ys = sm.cell_centers()
