@@ -21,7 +21,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lorna_geo.core.camera import Camera
-from lorna_geo.core.dem import Dem
 from lorna_geo.core.lander import Lander
 from lorna_geo.core.landing_site import LandingSite
 from lorna_geo.core.pointcloud import PointCloud
@@ -60,7 +59,6 @@ class PerceptionLog:
     seconds: dict[str, float] = field(default_factory=lambda: {
         "render": 0.0, "sfm": 0.0, "stereo": 0.0, "map": 0.0, "detect": 0.0})
     verification_detection: Detection | None = None
-    verification_dem: Dem | None = None
 
 
 class LivePerception:
@@ -182,7 +180,6 @@ class LivePerception:
                 det.sites.insert(0, here)
         if req.purpose == "verify":
             self.log.verification_detection = det
-            self.log.verification_dem = det.safe_map
         if req.purpose in ("search", "emergency") and det.sites:
             self.sites.add(det.sites)
         self._result = list(det.sites)

@@ -247,7 +247,6 @@ def fly(
         frame_period = 1.0 / rc.camera_rate_hz
         next_frame = [0.0]
         last_progress = [0.0]
-        rt_period = rc.control_dt_s
 
         def true_pose() -> tuple[F64, float]:
             if vehicle is not None:
@@ -265,7 +264,7 @@ def fly(
             if vehicle is not None:
                 vehicle.advance(rc.control_dt_s)
             else:
-                time.sleep(rt_period)
+                time.sleep(rc.control_dt_s)
                 link.poll()
             t = clock()
             if vehicle is not None:
@@ -348,6 +347,7 @@ def _landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLin
         pos = tuple(float(v) for v in p)
         on_ground = link.state.landed_state is not None and link.state.landed_state.name == "ON_GROUND"
     outcome = autonomy.outcome or autonomy.state.value
+    # landed_sites is filled only by ConfirmLanded, i.e. after a flight: no separate take-off check
     landed = on_ground and autonomy.state is FlightState.TERMINATE and outcome.startswith("landed") \
         and bool(autonomy.ctx.landed_sites)
     i, j = truth.world_to_cell(pos[0], pos[1])
@@ -360,12 +360,10 @@ def _landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLin
     off = perception.last_offset
     miss = math.hypot(pos[0] - (target[0] - off[0]), pos[1] - (target[1] - off[1])) \
         if target is not None else math.nan
-    took_off = any(st in ("Takeoff", "Mission", "Land", "EmergencyLand")
-                   for _, st, _ in [(h[0], h[1].value, h[2]) for h in autonomy.history])
     return {
-        "landed": bool(landed and took_off),
+        "landed": bool(landed),
         "position": list(pos),
-        "safe_in_ground_truth": bool(landed and took_off and safe),
+        "safe_in_ground_truth": bool(landed and safe),
         "flight_seconds": float(t_end),
         "wall_seconds": float(wall),
         "sites_discarded": len(sites.discarded),
