@@ -16,7 +16,7 @@ import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
@@ -30,7 +30,6 @@ from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import Frame, write_dataset
 from lorna_geo.sim import trajectory as traj
 from lorna_geo.sim.ground_truth import hazard_maps, save_hazards_npz
-from lorna_geo.sim.render import Renderer, default_camera, stereo_camera
 from lorna_geo.sim.terrain import (
     Terrain,
     TerrainConfig,
@@ -38,6 +37,9 @@ from lorna_geo.sim.terrain import (
     load_challenge_terrain,
     load_hirise_terrain,
 )
+
+if TYPE_CHECKING:  # Open3D loads in ~1 s: only the functions that render import it
+    from lorna_geo.sim.render import Renderer
 
 log = logging.getLogger(__name__)
 
@@ -181,12 +183,16 @@ def build_terrain(scenario: ScenarioConfig | str, seed: int = 0, size_m: float |
 
 
 def scenario_camera(scn: ScenarioConfig) -> Camera:
+    from lorna_geo.sim.render import default_camera, stereo_camera
+
     if scn.camera == "stereo" or scn.stereo:
         return stereo_camera()
     return default_camera()
 
 
 def make_renderer(scn: ScenarioConfig, terrain: Terrain) -> Renderer:
+    from lorna_geo.sim.render import Renderer
+
     return Renderer(terrain, scn.sun_azimuth_deg, scn.sun_elevation_deg, shadows=scn.shadows,
                     ambient=scn.ambient, noise_sigma_dn=scn.noise_sigma_dn)
 
