@@ -25,6 +25,7 @@ from lorna_geo.colmap.config import CompareConfig
 from lorna_geo.colmap.metrics import (
     cloud_distances,
     dem_difference,
+    depth_scale_check,
     grid_dem,
     pose_metrics,
     reconstruction_metrics,
@@ -86,37 +87,34 @@ def is_nadir(ds: Dataset, min_cos: float = 0.8) -> bool:
     return bool(all(-f.wTc[2, 2] >= min_cos for f in ds.frames))
 
 
-def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | None = None,
-                   reference_cloud: str | Path | None = None,
-                   ours_run: str | Path | None = None, dense_sites: bool = False,
-                   progress: ProgressFn = null_progress) -> Comparison:
-    """Run both pipelines on ``dataset``, align, measure, and write the run folder ``out``:
-    ``report.json``, ``report.md``, plots, ``ours_model/`` and ``colmap_model/`` (COLMAP
-    format; ``colmap_model_aligned/`` is COLMAP's model in our frame), DEMs and their
-    differences (nadir sets). ``reference_cloud``: LAS/LAZ in UTM (e.g. ODM's model.laz),
-    mapped to ENU via the dataset's ``import_report.json``. ``ours_run``: a
-    ``lorna-geo reconstruct`` run folder whose finest DEM layer and debug.png join the
-    report. ``dense_sites`` (nadir sets, without ``ours_run``): make that run folder here
-    (``ours_dense/``) from our refined poses with :mod:`lorna_geo.colmap.nadir`."""
-    cfg = cfg or CompareConfig()
-    out = prepare_run_dir(out, cfg)
-    ds = read_dataset(dataset, check_images=False)
+def load_reference_cloud(ds: Dataset, path: str | Path, rng: np.random.Generator,
+                         max_points: int = 2_000_000) -> np.ndarray:
+    """A LAS/LAZ cloud in UTM (e.g. ODM's model.laz) as points (N, 3) in the dataset's ENU
+    frame (via the origin import-photos recorded)."""
+    origin = read_import_origin(ds.root)
+    if origin is None:
+        raise DatasetError(ds.root / "import_report.json",
+                           "a UTM reference cloud needs the dataset's ENU origin (made by "
+                           "import-photos)")
+    return load_utm_cloud(path, origin, max_points=max_points, rng=rng)[0]
+
+
+def evaluate(ds: Dataset, ours: SfmRun | None, colmap: SfmRun | None, cfg: CompareConfig,
+             reference_cloud: np.ndarray | None = None, dense_dem: Dem | None = None,
+             notes: list[str] | None = None, rng: np.random.Generator | None = None
+             ) -> Comparison:
+    """Align and measure already computed runs (the core of ``compare-colmap``, shared with
+    ``reconstruct``'s photo-set path): COLMAP Sim(3)-aligned onto ours (else onto the
+    priors), each against the ground truth if the dataset has it, GTSfM metrics, cloud
+    distances, and on nadir sets DEMs gridded from the sparse clouds and
+    ``reference_cloud`` (ENU, N×3) at ``cfg.dem_resolution_m`` plus ``dense_dem`` (our
+    dense map's DEM) and their differences."""
     names = [f.image for f in ds.frames]
-    rng = np.random.default_rng(cfg.seed)
-    notes: list[str] = []
-    t_all = time.perf_counter()
-
-    ours = run_ours(ds, cfg.ours, progress=progress) if cfg.run_ours else None
-    colmap = run_pycolmap(ds, out / "colmap_work", cfg.colmap, cfg.seed, progress) \
-        if cfg.run_colmap else None
-    for r in (ours, colmap):
-        if r is not None:
-            notes.extend(r.notes)
-
+    rng = rng or np.random.default_rng(cfg.seed)
+    notes = [] if notes is None else notes
     priors = {f.image: f.wTc for f in ds.frames}
     gt = {f.image: f.wTc for f in ds.true_frames} if ds.true_frames else None
-    rep: dict[str, Any] = {"dataset": str(Path(dataset).resolve()), "out_dir": str(out),
-                           "images": len(names),
+    rep: dict[str, Any] = {"dataset": str(Path(ds.root).resolve()), "images": len(names),
                            "config": {"matching_colmap": cfg.colmap.matching}}
     align_info: dict[str, Any] = {}
 
@@ -182,39 +180,19 @@ def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | No
                 "translation_error_distance": m["translation_error_distance"],
                 "rotation_angle_error_deg": m["rotation_angle_error_deg"]}
 
-    if dense_sites and ours_run is None and ours is not None and is_nadir(ds) \
-            and len(ours.registered) >= 2:
-        from lorna_geo.colmap.nadir import nadir_map_and_sites
-
-        t0 = time.perf_counter()
-        gz = float(np.median(ours.points[:, 2])) if len(ours.points) else 0.0
-        ours_run = out / "ours_dense"
-        rep["dense_sites"] = nadir_map_and_sites(ds, ours.wTc, ours_run, ground_z=gz,
-                                                 progress=progress)
-        rep["dense_sites"]["seconds"] = time.perf_counter() - t0
-
-    # Point clouds and DEMs.
-    ref_cloud = None
     if reference_cloud is not None:
-        origin = read_import_origin(ds.root)
-        if origin is None:
-            raise DatasetError(ds.root / "import_report.json",
-                               "a UTM reference cloud needs the dataset's ENU origin (made by "
-                               "import-photos)")
-        ref_cloud, _ = load_utm_cloud(reference_cloud, origin, max_points=2_000_000, rng=rng)
-        rep["reference_cloud"] = {"path": str(reference_cloud), "points": int(len(ref_cloud))}
+        rep["reference_cloud"] = {"points": int(len(reference_cloud))}
         for name, run in (("ours", ours), ("colmap", colmap_in_ours)):
             if run is not None and len(run.points):
                 rep[name]["cloud_distance_to_reference"] = cloud_distances(
-                    run.points, ref_cloud, cfg.max_cloud_points, rng)
+                    run.points, reference_cloud, cfg.max_cloud_points, rng)
     dems: dict[str, Dem] = {}
     diffs: dict[str, np.ndarray] = {}
     if is_nadir(ds):
         res = cfg.dem_resolution_m
         sources = {"ours_sparse": ours.points if ours is not None else None,
                    "colmap_sparse": colmap_in_ours.points if colmap_in_ours is not None else None,
-                   "reference": ref_cloud}
-        dense = _load_run_dem(ours_run) if ours_run is not None else None
+                   "reference": reference_cloud}
         clouds = [c for c in sources.values() if c is not None and len(c)]
         if clouds:
             allp = np.concatenate(clouds)
@@ -222,21 +200,85 @@ def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | No
             for k, c in sources.items():
                 if c is not None and len(c):
                     dems[k] = grid_dem(c, res, base.x0, base.y0, base.shape)
-            if dense is not None:
-                dems["ours_dense"] = dense
+            if dense_dem is not None:
+                dems["ours_dense"] = dense_dem
             pairs = [("ours_sparse", "colmap_sparse"), ("ours_sparse", "reference"),
                      ("colmap_sparse", "reference"), ("ours_dense", "reference"),
                      ("ours_dense", "colmap_sparse")]
             rep["dem_difference"] = {"resolution_m": res}
+            cam_z = float(np.median([T[2, 3] for T in priors.values()]))
             for a, b in pairs:
                 if a in dems and b in dems:
                     d, s = dem_difference(dems[a], dems[b])
+                    if b == "reference" and s.get("cells"):
+                        s["depth_scale"] = depth_scale_check(d, dems[a], cam_z,
+                                                             s["bias_median_m"])
                     diffs[f"{a}-{b}"] = d
                     rep["dem_difference"][f"{a}-{b}"] = s
-            for k, dm in dems.items():
-                atomic_save_npz(out / f"dem_{k}.npz", height=dm.height, x0=dm.x0, y0=dm.y0,
-                                resolution=dm.resolution,
-                                observed=np.isfinite(dm.height))
+    rep["alignment"] = align_info
+    rep["notes"] = notes
+    return Comparison(ds, ours, colmap, colmap_in_ours, gt, ours_in_gt, colmap_in_gt,
+                      reference_cloud, dems, diffs, rep)
+
+
+def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | None = None,
+                   reference_cloud: str | Path | None = None,
+                   ours_run: str | Path | None = None, dense_sites: bool | None = None,
+                   progress: ProgressFn = null_progress) -> Comparison:
+    """Run both pipelines on ``dataset``, align, measure, and write the run folder ``out``:
+    ``report.json``, ``report.md``, plots, ``ours_model/`` and ``colmap_model/`` (COLMAP
+    format; ``colmap_model_aligned/`` is COLMAP's model in our frame), DEMs and their
+    differences (nadir sets). ``reference_cloud``: LAS/LAZ in UTM (e.g. ODM's model.laz),
+    mapped to ENU via the dataset's ``import_report.json`` (default: the one import-photos
+    recorded there, if any). ``ours_run``: a ``lorna-geo reconstruct`` run folder whose
+    finest DEM layer and debug.png join the report. ``dense_sites`` (nadir sets, without
+    ``ours_run``; default: on for photo sets): make that run folder here (``ours_dense/``)
+    from our refined poses with :mod:`lorna_geo.colmap.nadir`."""
+    from lorna_geo.colmap.photoset import photo_set_reason, recorded_reference
+
+    cfg = cfg or CompareConfig()
+    out = prepare_run_dir(out, cfg)
+    ds = read_dataset(dataset, check_images=False)
+    rng = np.random.default_rng(cfg.seed)
+    notes: list[str] = []
+    t_all = time.perf_counter()
+
+    ours = run_ours(ds, cfg.ours, progress=progress) if cfg.run_ours else None
+    colmap = run_pycolmap(ds, out / "colmap_work", cfg.colmap, cfg.seed, progress) \
+        if cfg.run_colmap else None
+    for r in (ours, colmap):
+        if r is not None:
+            notes.extend(r.notes)
+
+    dense_info = None
+    if dense_sites is None:
+        dense_sites = photo_set_reason(ds) is not None
+    if dense_sites and ours_run is None and ours is not None and is_nadir(ds) \
+            and len(ours.registered) >= 2:
+        from lorna_geo.colmap.nadir import nadir_map_and_sites
+
+        t0 = time.perf_counter()
+        gz = float(np.median(ours.points[:, 2])) if len(ours.points) else 0.0
+        ours_run = out / "ours_dense"
+        dense_info = nadir_map_and_sites(ds, ours.wTc, ours_run, ground_z=gz,
+                                         progress=progress, points=ours.points)
+        dense_info["seconds"] = time.perf_counter() - t0
+
+    if reference_cloud is None:
+        reference_cloud = recorded_reference(ds).get("cloud")
+    ref_cloud = load_reference_cloud(ds, reference_cloud, rng) \
+        if reference_cloud is not None else None
+    dense = _load_run_dem(ours_run) if ours_run is not None else None
+    comp = evaluate(ds, ours, colmap, cfg, ref_cloud, dense, notes, rng)
+    rep = comp.report
+    rep["out_dir"] = str(out)
+    if dense_info is not None:
+        rep["dense_sites"] = dense_info
+    if reference_cloud is not None:
+        rep["reference_cloud"]["path"] = str(reference_cloud)
+    for k, dm in comp.dems.items():
+        atomic_save_npz(out / f"dem_{k}.npz", height=dm.height, x0=dm.x0, y0=dm.y0,
+                        resolution=dm.resolution, observed=np.isfinite(dm.height))
     if ours_run is not None:
         rep["ours_run"] = str(ours_run)
 
@@ -247,13 +289,9 @@ def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | No
             write_refined_dataset(ds, ours, out / "refined_dataset")
     if colmap is not None and colmap.registered:
         write_colmap_model(colmap, out / "colmap_model")
-    if colmap_in_ours is not None:
-        write_colmap_model(colmap_in_ours, out / "colmap_model_aligned")
-    rep["alignment"] = align_info
-    rep["notes"] = notes
+    if comp.colmap_in_ours is not None:
+        write_colmap_model(comp.colmap_in_ours, out / "colmap_model_aligned")
     rep["seconds_total"] = time.perf_counter() - t_all
-    comp = Comparison(ds, ours, colmap, colmap_in_ours, gt, ours_in_gt, colmap_in_gt,
-                      ref_cloud, dems, diffs, rep)
     from lorna_geo.colmap.report import make_plots, markdown
 
     plots = make_plots(comp, out, ours_run)
@@ -308,4 +346,5 @@ def headline(rep: dict[str, Any]) -> list[str]:
     return lines
 
 
-__all__ = ["Comparison", "Sim3", "compare_colmap", "headline", "is_nadir", "summary"]
+__all__ = ["Comparison", "Sim3", "compare_colmap", "evaluate", "headline", "is_nadir",
+           "load_reference_cloud", "summary"]

@@ -201,3 +201,18 @@ def dem_difference(a: Dem, b: Dem) -> tuple[NDArray[np.float32], dict[str, objec
         "abs_p95_debiased_m": float(np.percentile(np.abs(v - med), 95)),
         "mae_debiased_m": float(np.mean(np.abs(v - med))),
     }
+
+
+def depth_scale_check(diff: NDArray, a: Dem, camera_z: float, bias_m: float) -> dict[str, float]:
+    """What a DEM bias a − reference means as a depth scale. For a nadir set flown at one
+    altitude, focal length and depth are exactly degenerate (x = f·X/Z is unchanged by
+    Z → sZ, f → sf about the camera plane): with the camera heights held by the priors, a
+    focal length off by a factor s moves the ground by −(s − 1)·depth. Returns the median
+    depth of a's common cells below ``camera_z`` (m) and ``reference_over_ours_depth``
+    = (depth + bias)/depth, i.e. the focal-length factor that would remove the bias."""
+    ok = np.isfinite(diff)
+    if not ok.any():
+        return {}
+    depth = float(camera_z - np.median(np.asarray(a.height)[ok]))
+    return {"camera_z_m": float(camera_z), "median_depth_m": depth,
+            "reference_over_ours_depth": float((depth + bias_m) / depth) if depth > 0 else None}

@@ -42,56 +42,89 @@ class NadirMapConfig:
     num_disparities: int = 256
 
 
+def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
+                 ground_z: float = 0.0, points: np.ndarray | None = None,
+                 min_ratio: float = 0.1, max_ratio: float = 0.6,
+                 progress: ProgressFn = null_progress) -> tuple[list[Any], dict[str, Any]]:
+    """Dense clouds (world frame) of the consecutive registered images of a nadir set whose
+    baseline/depth ratio is in [min_ratio, max_ratio] and whose optical axes agree within
+    10° (same flight leg), by :func:`lorna_geo.sfm.dense.dense_pair` with ``dense_cfg``
+    (an :class:`lorna_geo.sfm.config.DenseConfig`). The SGBM depth band of a pair is taken
+    from the sparse ``points`` (N, 3) when given (their 1–99 % height range ± 20 % of the
+    depth), else 0.5–1.5 × the depth to ``ground_z``. Returns the per-pair
+    :class:`~lorna_geo.sfm.dense.DenseResult` list and a summary (pairs used / skipped)."""
+    from lorna_geo.sfm.config import DenseConfig
+    from lorna_geo.sfm.dense import DegeneratePairError, dense_pair
+
+    dense_cfg = dense_cfg or DenseConfig()
+    names = [f.image for f in ds.frames if f.image in wTc]
+    idx = {f.image: k for k, f in enumerate(ds.frames)}
+    zr = None
+    if points is not None and len(points) >= 20:
+        zr = np.percentile(np.asarray(points)[:, 2], [1.0, 99.0])
+    summary: dict[str, Any] = {"pairs": [], "skipped_pairs": []}
+    results = []
+    for k in range(len(names) - 1):
+        a, b = names[k], names[k + 1]
+        A, B = wTc[a], wTc[b]
+        base = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+        depth = float(A[2, 3] - (np.median(zr) if zr is not None else ground_z))
+        ratio = base / max(depth, 1e-6)
+        axis_ok = float(A[:3, 2] @ B[:3, 2]) > np.cos(np.radians(10.0))
+        if not (min_ratio <= ratio <= max_ratio and axis_ok):
+            summary["skipped_pairs"].append({"pair": [a, b], "baseline_ratio": ratio,
+                                             "axes_agree": axis_ok})
+            continue
+        if zr is not None:
+            lo, hi = A[2, 3] - zr[1], A[2, 3] - zr[0]
+            band = (max(0.2 * depth, lo - 0.2 * depth), hi + 0.2 * depth)
+        else:
+            band = (0.5 * depth, 1.5 * depth)
+        try:
+            res = dense_pair(ds.load_image(idx[a]), ds.load_image(idx[b]), ds.camera,
+                             ds.camera, A, B, dense_cfg, depth_range_m=band,
+                             timestamp=float(ds.frames[idx[a]].timestamp))
+        except DegeneratePairError as e:
+            summary["skipped_pairs"].append({"pair": [a, b], "reason": str(e)})
+            continue
+        results.append(res)
+        summary["pairs"].append({"pair": [a, b], "baseline_ratio": ratio,
+                                 "depth_band_m": [float(band[0]), float(band[1])],
+                                 "points": int(len(res.cloud.xyz))})
+        progress(k + 1, len(names) - 1, f"dense {a}+{b}")
+    return results, summary
+
+
 def nadir_map_and_sites(ds: Dataset, wTc: dict[str, np.ndarray], out: str | Path,
                         ground_z: float = 0.0, cfg: NadirMapConfig | None = None,
-                        progress: ProgressFn = null_progress) -> dict[str, Any]:
-    """Dense pairs → rolling map → landing sites, written to ``out``. ``ground_z``: rough
-    ground height (world z, m; e.g. the median of the sparse points) for the depth band.
-    Returns a summary."""
+                        progress: ProgressFn = null_progress,
+                        points: np.ndarray | None = None) -> dict[str, Any]:
+    """Dense pairs (:func:`dense_clouds`) → rolling map → landing sites, written to
+    ``out``. ``ground_z``: rough ground height (world z, m; e.g. the median of the sparse
+    ``points``, which also set the depth band). Returns a summary."""
     from lorna_geo.lsd import write_detection
     from lorna_geo.lsd.detect import detect_sites
     from lorna_geo.map.config import MapConfig
     from lorna_geo.map.multires import MultiResMap
     from lorna_geo.sfm.config import DenseConfig
-    from lorna_geo.sfm.dense import DegeneratePairError, dense_pair
 
     cfg = cfg or NadirMapConfig()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    names = [f.image for f in ds.frames if f.image in wTc]
-    idx = {f.image: k for k, f in enumerate(ds.frames)}
-    C = np.array([wTc[n][:3, 3] for n in names])
+    C = np.array([T[:3, 3] for n, T in wTc.items()])
     centre = C[:, :2].mean(axis=0)
     size = cfg.size_m or float(np.ptp(C[:, :2], axis=0).max() + 40.0)
     mcfg = MapConfig(n_layers=cfg.n_layers, finest_resolution_m=cfg.finest_resolution_m,
                      size_m=size)
     m = MultiResMap(mcfg, center_xy=centre)
     dcfg = DenseConfig(downscale=cfg.dense_downscale, num_disparities=cfg.num_disparities)
-    summary: dict[str, Any] = {"pairs": [], "skipped_pairs": []}
+    results, summary = dense_clouds(ds, wTc, dcfg, ground_z, points, cfg.min_ratio,
+                                    cfg.max_ratio, progress)
     n_pts = 0
-    for k in range(len(names) - 1):
-        a, b = names[k], names[k + 1]
-        A, B = wTc[a], wTc[b]
-        base = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
-        depth = float(A[2, 3] - ground_z)
-        ratio = base / max(depth, 1e-6)
-        axis_ok = float(A[:3, 2] @ B[:3, 2]) > np.cos(np.radians(10.0))
-        if not (cfg.min_ratio <= ratio <= cfg.max_ratio and axis_ok):
-            summary["skipped_pairs"].append({"pair": [a, b], "baseline_ratio": ratio,
-                                             "axes_agree": axis_ok})
-            continue
-        try:
-            res = dense_pair(ds.load_image(idx[a]), ds.load_image(idx[b]), ds.camera,
-                             ds.camera, A, B, dcfg, depth_range_m=(0.5 * depth, 1.5 * depth))
-        except DegeneratePairError as e:
-            summary["skipped_pairs"].append({"pair": [a, b], "reason": str(e)})
-            continue
-        st = m.fuse(res.cloud, timestamp=float(k))
+    for res, p in zip(results, summary["pairs"], strict=True):
+        st = m.fuse(res.cloud, timestamp=res.cloud.timestamp or 0.0)
         n_pts += len(res.cloud.xyz)
-        summary["pairs"].append({"pair": [a, b], "baseline_ratio": ratio,
-                                 "points": int(len(res.cloud.xyz)),
-                                 "accepted": int(getattr(st, "accepted", 0))})
-        progress(k + 1, len(names) - 1, f"dense {a}+{b}")
+        p["accepted"] = int(getattr(st, "accepted", 0))
     m.write_layers(out)
     layers = m.layer_dems()
     lander = load_lander(cfg.lander)

@@ -22,6 +22,7 @@ from lorna_geo.core.io import atomic_path
 if TYPE_CHECKING:
     from lorna_geo.colmap.compare import Comparison
     from lorna_geo.core.dem import Dem
+    from lorna_geo.dataset.contract import Dataset
 
 F64 = NDArray[np.float64]
 
@@ -164,11 +165,19 @@ def plot_dems(comp: Comparison, path: Path) -> bool:
 
 def mosaic(comp: Comparison, dem: Dem, resolution: float = 0.1,
            max_size: int = 1400) -> tuple[NDArray[np.uint8], tuple[float, float, float, float]]:
-    """Orthophoto-like mosaic over ``dem``'s extent: each ground cell takes the colour of
-    the camera whose centre is horizontally nearest, projected through our refined pose
-    (priors where unregistered); heights from the DEM (holes: its median)."""
+    """:func:`mosaic_image` of a comparison's dataset through our refined poses (priors
+    where unregistered)."""
     ds = comp.dataset
     poses = dict({f.image: f.wTc for f in ds.frames}, **(comp.ours.wTc if comp.ours else {}))
+    return mosaic_image(ds, poses, dem, resolution, max_size)
+
+
+def mosaic_image(ds: Dataset, poses: dict[str, F64], dem: Dem, resolution: float = 0.1,
+                 max_size: int = 1400) -> tuple[NDArray[np.uint8], tuple[float, float, float, float]]:
+    """Orthophoto-like mosaic (H, W, 3) RGB over ``dem``'s extent and that extent
+    (x0, x1, y0, y1, m): each ground cell takes the colour of the camera whose centre is
+    horizontally nearest, projected through its pose in ``poses`` (name → wTc); heights
+    from the DEM (holes: its median)."""
     x0, x1, y0, y1 = dem.extent
     res = max(resolution, (x1 - x0) / max_size, (y1 - y0) / max_size)
     W, H = int((x1 - x0) / res), int((y1 - y0) / res)
@@ -373,7 +382,8 @@ def markdown(comp: Comparison, plots: dict[str, str]) -> str:
                      f"{_f(_med(vp, 'translation_error_distance'))} m, max "
                      f"{_f(vp['translation_error_distance'].get('max'))} m.")
     if "reference_cloud" in rep:
-        L += ["", "## Against the reference cloud", "", f"`{rep['reference_cloud']['path']}` "
+        L += ["", "## Against the reference cloud", "",
+              f"`{rep['reference_cloud'].get('path', 'reference')}` "
               f"({rep['reference_cloud']['points']} points) in our ENU frame.", "",
               "| cloud | →reference median (m) | p90 | reference→cloud median (m) |",
               "|---|---|---|---|"]
@@ -385,12 +395,23 @@ def markdown(comp: Comparison, plots: dict[str, str]) -> str:
     if "dem_difference" in rep:
         dd = rep["dem_difference"]
         L += ["", f"## DEM differences ({dd['resolution_m']} m cells, median of points per cell)", "",
-              "| a − b | cells | bias (median) m | RMSE m | RMSE debiased m | p95 |·−bias| m |",
-              "|---|---|---|---|---|---|"]
+              "| a − b | cells | bias (median) m | RMSE m | RMSE debiased m | p95 |·−bias| m "
+              "| depth m | ref/ours depth |",
+              "|---|---|---|---|---|---|---|---|"]
         for k, s in dd.items():
             if isinstance(s, dict) and s.get("cells"):
+                ds_ = s.get("depth_scale") or {}
                 L.append(f"| {k} | {s['cells']} | {_f(s['bias_median_m'])} | {_f(s['rmse_m'])} | "
-                         f"{_f(s['rmse_debiased_m'])} | {_f(s['abs_p95_debiased_m'])} |")
+                         f"{_f(s['rmse_debiased_m'])} | {_f(s['abs_p95_debiased_m'])} | "
+                         f"{_f(ds_.get('median_depth_m'))} | "
+                         f"{_f(ds_.get('reference_over_ours_depth'))} |")
+        if any(isinstance(s, dict) and s.get("depth_scale") for s in dd.values()):
+            L += ["", "ref/ours depth: the depth scale that would remove the bias against the "
+                  "reference. On a nadir set flown at one altitude the focal length and the depth "
+                  "are degenerate (x = f·X/Z is unchanged by Z → sZ, f → sf), so with the camera "
+                  "heights fixed by the barometric priors our ground sits at −(s − 1)·depth from "
+                  "a reconstruction whose focal length differs by s: the bias measures the focal "
+                  "length ratio between the two, not a datum offset."]
     L += ["", "## Plots", ""]
     for k, f in plots.items():
         L.append(f"![{k}]({f})")

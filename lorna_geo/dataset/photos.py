@@ -383,6 +383,8 @@ class ImportReport:
     camera: dict[str, object] = field(default_factory=dict)
     camera_source: str = ""
     metadata: dict[str, dict[str, object]] = field(default_factory=dict)
+    # references for reconstruct/compare-colmap: {"cloud": LAS/LAZ path, "colmap": bool}
+    reference: dict[str, object] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -416,14 +418,19 @@ def import_photos(
     cfg: ImportConfig | None = None,
     camera_yaml: str | Path | None = None,
     progress: ProgressFn = null_progress,
+    reference_cloud: str | Path | None = None,
+    colmap_reference: bool = False,
 ) -> ImportReport:
     """Import a folder of geotagged photos into a contract dataset at ``out``.
 
     Writes ``camera.yaml`` (EXIF-derived or the ``camera_yaml`` override, at the working
     width), ``images/`` (downscaled to ``cfg.width`` px wide, JPEG), ``frames.csv`` (wTc
     priors in local ENU, sorted by capture time then name), ``priors_sigma.csv`` and
-    ``import_report.json`` (origin, skipped files with reasons, raw metadata). Raises
-    :class:`DatasetError` when no photo is usable.
+    ``import_report.json`` (origin, skipped files with reasons, raw metadata, and the
+    references ``reconstruct`` compares against: ``reference_cloud``, a LAS/LAZ in UTM such
+    as ODM's model.laz — its absolute path is recorded, nothing is copied — and
+    ``colmap_reference``, run pycolmap as a reference model). Raises
+    :class:`DatasetError` when no photo is usable or the reference cloud is absent.
     """
     cfg = cfg or ImportConfig()
     src, out = Path(src), Path(out)
@@ -433,6 +440,12 @@ def import_photos(
     if not files:
         raise DatasetError(src, f"no photos ({', '.join(IMAGE_SUFFIXES)}) in the folder")
     rep = ImportReport(out=str(out))
+    if reference_cloud is not None:
+        if not Path(reference_cloud).is_file():
+            raise DatasetError(reference_cloud, "reference point cloud not found")
+        rep.reference["cloud"] = str(Path(reference_cloud).resolve())
+    if colmap_reference:
+        rep.reference["colmap"] = True
     metas: list[PhotoMeta] = []
     for p in files:
         try:

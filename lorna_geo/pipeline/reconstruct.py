@@ -286,10 +286,16 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
                               "frames": len(ds.frames), "lander": dataclasses.asdict(lander_obj)}
     truth = [f.wTc for f in ds.true_frames] if ds.true_frames is not None else None
 
+    from lorna_geo.colmap.photoset import photo_set_path
+
+    # sparse, large-motion photo sets (import-photos) take the descriptor-matching path
+    photo = None if ds.is_stereo else photo_set_path(ds)
     if ds.is_stereo:
         clouds = _stereo_clouds(ds, cfg, timer, progress, report)
     else:
-        clouds, refined, priors = _mono_clouds(ds, cfg, timer, progress, report)
+        clouds, refined, priors = (photo.clouds(ds, cfg, timer, progress, report)
+                                   if photo is not None else
+                                   _mono_clouds(ds, cfg, timer, progress, report))
         if truth is not None and refined:
             before, after = pose_errors(priors, truth), pose_errors(refined, truth)
             report["pose_error_keyframes"] = {
@@ -346,9 +352,13 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
                     report["sites"]["precision_resolvable_hazards"] = site_precision(
                         det.sites, tdem, safe_r)
                     report["sites"]["resolvable_gsd_m"] = gsd
+    photo_md = ""
+    if photo is not None:  # reference comparisons, sites over the image mosaic
+        with timer("photo_report"):
+            photo_md = photo.finish(ds, run, layers, det, report)
     report["timings_s"] = dict(timer.seconds)
     report["timings_s"]["total"] = time.perf_counter() - t_start
-    write_report(run, report, _markdown(report))
+    write_report(run, report, _markdown(report) + photo_md)
     return report
 
 

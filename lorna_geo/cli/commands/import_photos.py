@@ -24,6 +24,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ENU origin: the first image or the centroid of the GPS fixes")
     p.add_argument("--sigma-gps", type=float, default=ImportConfig.sigma_gps_horizontal_m,
                    help="horizontal GPS 1-sigma, m")
+    p.add_argument("--reference-cloud", default=None,
+                   help="LAS/LAZ in UTM (e.g. ODM model.laz): reconstruct and compare-colmap "
+                        "compare their DEM against it (the path is recorded, not copied)")
+    p.add_argument("--colmap-reference", action="store_true",
+                   help="reconstruct also runs pycolmap and reports our cameras against "
+                        "COLMAP's after Sim(3)")
     p.add_argument("--sigma-yaw", type=float, default=ImportConfig.sigma_yaw_deg,
                    help="gimbal yaw 1-sigma, deg")
 
@@ -32,7 +38,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(ImportConfig(), width=args.width or None, origin=args.origin,
                               sigma_gps_horizontal_m=args.sigma_gps, sigma_yaw_deg=args.sigma_yaw)
     rep = import_photos(args.src, args.out, cfg, camera_yaml=args.camera,
-                        progress=TerminalProgress("importing photos"))
+                        progress=TerminalProgress("importing photos"),
+                        reference_cloud=args.reference_cloud,
+                        colmap_reference=args.colmap_reference)
     c = rep.camera
     print(f"{args.out}: {len(rep.imported)} photos imported, {len(rep.skipped)} skipped; "
           f"camera {c['width']}x{c['height']} fx {float(c['fx']):.1f} px ({rep.camera_source})")

@@ -1,0 +1,243 @@
+"""The photo-set path of ``lorna-geo reconstruct``: sparse, large-motion photos.
+
+A drone photo survey (``lorna-geo import-photos``) moves a large part of the image
+between shots (brighton_beach: ~200 px of a 562 px tall image), where the keyframe SfM's
+Lucas–Kanade tracking of a video-rate flight loses its features. Such a dataset is
+recognised by :func:`photo_set_reason` — the ``import_report.json`` marker that
+import-photos writes, or (other nadir datasets that are not simulated flights) a median
+image shift between consecutive frames of at least :data:`MIN_SHIFT_SHARE` of the
+image — and reconstructed with the same pieces ``compare-colmap`` uses for "ours":
+
+1. :func:`lorna_geo.colmap.ours.run_ours`: SIFT, ratio-test matching of the pairs the
+   priors suggest (sequential window + spatial neighbours), essential-matrix RANSAC,
+   union-find tracks, prior yaws checked against the image geometry, GTSAM BA with the
+   priors and their sigmas (``priors_sigma.csv``);
+2. :func:`lorna_geo.colmap.nadir.dense_clouds`: SGBM on consecutive registered images of
+   one flight leg (baseline/depth band of ``sfm.keyframes``, ``sfm.dense`` settings, depth
+   band from the sparse points);
+3. back in ``reconstruct``: the same map, landing sites and run folder as any dataset;
+4. :meth:`PhotoSetPath.finish`: :func:`lorna_geo.colmap.compare.evaluate` against the
+   references the dataset carries — a reference cloud (e.g. ODM's ``model.laz``, DEM
+   gridded from it vs our DEM) and a COLMAP model (``colmap_model/`` in the dataset, or
+   pycolmap run here when import-photos recorded ``--colmap-reference``; our cameras vs
+   COLMAP's after Sim(3)) — with compare-colmap's plots and tables in report.md, our
+   model in COLMAP format (``ours_model/``), and ``debug.png`` = the detection panels above
+   the landing sites on an orthophoto-like mosaic of the photos.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from lorna_geo.colmap.config import CompareConfig
+from lorna_geo.colmap.model import SfmRun
+from lorna_geo.core.progress import ProgressFn, null_progress
+from lorna_geo.dataset.contract import Dataset
+
+if TYPE_CHECKING:
+    from lorna_geo.config import LornaConfig
+    from lorna_geo.core.dem import Dem
+    from lorna_geo.core.pointcloud import PointCloud
+    from lorna_geo.core.run import StageTimer
+    from lorna_geo.lsd.detect import Detection
+
+log = logging.getLogger(__name__)
+F64 = NDArray[np.float64]
+
+IMPORT_MARKER = "import_report.json"
+COLMAP_MODEL_DIR = "colmap_model"
+# A consecutive pair whose ground footprints are shifted by this share of the image (or
+# more) is beyond what pyramidal LK tracking follows (video-rate flights move ~1-5 %).
+MIN_SHIFT_SHARE = 0.2
+
+
+def recorded_reference(ds: Dataset | str | Path) -> dict[str, Any]:
+    """The references import-photos recorded for the dataset (``import_report.json`` →
+    ``reference``): ``cloud`` (path of a LAS/LAZ in UTM) and ``colmap`` (bool: run pycolmap
+    for a reference model). Empty when none."""
+    root = Path(ds.root if isinstance(ds, Dataset) else ds)
+    p = root / IMPORT_MARKER
+    if not p.is_file():
+        return {}
+    try:
+        ref = json.loads(p.read_text()).get("reference") or {}
+    except (json.JSONDecodeError, OSError):
+        return {}
+    return ref if isinstance(ref, dict) else {}
+
+
+def median_image_shift(ds: Dataset, ground_z: float = 0.0) -> float:
+    """Median shift of the ground between consecutive frames as a share of the image's
+    smaller side, predicted from the poses (f·baseline/height above ``ground_z``)."""
+    if len(ds.frames) < 2:
+        return 0.0
+    C = np.array([f.wTc[:3, 3] for f in ds.frames])
+    h = np.maximum(C[:-1, 2] - ground_z, 1e-3)
+    shift_px = ds.camera.fx * np.linalg.norm(np.diff(C[:, :2], axis=0), axis=1) / h
+    return float(np.median(shift_px) / min(ds.camera.width, ds.camera.height))
+
+
+def photo_set_reason(ds: Dataset) -> str | None:
+    """Why ``ds`` is a sparse photo set for the photo path, or None (a video-rate or
+    simulated flight, or a stereo dataset: the keyframe / stereo paths)."""
+    from lorna_geo.colmap.compare import is_nadir
+
+    if ds.is_stereo or len(ds.frames) < 2:
+        return None
+    if (ds.root / IMPORT_MARKER).is_file():
+        return f"photo set made by import-photos ({IMPORT_MARKER})"
+    if (ds.root / "scenario.json").is_file() or not is_nadir(ds):
+        return None
+    share = median_image_shift(ds)
+    if share >= MIN_SHIFT_SHARE:
+        return (f"consecutive frames move {100 * share:.0f} % of the image (>= "
+                f"{100 * MIN_SHIFT_SHARE:.0f} %): sparse photos")
+    return None
+
+
+def photo_set_path(ds: Dataset) -> PhotoSetPath | None:
+    """The photo path for ``ds``, or None when ``ds`` is not a photo set."""
+    reason = photo_set_reason(ds)
+    if reason is None:
+        return None
+    log.info("reconstruct: %s", reason)
+    return PhotoSetPath(reason)
+
+
+@dataclass(eq=False)
+class PhotoSetPath:
+    """State of one photo-set reconstruction between :meth:`clouds` and :meth:`finish`.
+    ``compare``: the settings of our SfM (``compare.ours``), COLMAP (``compare.colmap``)
+    and the reference comparison."""
+
+    reason: str
+    compare: CompareConfig = field(default_factory=CompareConfig)
+    ours: SfmRun | None = None
+    dense: dict[str, Any] | None = None
+
+    def clouds(self, ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
+               report: dict[str, Any]) -> tuple[list[PointCloud], dict[int, F64], dict[int, F64]]:
+        """Our SfM + dense pairs. Returns the world clouds, the refined poses and the
+        priors of the registered frames (frame index → wTc), as ``_mono_clouds`` does."""
+        from lorna_geo.colmap.nadir import dense_clouds
+        from lorna_geo.colmap.ours import run_ours
+
+        report["mode"] = "photos"
+        with timer("photo_sfm"):
+            self.ours = ours = run_ours(ds, self.compare.ours, progress=progress)
+        info: dict[str, Any] = {
+            "reason": self.reason, "registered": len(ours.registered),
+            "unregistered": ours.unregistered, "points": int(len(ours.points)),
+            "reprojection_error_median_px": float(np.nanmedian(ours.reprojection_errors_px()))
+            if len(ours.obs_uv) else None,
+            "seconds": ours.seconds, "stages_seconds": ours.stages, "notes": ours.notes}
+        report["photos"] = info
+        clouds: list[PointCloud] = []
+        if len(ours.registered) >= 2:
+            kf = cfg.sfm.keyframes
+            with timer("photo_dense"):
+                results, self.dense = dense_clouds(
+                    ds, ours.wTc, cfg.sfm.dense, points=ours.points,
+                    min_ratio=kf.min_baseline_ratio, max_ratio=kf.max_baseline_ratio,
+                    progress=progress)
+            clouds = [r.cloud for r in results if len(r.cloud)]
+            info["dense"] = self.dense
+        info["clouds"] = len(clouds)
+        info["dense_points"] = int(sum(len(c) for c in clouds))
+        if not clouds:
+            info["no_cloud_reason"] = (
+                f"only {len(ours.registered)} photos registered" if len(ours.registered) < 2
+                else "no consecutive registered pair within the baseline/depth band "
+                     f"[{cfg.sfm.keyframes.min_baseline_ratio}, "
+                     f"{cfg.sfm.keyframes.max_baseline_ratio}] on one flight leg")
+        idx = {f.image: k for k, f in enumerate(ds.frames)}
+        refined = {idx[n]: T for n, T in ours.wTc.items()}
+        priors = {k: ds.frames[k].wTc for k in refined}
+        return clouds, refined, priors
+
+    def finish(self, ds: Dataset, run: Path, layers: list[Dem], det: Detection,
+               report: dict[str, Any], progress: ProgressFn = null_progress) -> str:
+        """References, plots, ``debug.png`` over the mosaic; returns report.md's extra part."""
+        from lorna_geo.colmap.compare import evaluate, load_reference_cloud
+        from lorna_geo.colmap.model import read_colmap_model, write_colmap_model
+        from lorna_geo.colmap.pipeline import run_pycolmap
+        from lorna_geo.colmap.report import make_plots, markdown
+
+        cfg = self.compare
+        rng = np.random.default_rng(cfg.seed)
+        notes = list(self.ours.notes) if self.ours is not None else []
+        ref = recorded_reference(ds)
+        names = [f.image for f in ds.frames]
+        colmap = None
+        if (ds.root / COLMAP_MODEL_DIR).is_dir():
+            colmap = read_colmap_model(ds.root / COLMAP_MODEL_DIR, "colmap", names, ds.camera)
+            colmap.seconds = float("nan")
+            notes.append(f"COLMAP reference: the dataset's {COLMAP_MODEL_DIR}/")
+        elif ref.get("colmap"):
+            colmap = run_pycolmap(ds, run / "colmap_work", cfg.colmap, cfg.seed, progress)
+            notes.extend(colmap.notes)
+        ref_cloud = None
+        if ref.get("cloud"):
+            if Path(ref["cloud"]).is_file():
+                ref_cloud = load_reference_cloud(ds, ref["cloud"], rng)
+            else:
+                notes.append(f"reference cloud {ref['cloud']} (recorded by import-photos) is "
+                             "absent; no DEM comparison")
+        dense_dem = layers[-1] if layers else None
+        comp = evaluate(ds, self.ours, colmap, cfg, ref_cloud, dense_dem, notes, rng)
+        sub = comp.report
+        if ref.get("cloud"):
+            sub.setdefault("reference_cloud", {})["path"] = str(ref["cloud"])
+        if self.ours is not None and self.ours.wTc:
+            write_colmap_model(self.ours, run / "ours_model")
+        if comp.colmap_in_ours is not None:
+            write_colmap_model(comp.colmap_in_ours, run / "colmap_model_aligned")
+        plots = make_plots(comp, run, run)
+        # debug.png: lsd's detection panels above the sites on the image mosaic
+        if "ours_debug" in plots:
+            (run / plots.pop("ours_debug")).unlink(missing_ok=True)
+        if "sites_on_mosaic" in plots:
+            _stack_debug(run / "debug.png", run / plots["sites_on_mosaic"])
+        sub["plots"] = plots
+        report["reference_comparison"] = {k: v for k, v in sub.items()
+                                          if k not in ("dataset", "images", "config")}
+        md = markdown(comp, plots)
+        # one level below reconstruct's own headings
+        md = "\n".join(("#" + ln) if ln.startswith("#") else ln for ln in md.splitlines())
+        return "\n" + md.replace("## COLMAP comparison", "## Photo set: references",
+                                 1) + "\n"
+
+
+def _stack_debug(debug: Path, mosaic_png: Path) -> None:
+    """Replace ``debug`` by itself above ``mosaic_png`` (both scaled to one width)."""
+    import cv2
+
+    from lorna_geo.core.io import atomic_path
+
+    top, bottom = cv2.imread(str(debug)), cv2.imread(str(mosaic_png))
+    if top is None or bottom is None:
+        return
+    w = max(top.shape[1], bottom.shape[1])
+
+    def fit(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        s = w / img.shape[1]
+        img = cv2.resize(img, (w, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA
+                         if s < 1 else cv2.INTER_LINEAR)
+        return img
+
+    both = np.vstack([fit(top), fit(bottom)])
+    with atomic_path(debug) as tmp:
+        ok, buf = cv2.imencode(".png", both)
+        if ok:
+            Path(tmp).write_bytes(buf.tobytes())
+
+
+__all__ = ["PhotoSetPath", "median_image_shift", "photo_set_path", "photo_set_reason",
+           "recorded_reference"]
