@@ -4,7 +4,12 @@ One ``Pose3`` per frame (``X(i)``, the camera→world pose ``wTc`` of the OpenCV
 camera, which is also GTSAM's camera convention), one ``Point3`` per track (``L(j)``,
 world frame), a ``GenericProjectionFactorCal3_S2`` per observation with a Huber robust
 noise model, and a ``PriorFactorPose3`` per frame from the input pose and its covariance.
-Solved with Levenberg–Marquardt; marginal pose covariances from ``gtsam.Marginals``.
+Priors that come from a drifting estimator (dead reckoning: a random walk) are strongly
+correlated from frame to frame; their motion between two frames is far better known than
+either pose. :class:`MotionPrior` adds that knowledge: a factor on the world-frame
+displacement of the two camera centres (a ``gtsam.CustomFactor``) and a
+``BetweenFactorPose3`` on their relative rotation, with the covariance of the walk's
+increment. Solved with Levenberg–Marquardt; marginal pose covariances from ``gtsam.Marginals``.
 
 Works for any camera orientation and per-frame intrinsics. Lens distortion is removed from
 the measurements before they enter the graph (Cal3_S2 is an ideal pinhole), so the
@@ -77,6 +82,72 @@ class PosePrior:
         if self.cov is not None:
             return self.cov.copy()
         return np.diag(np.concatenate([self.sigma_rot_rad, self.sigma_pos_m]) ** 2)
+
+
+@dataclass(frozen=True, eq=False)
+class MotionPrior:
+    """The motion between frames i and j as the pose priors measure it (random-walk drift).
+
+    wTc_i, wTc_j: (4, 4) prior poses of the two frames; the factors hold the world-frame
+    displacement c_j − c_i of the camera centres and the relative rotation R_iᵀR_j.
+    sigma_pos_m: 1-σ of each world axis of that displacement (m): the walk's position
+    increment between the two frames (per-step σ·√steps).
+    rot_cov_world: (3, 3) covariance (rad²) of the rotation increment about the world axes
+    (e.g. diag(tilt², tilt², yaw²)·steps).
+    """
+
+    i: int
+    j: int
+    wTc_i: F64
+    wTc_j: F64
+    sigma_pos_m: float
+    rot_cov_world: F64
+
+    def __post_init__(self) -> None:
+        if self.i == self.j:
+            raise ValueError(f"MotionPrior needs two different frames, got {self.i} twice")
+        if not (np.isfinite(self.sigma_pos_m) and self.sigma_pos_m > 0):
+            raise ValueError(f"MotionPrior.sigma_pos_m must be > 0, got {self.sigma_pos_m}")
+        c = np.asarray(self.rot_cov_world, dtype=float)
+        if c.shape != (3, 3) or not np.isfinite(c).all() or np.linalg.eigvalsh(0.5 * (c + c.T)).min() <= 0:
+            raise ValueError("MotionPrior.rot_cov_world must be a positive definite (3, 3) matrix")
+        for k in ("wTc_i", "wTc_j"):
+            T = np.asarray(getattr(self, k), dtype=float)
+            if T.shape != (4, 4) or not np.isfinite(T).all():
+                raise ValueError(f"MotionPrior.{k} must be a finite (4, 4) pose")
+            object.__setattr__(self, k, T.copy())
+        object.__setattr__(self, "rot_cov_world", 0.5 * (c + c.T))
+
+
+def _displacement_factor(m: MotionPrior) -> gtsam.CustomFactor:
+    """e = (c_j − c_i) − (c_j − c_i)_prior in the world frame; GTSAM's Pose3 retraction
+    moves the centre by R·δv, so ∂c/∂ξ = [0 | R]."""
+    d_meas = m.wTc_j[:3, 3] - m.wTc_i[:3, 3]
+
+    def err(this: gtsam.CustomFactor, v: gtsam.Values, H: gtsam.JacobianVector | None) -> F64:
+        a, b = v.atPose3(this.keys()[0]), v.atPose3(this.keys()[1])
+        e = np.asarray(b.translation()) - np.asarray(a.translation()) - d_meas
+        if H is not None:
+            Ha, Hb = np.zeros((3, 6)), np.zeros((3, 6))
+            Ha[:, 3:] = -a.rotation().matrix()
+            Hb[:, 3:] = b.rotation().matrix()
+            H[0], H[1] = Ha, Hb
+        return e
+
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, float(m.sigma_pos_m))
+    return gtsam.CustomFactor(noise, gtsam.KeyVector([X(m.i), X(m.j)]), err)
+
+
+def _rotation_factor(m: MotionPrior) -> gtsam.BetweenFactorPose3:
+    """Relative rotation R_iᵀR_j; Pose3's between error is in frame j's tangent, so the
+    world-axis covariance turns into R_jᵀ·C·R_j; the translation part is left free (the
+    displacement factor holds it, in the world frame)."""
+    Rj = m.wTc_j[:3, :3]
+    cov = np.zeros((6, 6))
+    cov[:3, :3] = Rj.T @ m.rot_cov_world @ Rj
+    cov[3:, 3:] = np.eye(3) * 1e6
+    rel = gtsam.Pose3(inverse(m.wTc_i) @ m.wTc_j)
+    return gtsam.BetweenFactorPose3(X(m.i), X(m.j), rel, gtsam.noiseModel.Gaussian.Covariance(cov))
 
 
 @dataclass(eq=False)
@@ -313,6 +384,7 @@ def bundle_adjust(
     cfg: BAConfig | None = None,
     wTc_init: list[F64] | None = None,
     joint_pairs: list[tuple[int, int]] | None = None,
+    motion: list[MotionPrior] | None = None,
 ) -> BAResult:
     """Refine poses and points by a GTSAM bundle adjustment with pose priors.
 
@@ -326,6 +398,8 @@ def bundle_adjust(
     an earlier solve; tracks are triangulated from these.
     joint_pairs: frame pairs (i, j) whose joint marginal covariance (12, 12) (order X(i),
     X(j)) is wanted in ``BAResult.joint_cov``.
+    motion: optional :class:`MotionPrior` per pair of frames (indices into ``priors``) —
+    the priors' relative motion with the covariance of a drifting estimator's increment.
     Returns a :class:`BAResult`. Frames without observations keep their prior (with the
     prior covariance as marginal).
     """
@@ -367,6 +441,12 @@ def bundle_adjust(
         cov = gtsam.noiseModel.Gaussian.Covariance(pr.covariance())
         graph.add(gtsam.PriorFactorPose3(X(i), gtsam.Pose3(pr.wTc), cov))
         values.insert(X(i), gtsam.Pose3(wTc0[i]))
+    for m in motion or []:
+        if not (0 <= m.i < n and 0 <= m.j < n):
+            raise ValueError(f"bundle_adjust: motion prior between frames {m.i} and {m.j}, "
+                             f"only {n} frames")
+        graph.add(_displacement_factor(m))
+        graph.add(_rotation_factor(m))
     base = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma_px)
     noise = gtsam.noiseModel.Robust.Create(
         gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k_px / cfg.pixel_sigma_px), base)

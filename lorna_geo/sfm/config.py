@@ -114,6 +114,14 @@ class KeyframeConfig:
     prior_sigma_*: 1-σ of the input pose priors (the dataset
     carries no covariance): position (isotropic), tilt (roll/pitch about the world's
     horizontal axes — a gravity-aligned IMU knows these well) and yaw (about world up).
+    prior_model: "absolute" = one independent prior per pose (the sigmas above);
+    "drift" = the priors come from a drifting estimator (dead reckoning, a random walk), so
+    besides those absolute priors the graph holds the priors' motion between consecutive
+    frames (MotionPrior: world displacement and relative rotation) with the walk's
+    increment covariance: per frame step drift_sigma_pos_m (per world axis),
+    drift_sigma_tilt_deg and drift_sigma_yaw_deg, times √(frame steps). Independent
+    absolute priors on such input wrongly treat the drift as independent per frame and
+    leave the scale between keyframes to the (scale-free) images.
     """
 
     buffer_size: int = 6
@@ -130,8 +138,15 @@ class KeyframeConfig:
     prior_sigma_pos_m: float = 0.5
     prior_sigma_tilt_deg: float = 0.3
     prior_sigma_yaw_deg: float = 1.0
+    prior_model: Literal["absolute", "drift"] = "absolute"
+    drift_sigma_pos_m: float = 0.02
+    drift_sigma_tilt_deg: float = 0.01
+    drift_sigma_yaw_deg: float = 0.05
 
     def __post_init__(self) -> None:
+        for k in ("drift_sigma_pos_m", "drift_sigma_tilt_deg", "drift_sigma_yaw_deg"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"keyframes.{k} must be > 0, got {getattr(self, k)}")
         if self.buffer_size < 1:
             raise ValueError(f"keyframes.buffer_size must be >= 1, got {self.buffer_size}")
         if not 0 < self.min_baseline_ratio < self.max_baseline_ratio:

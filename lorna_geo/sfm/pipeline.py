@@ -30,7 +30,14 @@ from lorna_geo.core.pointcloud import PointCloud
 from lorna_geo.core.poses import inverse
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.sfm import features
-from lorna_geo.sfm.ba import BAResult, PosePrior, bundle_adjust, project_points, relative_pose_sigmas
+from lorna_geo.sfm.ba import (
+    BAResult,
+    MotionPrior,
+    PosePrior,
+    bundle_adjust,
+    project_points,
+    relative_pose_sigmas,
+)
 from lorna_geo.sfm.config import SfmConfig
 from lorna_geo.sfm.dense import DegeneratePairError, DenseResult, dense_pair
 from lorna_geo.sfm.tracks import Tracks
@@ -76,6 +83,9 @@ class _Keyframe:
     wTc: F64
     ids: NDArray[np.int64]
     uv: NDArray[np.float32]
+    # prior "drift": the estimate and marginal covariance this keyframe had when the
+    # keyframe before it left the buffer; replaces its input prior as the window's oldest
+    anchor: PosePrior | None = None
 
 
 @dataclass(frozen=True)
@@ -291,15 +301,56 @@ class KeyframeSfM:
         self.keyframe_poses[kf.index] = kf.wTc
         self.keyframe_priors[kf.index] = kf.prior
 
-    def _prior(self, T: F64) -> PosePrior:
+    def _prior(self, T: F64, index: int = 0) -> PosePrior:
+        """The input prior of frame ``index`` (its position in the sequence): constant
+        sigmas, or with prior_model "drift" the initial sigmas grown by the walk,
+        σ_k² = σ_0² + k·σ_step²."""
         # rotation covariance given about world axes (tilt, tilt, yaw), moved to the body
         # frame of GTSAM's Pose3 tangent: ω_world = R·ω_body
+        kc = self.cfg.keyframes
+        rot, sp2 = self._rot_cov_world, self._sig_pos**2
+        if kc.prior_model == "drift" and index > 0:
+            t, y = np.radians(kc.drift_sigma_tilt_deg), np.radians(kc.drift_sigma_yaw_deg)
+            rot = rot + index * np.diag([t * t, t * t, y * y])
+            sp2 = sp2 + index * kc.drift_sigma_pos_m**2
         R = T[:3, :3]
         cov = np.zeros((6, 6))
-        cov[:3, :3] = R.T @ self._rot_cov_world @ R
-        cov[3:, 3:] = np.diag(self._sig_pos**2)
+        cov[:3, :3] = R.T @ rot @ R
+        cov[3:, 3:] = np.diag(sp2)
         sr = np.sqrt(np.clip(np.diag(cov[:3, :3]), 1e-12, None))
-        return PosePrior(T, sr, self._sig_pos, cov=cov)
+        return PosePrior(T, sr, np.sqrt(sp2), cov=cov)
+
+    def _window_prior(self, k: _Keyframe) -> PosePrior:
+        return k.anchor if k.anchor is not None else self._prior(k.prior, k.index)
+
+    def _anchor_next(self, ba: BAResult, kfs: list[_Keyframe]) -> None:
+        """Before the oldest keyframe leaves a full buffer (prior_model "drift"), the next
+        one keeps its refined pose and marginal covariance as its prior: the information
+        of the keyframes that leave (heading, position) stays in the window, as a
+        fixed-lag smoother's marginalisation would keep it (cross-correlations dropped)."""
+        if (self.cfg.keyframes.prior_model != "drift" or len(kfs) < 2
+                or len(self.keyframes) < (self.keyframes.maxlen or 0)):
+            return
+        C = ba.marginal(1)
+        if not np.isfinite(C).all() or np.linalg.eigvalsh(0.5 * (C + C.T)).min() <= 0:
+            return
+        d = np.sqrt(np.diag(C))
+        kfs[1].anchor = PosePrior(ba.wTc[1], d[:3], d[3:], cov=C)
+
+    def _motion(self, frames: list[tuple[int, F64]]) -> list[MotionPrior] | None:
+        """Motion priors between consecutive entries of ``frames`` ((frame index, prior
+        wTc) in graph order) when keyframes.prior_model is "drift"; else None."""
+        kc = self.cfg.keyframes
+        if kc.prior_model != "drift":
+            return None
+        t, y = np.radians(kc.drift_sigma_tilt_deg), np.radians(kc.drift_sigma_yaw_deg)
+        step = np.diag([t * t, t * t, y * y])
+        out = []
+        for a in range(len(frames) - 1):
+            (ia, Ta), (ib, Tb) = frames[a], frames[a + 1]
+            n = max(1, abs(ib - ia))
+            out.append(MotionPrior(a, a + 1, Ta, Tb, kc.drift_sigma_pos_m * np.sqrt(n), step * n))
+        return out
 
     def _step(self, img: NDArray[np.uint8], prior: F64, uv: NDArray[np.float32],
               ids: NDArray[np.int64], res: FrameResult) -> None:
@@ -327,8 +378,10 @@ class KeyframeSfM:
         guess = self._last_wTc @ inverse(self._last_prior) @ prior
         init = [k.wTc for k in kfs] + [guess]
         pts0 = np.array([self._points.get(int(t), (np.nan,) * 3) for t in uniq_kept]).reshape(-1, 3)
-        ba = bundle_adjust(self.camera, [self._prior(k.prior) for k in kfs] + [self._prior(prior)],
-                           tracks, pts0, self._ba_cfg, wTc_init=init)
+        motion = self._motion([(k.index, k.prior) for k in kfs] + [(res.index, prior)])
+        ba = bundle_adjust(self.camera, [self._window_prior(k) for k in kfs]
+                           + [self._prior(prior, res.index)],
+                           tracks, pts0, self._ba_cfg, wTc_init=init, motion=motion)
         res.seconds["ba"] = time.perf_counter() - ts
         res.ba = ba
         for k, T in zip(kfs, ba.wTc[:nk], strict=True):
@@ -416,6 +469,7 @@ class KeyframeSfM:
         if res.is_keyframe:
             res.pose_cov = ba.marginal(nk)
             self._replenish(new_kf)
+            self._anchor_next(ba, kfs)
             self._add_keyframe(new_kf)
 
     def _geometry(self, k: _Keyframe, wTc: F64, ids: NDArray[np.int64], z: float
@@ -470,8 +524,9 @@ class KeyframeSfM:
         tracks = Tracks(obs_f[keep], tidx, obs_uv[keep])
         plans = [p for p in self.pair_plans if p.index in pos and p.pair_index in pos]
         pairs = [(pos[p.index], pos[p.pair_index]) for p in plans] if dense else []
-        ba = bundle_adjust(self.camera, [self._prior(k.prior) for k in kfs], tracks, None,
-                           self._ba_cfg, wTc_init=[k.wTc for k in kfs])
+        ba = bundle_adjust(self.camera, [self._prior(k.prior, k.index) for k in kfs], tracks, None,
+                           self._ba_cfg, wTc_init=[k.wTc for k in kfs],
+                           motion=self._motion([(k.index, k.prior) for k in kfs]))
         out.ba = ba
         out.wTc = {k.index: T for k, T in zip(kfs, ba.wTc, strict=True)}
         out.seconds["ba"] = time.perf_counter() - t0
