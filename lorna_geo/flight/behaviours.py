@@ -56,6 +56,8 @@ class FlightContext:
     no_sites: bool = False
     events: list[tuple[float, str]] = field(default_factory=list)
     landed_sites: list[Vec3] = field(default_factory=list)
+    # downward range to the ground (m) when the vehicle has a rangefinder, else None
+    rangefinder: Callable[[], float | None] | None = None
 
     def note(self, text: str) -> None:
         self.events.append((self.clock(), text))
@@ -270,6 +272,24 @@ def _near(sites: Sequence[LandingSite], target: Vec3, tol: float) -> LandingSite
     return min(close, key=lambda s: s.distance_xy(target[0], target[1])) if close else None
 
 
+class MeasureGround(_Base):
+    """Over the selected site, take the ground height under the vehicle from the
+    rangefinder as the touchdown height: a site height mapped from cruise altitude can be
+    off by metres, and the descent to the verification altitude is relative to it. Always
+    SUCCESS (without a rangefinder the mapped height stays)."""
+
+    def update(self) -> Status:
+        t, p = self.ctx.touchdown, self.ctx.position()
+        rng = self.ctx.rangefinder() if self.ctx.rangefinder is not None else None
+        if t is None or p is None or rng is None or not math.isfinite(rng):
+            return Status.SUCCESS
+        z = p[2] - rng
+        if abs(z - t[2]) > 0.5:
+            self.ctx.note(f"ground under the site at z = {z:.2f} m (map said {t[2]:.2f} m)")
+        self.ctx.touchdown = (t[0], t[1], z)
+        return Status.SUCCESS
+
+
 class VerifySite(_Base):
     """Verified if the re-detection still finds a safe site within ``position_tolerance_m``:
     merge it into the manager (lower detection altitude) and land on its position; else
@@ -310,6 +330,8 @@ class DescendWatchingHazards(GoTo):
     def initialise(self) -> None:
         super().initialise()
         self.watching = self.ctx.request("descent", self.ctx.touchdown)
+        self.arrived = False
+        self.final_requested_at: float | None = None
 
     def update(self) -> Status:
         if self.watching and self.ctx.touchdown is not None:
@@ -319,11 +341,35 @@ class DescendWatchingHazards(GoTo):
                 if _near(res, self.ctx.touchdown, self.ctx.cfg.position_tolerance_m) is None:
                     if self.ctx.target is not None:
                         self.ctx.sites.discard(self.ctx.target.id)
-                    self.ctx.note("new hazard during descent: site discarded, aborting")
+                    what = "final check" if self.final_requested_at is not None else "descent"
+                    self.ctx.note(f"new hazard in the {what}: site discarded, aborting")
                     self.ctx.link.goto_local_enu(*(self.ctx.position() or self.ctx.touchdown))  # stop here
                     return Status.FAILURE
+                if self.final_requested_at is not None:
+                    self.ctx.note("final check passed")
+                    return Status.SUCCESS
                 self.ctx.request("descent", self.ctx.touchdown)
-        return super().update()
+        if self.arrived:
+            return self._final_check()
+        st = super().update()
+        if st == Status.SUCCESS and self.watching and self.ctx.cfg.final_check:
+            # the closest look before LAND: one more re-detection from the final approach
+            # altitude, where the stereo rig resolves the footprint best
+            self.arrived = True
+            return self._final_check()
+        return st
+
+    def _final_check(self) -> Status:
+        now = self.ctx.clock()
+        if self.final_requested_at is None:
+            self.ctx.request("descent", self.ctx.touchdown)
+            self.final_requested_at = now
+        elif now - self.final_requested_at > self.ctx.cfg.detection_timeout_s:
+            if self.ctx.target is not None:
+                self.ctx.sites.discard(self.ctx.target.id)
+            self.ctx.note("final check timed out: site discarded")
+            return Status.FAILURE
+        return Status.RUNNING
 
 
 class ConfirmLanded(WaitUntil):
@@ -513,6 +559,7 @@ def _land_on_site(ctx: FlightContext, suffix: str) -> py_trees.behaviour.Behavio
     return py_trees.composites.Sequence(f"LandOnSite{suffix}", memory=True, children=[
         SelectBestSite(f"SelectBestSite{suffix}", ctx),
         GoTo(f"FlyOver{suffix}", ctx, over, climb_first=True),
+        MeasureGround(f"MeasureGround{suffix}", ctx),
         GoTo(f"DescendToVerification{suffix}", ctx, verify_alt, climb_first=False),
         HoverAndRedetect(f"HoverAndRedetect{suffix}", ctx),
         VerifySite(f"VerifySite{suffix}", ctx),

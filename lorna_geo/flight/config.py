@@ -84,6 +84,7 @@ class AutonomyConfig:
     transit_altitude_m: float = 20.0  # above the site, for flights between sites
     verification_altitude_m: float = 10.0  # above the site, stereo re-detection
     final_approach_altitude_m: float = 3.0  # above the site, where LAND takes over
+    final_check: bool = False  # hover there for one more re-detection before LAND
     hover_s: float = 2.0
     position_tolerance_m: float = 1.5  # re-detection within this of the site verifies it
     arrive_tolerance_m: float = 0.5

@@ -139,7 +139,7 @@ def terrain_function(terrain: TerrainFn | Dem | float | None, fallback: float = 
         dem = terrain
 
         def from_dem(x: float, y: float) -> float:
-            h = float(dem.sample(np.array([x]), np.array([y]))[0])
+            h = float(dem.sample(float(x), float(y)))  # Dem.sample's scalar fast path
             return h if math.isfinite(h) else fallback
 
         return from_dem

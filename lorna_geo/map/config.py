@@ -52,4 +52,14 @@ class MapConfig:
     outlier_std_ratio: float = 2.0    # ... with this std ratio
     default_sigma_m: float = 0.05     # σ of Open3D cloud points without a 'sigma' attribute
     export_layer: int = -1            # layer written as cloud.ply (−1 = finest)
+    # Clearance statistic of the finest layer (0 = off): per fusion call, the
+    # ``upper_quantile`` of the heights of a cell's points (a cell needs at least
+    # ``upper_min_points`` of them in that call), averaged over calls with the points'
+    # summed inverse variances as weights. A cell mean flattens relief narrower than the
+    # cell (a rock top one cell wide keeps 25-56 % of its height); this statistic keeps
+    # it, for belly clearance (``MultiResMap.upper_dem``). Points with σ above
+    # ``upper_max_sigma_m`` do not enter it (e.g. stereo from too high up).
+    upper_quantile: float = 0.0
+    upper_min_points: int = 4
+    upper_max_sigma_m: float = 1.0e9  # only points this certain (σ, m) enter the statistic
     fuse: FuseConfig = field(default_factory=FuseConfig)

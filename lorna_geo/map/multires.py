@@ -138,6 +138,11 @@ class MultiResMap:
         self._var = np.zeros(self.n_cells)
         self._n = np.zeros(self.n_cells, dtype=np.int64)
         self._t = np.zeros(self.n_cells)
+        # Clearance statistic of the finest layer (MapConfig.upper_quantile): weighted sums
+        # of the per-call quantiles and their weights, in finest-layer storage order.
+        n_f = self.sizes[-1] ** 2
+        self._U = np.zeros(n_f if cfg.upper_quantile > 0 else 0)
+        self._UW = np.zeros_like(self._U)
         # Window origin in finest-cell world indices (row, col); a multiple of 2^(L−1).
         self._origin = np.zeros(2, dtype=np.int64)
         self._work: dict[tuple[int, str], NDArray[Any]] = {}
@@ -211,6 +216,13 @@ class MultiResMap:
                     v[rows, :] = 0
                 if cols.size:
                     v[:, cols] = 0
+            if k == self.n_layers - 1 and self._U.size:
+                for arr in (self._U, self._UW):
+                    v = arr.reshape(n, n)
+                    if rows.size:
+                        v[rows, :] = 0
+                    if cols.size:
+                        v[:, cols] = 0
             cleared += rows.size * n + cols.size * n - rows.size * cols.size
         self._set_origin(new)
         return cleared
@@ -279,6 +291,8 @@ class MultiResMap:
                 return dataclasses.replace(empty, rejected_invalid=n_invalid)
             f_lo, f_hi = float(fp.min()), float(fp.max())
             s_lo, s_hi = float(sig.min()), float(sig.max())
+        if self._U.size:
+            self._fuse_upper(x, y, z, sig, fp)
         lo, hi = self._level(f_lo), self._level(f_hi)
         # rel: each point's cell as an index into a compact range [0, M) of cells, which
         # is the concatenation of the buffer segments ``segs`` [(start, length), ...].
@@ -382,6 +396,61 @@ class MultiResMap:
                 per_layer = [int(c) for c in np.bincount(layer_of, minlength=L)]
             self._cache = None
         return FuseStats(int(rel.size), n_invalid, n_gate, n_outside, tuple(per_layer), touched)
+
+    def _fuse_upper(self, x: F64, y: F64, z: F64, sig: F64, fp: F64) -> None:
+        """Merge one call's per-cell height quantile (finest layer points only) into the
+        clearance statistic (MapConfig.upper_quantile; see :meth:`upper_dem`)."""
+        L = self.n_layers
+        # the points the level of detail sends to the finest layer, and certain enough
+        fine = (fp <= self.r_finest) & (sig <= self.cfg.upper_max_sigma_m)
+        if not fine.all():
+            x, y, z, sig = x[fine], y[fine], z[fine], sig[fine]
+        if z.size == 0:
+            return
+        flat, inside = self._flat_one_layer(x, y, L - 1)
+        if inside is not None:
+            flat, z, sig = flat[inside], z[inside], sig[inside]
+            if z.size == 0:
+                return
+        c = flat - self._offsets[L - 1]
+        order = np.lexsort((z, c))
+        cs, zs = c[order], z[order]
+        cells, start, count = np.unique(cs, return_index=True, return_counts=True)
+        ok = count >= max(1, self.cfg.upper_min_points)
+        if not ok.any():
+            return
+        cells, start, count = cells[ok], start[ok], count[ok]
+        q = zs[start + np.floor(self.cfg.upper_quantile * (count - 1)).astype(np.int64)]
+        w = np.bincount(c, 1.0 / np.square(sig), minlength=self._U.size)[cells]
+        self._U[cells] += w * q
+        self._UW[cells] += w
+        self._cache = None
+
+    def upper_dem(self, k: int = -1) -> Dem:
+        """Layer k as :meth:`layer_dem` with the clearance statistic as height wherever it
+        exists (MapConfig.upper_quantile > 0): the finest layer's cells take their averaged
+        per-call height quantile, a coarser cell the highest of its finest cells; cells
+        without the statistic keep μ. For belly clearance, where a cell mean flattens
+        relief narrower than the cell. σ and observed are those of :meth:`layer_dem`."""
+        k = self._check_layer(k)
+        d = self.layer_dem(k)
+        if not self._U.size:
+            return d
+        L = self.n_layers
+        n = self.sizes[-1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = np.where(self._UW > 0, self._U / np.where(self._UW > 0, self._UW, 1.0), np.nan)
+        u = self._world_order(u.reshape(n, n), L - 1)
+        f = 2 ** (L - 1 - k)
+        if f > 1:
+            nk = self.sizes[k]
+            blocks = u.reshape(nk, f, nk, f)
+            has = np.isfinite(blocks).any(axis=(1, 3))
+            u = np.where(has, np.nanmax(np.where(np.isfinite(blocks), blocks, -np.inf),
+                                        axis=(1, 3)), np.nan)
+        h = np.asarray(d.height)
+        height = np.where(np.isfinite(u), u, h).astype(h.dtype)
+        return Dem(height, d.x0, d.y0, d.resolution, d.sigma, d.observed)
 
     def _level(self, fp: float) -> int:
         """Halvings of resolution below the finest layer a footprint needs (0 = finest),
@@ -611,7 +680,7 @@ class MultiResMap:
         with atomic_path(path) as tmp, open(tmp, "wb") as f:
             np.savez_compressed(f, version=STATE_VERSION, config=np.array(cfg_json),
                                 origin=self._origin, S=self._S, mu=self._mu, var=self._var,
-                                n=self._n, t=self._t)
+                                n=self._n, t=self._t, U=self._U, UW=self._UW)
 
     @classmethod
     def load(cls, path: str | Path) -> MultiResMap:
@@ -628,6 +697,9 @@ class MultiResMap:
                     raise DatasetError(path, f"has {a.shape} cells, config implies {m.n_cells}",
                                        field=name)
                 getattr(m, f"_{name}")[:] = a
+            for name in ("U", "UW"):  # the clearance statistic (absent in older files)
+                if name in z.files and z[name].shape == getattr(m, f"_{name}").shape:
+                    getattr(m, f"_{name}")[:] = z[name]
             origin = np.asarray(z["origin"], dtype=np.int64).reshape(-1)
             if origin.shape != (2,) or np.any(origin % (1 << (m.n_layers - 1))):
                 raise DatasetError(path, f"window origin {origin.tolist()} is not a whole "

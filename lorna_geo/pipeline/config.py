@@ -23,16 +23,35 @@ class RunnerConfig:
     landing_margin_m: a site is verified only if its safe area extends this far around it
         (the landing map marks safe footprint *centres*), covering navigation drift and
         the touchdown error.
-    verify_roughness_margin_m: roughness margin of the verification (the stereo DEM
-        flattens rock tops between its samples).
+    verify_roughness_margin_m: extra roughness margin of the close-range verification (the
+        clearance statistic's own upward noise bias already covers what the rig misses).
     verify_window_m: side of the square around the target searched when verifying.
     candidate_max_uncertainty_m: the lander's uncertainty limit for *candidate* sites
         detected at altitude (SfM depth is coarse there); every candidate must then pass
         the strict limit of the lander preset at the verification altitude.
-    stereo_frames: stereo rig frames fused per verification/descent request.
+    stereo_frames: stereo rig frames fused per descent/emergency request.
+    verify_frames: stereo rig frames fused for a verification (hovering over the site).
     stereo_rate_hz: detection requests (verification, descent watch) are served at most
         this often; each takes ``stereo_frames`` rig frames.
     verification_margin: the verification altitude is this × the rig's z_max (eq. 5.4).
+        The rig's depth error grows as z² (eq. 5.3): at 0.45·z_max ≈ 2.5 m its per-point
+        error is ~2.3× smaller than at 0.9·z_max (measured 0.038 m vs 0.085 m), the ground
+        pixel is 1 cm, and the rig's footprint (6.2 × 4.7 m) still holds the lander's
+        envelope plus the landing margin.
+    final_check_margin: the final approach altitude (where LAND takes over) is this ×
+        z_max; requests from up to 1.25 × the verification altitude are close-range checks
+        (strict lander, clearance statistic).
+    clearance_quantile / clearance_max_sigma_m: belly clearance is judged on the map's
+        per-cell height quantile (MapConfig.upper_quantile) of the rig points with σ at
+        most this (i.e. seen from about the final approach altitude), not on the cell mean
+        that flattens rock tops; 0 turns it off.
+    rig_num_disparities: SGBM disparity band of the stereo rig (0 = the sfm dense config's);
+        64 px reaches down to f·b/64 = 0.4 m for the thesis rig.
+    transit_altitude_m: height above a site for the flight to it (between sites a short
+        hop: the scenarios hold no relief this high between nearby sites).
+    operating_area_margin_m: sites must lie this far inside the mission's operating area
+        (the scenario terrain; None = no limit). A mission area is a geofence: beyond it
+        there is no map of the ground (a simulated world ends there).
     control_dt_s: lock-step period (vehicle advanced, then the autonomy ticks).
     max_flight_s: the autonomy times out after this much simulated time.
     pose_walk_m / pose_walk_yaw_deg / pose_walk_time_s: random walk of the pose estimate
@@ -53,10 +72,17 @@ class RunnerConfig:
     candidate_max_uncertainty_m: float = 0.6
     verify_window_m: float = 10.0
     landing_margin_m: float = 0.6
-    verify_roughness_margin_m: float = 0.02
+    verify_roughness_margin_m: float = 0.0
     stereo_frames: int = 2
+    verify_frames: int = 4
     stereo_rate_hz: float = 1.0
-    verification_margin: float = 0.9
+    verification_margin: float = 0.45
+    final_check_margin: float = 0.45
+    clearance_quantile: float = 0.9
+    clearance_max_sigma_m: float = 0.07
+    operating_area_margin_m: float | None = 2.0
+    transit_altitude_m: float = 10.0
+    rig_num_disparities: int = 64
     control_dt_s: float = 0.1
     max_flight_s: float = 900.0
     pose_walk_m: float = 0.5

@@ -105,7 +105,8 @@ def run_trial(spec: TrialSpec, options: dict[str, Any]) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix=f"lorna-{spec.name}-") as tmp:
         out = Path(keep) / spec.name if keep else Path(tmp)
         return fly_trial(spec, out, quick=bool(options.get("quick", False)),
-                         max_flight_s=options.get("max_flight_s"))
+                         max_flight_s=options.get("max_flight_s"),
+                         outputs="full" if keep else "light")
 
 
 def _trial_path(out: Path, spec: TrialSpec) -> Path:

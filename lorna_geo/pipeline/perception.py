@@ -56,6 +56,7 @@ class PerceptionLog:
     points_fused: int = 0
     sites_detected: list[dict[str, Any]] = field(default_factory=list)
     requests: list[dict[str, Any]] = field(default_factory=list)
+    final_checks: list[dict[str, Any]] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=lambda: {
         "render": 0.0, "sfm": 0.0, "stereo": 0.0, "map": 0.0, "detect": 0.0})
     verification_detection: Detection | None = None
@@ -67,7 +68,8 @@ class LivePerception:
     def __init__(self, mono_camera: Camera, stereo_camera: Camera, render_mono: MonoRender,
                  render_stereo: StereoRender, lander: Lander, sites: LandingSiteManager,
                  map_cfg: MapConfig, sfm_cfg: SfmConfig, lsd_cfg: LsdConfig, cfg: RunnerConfig,
-                 rng: np.random.Generator, start_xy: tuple[float, float]) -> None:
+                 rng: np.random.Generator, start_xy: tuple[float, float],
+                 area: tuple[float, float, float, float] | None = None) -> None:
         self.mono_camera = mono_camera
         self.stereo_camera = stereo_camera
         self.render_mono = render_mono
@@ -78,16 +80,28 @@ class LivePerception:
         self.verify_lander = dataclasses.replace(
             lander, roughness_margin_m=max(lander.roughness_margin_m, cfg.verify_roughness_margin_m))
         self.verify_lsd_cfg = dataclasses.replace(lsd_cfg, max_filled_fraction=0.0)
+        self.screen_lander = lander
         self.candidate_lander = dataclasses.replace(
             lander, max_uncertainty_m=max(lander.max_uncertainty_m, cfg.candidate_max_uncertainty_m))
         self.sites = sites
         self.lsd_cfg = lsd_cfg
         self.cfg = cfg
         self.rng = rng
+        if cfg.clearance_quantile > 0:
+            map_cfg = dataclasses.replace(map_cfg, upper_quantile=cfg.clearance_quantile,
+                                          upper_max_sigma_m=cfg.clearance_max_sigma_m)
         self.map = MultiResMap(map_cfg, center_xy=start_xy)
+        # (xmin, xmax, ymin, ymax) the sites must lie in (the operating area), or None
+        self.area = area
         self.sfm = KeyframeSfM(mono_camera, sfm_cfg, keep_history=False)
-        self.rig = StereoRigNode(stereo_camera, sfm_cfg.dense, sfm_cfg.stereo)
+        # the rig works from ~1.5 m to z_max: a disparity band of rig_num_disparities
+        # (depths down to f·b / band) covers it at a fraction of SGBM's full-band cost
+        rig_dense = dataclasses.replace(sfm_cfg.dense, num_disparities=cfg.rig_num_disparities) \
+            if cfg.rig_num_disparities > 0 else sfm_cfg.dense
+        self.rig = StereoRigNode(stereo_camera, rig_dense, sfm_cfg.stereo)
         self.z_max = self.rig.max_useful_altitude_m()
+        self.final_altitude_m = cfg.final_check_margin * self.z_max
+        self.verify_altitude_m = cfg.verification_margin * self.z_max
         self.log = PerceptionLog()
         self._frames_since_detect = 0
         self._request: DetectionRequest | None = None
@@ -161,26 +175,40 @@ class LivePerception:
         # the rig itself drops depths beyond its z_max (eq. 5.4): no altitude gate here, the
         # map's height at the target may be off by the SfM error at cruise altitude
         if req.purpose in ("verify", "descent", "emergency") and agl_m <= 3.0 * self.z_max:
-            for _ in range(self.cfg.stereo_frames):
+            n = self.cfg.verify_frames if req.purpose == "verify" else self.cfg.stereo_frames
+            for _ in range(n):
                 self._stereo_frame(t, wTc_true, wTc_est)
         strict = req.purpose in ("verify", "descent")
-        det = self._detect(centre, wTc_est[2, 3], t,
-                           self.verify_lander if strict else self.candidate_lander, window,
+        # close-range checks (from about the verification altitude down, where the rig
+        # resolves the footprint best) decide with the clearance statistic and the margin;
+        # from higher up the lander's own limits screen (there the stereo noise alone
+        # makes rough patches out of good ground)
+        final = strict and agl_m <= 1.25 * self.verify_altitude_m
+        lander = (self.verify_lander if final else self.screen_lander) if strict \
+            else self.candidate_lander
+        det = self._detect(centre, wTc_est[2, 3], t, lander, window,
                            self.verify_lsd_cfg if strict else None)
         if req.purpose in ("verify", "descent"):
             # the safe area around a site must cover the navigation error of the touchdown:
             # the safe map is of footprint centres, so a centre within size_m stays safe
             det.sites[:] = [s for s in det.sites if s.size_m >= self.cfg.landing_margin_m]
         if req.purpose in ("verify", "descent") and req.target is not None:
-            here = self._site_at_target(det, req.target, lander=self.verify_lander, t=t,
+            here = self._site_at_target(det, req.target, lander=lander, t=t,
                                         altitude_z=wTc_est[2, 3])
             if here is not None:
                 # the question is whether the target's footprint is still safe; where the
                 # detector's mean shift put its maximum this time does not matter
                 det.sites.insert(0, here)
-        if req.purpose == "verify":
+        if req.purpose == "verify" or final:
             self.log.verification_detection = det
-        if req.purpose in ("search", "emergency") and det.sites:
+        if final:
+            self.log.final_checks.append({"t": t, "altitude_m": agl_m, "target": req.target,
+                                          "passed": bool(det.sites) and det.sites[0].distance_xy(
+                                              req.target[0], req.target[1]) <= 1.5
+                                          if req.target is not None else False})
+        if req.purpose in ("search", "emergency", "verify") and det.sites:
+            # sites the rig found around a verification target are candidates too: should
+            # the target fail, the next attempt is a short hop to a site already seen up close
             self.sites.add(det.sites)
         self._result = list(det.sites)
 
@@ -234,13 +262,22 @@ class LivePerception:
         t0 = time.perf_counter()
         h = 0.5 * (window_m or self.cfg.detect_window_m)
         layers = []
-        for d in self.map.layer_dems():
+        dems = self.map.layer_dems()
+        if lander is self.verify_lander and self.cfg.clearance_quantile > 0:
+            # belly clearance on the per-cell height quantile of the close-range rig points
+            # where there are such points (the cell mean flattens rock tops)
+            dems[-1] = self.map.upper_dem(-1)
+        for d in dems:
             try:
                 layers.append(d.crop(centre[0] - h, centre[0] + h, centre[1] - h, centre[1] + h))
             except ValueError:
                 layers.append(d)
         det = detect_sites(layers, lander, lsd_cfg or self.lsd_cfg, altitude_m=float(altitude_z),
                            timestamp=t)
+        if self.area is not None:
+            x0, x1, y0, y1 = self.area
+            det.sites[:] = [s for s in det.sites
+                            if x0 <= s.position[0] <= x1 and y0 <= s.position[1] <= y1]
         self.log.detections += 1
         self.log.seconds["detect"] += time.perf_counter() - t0
         if not det.sites:

@@ -163,13 +163,19 @@ def fly(
     faults: list[Fault] | None = None,
     sun: tuple[float, float] | None = None,
     progress: ProgressFn = null_progress,
+    outputs: str = "full",
 ) -> dict[str, Any]:
     """Fly ``scenario`` end to end and write the run folder; returns ``landing.json``.
 
     cfg: the run's configuration (defaults if None); ``cfg.runner`` shapes the mission.
     faults: vehicle faults to inject (lock-step mode only).
     sun: (azimuth, elevation) in degrees overriding the scenario's.
+    outputs: "full" (the run folder of the issue) or "light" (``landing.json`` and the
+        report only, the ground truth evaluated at the touchdown alone: Monte Carlo trials
+        whose folders are not kept; the landing result is the same).
     """
+    if outputs not in ("full", "light"):
+        raise LornaError(f"outputs must be 'full' or 'light', got {outputs!r}")
     wall0 = time.perf_counter()
     cfg = cfg or LornaConfig()
     rc = cfg.runner
@@ -207,10 +213,12 @@ def fly(
             home = _wait_home(link)
             terrain = place_under_home(terrain, home)
         progress(5, 100, "ground truth")
-        hz = hazard_maps(terrain.dem, lander)
-        truth = Dem(terrain.dem.height, terrain.dem.x0, terrain.dem.y0, terrain.dem.resolution,
-                    safe=hz.safe)
-        truth.save_npz(out / "ground_truth" / "dem.npz")
+        truth: Dem | None = None
+        if outputs == "full":
+            hz = hazard_maps(terrain.dem, lander)
+            truth = Dem(terrain.dem.height, terrain.dem.x0, terrain.dem.y0,
+                        terrain.dem.resolution, safe=hz.safe)
+            truth.save_npz(out / "ground_truth" / "dem.npz")
         progress(10, 100, "scene")
         renderer = make_renderer(scn, terrain)
         render_rng = np.random.default_rng([seed, 1])
@@ -225,9 +233,14 @@ def fly(
         start = tuple(rc.start_xy) if vehicle is not None else tuple(link.state.position[:2])  # type: ignore[index]
         sites = LandingSiteManager(dataclasses.replace(cfg.flight.sites,
                                                        cruise_altitude_m=rc.cruise_altitude_m))
+        area = None
+        if rc.operating_area_margin_m is not None:
+            xmin, xmax, ymin, ymax = terrain.dem.extent
+            m_area = rc.operating_area_margin_m + lander.envelope_radius_m
+            area = (xmin + m_area, xmax - m_area, ymin + m_area, ymax - m_area)
         perception = LivePerception(mono, stereo, render_mono, render_stereo, lander, sites,
                                     cfg.map, cfg.sfm, cfg.lsd, rc, np.random.default_rng([seed, 2]),
-                                    (float(start[0]), float(start[1])))
+                                    (float(start[0]), float(start[1])), area=area)
         ground_z = float(terrain.dem.sample(start[0], start[1]))
         if not math.isfinite(ground_z):
             raise LornaError(f"start point {start} is outside the scenario's terrain")
@@ -237,12 +250,24 @@ def fly(
         acfg = dataclasses.replace(
             cfg.flight.autonomy,
             takeoff_altitude_m=min(cfg.flight.autonomy.takeoff_altitude_m, rc.cruise_altitude_m),
-            verification_altitude_m=rc.verification_margin * perception.z_max,
+            verification_altitude_m=perception.verify_altitude_m,
             final_approach_altitude_m=min(cfg.flight.autonomy.final_approach_altitude_m,
-                                          0.6 * rc.verification_margin * perception.z_max),
+                                          perception.final_altitude_m),
+            transit_altitude_m=min(cfg.flight.autonomy.transit_altitude_m, rc.transit_altitude_m),
+            final_check=perception.final_altitude_m < perception.verify_altitude_m - 0.5,
         )
         autonomy = Autonomy(link, sites, perception, clock, acfg, mission,
                             telemetry_rate_hz=cfg.flight.link.telemetry_rate_hz)
+        if vehicle is not None:
+            # a downward rangefinder (lidar, 2 cm noise): true height above the terrain
+            rf_rng = np.random.default_rng([seed, 4])
+
+            def rangefinder() -> float | None:
+                p = vehicle.pos
+                g = float(terrain.dem.sample(p[0], p[1]))
+                return float(p[2] - g + rf_rng.normal(0.0, 0.02)) if math.isfinite(g) else None
+
+            autonomy.ctx.rangefinder = rangefinder
         rec = FlightRecord()
         frame_period = 1.0 / rc.camera_rate_hz
         next_frame = [0.0]
@@ -293,9 +318,15 @@ def fly(
         for _ in range(5):
             step()
         wall = time.perf_counter() - wall0
-        result = _landing_result(autonomy, vehicle, link, truth, lander, sites, perception,
-                                 clock(), wall)
-        _write_outputs(out, result, rec, perception, sites, autonomy, truth, terrain, scn.name, seed)
+        result = _landing_result(autonomy, vehicle, link, truth, terrain.dem, lander, sites,
+                                 perception, clock(), wall)
+        if truth is not None:
+            _write_outputs(out, result, rec, perception, sites, autonomy, truth, terrain,
+                           scn.name, seed)
+        else:
+            atomic_write_json(out / "landing.json", result)
+            report = _report(result, perception, autonomy, scn.name, seed)
+            write_report(out, report, _report_md(report))
         progress(100, 100, result["outcome"])
         return result
     finally:
@@ -336,9 +367,27 @@ def _wait_home(link: MavLink, timeout_s: float = 15.0) -> tuple[float, float, fl
     raise LornaError("the autopilot reported no HOME_POSITION / LOCAL_POSITION_NED in time")
 
 
-def _landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLink, truth: Dem,
-                    lander: Any, sites: LandingSiteManager, perception: LivePerception,
-                    t_end: float, wall: float) -> dict[str, Any]:
+def truth_safe_at(dem: Dem, lander: Any, x: float, y: float) -> bool:
+    """Whether the terrain cell holding (x, y) is safe for ``lander`` in ground truth: the
+    exact ``hazard_maps`` evaluation on a crop around the point (every cell of the
+    footprint disk is in the crop, so the cell's result equals the whole map's)."""
+    i, j = dem.world_to_cell(x, y)
+    H, W = dem.shape
+    if not (0 <= int(i) < H and 0 <= int(j) < W):
+        return False
+    h = lander.footprint_radius_m + 3 * dem.resolution
+    try:
+        crop = dem.crop(x - h, x + h, y - h, y + h)
+    except ValueError:
+        return False
+    hz = hazard_maps(crop, lander)
+    ci, cj = crop.world_to_cell(x, y)
+    return bool(hz.safe[int(ci), int(cj)])
+
+
+def _landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLink,
+                    truth: Dem | None, terrain_dem: Dem, lander: Any, sites: LandingSiteManager,
+                    perception: LivePerception, t_end: float, wall: float) -> dict[str, Any]:
     if vehicle is not None:
         pos = tuple(float(v) for v in vehicle.pos)
         on_ground = bool(vehicle.on_ground)
@@ -350,10 +399,13 @@ def _landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLin
     # landed_sites is filled only by ConfirmLanded, i.e. after a flight: no separate take-off check
     landed = on_ground and autonomy.state is FlightState.TERMINATE and outcome.startswith("landed") \
         and bool(autonomy.ctx.landed_sites)
-    i, j = truth.world_to_cell(pos[0], pos[1])
-    H, W = truth.shape
-    inside = 0 <= int(i) < H and 0 <= int(j) < W
-    safe = bool(inside and truth.safe is not None and truth.safe[int(i), int(j)])
+    if truth is not None:
+        i, j = truth.world_to_cell(pos[0], pos[1])
+        H, W = truth.shape
+        inside = 0 <= int(i) < H and 0 <= int(j) < W
+        safe = bool(inside and truth.safe is not None and truth.safe[int(i), int(j)])
+    else:
+        safe = truth_safe_at(terrain_dem, lander, pos[0], pos[1]) if landed else False
     target = autonomy.ctx.touchdown
     # the verified site lies, in truth, at its map position minus the navigation offset of
     # the moment it was seen; the miss is measured against that
@@ -401,7 +453,7 @@ def _write_outputs(out: Path, result: dict[str, Any], rec: FlightRecord, percept
     atomic_write_json(out / "sites_timeline.json", {
         "frame": "enu", "detected": perception.log.sites_detected,
         "discarded": [s.to_dict() for s in sites.discarded],
-        "requests": perception.log.requests})
+        "requests": perception.log.requests, "final_checks": perception.log.final_checks})
     if perception.log.verification_detection is not None:
         write_detection(out / "verification", perception.log.verification_detection)
     plots.trajectory_plot(out / "trajectory.png", truth, rec, perception.log.sites_detected,
@@ -409,8 +461,14 @@ def _write_outputs(out: Path, result: dict[str, Any], rec: FlightRecord, percept
     plots.altitude_plot(out / "altitude.png", rec, truth, autonomy.history)
     if (out / "verification" / "debug.png").is_file():
         (out / "verification_debug.png").write_bytes((out / "verification" / "debug.png").read_bytes())
+    report = _report(result, perception, autonomy, scenario, seed)
+    write_report(out, report, _report_md(report))
+
+
+def _report(result: dict[str, Any], perception: LivePerception, autonomy: Autonomy,
+            scenario: str, seed: int) -> dict[str, Any]:
     lg = perception.log
-    report = {
+    return {
         "scenario": scenario, "seed": seed, "landing": result,
         "perception": {"mono_frames": lg.mono_frames, "stereo_frames": lg.stereo_frames,
                        "dropped_frames": lg.dropped_frames, "idle_frames": lg.idle_frames,
@@ -419,8 +477,8 @@ def _write_outputs(out: Path, result: dict[str, Any], rec: FlightRecord, percept
                        "seconds": lg.seconds},
         "states": [{"t": t, "state": s.value, "reason": r} for t, s, r in autonomy.history],
         "events": [{"t": t, "text": x} for t, x in autonomy.ctx.events],
+        "final_checks": lg.final_checks,
     }
-    write_report(out, report, _report_md(report))
 
 
 def _report_md(r: dict[str, Any]) -> str:
@@ -447,9 +505,10 @@ def _report_md(r: dict[str, Any]) -> str:
 
 
 def fly_trial(spec: Any, out: Path, quick: bool = False,
-              max_flight_s: float | None = None) -> dict[str, Any]:
+              max_flight_s: float | None = None, outputs: str = "full") -> dict[str, Any]:
     """One Monte Carlo trial (:class:`lorna_geo.pipeline.montecarlo.TrialSpec`);
-    ``max_flight_s`` caps its simulated time (the autonomy then times out)."""
+    ``max_flight_s`` caps its simulated time (the autonomy then times out); ``outputs`` as
+    :func:`fly` ("light" when the trial's folder is not kept)."""
     rng = np.random.default_rng([spec.seed, 7])
     vfaults, drop = faults_for(spec.fault, rng)
     cfg = LornaConfig()
@@ -461,9 +520,16 @@ def fly_trial(spec: Any, out: Path, quick: bool = False,
         pose_walk_yaw_deg=base.pose_walk_yaw_deg * spec.pose_noise_scale,
         camera_drop_prob=drop,
         max_flight_s=float(max_flight_s) if max_flight_s is not None else base.max_flight_s)
-    cfg = dataclasses.replace(cfg, seed=spec.seed, runner=rc)
+    # the rolling map need only hold the detection window around the vehicle
+    cfg = dataclasses.replace(cfg, seed=spec.seed, runner=rc,
+                              map=dataclasses.replace(cfg.map, size_m=MONTECARLO_MAP_SIZE_M))
     return fly(spec.scenario, out, cfg, seed=spec.seed, faults=vfaults,
-               sun=(spec.sun_azimuth_deg, spec.sun_elevation_deg))
+               sun=(spec.sun_azimuth_deg, spec.sun_elevation_deg), outputs=outputs)
+
+
+# side of the rolling map in Monte Carlo trials (m): the 50 m detection window plus the
+# vehicle's offset to the map centre (the map re-centres in whole coarsest cells)
+MONTECARLO_MAP_SIZE_M = 64.0
 
 
 def quick_runner_config() -> Any:

@@ -377,3 +377,42 @@ def test_points_outside_the_window_are_counted_and_dropped() -> None:
     assert (st_.accepted, st_.rejected_invalid, st_.rejected_outside) == (1, 1, 1)
     assert st_.per_layer == (1, 0, 0) and st_.total == 3
     assert m._n.sum() == 1
+
+
+# --- clearance statistic (MapConfig.upper_quantile) -------------------------------------
+def test_upper_dem_keeps_a_rock_top_the_cell_mean_flattens(tmp_path: Path) -> None:
+    """A rock covering half a finest cell: the mean keeps half its height, the 0.75
+    quantile all of it; flat cells read the ground; coarser layers take the highest
+    finest cell; a save/load round trip keeps the statistic; scrolled-out cells lose it."""
+    m = MultiResMap(_cfg(upper_quantile=0.75), center_xy=(0.0, 0.0))
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-3.0, 3.0, (80000, 2))
+    rock = (xy[:, 0] >= 1.0) & (xy[:, 0] < 1.125) & (xy[:, 1] >= 1.0) & (xy[:, 1] < 1.25)
+    z = np.where(rock, 0.3, 0.0)
+    m.fuse_arrays(np.c_[xy, z], 0.02, 0.05)
+    mean, up = m.layer_dem(-1), m.upper_dem(-1)
+    i, j = mean.world_to_cell(1.1, 1.1)
+    assert mean.height[i, j] == pytest.approx(0.15, abs=0.03)
+    assert up.height[i, j] == pytest.approx(0.3)
+    flat = np.isfinite(up.height) & (np.abs(np.asarray(mean.height)) < 1e-9)
+    assert flat.sum() > 100 and np.all(up.height[flat] == 0.0)
+    np.testing.assert_array_equal(up.observed, mean.observed)
+    assert np.nanmax(m.upper_dem(0).height) == pytest.approx(0.3)
+    m.save(tmp_path / "s.npz")
+    m2 = MultiResMap.load(tmp_path / "s.npz")
+    np.testing.assert_array_equal(m2.upper_dem(-1).height, up.height)
+    m.recenter((40.0, 40.0))
+    assert not np.isfinite(m.upper_dem(-1).height).any()
+
+
+def test_upper_dem_ignores_uncertain_points_and_is_off_by_default() -> None:
+    xyz = np.array([[0.1, 0.1, 0.0]] * 4 + [[0.1, 0.1, 1.0]] * 4)
+    sig = np.array([0.01] * 4 + [0.5] * 4)
+    m = MultiResMap(_cfg(upper_quantile=0.9, upper_max_sigma_m=0.1))
+    m.fuse_arrays(xyz, sig, 0.05)
+    d = m.upper_dem(-1)
+    i, j = d.world_to_cell(0.1, 0.1)
+    assert d.height[i, j] == 0.0  # the σ = 0.5 points do not enter the statistic
+    off = MultiResMap(SMALL)
+    off.fuse_arrays(xyz, sig, 0.05)
+    np.testing.assert_array_equal(off.upper_dem(-1).height, off.layer_dem(-1).height)
