@@ -10,7 +10,9 @@ event                     on the ground (Idle/Init/PreChecks)    airborne
 ========================  =====================================  ============================
 LINK_LOST                 PreChecks waits; Terminate at timeout  EmergencyLand in place
 ESTIMATOR_FAULT           PreChecks waits; Terminate at timeout  EmergencyLand in place
-BATTERY_CRITICAL          PreChecks waits; Terminate at timeout  EmergencyLand in place
+BATTERY_CRITICAL          PreChecks waits; Terminate at timeout  EmergencyLand in place (at
+                                                                 a spot near by with
+                                                                 battery_critical_at_spot)
 BATTERY_LOW               PreChecks waits; Terminate at timeout  Takeoff/Mission → Land
 ========================  =====================================  ============================
 
@@ -140,6 +142,8 @@ class Autonomy:
             if ev is HealthEvent.BATTERY_LOW:
                 if st is not FlightState.LAND:
                     self._go(FlightState.LAND, ev.value)
+            elif ev is HealthEvent.BATTERY_CRITICAL and self.cfg.battery_critical_at_spot:
+                self._emergency(False, ev.value)
             else:
                 self._emergency(True, ev.value)
         elif st is FlightState.EMERGENCY_LAND and not self._emergency_in_place \

@@ -101,6 +101,9 @@ class AutonomyConfig:
     prechecks_timeout_s: float = 20.0
     battery_low_pct: float = 30.0
     battery_critical_pct: float = 15.0
+    # BATTERY_CRITICAL airborne: land in place (False) or on the best spot perception
+    # finds near the vehicle (True: a short hop, the charge left still allows it)
+    battery_critical_at_spot: bool = False
     emergency_retry_limit: int = 5
     arm_retries: int = 5  # GUIDED / arm refused on the ground: try again (pre-arm checks settle)
     arm_retry_delay_s: float = 1.0

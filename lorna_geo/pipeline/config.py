@@ -47,6 +47,9 @@ class RunnerConfig:
         that flattens rock tops; 0 turns it off.
     rig_num_disparities: SGBM disparity band of the stereo rig (0 = the sfm dense config's);
         64 px reaches down to f·b/64 = 0.4 m for the thesis rig.
+    max_site_attempts: sites tried before the search pattern, and again after it (an
+        attempt that fails costs ~15 s; close-range verification rejects most candidates
+        mapped from cruise altitude over rocky ground).
     transit_altitude_m: height above a site for the flight to it (between sites a short
         hop: the scenarios hold no relief this high between nearby sites).
     operating_area_margin_m: sites must lie this far inside the mission's operating area
@@ -83,6 +86,7 @@ class RunnerConfig:
     operating_area_margin_m: float | None = 2.0
     transit_altitude_m: float = 10.0
     rig_num_disparities: int = 64
+    max_site_attempts: int = 8
     control_dt_s: float = 0.1
     max_flight_s: float = 900.0
     pose_walk_m: float = 0.5

@@ -183,11 +183,21 @@ class LivePerception:
         # resolves the footprint best) decide with the clearance statistic and the margin;
         # from higher up the lander's own limits screen (there the stereo noise alone
         # makes rough patches out of good ground)
-        final = strict and agl_m <= 1.25 * self.verify_altitude_m
+        final = strict and agl_m <= 1.25 * self.verify_altitude_m  # a close-range check
         lander = (self.verify_lander if final else self.screen_lander) if strict \
             else self.candidate_lander
-        det = self._detect(centre, wTc_est[2, 3], t, lander, window,
-                           self.verify_lsd_cfg if strict else None)
+        close = agl_m <= 1.25 * self.verify_altitude_m
+        if req.purpose == "emergency" and close:
+            # close to the ground an emergency spot gets the verification's own check
+            # first; only when none passes does the relaxed candidate check choose
+            det = self._detect(centre, wTc_est[2, 3], t, self.verify_lander,
+                               self.cfg.verify_window_m, self.verify_lsd_cfg)
+            det.sites[:] = [s for s in det.sites if s.size_m >= self.cfg.landing_margin_m]
+            if not det.sites:
+                det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
+        else:
+            det = self._detect(centre, wTc_est[2, 3], t, lander, window,
+                               self.verify_lsd_cfg if strict else None)
         if req.purpose in ("verify", "descent"):
             # the safe area around a site must cover the navigation error of the touchdown:
             # the safe map is of footprint centres, so a centre within size_m stays safe

@@ -255,6 +255,8 @@ def fly(
                                           perception.final_altitude_m),
             transit_altitude_m=min(cfg.flight.autonomy.transit_altitude_m, rc.transit_altitude_m),
             final_check=perception.final_altitude_m < perception.verify_altitude_m - 0.5,
+            battery_critical_at_spot=True,
+            max_site_attempts=max(cfg.flight.autonomy.max_site_attempts, rc.max_site_attempts),
         )
         autonomy = Autonomy(link, sites, perception, clock, acfg, mission,
                             telemetry_rate_hz=cfg.flight.link.telemetry_rate_hz)

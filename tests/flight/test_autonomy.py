@@ -103,3 +103,29 @@ def test_prechecks_wait_for_a_fault_to_clear(lockstep) -> None:
     v, auto, _ = fly(lockstep, [Fault("gps_loss", 0.0, 5.0)])
     takeoff_at = next(t for t, s, _ in auto.history if s is FlightState.TAKEOFF)
     assert takeoff_at >= 5.0 and auto.outcome == "landed"
+
+
+def test_critical_battery_lands_on_a_spot_near_by_when_configured(lockstep) -> None:
+    """battery_critical_at_spot: the emergency landing asks perception for a spot and lands
+    there (a short hop), not straight below."""
+    import dataclasses
+
+    spot: dict = {}
+
+    def emergency_spot(req):
+        if req.purpose == "emergency":
+            p = req.vehicle_position
+            spot.setdefault("xy", (p[0] + 6.0, p[1]))
+            return [make_site(*spot["xy"], altitude=req.altitude_m)]
+        return confirm(req)
+
+    v, link = lockstep(faults=[parse_fault("battery_drop@20,value=10")])
+    lsm = LandingSiteManager()
+    lsm.add(make_site(*SITE))
+    cfg = dataclasses.replace(CFG, battery_critical_at_spot=True)
+    auto = Autonomy(link, lsm, ScriptedPerception(v.clock, emergency_spot), v.clock, cfg,
+                    mission=MISSION)
+    auto.run(lambda: v.advance(0.05), timeout_s=600)
+    assert FlightState.EMERGENCY_LAND in states(auto) and auto.outcome == "landed (emergency)"
+    assert v.on_ground and "xy" in spot
+    assert math.hypot(v.pos[0] - spot["xy"][0], v.pos[1] - spot["xy"][1]) < 1.0
