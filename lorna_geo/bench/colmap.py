@@ -52,16 +52,21 @@ def run(quick: bool = False, width: int | None = None, repeats: int | None = Non
             c = run_pycolmap(ds, Path(tmp) / f"colmap{k}", seed=k)
             for name, r in (("ours", o), ("colmap", c)):
                 times[name].append(r.seconds)
-                s = align_sim3(r.wTc, gt)
+                s = align_sim3(r.wTc, gt, planar_ratio=0.0)  # GTSfM: centres only
                 a = s.apply(r) if s is not None else r
                 m = pose_metrics(a.wTc, gt, names)
+                s2 = align_sim3(r.wTc, gt)  # centres + orientations (coplanar cameras)
+                m2 = pose_metrics((s2.apply(r) if s2 is not None else r).wTc, gt, names)
                 depth = _scene_depth(a)
                 acc[name].append({
                     "registered": len(r.registered),
                     "rot": m["rotation_angle_error_deg"].get("median", float("nan")),
                     "pos": m["translation_error_distance"].get("median", float("nan")),
                     "auc1": m["pose_auc_@1_deg"], "auc5": m["pose_auc_@5_deg"],
-                    "depth": depth, "stages": {k2: round(v, 3) for k2, v in r.stages.items()}})
+                    "depth": depth, "stages": {k2: round(v, 3) for k2, v in r.stages.items()},
+                    "rot_pose_aligned": m2["rotation_angle_error_deg"].get("median", float("nan")),
+                    "pos_pose_aligned": m2["translation_error_distance"].get("median",
+                                                                             float("nan"))})
             log.info("repeat %d: ours %.2f s, colmap %.2f s", k, o.seconds, c.seconds)
         pm = pose_metrics({f.image: f.wTc for f in ds.frames}, gt, names)
         out["priors_rotation_error_deg"] = pm["rotation_angle_error_deg"]["median"]
@@ -76,6 +81,8 @@ def run(quick: bool = False, width: int | None = None, repeats: int | None = Non
             out[f"{name}_rotation_error_deg_all"] = [round(a["rot"], 4) for a in A]
             out[f"{name}_position_error_m"] = med(a["pos"] for a in A)
             out[f"{name}_position_error_pct_depth"] = med(100 * a["pos"] / a["depth"] for a in A)
+            out[f"{name}_rotation_error_deg_pose_aligned"] = med(a["rot_pose_aligned"] for a in A)
+            out[f"{name}_position_error_m_pose_aligned"] = med(a["pos_pose_aligned"] for a in A)
             out[f"{name}_pose_auc_1"] = med(a["auc1"] for a in A)
             out[f"{name}_pose_auc_5"] = med(a["auc5"] for a in A)
             out[f"{name}_stages_first_repeat"] = A[0]["stages"]

@@ -4,7 +4,8 @@ Robust over hypotheses, as GTSfM's ``align_poses_sim3_robust``: LO-RANSAC on the
 centres (pycolmap ``estimate_sim3d_robust``), then Umeyama (``estimate_sim3d``) on the
 inliers. With fewer than three common cameras (or degenerate, collinear centres) each
 single pose gives a hypothesis (rotation from that pose, scale from the centre spread)
-and the one with most inliers wins.
+and the one with most inliers wins. Coplanar centres (a nadir survey at one altitude) do
+not fix the tilt of the alignment; there the camera orientations join the final fit.
 """
 
 from __future__ import annotations
@@ -50,10 +51,12 @@ def _umeyama(src: F64, tgt: F64) -> tuple[float, F64, F64] | None:
 
 
 def align_sim3(src: dict[str, F64], ref: dict[str, F64], max_error_ratio: float = 0.1,
-               seed: int = 0) -> Sim3 | None:
+               seed: int = 0, planar_ratio: float = 0.02) -> Sim3 | None:
     """Sim(3) mapping ``src`` poses (name → wTc) onto ``ref`` poses over their common
     names. ``max_error_ratio``: inlier threshold as a share of the reference centres' RMS
-    spread. None when fewer than two cameras are common."""
+    spread. ``planar_ratio``: inlier centres whose smallest/largest singular value is
+    below it count as coplanar and the camera orientations join the final fit
+    (:func:`_pose_refine`). None when fewer than two cameras are common."""
     names = [n for n in src if n in ref]
     if len(names) < 2:
         return None
@@ -94,4 +97,33 @@ def align_sim3(src: dict[str, F64], ref: dict[str, F64], max_error_ratio: float 
                 best, ninl = fit or (s, R, t), k
     if best is None:
         return None
+    best = _pose_refine(best, src, ref, names, thr, planar_ratio)
     return Sim3(best[0], best[1], best[2], ninl, len(names))
+
+
+def _pose_refine(fit: tuple[float, F64, F64], src: dict[str, F64], ref: dict[str, F64],
+                 names: list[str], thr: float, planar_ratio: float) -> tuple[float, F64, F64]:
+    """When the inlier centres are (nearly) coplanar or collinear — a nadir survey at one
+    altitude — a Sim(3) fitted on centres leaves the rotation about the in-plane axes set
+    by centre noise (0.2 m over 85 m ≈ 0.3°). Then refit with the camera orientations too:
+    Umeyama on each inlier centre plus virtual points one spread along each camera axis
+    (ref at s× that length, so the scale of ``fit`` is kept)."""
+    s, R, t = fit
+    A = np.array([src[n][:3, 3] for n in names])
+    B = np.array([ref[n][:3, 3] for n in names])
+    inl = np.linalg.norm(s * A @ R.T + t - B, axis=1) <= thr
+    if inl.sum() < 2:
+        return fit
+    sv = np.linalg.svd(B[inl] - B[inl].mean(0), compute_uv=False)
+    if sv[0] <= 0 or (len(sv) == 3 and sv[2] / sv[0] >= planar_ratio):
+        return fit
+    L = float(np.sqrt(np.mean(np.sum((A[inl] - A[inl].mean(0)) ** 2, axis=1)))) or 1.0
+    P, Q = [], []
+    for n in np.array(names)[inl]:
+        P.append(src[n][:3, 3])
+        Q.append(ref[n][:3, 3])
+        for k in range(3):
+            P.append(src[n][:3, 3] + L * src[n][:3, k])
+            Q.append(ref[n][:3, 3] + s * L * ref[n][:3, k])
+    out = _umeyama(np.array(P), np.array(Q))
+    return out or fit

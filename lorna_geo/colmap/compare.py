@@ -118,12 +118,13 @@ def evaluate(ds: Dataset, ours: SfmRun | None, colmap: SfmRun | None, cfg: Compa
                            "config": {"matching_colmap": cfg.colmap.matching}}
     align_info: dict[str, Any] = {}
 
-    def align(run: SfmRun | None, ref: dict[str, np.ndarray], key: str) -> SfmRun | None:
+    def align(run: SfmRun | None, ref: dict[str, np.ndarray], key: str,
+              planar_ratio: float = 0.0) -> SfmRun | None:
         if run is None or len(run.registered) < 2:
             if run is not None:
                 notes.append(f"{run.name}: fewer than 2 registered images, no {key} alignment")
             return None
-        s = align_sim3(run.wTc, ref, cfg.align_max_error_ratio, cfg.seed)
+        s = align_sim3(run.wTc, ref, cfg.align_max_error_ratio, cfg.seed, planar_ratio)
         if s is None:
             notes.append(f"{run.name}: Sim(3) alignment for {key} failed")
             return None
@@ -131,8 +132,11 @@ def evaluate(ds: Dataset, ours: SfmRun | None, colmap: SfmRun | None, cfg: Compa
         return s.apply(run)
 
     # COLMAP into our frame (the dataset's world frame): onto ours if we have it, else the priors.
+    # Against the truth: GTSfM's protocol (a Sim(3) on the camera centres). Between two
+    # estimates of a coplanar survey the centres leave the tilt free (they differ by
+    # decimetres); there the camera orientations join the fit (align_planar_ratio).
     colmap_in_ours = align(colmap, ours.wTc if ours and len(ours.registered) >= 2 else priors,
-                           "colmap_to_ours")
+                           "colmap_to_ours", cfg.align_planar_ratio)
     for name, run in (("ours", ours), ("colmap", colmap)):
         if run is None:
             continue
@@ -196,7 +200,9 @@ def evaluate(ds: Dataset, ours: SfmRun | None, colmap: SfmRun | None, cfg: Compa
         clouds = [c for c in sources.values() if c is not None and len(c)]
         if clouds:
             allp = np.concatenate(clouds)
-            base = grid_dem(allp, res)
+            # the grid spans the bulk of the points (a stray far point must not blow it up)
+            lo, hi = np.percentile(allp[:, :2], [0.5, 99.5], axis=0)
+            base = grid_dem(allp[np.all((allp[:, :2] >= lo) & (allp[:, :2] <= hi), axis=1)], res)
             for k, c in sources.items():
                 if c is not None and len(c):
                     dems[k] = grid_dem(c, res, base.x0, base.y0, base.shape)
@@ -315,14 +321,28 @@ def write_refined_dataset(ds: Dataset, ours: SfmRun, root: Path) -> Path:
     return root
 
 
+def best_layer(layers: list[Dem], min_area_share: float = 0.5) -> Dem | None:
+    """The finest map layer (layers coarsest → finest) whose observed area is at least
+    ``min_area_share`` of the best-covered layer's: a layer finer than the ground sample
+    distance gets few points (the map files a point by its footprint)."""
+    if not layers:
+        return None
+    area = [float(np.count_nonzero(np.isfinite(d.height) & (d.observed if d.observed is not None
+                                                            else True))) * d.resolution ** 2
+            for d in layers]
+    ok = [k for k, a in enumerate(area) if a >= min_area_share * max(area)]
+    return layers[max(ok)] if ok else layers[-1]
+
+
 def _load_run_dem(run_dir: str | Path) -> Dem | None:
-    """The finest ``dem_layer{k}.npz`` of a reconstruct run folder."""
+    """The best-covered fine layer (:func:`best_layer`) of a reconstruct run folder's
+    ``dem_layer{k}.npz``."""
     files = sorted(Path(run_dir).glob("dem_layer*.npz"),
                    key=lambda p: int(p.stem.replace("dem_layer", "") or 0))
     if not files:
         log.warning("no dem_layer*.npz in %s", run_dir)
         return None
-    return Dem.load_npz(files[-1])
+    return best_layer([Dem.load_npz(f) for f in files])
 
 
 def headline(rep: dict[str, Any]) -> list[str]:

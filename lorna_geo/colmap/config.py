@@ -36,7 +36,9 @@ class OursConfig:
     (:func:`lorna_geo.sfm.ba.bundle_adjust`).
 
     prior_sigma_rot_deg / prior_sigma_pos_m: used when the dataset has no
-    ``priors_sigma.csv``. min_inliers: verified matches a pair needs. min_points_registered:
+    ``priors_sigma.csv``. min_inliers: verified matches a pair needs (15, COLMAP's
+    min_num_matches; 30 dropped the tree-covered pairs of brighton_beach and left two
+    images prior-dominated, 1.8° from COLMAP). min_points_registered:
     valid BA points an image needs to count as registered (otherwise it only keeps its prior).
     detect_scale: SIFT runs on the image scaled by this (OpenCV's SIFT upsamples ×2 first;
     0.75 costs ~half with the same accuracy on fountain-P11 at 1024 px), but never below
@@ -45,6 +47,9 @@ class OursConfig:
     (off: it did not help consistently). first_pass_*/last_pass_tol: LM stopping of the
     outlier-exposing pass and of the final pass. detector "orb" exists for experiments
     (0.2° on fountain vs 0.03° for SIFT).
+    min_triangulation_angle_deg: points whose rays meet at a smaller angle are dropped after
+    the BA (COLMAP's filter_min_tri_angle), and those deeper than ``max_depth_ratio`` × the
+    median depth or shallower than its inverse (0 = no depth test).
     fix_prior_yaw: on nadir sets, correct prior yaws that the essential matrices contradict
     by ≥ ``yaw_fix_min_deg`` (a flipped DJI gimbal yaw) before the BA; listed in the notes.
     """
@@ -60,7 +65,7 @@ class OursConfig:
     flann_trees: int = 1
     flann_checks: int = 32
     ransac_px: float = 1.0
-    min_inliers: int = 30
+    min_inliers: int = 15
     exhaustive_max_images: int = 0
     sequential_overlap: int = 2
     spatial_neighbors: int = 4
@@ -68,6 +73,8 @@ class OursConfig:
     prior_sigma_pos_m: float = 0.5
     min_points_registered: int = 20
     outlier_px: float = 3.0
+    min_triangulation_angle_deg: float = 1.5
+    max_depth_ratio: float = 3.0
     refine_passes: int = 2
     first_pass_tol: float = 1e-3
     first_pass_iterations: int = 10
@@ -79,13 +86,17 @@ class OursConfig:
 @dataclass(frozen=True)
 class CompareConfig:
     """The comparison. align_max_error_ratio: RANSAC inlier threshold of the Sim(3) fit on
-    camera centres, as a share of the reference's camera spread. dem_resolution_m: grid of
+    camera centres, as a share of the reference's camera spread. align_planar_ratio: when
+    COLMAP is aligned onto ours and the centres are coplanar to this share (smallest/largest
+    singular value), the camera orientations join the fit (0 = centres only; the alignments
+    to ground truth always use the centres, GTSfM's protocol). dem_resolution_m: grid of
     the DEM differences. auc_thresholds_deg: pose AUC thresholds (GTSfM's)."""
 
     seed: int = 0
     colmap: PycolmapConfig = field(default_factory=PycolmapConfig)
     ours: OursConfig = field(default_factory=OursConfig)
     align_max_error_ratio: float = 0.1
+    align_planar_ratio: float = 0.02
     dem_resolution_m: float = 0.5
     auc_thresholds_deg: tuple[float, ...] = (1.0, 2.5, 5.0, 10.0, 20.0)
     max_cloud_points: int = 200_000

@@ -216,3 +216,32 @@ def depth_scale_check(diff: NDArray, a: Dem, camera_z: float, bias_m: float) -> 
     depth = float(camera_z - np.median(np.asarray(a.height)[ok]))
     return {"camera_z_m": float(camera_z), "median_depth_m": depth,
             "reference_over_ours_depth": float((depth + bias_m) / depth) if depth > 0 else None}
+
+
+def site_reference_stats(sites: list[dict[str, object]], ref_xyz: F64, radius_m: float,
+                         min_points: int = 10) -> list[dict[str, object]]:
+    """An independent look at landing sites: the points of a reference cloud (N, 3) (same
+    frame) within ``radius_m`` of each site's (x, y) — their count, the slope (deg) of a
+    least-squares plane through them, the largest |residual| from it (m, a roughness) and
+    the p5–p95 height spread (m). Sites with fewer than ``min_points`` get only the count."""
+    from scipy.spatial import cKDTree
+
+    ref_xyz = np.asarray(ref_xyz, float)
+    tree = cKDTree(ref_xyz[:, :2])
+    out = []
+    for k, st in enumerate(sites):
+        x, y = (float(v) for v in st["position"][:2])  # type: ignore[index]
+        idx = tree.query_ball_point([x, y], radius_m)
+        d: dict[str, object] = {"rank": k + 1, "position": [x, y], "points": len(idx)}
+        if len(idx) >= min_points:
+            P = ref_xyz[idx]
+            A = np.column_stack([P[:, 0] - x, P[:, 1] - y, np.ones(len(P))])
+            c, *_ = np.linalg.lstsq(A, P[:, 2], rcond=None)
+            r = P[:, 2] - A @ c
+            d.update({"slope_deg": float(np.degrees(np.arctan(np.hypot(c[0], c[1])))),
+                      "roughness_m": float(np.abs(r).max()),
+                      "roughness_p95_m": float(np.percentile(np.abs(r), 95)),
+                      "height_spread_p5_p95_m": float(np.subtract(*np.percentile(P[:, 2], [95, 5]))),
+                      "reference_height_m": float(c[2])})
+        out.append(d)
+    return out

@@ -46,6 +46,7 @@ class SfmRun:
     stages: dict[str, float] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     prior_wTc: list[F64] | None = None
+    yaw_check: dict[str, object] = field(default_factory=dict)  # gauge of the prior-yaw check
 
     @property
     def registered(self) -> list[str]:

@@ -79,14 +79,14 @@ def _features(ds: Dataset, cfg: OursConfig) -> tuple[list[F64], list[NDArray[np.
     return [o[0] for o in out], [o[1] for o in out]
 
 
-_NONE = (np.zeros((0, 2), np.int64), None)
+_NONE = (np.zeros((0, 2), np.int64), None, None)
 
 
-def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64,
-                cfg: OursConfig, seed: int = 0) -> tuple[NDArray[np.int64], F64 | None]:
+def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64, cfg: OursConfig,
+                seed: int = 0) -> tuple[NDArray[np.int64], F64 | None, F64 | None]:
     """Verified matches (Q, 2) of keypoint indices (FLANN k-d tree or brute force, ratio test, essential
-    matrix RANSAC) and the relative rotation c2_R_c1 of the essential matrix (None when it
-    was not recovered)."""
+    matrix RANSAC), the relative rotation c2_R_c1 and unit translation t (x_c2 = R·x_c1 + t)
+    of the essential matrix (None when they were not recovered)."""
     if len(d1) < 8 or len(d2) < 8:
         return _NONE
     # OpenCV's RNG (FLANN's random k-d tree, RANSAC) is per thread: seed it here so runs
@@ -109,34 +109,47 @@ def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64,
     _, first = np.unique(m[:, 1], return_index=True)
     m = m[np.sort(first)]
     p1, p2 = k1[m[:, 0]], k2[m[:, 1]]
-    R = None
+    R = t = None
     try:
         E, mask = cv2.findEssentialMat(p1, p2, K, method=cv2.RANSAC, prob=0.999,
                                        threshold=cfg.ransac_px)
         if E is not None and E.shape == (3, 3) and mask is not None:
-            _, R, _, _ = cv2.recoverPose(E, p1, p2, K, mask=mask.copy())
+            _, R, t, _ = cv2.recoverPose(E, p1, p2, K, mask=mask.copy())
+            t = t.ravel()
     except cv2.error:
         # OpenCV's 5-point solver asserts on some degenerate samples; fall back to F.
         E, mask = cv2.findFundamentalMat(p1, p2, cv2.FM_RANSAC, cfg.ransac_px, 0.999)
     if E is None or mask is None:
         return _NONE
     m = m[mask.ravel().astype(bool)]
-    return (m, R) if len(m) >= cfg.min_inliers else _NONE
+    return (m, R, t) if len(m) >= cfg.min_inliers else _NONE
 
 
-def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple[F64, int]],
-                    max_tilt_deg: float = 10.0) -> F64:
+def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple],
+                    max_tilt_deg: float = 10.0, min_gauge_baseline_m: float = 5.0,
+                    info: dict | None = None) -> F64:
     """Yaw corrections ψ (N,) rad about world +z such that Rz(ψ_i)·R_i agrees with the
     image geometry: each verified pair gives ψ_i − ψ_j from its essential-matrix rotation
     c_j R c_i vs the priors' (pairs whose discrepancy is not about the vertical, by more
     than ``max_tilt_deg``, are ignored); propagated along the maximum-inlier spanning
-    tree, then each image re-voted by its neighbours (outlier pairs outvoted); gauge by
-    the circular mean (so the majority of the priors' yaws is kept). Meant for nadir sets,
-    where a flipped gimbal yaw is the gross prior error that breaks a BA."""
+    tree, then each image re-voted by its neighbours (outlier pairs outvoted).
+
+    Gauge (the one yaw the relative rotations leave free): when the pairs carry the
+    essential matrix's unit translation t (``rel[(i, j)] = (R, inliers, t)``), from the
+    GPS — each pair with a horizontal prior baseline ≥ ``min_gauge_baseline_m`` compares the
+    direction of camera j seen from camera i (−Rᵀt, turned into the world by the corrected
+    rotation of i) with the direction between the two prior positions, and the circular
+    median of those offsets is taken: the absolute yaw then comes from the GPS track and
+    the images, not from the compass. Otherwise (or with fewer than 2 such pairs) the
+    circular mean of the corrections (the majority of the priors' yaws is kept).
+    ``info`` (optional) receives the gauge used, its pairs and their spread (deg).
+    Meant for nadir sets, where a flipped gimbal yaw is the gross prior error that breaks
+    a BA."""
     n = len(wTc)
     psi = np.full(n, np.nan)
     delta: dict[tuple[int, int], float] = {}
-    for (i, j), (R_meas, _) in list(rel.items()):
+    for (i, j), v in list(rel.items()):
+        R_meas = v[0]
         Ri, Rj = wTc[i][:3, :3], wTc[j][:3, :3]
         D = R_meas @ (Rj.T @ Ri).T  # camera-j frame discrepancy
         w = cv2.Rodrigues(D)[0].ravel()
@@ -183,8 +196,32 @@ def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple[F64, int]],
             near = np.abs(np.angle(z / np.exp(1j * best))) < np.radians(15.0)
             psi[i] = float(np.angle(z[near].mean())) if near.any() else float(np.angle(ref))
     ok = np.isfinite(psi)
+    info = {} if info is None else info
+    info["unchecked"] = [int(k) for k in np.flatnonzero(~ok)]  # no verified pair: left as is
     if ok.any():
-        gauge = np.arctan2(np.sin(psi[ok]).mean(), np.cos(psi[ok]).mean())
+        gauge = float(np.arctan2(np.sin(psi[ok]).mean(), np.cos(psi[ok]).mean()))
+        info.update({"gauge": "priors (circular mean)", "gauge_pairs": 0})
+        off = []
+        for (i, j), v in rel.items():
+            if len(v) < 3 or v[2] is None or not (ok[i] and ok[j]):
+                continue
+            b = wTc[j][:3, 3] - wTc[i][:3, 3]
+            if np.hypot(b[0], b[1]) < min_gauge_baseline_m:
+                continue
+            c, s_ = np.cos(psi[i]), np.sin(psi[i])
+            Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            d = Rz @ wTc[i][:3, :3] @ (-np.asarray(v[0]).T @ np.asarray(v[2], float))
+            if np.hypot(d[0], d[1]) < 0.5 * np.linalg.norm(d):
+                continue  # mostly along the optical axis: no horizontal direction
+            off.append(np.arctan2(b[1], b[0]) - np.arctan2(d[1], d[0]))
+        if len(off) >= 2:
+            z = np.exp(1j * np.array(off))
+            # circular median: the offset closest (in summed angle) to all others
+            med = float(np.angle(z[np.argmin([np.abs(np.angle(z / zk)).sum() for zk in z])]))
+            gauge = -med
+            spread = np.degrees(np.abs(np.angle(z * np.exp(-1j * med))))
+            info.update({"gauge": "GPS baselines vs image baselines", "gauge_pairs": len(off),
+                         "gauge_spread_median_deg": float(np.median(spread))})
         psi[ok] = np.angle(np.exp(1j * (psi[ok] - gauge)))
     return np.where(ok, psi, 0.0)
 
@@ -260,6 +297,88 @@ def refine_tracks_lk(images: list[NDArray[np.uint8]], tracks: Tracks, window_px:
     return Tracks(tracks.frame_idx, tracks.track_idx, uv), moved
 
 
+def match_images(ds: Dataset, cfg: OursConfig, stages: dict[str, float] | None = None,
+                 progress: ProgressFn = null_progress
+                 ) -> tuple[list[F64], dict[tuple[int, int], NDArray[np.int64]],
+                            dict[tuple[int, int], tuple[F64, int, F64]]]:
+    """Features of every image and verified matches of the pairs the priors suggest
+    (:func:`select_pairs`). Returns keypoints (N_i, 2) px per image, matches
+    {(i, j): (Q, 2) keypoint indices} and the essential-matrix geometry
+    {(i, j): (c_j R c_i, inliers, unit t)} of the pairs where it was recovered.
+    ``stages`` (optional) receives the seconds of "features" and "matching"."""
+    stages = {} if stages is None else stages
+    n = len(ds.frames)
+    ts = time.perf_counter()
+    kps, descs = _features(ds, cfg)
+    stages["features"] = time.perf_counter() - ts
+    ts = time.perf_counter()
+    pairs = select_pairs(np.array([f.wTc[:3, 3] for f in ds.frames]), cfg)
+    progress(1, 4, f"ours: matching {len(pairs)} pairs")
+    K = ds.camera.K
+    kps_u = [ds.camera.undistort_pixels(k) if ds.camera.has_distortion and len(k) else k for k in kps]
+    with ThreadPoolExecutor(_workers()) as ex:
+        found = list(ex.map(lambda p: _match_pair(descs[p[0]], descs[p[1]], kps_u[p[0]],
+                                                  kps_u[p[1]], K, cfg,
+                                                  cfg.seed * 1_000_003 + p[0] * n + p[1]),
+                            pairs))
+    matches = {p: m for p, (m, _, _) in zip(pairs, found, strict=True) if len(m)}
+    rel = {p: (R, len(m), t) for p, (m, R, t) in zip(pairs, found, strict=True)
+           if len(m) and R is not None}
+    stages["matching"] = time.perf_counter() - ts
+    log.info("matching: %d pairs verified of %d", len(matches), len(pairs))
+    return kps, matches, rel
+
+
+def check_prior_yaws(ds: Dataset, cfg: OursConfig | None = None,
+                     progress: ProgressFn = null_progress) -> tuple[F64, dict]:
+    """Yaw corrections (N,) rad of ``ds``'s priors from the image geometry
+    (:func:`match_images` → :func:`yaw_corrections`, GPS-baseline gauge) and the gauge
+    info. Zeros when the set is not nadir or nothing matched."""
+    cfg = cfg or OursConfig()
+    wTc = [f.wTc for f in ds.frames]
+    info: dict = {}
+    if not all(-T[2, 2] >= 0.8 for T in wTc):
+        return np.zeros(len(wTc)), {"gauge": "not a nadir set: not checked"}
+    _, _, rel = match_images(ds, cfg, progress=progress)
+    if not rel:
+        return np.zeros(len(wTc)), {"gauge": "no verified pair: not checked"}
+    return yaw_corrections(wTc, rel, info=info), info
+
+
+def well_triangulated(wTc: list[F64], points: F64, tracks: Tracks, min_angle_deg: float,
+                      max_depth_ratio: float = 0.0) -> NDArray[np.bool_]:
+    """Points (J,) in front of every camera that sees them and whose rays meet at
+    ``min_angle_deg`` or more (the largest angle between a ray and the track's first
+    ray; COLMAP filters at 1.5°): a two-view point with a tiny parallax is placed
+    anywhere along its ray, e.g. kilometres away, and would wreck a DEM grid. With
+    ``max_depth_ratio`` > 0 also within that factor of the median depth (an
+    epipolar-consistent false match lands far off the scene)."""
+    J = len(points)
+    if not len(tracks) or not J:
+        return np.ones(J, bool)
+    C = np.array([T[:3, 3] for T in wTc])
+    Rz = np.array([T[:3, 2] for T in wTc])  # optical axes (world)
+    ray = points[tracks.track_idx] - C[tracks.frame_idx]
+    depth = np.einsum("ij,ij->i", ray, Rz[tracks.frame_idx])
+    in_front = depth > 0
+    if in_front.any() and max_depth_ratio > 0:
+        med = float(np.median(depth[in_front]))
+        in_front &= (depth <= max_depth_ratio * med) & (depth >= med / max_depth_ratio)
+    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+    order = np.argsort(tracks.track_idx, kind="stable")
+    t_sorted = tracks.track_idx[order]
+    first = np.r_[True, t_sorted[1:] != t_sorted[:-1]]
+    first_row = order[np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))]
+    ref = np.empty_like(ray)
+    ref[order] = ray[first_row]
+    cosang = np.clip(np.einsum("ij,ij->i", ray, ref), -1.0, 1.0)
+    min_cos = np.full(J, 1.0)
+    np.minimum.at(min_cos, tracks.track_idx, cosang)
+    front = np.ones(J, bool)
+    np.logical_and.at(front, tracks.track_idx, in_front)
+    return front & (min_cos <= np.cos(np.radians(min_angle_deg)))
+
+
 def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None = None,
              progress: ProgressFn = null_progress) -> SfmRun:
     """Priors + features + GTSAM BA on ``ds``. Returns an :class:`SfmRun` named "ours" in
@@ -268,40 +387,22 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
     t0 = time.perf_counter()
     names = [f.image for f in ds.frames]
     run = SfmRun("ours", ds.camera, names, {})
-    K = ds.camera.K
     n = len(names)
     progress(0, 4, "ours: features")
-    ts = time.perf_counter()
-    kps, descs = _features(ds, cfg)
-    run.stages["features"] = time.perf_counter() - ts
-
-    ts = time.perf_counter()
-    centres = np.array([f.wTc[:3, 3] for f in ds.frames])
-    pairs = select_pairs(centres, cfg)
-    progress(1, 4, f"ours: matching {len(pairs)} pairs")
-    kps_u = [ds.camera.undistort_pixels(k) if ds.camera.has_distortion and len(k) else k for k in kps]
-    with ThreadPoolExecutor(_workers()) as ex:
-        found = list(ex.map(lambda p: _match_pair(descs[p[0]], descs[p[1]], kps_u[p[0]],
-                                                  kps_u[p[1]], K, cfg,
-                                                  cfg.seed * 1_000_003 + p[0] * n + p[1]),
-                            pairs))
-    matches = {p: m for p, (m, _) in zip(pairs, found, strict=True) if len(m)}
-    rel = {p: (R, len(m)) for p, (m, R) in zip(pairs, found, strict=True)
-           if len(m) and R is not None}
+    kps, matches, rel = match_images(ds, cfg, run.stages, progress)
     tracks = build_tracks(kps, matches)
-    run.stages["matching"] = time.perf_counter() - ts
     if cfg.refine_lk and len(tracks):
         ts = time.perf_counter()
         grey = [ds.load_image(i, grayscale=True) for i in range(n)]
         tracks, moved = refine_tracks_lk(grey, tracks, cfg.lk_window_px)
         run.stages["refine_lk"] = time.perf_counter() - ts
         log.info("ours: LK refined %d of %d observations", moved, len(tracks))
-    log.info("ours: %d pairs verified of %d, %d tracks, %d observations", len(matches),
-             len(pairs), tracks.n_tracks, len(tracks))
+    log.info("ours: %d pairs verified, %d tracks, %d observations", len(matches),
+             tracks.n_tracks, len(tracks))
 
     prior_wTc = [f.wTc.copy() for f in ds.frames]
     if cfg.fix_prior_yaw and all(-T[2, 2] >= 0.8 for T in prior_wTc) and rel:
-        psi = yaw_corrections(prior_wTc, rel)
+        psi = yaw_corrections(prior_wTc, rel, info=run.yaw_check)
         for k, a in enumerate(psi):
             if abs(np.degrees(a)) >= cfg.yaw_fix_min_deg:
                 c, s_ = np.cos(a), np.sin(a)
@@ -351,7 +452,9 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
         run.wTc = {}
         run.seconds = time.perf_counter() - t0
         return run
-    valid = res.point_valid
+    valid = res.point_valid & well_triangulated(res.wTc, res.points, cur,
+                                                cfg.min_triangulation_angle_deg,
+                                                cfg.max_depth_ratio)
     keep_obs = valid[cur.track_idx]
     jmap = -np.ones(len(valid), np.int64)
     jmap[valid] = np.arange(int(valid.sum()))

@@ -165,7 +165,7 @@ class PhotoSetPath:
     def finish(self, ds: Dataset, run: Path, layers: list[Dem], det: Detection,
                report: dict[str, Any], progress: ProgressFn = null_progress) -> str:
         """References, plots, ``debug.png`` over the mosaic; returns report.md's extra part."""
-        from lorna_geo.colmap.compare import evaluate, load_reference_cloud
+        from lorna_geo.colmap.compare import best_layer, evaluate, load_reference_cloud
         from lorna_geo.colmap.model import read_colmap_model, write_colmap_model
         from lorna_geo.colmap.pipeline import run_pycolmap
         from lorna_geo.colmap.report import make_plots, markdown
@@ -190,16 +190,23 @@ class PhotoSetPath:
             else:
                 notes.append(f"reference cloud {ref['cloud']} (recorded by import-photos) is "
                              "absent; no DEM comparison")
-        dense_dem = layers[-1] if layers else None
+        dense_dem = best_layer(layers)
         comp = evaluate(ds, self.ours, colmap, cfg, ref_cloud, dense_dem, notes, rng)
         sub = comp.report
         if ref.get("cloud"):
             sub.setdefault("reference_cloud", {})["path"] = str(ref["cloud"])
         if self.ours is not None and self.ours.wTc:
             write_colmap_model(self.ours, run / "ours_model")
+        if colmap is not None and colmap.registered:
+            write_colmap_model(colmap, run / "colmap_model")
         if comp.colmap_in_ours is not None:
             write_colmap_model(comp.colmap_in_ours, run / "colmap_model_aligned")
-        plots = make_plots(comp, run, run)
+        radius = 1.0
+        if isinstance(report.get("lander"), dict):
+            from lorna_geo.core.lander import Lander
+
+            radius = Lander(**report["lander"]).envelope_radius_m
+        plots = make_plots(comp, run, run, footprint_radius_m=radius)
         # debug.png: lsd's detection panels above the sites on the image mosaic
         if "ours_debug" in plots:
             (run / plots.pop("ours_debug")).unlink(missing_ok=True)
@@ -211,8 +218,31 @@ class PhotoSetPath:
         md = markdown(comp, plots)
         # one level below reconstruct's own headings
         md = "\n".join(("#" + ln) if ln.startswith("#") else ln for ln in md.splitlines())
-        return "\n" + md.replace("## COLMAP comparison", "## Photo set: references",
-                                 1) + "\n"
+        md = md.replace("## COLMAP comparison", "## Photo set: references", 1)
+        return "\n" + self._sfm_markdown(ds, report) + "\n" + md + "\n"
+
+    def _sfm_markdown(self, ds: Dataset, report: dict[str, Any]) -> str:
+        p = report.get("photos", {})
+        L = ["## Photo-set path", "", f"- {self.reason}",
+             f"- our SfM (SIFT, prior pairs, GTSAM BA with the priors): {p.get('registered')}"
+             f"/{len(ds.frames)} registered, {p.get('points')} points, median reprojection "
+             f"error {p.get('reprojection_error_median_px') or float('nan'):.3f} px, "
+             f"{p.get('seconds', float('nan')):.1f} s",
+             f"- dense pairs: {len((p.get('dense') or {}).get('pairs', []))} used, "
+             f"{len((p.get('dense') or {}).get('skipped_pairs', []))} skipped; "
+             f"{p.get('clouds')} clouds, {p.get('dense_points')} points"]
+        if p.get("no_cloud_reason"):
+            L.append(f"- no cloud: {p['no_cloud_reason']}")
+        imp = ds.root / IMPORT_MARKER
+        if imp.is_file():
+            yc = (json.loads(imp.read_text()).get("yaw_check") or {})
+            fixed = yc.get("corrected_deg") or {}
+            if yc.get("gauge"):
+                L.append(f"- import-photos yaw check ({yc['gauge']}, "
+                         f"{yc.get('gauge_pairs', 0)} pairs): "
+                         + (", ".join(f"{k} {v:+.1f}°" for k, v in fixed.items()) + " corrected"
+                            if fixed else "no EXIF/XMP yaw contradicted"))
+        return "\n".join(L) + "\n"
 
 
 def _stack_debug(debug: Path, mosaic_png: Path) -> None:

@@ -212,9 +212,11 @@ def mosaic_image(ds: Dataset, poses: dict[str, F64], dem: Dem, resolution: float
     return out, (x0, x0 + W * res, y0, y0 + H * res)
 
 
-def plot_sites_on_mosaic(comp: Comparison, run_dir: Path, path: Path) -> dict[str, Any] | None:
-    """Landing sites of a reconstruct run (sites.json) over the mosaic; returns the sites
-    drawn (position, size) or None."""
+def plot_sites_on_mosaic(comp: Comparison, run_dir: Path, path: Path,
+                         footprint_radius_m: float = 1.0) -> dict[str, Any] | None:
+    """Landing sites of a reconstruct run (sites.json) over the mosaic, each drawn as the
+    lander's footprint (``footprint_radius_m``); returns the sites drawn (position, size =
+    the safe margin around the footprint) or None."""
     sites_path = run_dir / "sites.json"
     if not sites_path.is_file():
         return None
@@ -228,7 +230,7 @@ def plot_sites_on_mosaic(comp: Comparison, run_dir: Path, path: Path) -> dict[st
     ax.imshow(img, origin="lower", extent=ext)
     for k, s in enumerate(sites):
         x, y = s["position"][0], s["position"][1]
-        r = 0.5 * float(s.get("size_m", 1.0))
+        r = footprint_radius_m
         ax.add_patch(plt.Circle((x, y), r, fill=False, color="yellow" if k else "red", lw=2))
         ax.text(x + r, y + r, str(k + 1), color="yellow", fontsize=9)
     if comp.ours is not None:
@@ -239,16 +241,19 @@ def plot_sites_on_mosaic(comp: Comparison, run_dir: Path, path: Path) -> dict[st
     ax.set_ylim(ext[2], ext[3])
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
-    ax.set_title(f"landing sites ({len(sites)}, best = red, numbered by rank) on the image mosaic")
+    ax.set_title(f"landing sites ({len(sites)}, best = red, numbered by rank; circles = the "
+                 f"{2 * footprint_radius_m:g} m footprint) on the image mosaic", fontsize=10)
     _save(fig, path)
     return {"n_sites": len(sites), "sites": [{"rank": k + 1, "position": s["position"],
                                                "size_m": s.get("size_m")} for k, s in enumerate(sites)]}
 
 
 def plot_site_closeups(comp: Comparison, sites: list[dict[str, Any]], path: Path,
-                       half_m: float = 6.0, n_max: int = 10) -> bool:
+                       half_m: float = 6.0, n_max: int = 10,
+                       footprint_radius_m: float = 1.0) -> bool:
     """Close-ups (±``half_m``) of the mosaic at 3 cm around each site, for checking what
-    the sites fell on (lawn, road, rocks, trees, water)."""
+    the sites fell on (lawn, road, rocks, trees, water): solid circle = the lander's
+    footprint, dashed = footprint + the site's safe margin (``size_m``)."""
     from lorna_geo.core.dem import Dem
 
     sites = sites[:n_max]
@@ -267,15 +272,20 @@ def plot_site_closeups(comp: Comparison, sites: list[dict[str, Any]], path: Path
         img, ext = mosaic(comp, d, resolution=0.03)
         ax.axis("on")
         ax.imshow(img, origin="lower", extent=ext)
-        r = 0.5 * float(st.get("size_m", 1.0))
+        r = footprint_radius_m
+        margin = float(st.get("size_m", 0.0))
         ax.add_patch(plt.Circle((x, y), r, fill=False, color="red", lw=2))
-        ax.set_title(f"site {k + 1} ({x:.1f}, {y:.1f}) {2 * r:.1f} m", fontsize=9)
+        ax.add_patch(plt.Circle((x, y), r + margin, fill=False, color="yellow", lw=1, ls="--"))
+        ax.set_title(f"site {k + 1} ({x:.1f}, {y:.1f}) margin {margin:.1f} m", fontsize=9)
     _save(fig, path)
     return True
 
 
-def make_plots(comp: Comparison, out: Path, ours_run: str | Path | None = None) -> dict[str, str]:
-    """All plots into ``out``; returns {what: file name}."""
+def make_plots(comp: Comparison, out: Path, ours_run: str | Path | None = None,
+               footprint_radius_m: float = 1.0) -> dict[str, str]:
+    """All plots into ``out``; returns {what: file name}. With a reference cloud the sites
+    also get :func:`~lorna_geo.colmap.metrics.site_reference_stats` in the report
+    (``sites_reference_check``)."""
     plots: dict[str, str] = {}
     if comp.ours is not None or comp.colmap is not None:
         plot_cameras(comp, out / "cameras_topdown.png")
@@ -291,13 +301,19 @@ def make_plots(comp: Comparison, out: Path, ours_run: str | Path | None = None) 
         if (rd / "debug.png").is_file():
             shutil.copyfile(rd / "debug.png", out / "ours_debug.png")
             plots["ours_debug"] = "ours_debug.png"
-        drawn = plot_sites_on_mosaic(comp, rd, out / "sites_on_mosaic.png")
+        drawn = plot_sites_on_mosaic(comp, rd, out / "sites_on_mosaic.png", footprint_radius_m)
         if drawn is not None:
             plots["sites_on_mosaic"] = "sites_on_mosaic.png"
             comp.report["sites_drawn"] = drawn
             sites = json.loads((rd / "sites.json").read_text()).get("sites", [])
-            if plot_site_closeups(comp, sites, out / "sites_closeups.png"):
+            if plot_site_closeups(comp, sites, out / "sites_closeups.png",
+                                  footprint_radius_m=footprint_radius_m):
                 plots["sites_closeups"] = "sites_closeups.png"
+            if comp.reference_cloud is not None and sites:
+                from lorna_geo.colmap.metrics import site_reference_stats
+
+                comp.report["sites_reference_check"] = site_reference_stats(
+                    sites, comp.reference_cloud, footprint_radius_m)
     return plots
 
 
@@ -412,6 +428,17 @@ def markdown(comp: Comparison, plots: dict[str, str]) -> str:
                   "heights fixed by the barometric priors our ground sits at −(s − 1)·depth from "
                   "a reconstruction whose focal length differs by s: the bias measures the focal "
                   "length ratio between the two, not a datum offset."]
+    if rep.get("sites_reference_check"):
+        L += ["", "## Landing sites in the reference cloud", "",
+              "The reference points within each site's footprint (an independent "
+              "reconstruction): plane slope, largest |residual| (roughness), p5–p95 spread.", "",
+              "| site | x, y (m) | points | slope deg | roughness m (max / p95) | spread m |",
+              "|---|---|---|---|---|---|"]
+        for d in rep["sites_reference_check"]:
+            L.append(f"| {d['rank']} | {d['position'][0]:.1f}, {d['position'][1]:.1f} | "
+                     f"{d['points']} | {_f(d.get('slope_deg'), 3)} | "
+                     f"{_f(d.get('roughness_m'), 3)} / {_f(d.get('roughness_p95_m'), 3)} | "
+                     f"{_f(d.get('height_spread_p5_p95_m'), 3)} |")
     L += ["", "## Plots", ""]
     for k, f in plots.items():
         L.append(f"![{k}]({f})")

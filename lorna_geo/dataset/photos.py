@@ -24,6 +24,22 @@ Covariances (honest defaults, configurable in :class:`ImportConfig`)
     as the BA's pose priors are (rotation σ in rad about camera x, y, z; position σ in m
     along camera x, y, z; diagonal of the rotated covariance).
 
+Yaw check (``ImportConfig.check_yaw``, on by default)
+    The gimbal yaw is the one prior that can be grossly wrong: brighton_beach's return leg
+    (DJI_0024–0029) has ``GimbalYawDegree`` (and ``FlightYawDegree``) ≈ −135° while its
+    images have the orientation of the outbound leg (+45°), as the essential matrices
+    between the legs and the direction of travel seen in the images both say — 180° off, 60
+    of its 3° σ, which no robust BA recovers from. So after writing the images the importer
+    matches the nadir photos (SIFT, the pairs the priors suggest, essential-matrix RANSAC:
+    :func:`lorna_geo.colmap.ours.check_prior_yaws`), solves the yaw of every image from
+    the relative rotations (maximum-inlier spanning tree, neighbour re-vote), and fixes
+    the free yaw gauge with the GPS track (the direction between two GPS positions against
+    the same baseline seen in the images), so the absolute yaw comes from GPS + images,
+    not from the compass. Priors contradicted by ≥ ``yaw_fix_min_deg`` (20°, far outside
+    the σ) are turned by the measured amount in ``frames.csv``; the EXIF values stay in
+    the report's ``metadata``, the check (gauge, per-image residuals, corrections) in its
+    ``yaw_check``. Smaller disagreements are left to the BA and its priors.
+
 Intrinsics
     EXIF focal length (mm) over the sensor width (mm, from a small table of drone cameras
     or EXIF FocalPlaneXResolution), else the 35-mm-equivalent focal length, or a camera.yaml
@@ -370,6 +386,10 @@ class ImportConfig:
     sigma_yaw_deg: float = 3.0
     default_pitch_deg: float = -90.0  # when the photo has no gimbal data (assume nadir)
     jpeg_quality: int = 95
+    # check the prior yaws against the image geometry (nadir sets; see the module docstring)
+    check_yaw: bool = True
+    yaw_fix_min_deg: float = 20.0
+    yaw_check_features: int = 3000
 
 
 @dataclass
@@ -385,6 +405,8 @@ class ImportReport:
     metadata: dict[str, dict[str, object]] = field(default_factory=dict)
     # references for reconstruct/compare-colmap: {"cloud": LAS/LAZ path, "colmap": bool}
     reference: dict[str, object] = field(default_factory=dict)
+    # prior-yaw check: gauge info and {file: correction deg} of the priors corrected
+    yaw_check: dict[str, object] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
@@ -502,7 +524,8 @@ def import_photos(
     enu = LocalEnu(lat0, lon0, h0)
     rep.origin = {"lat": lat0, "lon": lon0, "h": h0}
 
-    frames, sigmas, images = [], {}, {}
+    frames, images = [], {}
+    sig_world: dict[str, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
     t_first = _timestamp(kept[0])
     used_ts: set[float] = set()
     for k, m in enumerate(kept):
@@ -535,19 +558,64 @@ def import_photos(
             continue
         images[name] = buf.tobytes()
         frames.append(Frame(name, ts, make_pose(R, p)))
-        rot_sig = _camera_sigma(R, np.radians([cfg.sigma_tilt_deg, cfg.sigma_tilt_deg,
-                                               cfg.sigma_yaw_deg]))
-        pos_sig = _camera_sigma(R, [cfg.sigma_gps_horizontal_m, cfg.sigma_gps_horizontal_m, sig_z])
-        sigmas[name] = PriorSigma(rot_sig, pos_sig)
+        sig_world[name] = (np.radians([cfg.sigma_tilt_deg, cfg.sigma_tilt_deg, cfg.sigma_yaw_deg]),
+                           np.array([cfg.sigma_gps_horizontal_m, cfg.sigma_gps_horizontal_m, sig_z]))
         rep.imported.append(m.file)
         rep.metadata[m.file] = {k2: v for k2, v in asdict(m).items() if v not in (None, "")}
     if not frames:
         raise DatasetError(src, "no usable photo after decoding")
     write_dataset(out, camera, frames, images)
+    if cfg.check_yaw and len(frames) >= 2:
+        frames = _check_yaws(out, frames, cfg, rep, progress)
+    # sigmas in the camera frame of the (possibly corrected) prior, as the BA takes them
+    sigmas = {fr.image: PriorSigma(_camera_sigma(fr.wTc[:3, :3], sig_world[fr.image][0]),
+                                   _camera_sigma(fr.wTc[:3, :3], sig_world[fr.image][1]))
+              for fr in frames}
     write_prior_sigmas(out, sigmas)
     atomic_write_json(out / "import_report.json", rep.to_dict())
     log.info("imported %d photos into %s, skipped %d", len(frames), out, len(rep.skipped))
     return rep
+
+
+def _src_name(rep: ImportReport, image: str) -> str:
+    """The source photo name of a dataset image (``DJI_0018.jpg`` ← ``DJI_0018.JPG``)."""
+    stem = Path(image).stem
+    return next(f for f in rep.imported if Path(f).stem == stem)
+
+
+def _check_yaws(out: Path, frames: list[Frame], cfg: ImportConfig, rep: ImportReport,
+                progress: ProgressFn) -> list[Frame]:
+    """Correct prior yaws that the image geometry contradicts by ≥ ``cfg.yaw_fix_min_deg``
+    (:func:`lorna_geo.colmap.ours.check_prior_yaws`), rewrite frames.csv, and record the
+    check in ``rep.yaw_check``."""
+    from lorna_geo.colmap.config import OursConfig
+    from lorna_geo.colmap.ours import check_prior_yaws
+    from lorna_geo.dataset.contract import read_dataset, write_frames_csv
+
+    ds = read_dataset(out, check_images=False)
+    psi, info = check_prior_yaws(ds, OursConfig(max_features=cfg.yaw_check_features),
+                                 progress=lambda *a: None)
+    fixed: dict[str, float] = {}
+    out_frames = []
+    for fr, a in zip(frames, psi, strict=True):
+        T = fr.wTc.copy()
+        if abs(np.degrees(a)) >= cfg.yaw_fix_min_deg:
+            c, s_ = np.cos(a), np.sin(a)
+            T[:3, :3] = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ T[:3, :3]
+            fixed[_src_name(rep, fr.image)] = float(np.degrees(a))
+            log.warning("%s: EXIF/XMP yaw contradicts the image geometry by %+.1f deg; prior "
+                        "corrected", fr.image, np.degrees(a))
+        out_frames.append(Frame(fr.image, fr.timestamp, T))
+    unchecked = set(info.pop("unchecked", []))
+    rep.yaw_check = {**info, "min_correction_deg": cfg.yaw_fix_min_deg,
+                     "residual_deg": {_src_name(rep, f.image): None if k in unchecked
+                                      else float(np.degrees(a))
+                                      for k, (f, a) in enumerate(zip(frames, psi, strict=True))},
+                     "corrected_deg": fixed}
+    if fixed:
+        write_frames_csv(out / "frames.csv", out_frames)
+    progress(len(frames), len(frames), f"yaw check: {len(fixed)} corrected")
+    return out_frames
 
 
 def read_import_origin(root: str | Path) -> LocalEnu | None:

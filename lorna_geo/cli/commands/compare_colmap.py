@@ -19,13 +19,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    default=None, help="COLMAP matching (default auto)")
     p.add_argument("--reference-cloud", default=None,
                    help="LAS/LAZ in UTM (e.g. ODM model.laz) to compare clouds and DEMs against; "
-                        "needs a dataset made by import-photos (ENU origin)")
+                        "needs a dataset made by import-photos (ENU origin); default: the "
+                        "one import-photos recorded")
     p.add_argument("--ours-run", default=None,
                    help="a 'lorna-geo reconstruct' run folder of the same dataset: its DEM, "
                         "debug.png and sites join the report")
-    p.add_argument("--dense-sites", action="store_true",
+    p.add_argument("--dense-sites", action=argparse.BooleanOptionalAction, default=None,
                    help="nadir sets without --ours-run: dense pairs from our refined poses → "
-                        "map → landing sites (ours_dense/), drawn on an image mosaic")
+                        "map → landing sites (ours_dense/), drawn on an image mosaic "
+                        "(default: on for photo sets made by import-photos)")
     p.add_argument("--no-colmap", action="store_true", help="skip pycolmap (ours only)")
     p.add_argument("--seed", type=int, default=None)
 

@@ -30,13 +30,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--colmap-reference", action="store_true",
                    help="reconstruct also runs pycolmap and reports our cameras against "
                         "COLMAP's after Sim(3)")
+    p.add_argument("--no-yaw-check", action="store_true",
+                   help="keep the EXIF/XMP yaws even where the image geometry contradicts them")
     p.add_argument("--sigma-yaw", type=float, default=ImportConfig.sigma_yaw_deg,
                    help="gimbal yaw 1-sigma, deg")
 
 
 def run(args: argparse.Namespace) -> int:
     cfg = dataclasses.replace(ImportConfig(), width=args.width or None, origin=args.origin,
-                              sigma_gps_horizontal_m=args.sigma_gps, sigma_yaw_deg=args.sigma_yaw)
+                              sigma_gps_horizontal_m=args.sigma_gps, sigma_yaw_deg=args.sigma_yaw,
+                              check_yaw=not args.no_yaw_check)
     rep = import_photos(args.src, args.out, cfg, camera_yaml=args.camera,
                         progress=TerminalProgress("importing photos"),
                         reference_cloud=args.reference_cloud,
@@ -46,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
           f"camera {c['width']}x{c['height']} fx {float(c['fx']):.1f} px ({rep.camera_source})")
     print(f"  ENU origin lat {rep.origin['lat']:.7f} lon {rep.origin['lon']:.7f} "
           f"h {rep.origin['h']:.2f} m")
+    for name, deg in (rep.yaw_check.get("corrected_deg") or {}).items():
+        print(f"  {name}: EXIF/XMP yaw contradicted by the image geometry; prior turned {deg:+.1f} deg")
     for name, why in rep.skipped.items():
         print(f"  skipped {name}: {why}")
     return 0
