@@ -46,7 +46,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import scipy.fft as sfft
 from numpy.typing import NDArray
 
 from lorna_geo.core.dem import Dem
@@ -105,203 +104,481 @@ def _kernel(di: NDArray[np.int64], dj: NDArray[np.int64], m: int,
 def _disk_moments(img: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
                   weights: tuple[NDArray[np.floating], ...]) -> list[NDArray[np.float32]]:
     """Correlations Σ_d w(d)·img(c+d) over the offsets, zero outside the grid, one per
-    weight vector: one real FFT of the image, one product and inverse FFT per weight
-    (the grid is zero-padded by the kernel radius, so nothing wraps around). Kernel
-    spectra are cached per grid size and kernel."""
+    weight vector: one real DFT of the image (``cv2.dft``), one spectrum product and
+    inverse DFT per weight (the grid is zero-padded by the kernel radius, so nothing
+    wraps around). Kernel spectra are cached per grid size and kernel."""
     H, W = img.shape
     m = int(max(np.abs(di).max(), np.abs(dj).max()))
-    NH = sfft.next_fast_len(H + 2 * m, real=True)
-    NW = sfft.next_fast_len(W + 2 * m, real=True)
-    F = sfft.rfft2(img, (NH, NW), workers=1)
+    NH = cv2.getOptimalDFTSize(H + m)
+    NW = cv2.getOptimalDFTSize(W + m)
+    P = np.zeros((NH, NW), np.float32)
+    P[:H, :W] = img
+    F = cv2.dft(P, nonzeroRows=H)
     out = []
     for w in weights:
         w32 = np.ascontiguousarray(w, dtype=np.float32)
         K = _kernel_spectrum(NH, NW, di.tobytes(), dj.tobytes(), w32.tobytes())
-        r = sfft.irfft2(F * K, (NH, NW), workers=1)
-        out.append(np.ascontiguousarray(r[:H, :W], dtype=np.float32))
+        r = cv2.idft(cv2.mulSpectrums(F, K, 0), flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
+        out.append(np.ascontiguousarray(r[:H, :W]))
     return out
 
 
 @functools.lru_cache(maxsize=12)
-def _kernel_spectrum(NH: int, NW: int, di_b: bytes, dj_b: bytes, w_b: bytes) -> NDArray[np.complexfloating]:
+def _kernel_spectrum(NH: int, NW: int, di_b: bytes, dj_b: bytes, w_b: bytes) -> NDArray[np.float32]:
     di = np.frombuffer(di_b, dtype=np.int64)
     dj = np.frombuffer(dj_b, dtype=np.int64)
     k = np.zeros((NH, NW), np.float32)
     k[(-di) % NH, (-dj) % NW] = np.frombuffer(w_b, dtype=np.float32)
-    K = sfft.rfft2(k, workers=1)
+    K = cv2.dft(k)
     K.setflags(write=False)
     return K
 
 
-def _partition(di: NDArray[np.int64], dj: NDArray[np.int64], m: int, bmax: int
-               ) -> list[tuple[int, int, int]]:
-    """Greedy exact partition of the disk offsets into squares (oi, oj, b) of sizes
-    bmax, bmax/2, …, 1 (powers of two) wholly inside the disk; the rim ends up in small
-    squares and single cells."""
-    side = 2 * m + 1
-    inside = np.zeros((side, side), bool)
-    inside[di + m, dj + m] = True
-    return list(_partition_cached(inside.tobytes(), side, bmax))
+@dataclass(frozen=True)
+class _Node:
+    """A piece of the envelope disk: its cells' maximum is map ``kernel`` read at c + ``off``
+    (``off`` = (di, dj)); bbox centre (cy, cx) and half extents (ey, ex) in cells."""
+
+    kernel: tuple[int, int] | bytes  # (rows, cols) of a rectangle anchored top-left; or a mask
+    off: tuple[int, int]
+    cy: float
+    cx: float
+    ey: float
+    ex: float
+    kids: tuple[int, ...]
+
+    @property
+    def leaf(self) -> bool:
+        return self.kernel == (1, 1)
 
 
-@functools.lru_cache(maxsize=64)
-def _partition_cached(mask: bytes, side: int, bmax: int) -> tuple[tuple[int, int, int], ...]:
+@functools.lru_cache(maxsize=16)
+def _piece_tree(mask: bytes, side: int) -> tuple[tuple[_Node, ...], tuple[int, ...]]:
+    """(nodes, level-1 node ids) of the disk mask (side × side, centre = offset 0).
+
+    Level 1 is a 3 × 3 grid of blocks cut by the disk (one dilation each). A level-1
+    node's children cover it with few rectangles inside it (sides 1, 2 or 4; greedy,
+    overlaps allowed — the bounds only need the union); a rectangle's children are its
+    quadrants, down to single cells. Rectangles share one dilation per shape."""
     m = side // 2
     inside = np.frombuffer(mask, dtype=bool).reshape(side, side)
-    used = np.zeros_like(inside)
+    nodes: list[_Node] = []
+    memo: dict[tuple[int, int, int, int], int] = {}
+
+    def rect(i0: int, i1: int, j0: int, j1: int) -> int:
+        # full rectangle of cells [i0, i1) × [j0, j1) (mask coordinates)
+        key = (i0, i1, j0, j1)
+        if key in memo:
+            return memo[key]
+        kids: list[int] = []
+        if i1 - i0 > 1 or j1 - j0 > 1:
+            im, jm = (i0 + i1 + 1) // 2, (j0 + j1 + 1) // 2
+            rows = [(i0, im), (im, i1)] if i1 - i0 > 1 else [(i0, i1)]
+            cols = [(j0, jm), (jm, j1)] if j1 - j0 > 1 else [(j0, j1)]
+            kids = [rect(a0, a1, b0, b1) for a0, a1 in rows for b0, b1 in cols]
+        nodes.append(_Node((i1 - i0, j1 - j0), (i0 - m, j0 - m), (i0 + i1 - 1) / 2 - m,
+                           (j0 + j1 - 1) / 2 - m, (i1 - i0 - 1) / 2, (j1 - j0 - 1) / 2, tuple(kids)))
+        memo[key] = len(nodes) - 1
+        return memo[key]
+
+    s = -(-side // 3)
+    edges = [0, s, side - s, side] if side >= 3 else [0, side]
+    top: list[int] = []
+    for i0, i1 in zip(edges[:-1], edges[1:], strict=True):
+        for j0, j1 in zip(edges[:-1], edges[1:], strict=True):
+            sub = np.zeros_like(inside)
+            sub[i0:i1, j0:j1] = inside[i0:i1, j0:j1]
+            if not sub.any():
+                continue
+            ii, jj = np.nonzero(sub)
+            kids = tuple(rect(a, a + h, b, b + w) for a, b, h, w in _greedy_rects(sub))
+            nodes.append(_Node(sub.tobytes(), (0, 0), (ii.min() + ii.max()) / 2 - m,
+                               (jj.min() + jj.max()) / 2 - m, (ii.max() - ii.min()) / 2,
+                               (jj.max() - jj.min()) / 2, kids))
+            top.append(len(nodes) - 1)
+    return tuple(nodes), tuple(top)
+
+
+def _greedy_rects(cells: NDArray[np.bool_], sides: tuple[int, ...] = (4, 2, 1)
+                  ) -> list[tuple[int, int, int, int]]:
+    """Rectangles (i0, j0, h, w), sides from ``sides``, inside ``cells`` that together
+    cover it: greedily the one covering most uncovered cells (then the smaller)."""
+    H, W = cells.shape
+    cands = [(i0, j0, h, w) for h in sides for w in sides
+             for i0 in range(H - h + 1) for j0 in range(W - w + 1)
+             if cells[i0:i0 + h, j0:j0 + w].all()]
+    cov = ~cells
     out = []
-    b = bmax
-    while b >= 1:
-        for oi in range(0, side - b + 1):
-            for oj in range(0, side - b + 1):
-                if inside[oi:oi + b, oj:oj + b].all() and not used[oi:oi + b, oj:oj + b].any():
-                    used[oi:oi + b, oj:oj + b] = True
-                    out.append((oi - m, oj - m, b))
-        b //= 2
-    return tuple(out)
+    while not cov.all():
+        best = max(cands, key=lambda c: (int((~cov[c[0]:c[0] + c[2], c[1]:c[1] + c[3]]).sum()),
+                                         -(c[2] + c[3])))
+        out.append(best)
+        cov[best[0]:best[0] + best[2], best[1]:best[1] + best[3]] = True
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class _Group:
+    """Pieces read from one map: flat offsets (+ the read origin), box centres and half
+    extents (m)."""
+
+    src: NDArray[np.float32]
+    offs: NDArray[np.int64]
+    cx: NDArray[np.float32]
+    cy: NDArray[np.float32]
+    ex: NDArray[np.float32]
+    ey: NDArray[np.float32]
+    ids: tuple[int, ...]
+    leaf: bool
 
 
 class _DiskBlocks:
     """The envelope disk and its coarse-to-fine bounding structures on one height map.
 
-    ``M`` is the grey dilation of the heights with the disk (level 0). Each further level
-    is an exact partition of the disk into squares (largest size 4, then 2); ``D[b]`` is
-    the dilation with a b×b square anchored at its top-left cell, so D[b](c + o) is the
-    maximum over the square with origin o. A square of centre d_k and half-diagonal ρ_b
-    bounds max over it of z − g·d within ±|g|·ρ_b of D[b](c + o) − g·d_k.
+    ``maps[k]`` is the grey dilation of the heights with piece kernel k (``_piece_tree``):
+    a rectangle anchored at its top-left cell (shared by every piece of that shape) or a
+    level-1 mask; the piece maximum at cell c is the map read at c + the piece offset.
+    Level 0 is the whole disk: ``M`` an upper bound of its maximum (within 2 height
+    quanta, see :func:`_argmax_dilate`) and ``arg`` the flat offset of a cell that holds
+    it (None for disks too large to encode), whose exact value is a lower bound.
     """
 
     def __init__(self, hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
-                 m: int, res: float, splits: int, sectors: int = 8) -> None:
+                 m: int, res: float, splits: int = 0, sectors: int = 0) -> None:
         self.di, self.dj, self.m, self.res = di, dj, m, res
-        W = hm.shape[1]
-        self.omin = -(m * W + m)  # smallest flat offset of any block or cell
-        self.M = cv2.dilate(hm, _kernel(di, dj, m, dtype=np.uint8),
-                            borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
+        H, W = hm.shape
+        self.W = W
+        self.hm = hm
+        self.omin = -(m * W + m)  # smallest flat offset of any piece read
+        side = 2 * m + 1
+        inside = np.zeros((side, side), bool)
+        inside[di + m, dj + m] = True
+        self.nodes, self.top = _piece_tree(inside.tobytes(), side)
+        border = dict(borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
+        self.maps: dict[tuple[int, int] | bytes, NDArray[np.float32]] = {(1, 1): hm}
+        for nd in self.nodes:
+            kk = nd.kernel
+            if kk in self.maps:
+                continue
+            if isinstance(kk, tuple):
+                self.maps[kk] = cv2.dilate(hm, np.ones(kk, np.uint8), anchor=(0, 0), **border)
+            else:
+                k8 = np.frombuffer(kk, dtype=bool).reshape(side, side).astype(np.uint8)
+                self.maps[kk] = cv2.dilate(hm, k8, **border)
+        disk = _kernel(di, dj, m, dtype=np.uint8)
+        enc = _argmax_dilate(hm, disk, m)
+        if enc is None:
+            self.M = cv2.dilate(hm, disk, **border)
+            self.Mbits: NDArray[np.int32] | None = None
+        else:
+            self.M, self.Mbits, self._pos_bits = enc
         self.rho_all = float(np.sqrt((di ** 2 + dj ** 2).max())) * res
-        dil: dict[int, NDArray[np.float32]] = {1: hm}
-        # Annular sectors: (D, r0, r1) per ring, grouped by sector with its edge directions.
-        self.sectors: list[tuple[float, float, float, float,
-                                 list[tuple[NDArray[np.float32], float, float]]]] = []
-        if sectors > 0 and m >= 2:
-            ang = np.arctan2(di, dj)
-            rad = np.hypot(di, dj)
-            sec = np.floor((ang + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
-            edges = [0.0, math.ceil(m / 2.0), m + 1.0]
-            for k in range(sectors):
-                p0 = -math.pi + 2 * math.pi * k / sectors
-                p1 = -math.pi + 2 * math.pi * (k + 1) / sectors
-                rings = []
-                for r0, r1 in zip(edges[:-1], edges[1:], strict=True):
-                    sel = (sec == k) & (rad >= r0) & (rad < r1)
-                    if r0 == 0:
-                        sel |= (rad == 0) & (k == 0)
-                        sel &= (rad > 0) | (k == 0)
-                    if not sel.any():
-                        continue
-                    Dk = cv2.dilate(hm, _kernel(di[sel], dj[sel], m, dtype=np.uint8),
-                                    borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
-                    lo_r = float(rad[sel].min()) if r0 > 0 else 0.0
-                    rings.append((Dk, lo_r * res, float(rad[sel].max()) * res))
-                self.sectors.append((math.cos(p0), math.sin(p0), math.cos(p1), math.sin(p1), rings))
-        # level: list of (D, flat offsets, centre dx, centre dy, rho) per block size
-        self.levels: list[list[tuple[NDArray[np.float32], NDArray[np.int64], NDArray[np.float32],
-                                     NDArray[np.float32], float]]] = []
-        bmax = 1
-        while bmax * 2 <= max(2, splits):
-            bmax *= 2
-        while bmax >= 2:
-            groups = []
-            parts = _partition(di, dj, m, bmax)
-            for b in sorted({p[2] for p in parts}, reverse=True):
-                if b not in dil:
-                    dil[b] = cv2.dilate(hm, np.ones((b, b), np.uint8), anchor=(0, 0),
-                                        borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
-                sel = [(oi, oj) for oi, oj, bb in parts if bb == b]
-                oi = np.array([q[0] for q in sel], np.int64)
-                oj = np.array([q[1] for q in sel], np.int64)
-                groups.append((dil[b], oi * W + oj, ((oj + (b - 1) / 2.0) * res).astype(np.float32),
-                               ((oi + (b - 1) / 2.0) * res).astype(np.float32),
-                               math.sqrt(2.0) * (b - 1) / 2.0 * res))
-            self.levels.append(groups)
-            bmax //= 2
+        self.sectors = _sector_maps(hm, di, dj, m, res, sectors)
+        self._groups: dict[tuple[int, ...], list[_Group]] = {}
+
+    def argmax_lower(self, idx: NDArray[np.int64], gx: NDArray[np.float32],
+                     gy: NDArray[np.float32]) -> NDArray[np.float32] | None:
+        """Exact z(p) − g·(p − c) at the cell p holding the disk maximum, at the flat cells
+        ``idx`` (gx, gy there): a lower bound of max_d [z(c+d) − g·d]. None without the
+        argmax encoding."""
+        if self.Mbits is None:
+            return None
+        b = self._pos_bits
+        mask = (1 << b) - 1
+        omax, dxl, dyl = _offset_lut(self.W, self.m, b, self.res)
+        o = self.Mbits.ravel()[idx].astype(np.int64)
+        o -= idx
+        o += omax
+        o &= mask          # o + o_max, the offset of p from c shifted to [0, 2 o_max]
+        p = idx + o
+        p -= omax
+        z = self.hm.ravel()[p]
+        z -= gx * dxl[o]
+        z -= gy * dyl[o]
+        return z
+
+    def groups(self, kids: tuple[int, ...]) -> list[_Group]:
+        """The pieces ``kids`` grouped by map (cached): one gather per group."""
+        g = self._groups.get(kids)
+        if g is None:
+            by: dict[tuple[int, int] | bytes, list[int]] = {}
+            for k in kids:
+                by.setdefault(self.nodes[k].kernel, []).append(k)
+            res = np.float32(self.res)
+            g = []
+            for kern, ids in by.items():
+                nd = [self.nodes[k] for k in ids]
+                g.append(_Group(
+                    src=self.maps[kern].ravel(),
+                    offs=np.array([q.off[0] * self.W + q.off[1] for q in nd], np.int64) - self.omin,
+                    cx=np.array([q.cx for q in nd], np.float32) * res,
+                    cy=np.array([q.cy for q in nd], np.float32) * res,
+                    ex=np.array([q.ex for q in nd], np.float32) * res,
+                    ey=np.array([q.ey for q in nd], np.float32) * res,
+                    ids=tuple(ids), leaf=kern == (1, 1)))
+            self._groups[kids] = g
+        return g
+
+
+def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
+                   ) -> tuple[NDArray[np.float32], NDArray[np.int32], int] | None:
+    """Grey dilation with the disk that also tells where the maximum is: heights are
+    quantised (q = range / 2^k) and packed with the cell's flat index modulo 2^b into a
+    positive float32 bit pattern (ordered like the integer), so one ``cv2.dilate`` gives
+    the quantised maximum and a cell holding it (unique in the window as 2^b exceeds the
+    span of the window's flat offsets). Returns (an upper bound of the true maximum, ≤ 2q
+    above it; the packed maxima; b), or None when the window is too large to encode.
+    Unknown cells (``_NEG``) never beat a known one."""
+    H, W = hm.shape
+    b = int(2 * (m * W + m)).bit_length()
+    kbits = 30 - b
+    if kbits < 10:
+        return None
+    hi = float(hm.max())
+    lo = float(hm.min())
+    if hi <= _NEG / 2:
+        return None
+    if lo <= _NEG / 2:
+        lo = float(hm[hm > np.float32(_NEG / 2)].min())
+    top = max(abs(lo), abs(hi))
+    # ≥ 8 float32 ulps, so that rounding in the packing stays inside the 2-quanta margin
+    q = max((hi - lo) / float(1 << kbits) * (1 + 1e-6), 8 * float(np.spacing(np.float32(top))), 1e-30)
+    x = hm * np.float32(1.0 / q)
+    x -= np.float32(lo / q)
+    np.maximum(x, np.float32(0.0), out=x)  # unknown cells: 0, the lowest key
+    key = x.astype(np.int32)
+    key <<= b
+    key += _pos_pattern(H, W, b)
+    Mk = cv2.dilate(key.view(np.float32), disk, borderType=cv2.BORDER_CONSTANT,
+                    borderValue=0.0).view(np.int32)
+    Mup = (Mk >> b).astype(np.float32)
+    Mup *= np.float32(q)
+    Mup += np.float32(lo + q * (2 - (1 << (23 - b))))
+    return Mup, Mk, b
+
+
+@functools.lru_cache(maxsize=4)
+def _pos_pattern(H: int, W: int, b: int) -> NDArray[np.int32]:
+    """Flat index modulo 2^b, plus 2^23 (the packed keys stay normal floats)."""
+    p = (np.arange(H * W, dtype=np.int64) & ((1 << b) - 1)) + (1 << 23)
+    p = p.astype(np.int32).reshape(H, W)
+    p.setflags(write=False)
+    return p
+
+
+@functools.lru_cache(maxsize=4)
+def _offset_lut(W: int, m: int, b: int, res: float) -> tuple[int, NDArray[np.float32], NDArray[np.float32]]:
+    """(o_max, dx, dy): metres of the flat offset o (|o| ≤ o_max = mW + m) at o + o_max."""
+    omax = m * W + m
+    o = np.arange(-omax, omax + 1, dtype=np.int64)
+    d_i = np.floor_divide(o + W // 2, W)
+    d_j = o - d_i * W
+    return omax, (d_j * res).astype(np.float32), (d_i * res).astype(np.float32)
 
 
 def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float32],
                gx: NDArray[np.float32], gy: NDArray[np.float32], consider: NDArray[np.bool_],
-               limit: float, band: float) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
+               limit: float, band: float, gn: NDArray[np.float32] | None = None
+               ) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
     """Coarse-to-fine max_d [z(c+d) − plane_c(d)] (see module doc). Cells outside
-    ``consider`` keep the level-0 upper bound. Returns (value, exact mask, n exact)."""
-    gn = np.hypot(gx, gy)
-    base = blocks.M - a
-    up0 = base + gn * np.float32(blocks.rho_all)
-    lo0 = base - gn * np.float32(blocks.rho_all)
-    value = up0.astype(np.float32)
+    ``consider`` keep the level-0 upper bound; ``gn`` = |g| if known. Returns (value, exact
+    mask, n cells that reached single-cell pieces)."""
+    rg = np.hypot(gx, gy) if gn is None else gn.copy()
+    rg *= np.float32(blocks.rho_all)
+    value = blocks.M - a
+    value += rg
     vflat = value.ravel()
     exact = np.zeros(hz.shape, dtype=bool)
-    idx = np.flatnonzero(consider & (up0 > limit - band) & (lo0 <= limit + band))
     lo_t, up_t = np.float32(limit + band), np.float32(limit - band)
-    if blocks.sectors and idx.size:
-        idx = _sector_level(blocks, idx, a, gx, gy, gn, vflat, up_t, lo_t)
-    for groups in blocks.levels:
-        if idx.size == 0:
-            return value, exact, 0
-        gni, ai = gn.ravel()[idx], a.ravel()[idx]
-        up = np.full(idx.size, -np.inf, dtype=np.float32)
-        lo = np.full(idx.size, -np.inf, dtype=np.float32)
-        for D, offs, cx, cy, rho in groups:
-            tmax = _tilted_max(D.ravel(), offs, cx, cy, idx, gx, gy, blocks.omin)
-            rg = gni * np.float32(rho)
-            np.maximum(up, tmax + rg, out=up)
-            np.maximum(lo, tmax - rg, out=lo)
-        up -= ai
-        lo -= ai
-        vflat[idx] = np.minimum(up, vflat[idx])
-        keep = (up > up_t) & (lo <= lo_t)
-        idx = idx[keep]
+    idx = np.flatnonzero(consider & (value > up_t))
     if idx.size == 0:
         return value, exact, 0
-    W = hz.shape[1]
-    res = np.float32(blocks.res)
-    best = _tilted_max(hz.ravel(), blocks.di * W + blocks.dj, (blocks.dj * res).astype(np.float32),
-                       (blocks.di * res).astype(np.float32), idx, gx, gy, blocks.omin)
-    vflat[idx] = best - a.ravel()[idx]
-    exact.ravel()[idx] = True
-    return value, exact, int(idx.size)
+    ai, gxi, gyi = a.ravel()[idx], gx.ravel()[idx], gy.ravel()[idx]
+    lo0 = blocks.argmax_lower(idx, gxi, gyi)
+    if lo0 is None:
+        lo0 = blocks.M.ravel()[idx] - rg.ravel()[idx]
+    keep = lo0 <= ai + lo_t
+    gone = idx[~keep]  # a cell above the limit: unsafe, whatever the rounding of value
+    vflat[gone] = np.maximum(vflat[gone], np.nextafter(lo_t, np.float32(np.inf)))
+    idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
+    if blocks.sectors and idx.size:
+        sel = _sector_level(blocks, idx, a, gx, gy, np.hypot(gx, gy), vflat, up_t, lo_t)
+        keep = np.isin(idx, sel, assume_unique=True)
+        idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
+    if idx.size == 0:
+        return value, exact, 0
+    ub, ex, n_leaf = _refine(blocks, idx, ai, gxi, gyi, lo0, up_t, lo_t)
+    vflat[idx] = np.minimum(vflat[idx], ub)
+    exact.ravel()[idx] = ex
+    return value, exact, n_leaf
 
 
-_CHUNK = 1 << 16
+def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
+            gx: NDArray[np.float32], gy: NDArray[np.float32], lo0: NDArray[np.float32],
+            up_t: np.float32, lo_t: np.float32) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
+    """Branch and bound over the piece tree at the cells ``ic``: a piece's bounds are
+    D − g·d_c ± (|gx|·ex + |gy|·ey) (its map value, the plane at its box centre and the
+    largest change of the plane over its box). A piece whose upper bound is ≤ the limit
+    cannot make the cell unsafe and is not refined; a cell is decided when a lower bound
+    exceeds the limit or no piece above it is left. Single cells are exact. ``lo0`` is a
+    lower bound known beforehand (absolute, like the maps). Returns the tightest upper
+    bound (relative to the plane), whether it is exact, and how many cells reached single
+    cells."""
+    n = ic.size
+    i0 = ic + blocks.omin
+    agx, agy = np.abs(gx), np.abs(gy)
+    t_lo = a + up_t   # a piece is hot above this (heights relative to the median)
+    t_hi = a + lo_t   # a lower bound above this decides "unsafe"
+    ninf = np.float32(-np.inf)
+    big = np.float32(1e30)
+    lo_best = lo0.astype(np.float32, copy=True)
+    ex_best = np.full(n, ninf, np.float32)   # max exact single-cell value
+    reached = np.zeros(n, bool)
+    tb, ub, eb = (np.empty(n, np.float32) for _ in range(3))
+    hb = np.empty(n, bool)
+
+    # Level 1 (every cell, the 3 × 3 blocks): upper bounds only, the plane's change over a
+    # box computed once per distinct box column / row.
+    top = blocks.groups(blocks.top)
+    tilt: dict[tuple[float, float, int], NDArray[np.float32]] = {}
+
+    def tilt_of(c: float, e: float, axis: int) -> NDArray[np.float32]:
+        key = (c, e, axis)
+        if key not in tilt:
+            g, ag = (gx, agx) if axis == 0 else (gy, agy)
+            v = g * np.float32(-c)
+            v += ag * np.float32(e)
+            tilt[key] = v
+        return tilt[key]
+
+    U = np.empty((len(blocks.top), n), np.float32)
+    cold_n = np.full(n, np.inf, np.float32)
+    nxt: list[tuple[tuple[int, ...], NDArray[np.int64]]] = []
+    r_all = 0
+    for grp in top:
+        for r, kid in enumerate(grp.ids):
+            t = U[r_all]
+            np.take(grp.src[grp.offs[r]:], i0, out=t)
+            t += tilt_of(float(grp.cx[r]), float(grp.ex[r]), 0)
+            t += tilt_of(float(grp.cy[r]), float(grp.ey[r]), 1)
+            np.greater(t, t_lo, out=hb)
+            Sh = np.flatnonzero(hb)
+            if Sh.size:
+                nxt.append((blocks.nodes[kid].kids, Sh))
+            np.multiply(hb, big, out=ub)
+            ub -= t
+            np.minimum(cold_n, ub, out=cold_n)  # −(max upper bound of the pieces not refined)
+            r_all += 1
+    up1 = U.max(axis=0)
+    und = up1 > t_lo
+    und &= lo_best <= t_hi
+    # decided cells: every level-1 piece's upper bound; undecided: the pieces not refined
+    cold = np.where(und, -cold_n, up1)
+    del U
+    hot_up = np.empty(n, np.float32)
+    acc = [np.empty(n, np.float32) for _ in range(4)]
+    frontier: list[tuple[tuple[int, ...], NDArray[np.int64]]] = []
+    for kids, Sh in nxt:
+        Sh = Sh[und[Sh]]
+        if Sh.size:
+            frontier.append((kids, Sh))
+    while frontier:
+        nxt = []
+        hot_up.fill(ninf)
+        for kids, S in frontier:
+            i0s, gxs, gys, agxs, agys, tl = i0[S], gx[S], gy[S], agx[S], agy[S], t_lo[S]
+            ns = S.size
+            t, u, e, h = tb[:ns], ub[:ns], eb[:ns], hb[:ns]
+            lo_k, cold_k, up_k, lf_k = (x[:ns] for x in acc)
+            for x in (lo_k, cold_k, up_k, lf_k):
+                x.fill(ninf)
+            e_key = None
+            for grp in blocks.groups(kids):
+                for r, kid in enumerate(grp.ids):
+                    np.take(grp.src[grp.offs[r]:], i0s, out=t)
+                    np.multiply(gxs, -grp.cx[r], out=u)
+                    t += u
+                    np.multiply(gys, -grp.cy[r], out=u)
+                    t += u
+                    if grp.leaf:
+                        np.maximum(lf_k, t, out=lf_k)
+                        continue
+                    if e_key != (grp.ex[r], grp.ey[r]):
+                        e_key = (grp.ex[r], grp.ey[r])
+                        np.multiply(agxs, grp.ex[r], out=e)
+                        np.multiply(agys, grp.ey[r], out=u)
+                        e += u
+                    np.subtract(t, e, out=u)
+                    np.maximum(lo_k, u, out=lo_k)
+                    t += e
+                    np.maximum(up_k, t, out=up_k)
+                    np.greater(t, tl, out=h)
+                    Sh = S[h]
+                    if Sh.size:
+                        nxt.append((blocks.nodes[kid].kids, Sh))
+                    np.multiply(h, big, out=u)
+                    t -= u
+                    np.maximum(cold_k, t, out=cold_k)
+                if grp.leaf:
+                    # single cells are exact: a lower bound and part of the upper bound
+                    ex_best[S] = np.maximum(ex_best[S], lf_k)
+                    reached[S] = True
+                    np.maximum(lo_k, lf_k, out=lo_k)
+                    np.maximum(cold_k, lf_k, out=cold_k)
+                    lf_k.fill(ninf)
+            lo_best[S] = np.maximum(lo_best[S], lo_k)
+            cold[S] = np.maximum(cold[S], cold_k)
+            hot_up[S] = np.maximum(hot_up[S], up_k)
+        # undecided: no lower bound above the limit and a piece above it left to refine
+        und = lo_best <= t_hi
+        und &= hot_up > t_lo
+        # a decided cell keeps the upper bound of every piece of this level
+        done = np.flatnonzero(~und)
+        cold[done] = np.maximum(cold[done], hot_up[done])
+        frontier = []
+        for kids, Sh in nxt:
+            Sh = Sh[und[Sh]]
+            if Sh.size:
+                frontier.append((kids, Sh))
+    exact = ex_best >= cold
+    value = cold - a
+    # Keep the stored value on the side of the limit the (absolute) comparisons chose,
+    # whatever the rounding of the subtraction.
+    unsafe = lo_best > t_hi
+    value[unsafe] = np.maximum(value[unsafe], np.nextafter(lo_t, np.float32(np.inf)))
+    fine = ~unsafe & (cold <= t_lo)
+    value[fine] = np.minimum(value[fine], up_t)
+    return value, exact, int(reached.sum())
 
 
-def _tilted_max(src: NDArray[np.float32], offs: NDArray[np.int64], x: NDArray[np.float32],
-                y: NDArray[np.float32], idx: NDArray[np.int64], gx: NDArray[np.float32],
-                gy: NDArray[np.float32], omin: int) -> NDArray[np.float32]:
-    """max_k [src(c + o_k) − gx(c)·x_k − gy(c)·y_k] at the flat cells ``idx``. Chunked
-    for the cache; entries grouped by y (one gy·y per row) and gx·x kept per distinct x,
-    so each entry costs one gather, one subtraction and one maximum."""
-    out = np.empty(idx.size, np.float32)
-    rows: dict[float, list[tuple[int, float]]] = {}
-    for o, xx, yy in zip(offs.tolist(), x.tolist(), y.tolist(), strict=True):
-        rows.setdefault(yy, []).append((o, xx))
-    xs = sorted({xx for r in rows.values() for _, xx in r})
-    for c0 in range(0, idx.size, _CHUNK):
-        ic = idx[c0:c0 + _CHUNK]
-        n = ic.size
-        i0 = ic + omin
-        gxc, gyc = gx.ravel()[ic], gy.ravel()[ic]
-        gxx = {xx: gxc * np.float32(xx) for xx in xs}
-        best = np.full(n, -np.inf, np.float32)
-        rmax = np.empty(n, np.float32)
-        t = np.empty(n, np.float32)
-        for yy, entries in rows.items():
-            rmax.fill(-np.inf)
-            for o, xx in entries:
-                np.take(src[o - omin:], i0, out=t)
-                t -= gxx[xx]
-                np.maximum(rmax, t, out=rmax)
-            rmax -= gyc * np.float32(yy)
-            np.maximum(best, rmax, out=best)
-        out[c0:c0 + n] = best
+def _sector_maps(hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64], m: int,
+                 res: float, sectors: int) -> list[tuple[float, float, float, float,
+                                                         list[tuple[NDArray[np.float32], float, float]]]]:
+    """Annular sectors (``sectors`` × 2 rings) of the disk: per sector its edge directions
+    and per ring (dilation, r0, r1)."""
+    out: list[tuple[float, float, float, float, list[tuple[NDArray[np.float32], float, float]]]] = []
+    if sectors <= 0 or m < 2:
+        return out
+    ang = np.arctan2(di, dj)
+    rad = np.hypot(di, dj)
+    sec = np.floor((ang + np.pi) / (2 * np.pi) * sectors).astype(np.int64) % sectors
+    edges = [0.0, math.ceil(m / 2.0), m + 1.0]
+    for k in range(sectors):
+        p0 = -math.pi + 2 * math.pi * k / sectors
+        p1 = -math.pi + 2 * math.pi * (k + 1) / sectors
+        rings = []
+        for r0, r1 in zip(edges[:-1], edges[1:], strict=True):
+            sel = (sec == k) & (rad >= r0) & (rad < r1)
+            if r0 == 0:
+                sel |= (rad == 0) & (k == 0)
+                sel &= (rad > 0) | (k == 0)
+            if not sel.any():
+                continue
+            Dk = cv2.dilate(hm, _kernel(di[sel], dj[sel], m, dtype=np.uint8),
+                            borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
+            lo_r = float(rad[sel].min()) if r0 > 0 else 0.0
+            rings.append((Dk, lo_r * res, float(rad[sel].max()) * res))
+        out.append((math.cos(p0), math.sin(p0), math.cos(p1), math.sin(p1), rings))
     return out
 
 
@@ -382,15 +659,22 @@ def usable_cells(dem: Dem) -> NDArray[np.bool_]:
 def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> Hazards:
     """Hazard maps of ``dem`` for ``lander`` (see the module doc for what is exact)."""
     cfg = cfg or LsdConfig()
-    h = np.asarray(dem.height, dtype=np.float64)
+    h = np.asarray(dem.height)
     H, W = h.shape
     res = dem.resolution
     valid = usable_cells(dem)
+    all_valid = bool(valid.all())
     filled = valid & ~np.asarray(dem.observed, dtype=bool) if dem.observed is not None else None
-    ref = float(np.median(h[valid])) if valid.any() else 0.0
-    # Heights relative to the median keep float32 moments accurate on high terrain.
-    hz = np.where(valid, h - ref, 0.0).astype(np.float32)
-    hm = np.where(valid, hz, _NEG).astype(np.float32)
+    # Heights relative to a central value keep float32 moments accurate on high terrain
+    # (any central value will do: the median of a subsample).
+    sample = h.ravel()[::61] if all_valid else h[valid]
+    ref = float(np.median(sample)) if sample.size else 0.0
+    hz = h - np.float32(ref) if h.dtype == np.float32 else (h.astype(np.float64) - ref).astype(np.float32)
+    if all_valid:
+        hm = hz
+    else:
+        hz[~valid] = 0.0
+        hm = np.where(valid, hz, _NEG).astype(np.float32)
     R = lander.envelope_radius_m
     di, dj = disk_offsets(R, res)
     m = int(max(np.abs(di).max(), np.abs(dj).max()))
@@ -401,9 +685,14 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         return Hazards(nanmap, nanmap.copy(), z, np.zeros((H, W), np.float32), nanmap.copy(),
                        np.zeros((H, W), np.float32), np.zeros((H, W), np.float32), z, z.copy(),
                        res, R, slim, rlim)
-    inv = (~valid).astype(np.uint8)
-    complete = cv2.dilate(inv, _kernel(di, dj, m, dtype=np.uint8),
-                          borderType=cv2.BORDER_CONSTANT, borderValue=1) == 0
+    if all_valid:
+        # the disk reaches m cells along the axes, nowhere further
+        complete = np.zeros((H, W), bool)
+        complete[m:H - m, m:W - m] = True
+    else:
+        inv = (~valid).astype(np.uint8)
+        complete = cv2.dilate(inv, _kernel(di, dj, m, dtype=np.uint8),
+                              borderType=cv2.BORDER_CONSTANT, borderValue=1) == 0
     dx, dy = dj * res, di * res
     n = float(len(di))
     if filled is not None and filled.any():
@@ -413,7 +702,9 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     a /= np.float32(n)
     gx = sx / np.float32(np.sum(dx * dx))
     gy = sy / np.float32(np.sum(dy * dy))
-    slope = np.degrees(np.arctan(np.hypot(gx, gy))).astype(np.float32)
+    gn = np.hypot(gx, gy)
+    slope = np.arctan(gn)
+    slope *= np.float32(180.0 / math.pi)
     if dem.sigma is not None:
         sig = np.where(valid, np.nan_to_num(np.asarray(dem.sigma, np.float32), nan=np.inf), 0)
         unc = cv2.dilate(sig.astype(np.float32), _kernel(di, dj, m, dtype=np.uint8),
@@ -423,7 +714,7 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     base_ok = complete & (unc <= lander.max_uncertainty_m)
     blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors)
     consider = base_ok & (slope <= slim)
-    rough, exact, n_exact = _clearance(hz, blocks, a, gx, gy, consider, rlim, cfg.exact_band_m)
+    rough, exact, n_exact = _clearance(hz, blocks, a, gx, gy, consider, rlim, cfg.exact_band_m, gn)
     if cfg.plane_model == "footpads" and lander.n_footpads >= 3:
         pdi, pdj = disk_offsets(lander.footprint_radius_m, res)
         pm = int(max(np.abs(pdi).max(), np.abs(pdj).max()))
