@@ -121,14 +121,101 @@ def run(quick: bool = False) -> dict[str, Any]:
 
 
 # --- acceptance flights -----------------------------------------------------------------
+#: Detector roughness margin of the acceptance lander (Lander.roughness_margin_m, the
+#: margin "for relief the map cannot resolve"): the dense reconstruction keeps about half
+#: the height of rocks 3–6 px wide (``rock_height_retention``; 0.1–0.2 m rocks at 30 m,
+#: f = 500 px), so a rock at the 0.10 m limit reads ≈ 0.05 m and the detector must stop
+#: there.
+ROUGHNESS_MARGIN_M = 0.05
+
+
+def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo: bool = False
+                      ) -> tuple[Any, Any]:
+    """(LornaConfig, Lander) of the acceptance flights: the flights' drift as the prior
+    model (a random walk of 0.5 m / 1° over the sequence: per-frame steps 0.5/√(n−1) m per
+    axis and 1/√(n−1) deg, starting at the true pose: initial 1-σ 0.1 m, 0.1°), SGBM with a
+    1×1 block and light smoothing (keeps more of small rocks' height), detection on the
+    finest layer the camera resolves (cell ≥ altitude/f) and the lander with
+    :data:`ROUGHNESS_MARGIN_M`. Nothing depends on the seed."""
+    from lorna_geo.config import LornaConfig
+    from lorna_geo.core.lander import load_lander
+
+    cfg = LornaConfig()
+    steps = max(1, n_frames - 1)
+    kc = dataclasses.replace(cfg.sfm.keyframes, prior_model="drift",
+                             drift_sigma_pos_m=float(0.5 / np.sqrt(steps)),
+                             drift_sigma_yaw_deg=float(1.0 / np.sqrt(steps)),
+                             prior_sigma_pos_m=0.1, prior_sigma_yaw_deg=0.1)
+    dc = dataclasses.replace(cfg.sfm.dense, block_size=1, p1_per_area=1.0, p2_per_area=4.0)
+    sfm = dataclasses.replace(cfg.sfm, keyframes=kc, dense=dc)
+    length = 1.5 * steps
+    mp = (dataclasses.replace(cfg.map, size_m=30.0) if stereo else dataclasses.replace(
+        cfg.map, size_m=float(np.ceil(length + 1.4 * altitude_m + 10)),
+        finest_resolution_m=0.1 if altitude_m < 50 else 0.2))
+    lsd = dataclasses.replace(cfg.lsd, altitude_cell_ratio=float(1.0 / focal_px))
+    cfg = dataclasses.replace(cfg, sfm=sfm, map=mp, lsd=lsd)
+    lander = dataclasses.replace(load_lander("default"), roughness_margin_m=ROUGHNESS_MARGIN_M)
+    return cfg, lander
+
+
+def rock_height_retention(run_dir: str | Path, dataset_dir: str | Path,
+                          heights_m: tuple[float, float] = (0.1, 0.3)) -> dict[str, float]:
+    """How much of the rocks' height the finest map layer keeps: per true rock (height in
+    ``heights_m``, inside the observed area) the highest cell within its radius above the
+    median of a ring around it, against the same on the true DEM. Median and 10th
+    percentile of the ratio, and the rocks' median diameter."""
+    run, ds = Path(run_dir), Path(dataset_dir)
+    f = ds / "ground_truth" / "rocks.csv"
+    layers = sorted(run.glob("dem_layer*.npz"))
+    if not f.is_file() or not layers:
+        return {}
+    rocks = np.loadtxt(f, delimiter=",", skiprows=1, ndmin=2)
+    t = np.load(ds / "ground_truth" / "dem.npz")
+    L = np.load(layers[-1])
+
+    def relief(h: np.ndarray, x0: float, y0: float, r: float, x: float, y: float, d: float) -> float:
+        i, j = int((y - y0) / r), int((x - x0) / r)
+        n = int(np.ceil((1.2 + d / 2) / r))
+        if i - n < 0 or j - n < 0 or i + n >= h.shape[0] or j + n >= h.shape[1]:
+            return float("nan")
+        sub = h[i - n:i + n + 1, j - n:j + n + 1]
+        yy, xx = np.mgrid[-n:n + 1, -n:n + 1] * r
+        rr = np.hypot(yy, xx)
+        inner = sub[rr <= max(d / 2, r)]
+        ring = sub[(rr >= d / 2 + 0.3) & (rr <= d / 2 + 1.2)]
+        if not np.isfinite(inner).all() or np.isfinite(ring).sum() < 5:
+            return float("nan")
+        return float(np.max(inner) - np.nanmedian(ring))
+
+    h = np.where(L["observed"], L["height"], np.nan)
+    lx0, ly0, lr = float(L["x0"]), float(L["y0"]), float(L["resolution"])
+    tx0, ty0, tr = float(t["x0"]), float(t["y0"]), float(t["resolution"])
+    ratios, diam = [], []
+    for x, y, d, hh in rocks:
+        if not heights_m[0] <= hh <= heights_m[1]:
+            continue
+        e = relief(h, lx0, ly0, lr, x, y, d)
+        g = relief(t["height"], tx0, ty0, tr, x, y, d)
+        if np.isfinite(e) and np.isfinite(g) and g > 0.05:
+            ratios.append(e / g)
+            diam.append(d)
+    if not ratios:
+        return {}
+    return {"n_rocks": len(ratios), "median": float(np.median(ratios)),
+            "p10": float(np.percentile(ratios, 10)), "median_diameter_m": float(np.median(diam)),
+            "layer_resolution_m": lr}
+
+
 def acceptance(out_dir: str | Path, altitudes: tuple[float, ...] = (30.0, 100.0),
                seeds: tuple[int, ...] = (1,), frames: dict[float, int] | None = None,
                stereo_alt: float = 5.0) -> dict[str, Any]:
     """The issue's accuracy runs: jezero flights with priors drifting 0.5 m / 1° over the
-    sequence (random walk), through ``reconstruct``; the stereo rig at ``stereo_alt``."""
-    from lorna_geo.config import LornaConfig
+    sequence (random walk), through ``reconstruct`` with :func:`acceptance_config`; the
+    stereo rig at ``stereo_alt``. Each run folder keeps its config.yaml (and the lander
+    as lander.yaml) for ``lorna-geo reconstruct DATASET --config … --lander …``."""
+    from lorna_geo.core import config as cfgmod
     from lorna_geo.pipeline.reconstruct import reconstruct
-    from lorna_geo.sim.scenarios import DriftConfig, load_scenario, simulate
+    from lorna_geo.sim.scenarios import DriftConfig, load_scenario, scenario_camera, simulate
 
     out = Path(out_dir)
     frames = frames or {30.0: 40, 100.0: 60}
@@ -145,25 +232,27 @@ def acceptance(out_dir: str | Path, altitudes: tuple[float, ...] = (30.0, 100.0)
                 drift=DriftConfig(pos_walk_m=0.5 / np.sqrt(n - 1), yaw_walk_deg=1.0 / np.sqrt(n - 1)))
             ds = out / f"jezero_{alt:.0f}m_s{seed}"
             t0 = time.perf_counter()
-            simulate(scn, ds, seed=seed)
+            if not (ds / "frames.csv").is_file():
+                simulate(scn, ds, seed=seed)
             t_sim = time.perf_counter() - t0
-            cfg = LornaConfig()
-            cfg = dataclasses.replace(cfg, map=dataclasses.replace(
-                cfg.map, size_m=float(np.ceil(length + 1.4 * alt + 10)),
-                finest_resolution_m=0.1 if alt < 50 else 0.2))
-            rep = reconstruct(ds, out / f"run_{alt:.0f}m_s{seed}", cfg)
-            results[f"{alt:.0f}m_seed{seed}"] = {"simulate_s": t_sim, **_summary(rep)}
-            log.info("%s: %s", f"{alt:.0f}m seed {seed}", results[f"{alt:.0f}m_seed{seed}"])
+            cfg, lander = acceptance_config(n, alt, scenario_camera(scn).focal_px)
+            run_dir = out / f"run_{alt:.0f}m_s{seed}"
+            rep = reconstruct(ds, run_dir, cfg, lander=lander)
+            cfgmod.save(lander, run_dir / "lander.yaml")
+            key = f"{alt:.0f}m_seed{seed}"
+            results[key] = {"simulate_s": t_sim, **_summary(rep),
+                            "rock_height_retention": rock_height_retention(run_dir, ds)}
+            log.info("%s: %s", key, results[key])
     # stereo rig
     scn = load_scenario("jezero")
     scn = dataclasses.replace(
         scn, camera="stereo", stereo=True, terrain=dataclasses.replace(scn.terrain, size_m=40.0),
         trajectory=dataclasses.replace(scn.trajectory, n_frames=4, altitude_m=stereo_alt, speed_mps=1.0))
     ds = out / f"jezero_stereo_{stereo_alt:.0f}m"
-    simulate(scn, ds, seed=1)
-    cfg = LornaConfig()
-    cfg = dataclasses.replace(cfg, map=dataclasses.replace(cfg.map, size_m=30.0))
-    rep = reconstruct(ds, out / f"run_stereo_{stereo_alt:.0f}m", cfg)
+    if not (ds / "frames.csv").is_file():
+        simulate(scn, ds, seed=1)
+    cfg, lander = acceptance_config(4, stereo_alt, scenario_camera(scn).focal_px, stereo=True)
+    rep = reconstruct(ds, out / f"run_stereo_{stereo_alt:.0f}m", cfg, lander=lander)
     results[f"stereo_{stereo_alt:.0f}m"] = _summary(rep)
     return results
 
@@ -183,6 +272,10 @@ def _summary(rep: dict[str, Any]) -> dict[str, Any]:
             "relative_displacement_ratio"]
     if "depth_error" in rep:
         s["depth"] = rep["depth_error"]
+        # the issue's bar: median |depth error| ≤ 1.5 × median predicted σ_z, with σ_z of
+        # eq. 5.3 alone and with the pair's BA pose uncertainty added
+        s["depth_ratio_eq53"] = rep["depth_error"].get("ratio_median_error_to_sigma_disparity")
+        s["depth_ratio_with_pose"] = rep["depth_error"].get("ratio_median_error_to_sigma")
     if "dem_error" in rep:
         k = f"layer{rep['map']['n_layers'] - 1}"
         s["dem_rmse_finest_m"] = rep["dem_error"][k].get("rmse_m")

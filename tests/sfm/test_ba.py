@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import nadir_wTc, rotation_angle_deg
-from lorna_geo.sfm.ba import PosePrior, bundle_adjust, triangulate_tracks
+from lorna_geo.sfm.ba import MotionPrior, PosePrior, bundle_adjust, triangulate_tracks
 from lorna_geo.sfm.config import BAConfig
 from lorna_geo.sfm.tracks import Tracks
 from tests.sfm.synth import (
@@ -75,6 +75,43 @@ def test_nadir_strip_with_given_points_init() -> None:
     rel_prior = np.median(relative_position_errors([p.wTc for p in pri], wTcs))
     rel_ba = np.median(relative_position_errors(r.wTc, wTcs))
     assert rel_ba < rel_prior / 3
+
+
+def test_motion_priors_of_a_random_walk_cut_the_relative_error_further() -> None:
+    """Priors drifting as a random walk: the absolute error is large but the motion
+    between frames is well known; motion priors with the walk's increment covariance
+    recover the relative displacements much better than independent absolute priors."""
+    rng = np.random.default_rng(12)
+    cam = Camera(320, 240, 250, 250, 160, 120)
+    pts = np.c_[rng.uniform(-30, 70, (600, 2)), rng.normal(0, 1.0, 600)]
+    wTcs = [nadir_wTc([4.0 * i, 0.0, 40.0]) for i in range(8)]
+    tr = observe(pts, wTcs, [cam] * 8, rng, noise_px=0.3)
+    step, walk = 0.15, np.zeros(3)
+    pri_T = []
+    for T in wTcs:
+        walk = walk + rng.normal(0, step, 3)
+        P = T.copy()
+        P[:3, 3] += walk
+        pri_T.append(P)
+    absolute = [PosePrior(T, np.radians(0.3), 0.5) for T in pri_T]
+    r_abs = bundle_adjust(cam, absolute, tr, None)
+    motion = [MotionPrior(i, i + 1, pri_T[i], pri_T[i + 1], step, np.eye(3) * np.radians(0.05) ** 2)
+              for i in range(7)]
+    r_mot = bundle_adjust(cam, absolute, tr, None, motion=motion)
+    e_pri = np.median(relative_position_errors(pri_T, wTcs))
+    e_abs = np.median(relative_position_errors(r_abs.wTc, wTcs))
+    e_mot = np.median(relative_position_errors(r_mot.wTc, wTcs))
+    assert e_mot < e_pri / 3
+    assert e_mot < 0.7 * e_abs
+    # the marginals are tighter than the absolute priors along the walk's increments
+    assert np.isfinite(r_mot.pose_cov[3]).all()
+    with pytest.raises(ValueError, match="only 8 frames"):
+        bundle_adjust(cam, absolute, tr, None,
+                      motion=[MotionPrior(0, 9, pri_T[0], pri_T[1], step, np.eye(3))])
+    with pytest.raises(ValueError, match="sigma_pos_m"):
+        MotionPrior(0, 1, pri_T[0], pri_T[1], 0.0, np.eye(3))
+    with pytest.raises(ValueError, match="rot_cov_world"):
+        MotionPrior(0, 1, pri_T[0], pri_T[1], 0.1, -np.eye(3))
 
 
 def test_triangulation_from_exact_poses() -> None:

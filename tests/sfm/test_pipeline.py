@@ -67,6 +67,36 @@ def test_flight_ba_and_dense_accuracy(flight: dict, renderer: Renderer) -> None:
     assert np.isfinite(g.ba.marginal(0)).all()
 
 
+def test_drift_prior_model_window_and_global(flight: dict) -> None:
+    """prior_model "drift" (the fixture's priors are a random walk): the sliding-window
+    estimate of consecutive keyframes and the global solve both cut the relative
+    displacement error ≥ 3× against the priors; anchored window keyframes carry a prior
+    from the marginal of an earlier solve."""
+    import dataclasses
+
+    from lorna_geo.sfm.config import SfmConfig
+
+    base = SfmConfig()
+    kc = dataclasses.replace(base.keyframes, prior_model="drift", prior_sigma_pos_m=0.1,
+                             prior_sigma_yaw_deg=0.1,
+                             drift_sigma_pos_m=float(0.5 / np.sqrt(N - 1)),
+                             drift_sigma_yaw_deg=float(1.0 / np.sqrt(N - 1)))
+    sfm = KeyframeSfM(CAM, dataclasses.replace(base, keyframes=kc), dense_online=False)
+    for r, P, t in zip(flight["renders"], flight["priors"], flight["t"], strict=True):
+        sfm.add_frame(r.image, P, t)
+    g = sfm.finalize(dense=False)
+    true, pri = flight["true"], flight["priors"]
+    ks = sorted(g.wTc)
+    pairs = list(zip(ks[:-1], ks[1:], strict=True))
+    e_prior = np.median([_disp_err(pri[i], pri[j], true[i], true[j]) for i, j in pairs])
+    e_glob = np.median([_disp_err(g.wTc[i], g.wTc[j], true[i], true[j]) for i, j in pairs])
+    e_win = np.median([_disp_err(*sfm.pair_poses[(i, j)], true[i], true[j]) for i, j in pairs
+                       if (i, j) in sfm.pair_poses])
+    assert e_glob * 3 <= e_prior
+    assert e_win * 3 <= e_prior
+    assert any(k.anchor is not None for k in sfm.history)
+
+
 def test_online_dense_clouds_and_refined_poses(flight: dict) -> None:
     sfm = KeyframeSfM(CAM)
     clouds = []
