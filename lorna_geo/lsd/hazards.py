@@ -14,21 +14,26 @@ What is exact and what is a bound:
 
 - **Plane** (exact, to float32 rounding): the disk is symmetric, so the least-squares plane
   z = a + gx·dx + gy·dy has a = mean z, gx = Σ dx·z / Σ dx², gy = Σ dy·z / Σ dy²; the three
-  moments are disk-kernel correlations done with one real FFT of the heights and one
-  inverse per moment (``scipy.fft``). ``slope_deg`` is exact.
-- **Roughness** r(c) = max_d [z(c+d) − a − g·d] is evaluated coarse to fine, each level
-  only on the cells the previous one left undecided:
-  level 0 (every cell): with M = max_d z(c+d) (grey dilation, ``cv2.dilate`` with the
-  disk) and ρ = max |d|, M − a − |g|ρ ≤ r ≤ M − a + |g|ρ;
+  moments are disk-kernel correlations done with one real DFT of the heights and one
+  inverse per moment (``cv2.dft``). ``slope_deg`` is exact.
+- **Roughness** r(c) = max_d [z(c+d) − a − g·d] is decided against the limit by branch and
+  bound, each level only on the cells the previous one left undecided:
+  level 0 (every cell): one grey dilation with the disk whose keys pack the quantised
+  height with the cell index (:func:`_argmax_dilate`) gives M ≥ max_d z(c+d) and the cell
+  p* holding it, so M − a + |g|ρ ≥ r ≥ z(p*) − a − g·(p* − c) (ρ = max |d|; the lower
+  bound is an exact value);
   optional sector level (``cfg.sectors``): annular sectors with analytic tilt extremes;
-  levels 1, 2: the disk is partitioned exactly into squares (largest side 4, then 2; the
-  rim into single cells); a square B_k of centre d_k and half-diagonal ρ_k has
-  D_k = max over B_k (a b×b dilation read at c + corner), and
-  max_k(D_k − g·d_k ∓ |g|·ρ_k) − a bound r;
-  exact: offset by offset, only where the bounds do not decide r ≤ limit
-  (± ``cfg.exact_band_m``). ``roughness_m`` holds the exact value where
-  ``roughness_exact`` and the tightest *upper* bound elsewhere, so the map is
-  conservative and ``safe`` is exactly what exact roughness would give.
+  then a tree of pieces of the disk (:func:`_piece_tree`): a 3 × 3 grid of blocks cut by
+  the disk, each covered by rectangles (sides ≤ ``cfg.block_splits``), each rectangle
+  split into quadrants down to single cells. A piece P of box centre d_P and half extents
+  (ex, ey) has D_P = max over P (one dilation per block, one per rectangle shape, read at
+  c + offset) and D_P − g·d_P ∓ (|gx|·ex + |gy|·ey) − a bound the maximum over P. Only the
+  pieces whose upper bound exceeds the limit (− ``cfg.exact_band_m``) are split; a cell
+  is decided when a lower bound exceeds the limit (+ band) or no such piece is left;
+  single cells are exact values. ``roughness_m`` holds the exact value where
+  ``roughness_exact`` and the tightest *upper* bound found elsewhere, so the map is
+  conservative and ``safe`` is exactly what exact roughness would give (cells within the
+  band of the limit are always exact).
 - **Uncertainty**: the largest cell σ inside the envelope (grey dilation; exact).
 - **Footpad model** (``cfg.plane_model == "footpads"``, landers with ≥ 3 pads): for each
   yaw of ``cfg.footpad_yaws_deg`` every pad rests on the highest terrain under its disk
@@ -153,11 +158,11 @@ class _Node:
 
 
 @functools.lru_cache(maxsize=16)
-def _piece_tree(mask: bytes, side: int) -> tuple[tuple[_Node, ...], tuple[int, ...]]:
+def _piece_tree(mask: bytes, side: int, smax: int = 4) -> tuple[tuple[_Node, ...], tuple[int, ...]]:
     """(nodes, level-1 node ids) of the disk mask (side × side, centre = offset 0).
 
     Level 1 is a 3 × 3 grid of blocks cut by the disk (one dilation each). A level-1
-    node's children cover it with few rectangles inside it (sides 1, 2 or 4; greedy,
+    node's children cover it with few rectangles inside it (sides powers of two ≤ smax; greedy,
     overlaps allowed — the bounds only need the union); a rectangle's children are its
     quadrants, down to single cells. Rectangles share one dilation per shape."""
     m = side // 2
@@ -191,7 +196,8 @@ def _piece_tree(mask: bytes, side: int) -> tuple[tuple[_Node, ...], tuple[int, .
             if not sub.any():
                 continue
             ii, jj = np.nonzero(sub)
-            kids = tuple(rect(a, a + h, b, b + w) for a, b, h, w in _greedy_rects(sub))
+            sides = tuple(1 << k for k in range(int(smax).bit_length() - 1, -1, -1))
+            kids = tuple(rect(a, a + h, b, b + w) for a, b, h, w in _greedy_rects(sub, sides))
             nodes.append(_Node(sub.tobytes(), (0, 0), (ii.min() + ii.max()) / 2 - m,
                                (jj.min() + jj.max()) / 2 - m, (ii.max() - ii.min()) / 2,
                                (jj.max() - jj.min()) / 2, kids))
@@ -244,7 +250,7 @@ class _DiskBlocks:
     """
 
     def __init__(self, hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
-                 m: int, res: float, splits: int = 0, sectors: int = 0) -> None:
+                 m: int, res: float, splits: int = 4, sectors: int = 0) -> None:
         self.di, self.dj, self.m, self.res = di, dj, m, res
         H, W = hm.shape
         self.W = W
@@ -253,7 +259,7 @@ class _DiskBlocks:
         side = 2 * m + 1
         inside = np.zeros((side, side), bool)
         inside[di + m, dj + m] = True
-        self.nodes, self.top = _piece_tree(inside.tobytes(), side)
+        self.nodes, self.top = _piece_tree(inside.tobytes(), side, max(1, splits))
         border = dict(borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
         self.maps: dict[tuple[int, int] | bytes, NDArray[np.float32]] = {(1, 1): hm}
         for nd in self.nodes:
@@ -270,8 +276,10 @@ class _DiskBlocks:
         if enc is None:
             self.M = cv2.dilate(hm, disk, **border)
             self.Mbits: NDArray[np.int32] | None = None
+            self.M_slack = 0.0
         else:
-            self.M, self.Mbits, self._pos_bits = enc
+            self.M, self.Mbits, self._pos_bits, q = enc
+            self.M_slack = 4.5 * q  # M − 4.5q is below the true maximum
         self.rho_all = float(np.sqrt((di ** 2 + dj ** 2).max())) * res
         self.sectors = _sector_maps(hm, di, dj, m, res, sectors)
         self._groups: dict[tuple[int, ...], list[_Group]] = {}
@@ -321,12 +329,12 @@ class _DiskBlocks:
 
 
 def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
-                   ) -> tuple[NDArray[np.float32], NDArray[np.int32], int] | None:
+                   ) -> tuple[NDArray[np.float32], NDArray[np.int32], int, float] | None:
     """Grey dilation with the disk that also tells where the maximum is: heights are
     quantised (q = range / 2^k) and packed with the cell's flat index modulo 2^b into a
     positive float32 bit pattern (ordered like the integer), so one ``cv2.dilate`` gives
     the quantised maximum and a cell holding it (unique in the window as 2^b exceeds the
-    span of the window's flat offsets). Returns (an upper bound of the true maximum, ≤ 2q
+    span of the window's flat offsets). Returns (an upper bound of the true maximum, < 4.5q
     above it; the packed maxima; b), or None when the window is too large to encode.
     Unknown cells (``_NEG``) never beat a known one."""
     H, W = hm.shape
@@ -353,8 +361,8 @@ def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
                     borderValue=0.0).view(np.int32)
     Mup = (Mk >> b).astype(np.float32)
     Mup *= np.float32(q)
-    Mup += np.float32(lo + q * (2 - (1 << (23 - b))))
-    return Mup, Mk, b
+    Mup += np.float32(lo + q * (2.5 - (1 << (23 - b))))
+    return Mup, Mk, b, q
 
 
 @functools.lru_cache(maxsize=4)
@@ -390,7 +398,14 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
     vflat = value.ravel()
     exact = np.zeros(hz.shape, dtype=bool)
     lo_t, up_t = np.float32(limit + band), np.float32(limit - band)
-    idx = np.flatnonzero(consider & (value > up_t))
+    # the whole-disk lower bound M − |g|ρ first (cheap, dense), then the exact value at
+    # the disk's highest cell where that does not decide
+    low = value - rg
+    low -= rg
+    low -= np.float32(blocks.M_slack)
+    idx = np.flatnonzero(consider & (value > up_t) & (low <= lo_t))
+    gone = np.flatnonzero(consider & (low > lo_t))
+    vflat[gone] = np.maximum(vflat[gone], np.nextafter(lo_t, np.float32(np.inf)))
     if idx.size == 0:
         return value, exact, 0
     ai, gxi, gyi = a.ravel()[idx], gx.ravel()[idx], gy.ravel()[idx]
@@ -486,28 +501,25 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
         nxt = []
         hot_up.fill(ninf)
         for kids, S in frontier:
-            i0s, gxs, gys, agxs, agys, tl = i0[S], gx[S], gy[S], agx[S], agy[S], t_lo[S]
+            i0s, gxs, gys, tl = i0[S], gx[S], gy[S], t_lo[S]
             ns = S.size
             t, u, e, h = tb[:ns], ub[:ns], eb[:ns], hb[:ns]
             lo_k, cold_k, up_k, lf_k = (x[:ns] for x in acc)
             for x in (lo_k, cold_k, up_k, lf_k):
                 x.fill(ninf)
+            agxs, agys = np.abs(gxs), np.abs(gys)
             e_key = None
             for grp in blocks.groups(kids):
                 for r, kid in enumerate(grp.ids):
                     np.take(grp.src[grp.offs[r]:], i0s, out=t)
-                    np.multiply(gxs, -grp.cx[r], out=u)
-                    t += u
-                    np.multiply(gys, -grp.cy[r], out=u)
-                    t += u
+                    cv2.scaleAdd(gxs, -float(grp.cx[r]), t, dst=t)
+                    cv2.scaleAdd(gys, -float(grp.cy[r]), t, dst=t)
                     if grp.leaf:
                         np.maximum(lf_k, t, out=lf_k)
                         continue
                     if e_key != (grp.ex[r], grp.ey[r]):
                         e_key = (grp.ex[r], grp.ey[r])
-                        np.multiply(agxs, grp.ex[r], out=e)
-                        np.multiply(agys, grp.ey[r], out=u)
-                        e += u
+                        cv2.addWeighted(agxs, float(grp.ex[r]), agys, float(grp.ey[r]), 0.0, dst=e)
                     np.subtract(t, e, out=u)
                     np.maximum(lo_k, u, out=lo_k)
                     t += e
