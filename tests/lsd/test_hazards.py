@@ -131,3 +131,40 @@ def test_cells_filled_from_a_parent_layer_count_with_their_sigma(terrains):
     strict = compute_hazards(Dem(dem.height, dem.x0, dem.y0, dem.resolution, sigma=sigma, observed=observed),
                              lander, LsdConfig(max_filled_fraction=0.0))
     assert not strict.safe.any()
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), tilt=st.floats(0.0, 0.15), rock=st.floats(0.05, 0.2),
+       band=st.sampled_from([0.0, 0.01]))
+def test_fast_path_equals_brute_force(seed, tilt, rock, band):
+    """Random tilted rough terrain with rocks near the limit, the default lander's 1 m disk
+    at 0.1 m (the full piece tree): the landing map equals the independent brute force of
+    ``sim.ground_truth`` (up to float rounding at the limits), the roughness map is never
+    below the exact value, exact where flagged, and exact inside the band."""
+    rng = np.random.default_rng(seed)
+    n = 64
+    ii, jj = np.mgrid[0:n, 0:n] * 0.1
+    ang = rng.uniform(0, 2 * np.pi)
+    h = tilt * (np.cos(ang) * jj + np.sin(ang) * ii)
+    h += np.cumsum(np.cumsum(rng.normal(0, 0.004, (n, n)), 0), 1) * 0.3
+    for _ in range(12):
+        ci, cj = rng.integers(0, n, 2)
+        rr = rng.uniform(0.1, 0.4)
+        d2 = (ii - ci * 0.1) ** 2 + (jj - cj * 0.1) ** 2
+        h += rng.uniform(0.3, 1.0) * rock * np.clip(1 - d2 / rr ** 2, 0, None)
+    dem = Dem(h.astype(np.float32), 0, 0, 0.1)
+    lander = load_lander("default")
+    hz = compute_hazards(dem, lander, LsdConfig(exact_band_m=band))
+    gt = hazard_maps(dem, lander)
+    m = np.isfinite(gt.slope_deg)
+    assert np.array_equal(m, hz.complete)
+    near = (np.abs(gt.roughness_m - lander.max_roughness_m) < 1e-5) | \
+        (np.abs(gt.slope_deg - lander.max_slope_deg) < 1e-4)
+    assert np.array_equal(hz.safe & ~near, gt.safe & ~near)
+    assert np.min(hz.roughness_m[m] - gt.roughness_m[m]) > -1e-5
+    ex = hz.roughness_exact
+    if ex.any():
+        assert np.max(np.abs(hz.roughness_m[ex] - gt.roughness_m[ex])) < 1e-5
+    in_band = m & (np.abs(gt.roughness_m - lander.max_roughness_m) < band - 1e-5) & \
+        (gt.slope_deg <= lander.max_slope_deg)
+    assert np.max(np.abs(hz.roughness_m[in_band] - gt.roughness_m[in_band]), initial=0.0) < 1e-5
