@@ -1,9 +1,11 @@
-"""Dense map and landing sites of a nadir photo set from our refined poses — a thin glue
-of the other areas' libraries (sfm.dense.dense_pair → map.MultiResMap → lsd.detect_sites →
-lsd.write_detection), for the COLMAP comparison's end-to-end report. It writes the same
-run-folder files as ``lorna-geo reconstruct`` (dem_layer{k}.npz, sites.json, debug.png,
-cloud.ply is not written); use ``reconstruct`` where it is available — this exists so the
-comparison does not depend on it.
+"""Dense clouds, map and landing sites of a nadir photo set from refined poses.
+
+:func:`dense_clouds` (SGBM on consecutive registered photos of one flight leg,
+sfm.dense.dense_pair) is shared by ``reconstruct``'s photo-set path
+(:mod:`lorna_geo.colmap.photoset`) and ``compare-colmap``'s dense fallback
+:func:`nadir_map_and_sites` (→ map.MultiResMap → lsd.detect_sites → lsd.write_detection,
+the same run-folder files as ``reconstruct``: dem_layer{k}.npz, sites.json, debug.png;
+its map window spans the whole camera spread + 40 m at 0.2 m).
 
 Pairs: consecutive registered images whose baseline/depth ratio is in
 [min_ratio, max_ratio] and whose optical axes agree within 10° (same flight leg).

@@ -371,7 +371,7 @@ def well_triangulated(wTc: list[F64], points: F64, tracks: Tracks, min_angle_deg
     first_row = order[np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))]
     ref = np.empty_like(ray)
     ref[order] = ray[first_row]
-    cosang = np.clip(np.einsum("ij,ij->i", ray, ref), -1.0, 1.0)
+    cosang = np.nan_to_num(np.clip(np.einsum("ij,ij->i", ray, ref), -1.0, 1.0), nan=1.0)
     min_cos = np.full(J, 1.0)
     np.minimum.at(min_cos, tracks.track_idx, cosang)
     front = np.ones(J, bool)

@@ -603,8 +603,8 @@ def _check_yaws(out: Path, frames: list[Frame], cfg: ImportConfig, rep: ImportRe
             c, s_ = np.cos(a), np.sin(a)
             T[:3, :3] = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ T[:3, :3]
             fixed[_src_name(rep, fr.image)] = float(np.degrees(a))
-            log.warning("%s: EXIF/XMP yaw contradicts the image geometry by %+.1f deg; prior "
-                        "corrected", fr.image, np.degrees(a))
+            log.info("%s: EXIF/XMP yaw contradicts the image geometry by %+.1f deg; prior "
+                     "corrected", fr.image, np.degrees(a))
         out_frames.append(Frame(fr.image, fr.timestamp, T))
     unchecked = set(info.pop("unchecked", []))
     rep.yaw_check = {**info, "min_correction_deg": cfg.yaw_fix_min_deg,

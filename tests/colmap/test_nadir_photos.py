@@ -28,7 +28,7 @@ def brighton_small(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for n in LEG1 + LEG2:
         shutil.copyfile(root / "images" / n, src / n)
     out = tmp_path_factory.mktemp("bb") / "ds"
-    import_photos(src, out, ImportConfig(width=1000, check_yaw=False))  # run_ours checks
+    import_photos(src, out, ImportConfig(width=640, check_yaw=False))  # run_ours checks
     return out
 
 

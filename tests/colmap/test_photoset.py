@@ -117,3 +117,17 @@ def test_photo_set_detection(tmp_path: Path) -> None:
     assert photo_set_reason(read_dataset(make(12.0, "photos"))) is not None  # 30 px of 120
     assert photo_set_reason(read_dataset(make(1.0, "video"))) is None
     assert photo_set_reason(read_dataset(make(12.0, "sim", sim=True))) is None
+
+
+def test_unregistrable_photo_set_reports_instead_of_crashing(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    cam = Camera(320, 240, 250.0, 250.0, 159.5, 119.5)
+    frames = [Frame(f"{k}.png", float(k), nadir_wTc([10.0 * k, 0.0, 40.0])) for k in range(3)]
+    root = tmp_path / "noise"
+    write_dataset(root, cam, frames,
+                  {f.image: rng.integers(0, 256, (240, 320, 3), dtype=np.uint8) for f in frames})
+    (root / "import_report.json").write_text(json.dumps({"origin": {}}))  # the marker
+    rep = reconstruct(root, tmp_path / "run")
+    assert rep["mode"] == "photos" and rep["photos"]["registered"] == 0
+    assert rep["photos"]["no_cloud_reason"] and rep["sites"]["n"] == 0
+    assert "no verified matches" in (tmp_path / "run" / "report.md").read_text()
