@@ -138,26 +138,30 @@ def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: flo
     return kept
 
 
-def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], lander: Lander,
-                cfg: LsdConfig, dmax: float) -> tuple[int, int]:
-    """Refine a site towards the weighted centre of the safe cells around it; weights
-    favour room (distance map), low roughness and low uncertainty. A step that would leave
-    the safe area is not taken."""
+def _mean_shift_weights(hz: Hazards, dist: NDArray[np.float32], lander: Lander,
+                        dmax: float) -> NDArray[np.floating]:
+    """Mean-shift weight of every cell: room (distance map), low roughness, low uncertainty."""
+    dmax = dmax or 1.0
+    rough = np.clip(np.nan_to_num(hz.roughness_m, nan=hz.max_roughness_m), 0, None)
+    wt = (dist / dmax) * np.clip(1.0 - rough / hz.max_roughness_m, 0.0, 1.0)
+    return wt * np.clip(1.0 - hz.uncertainty_m / lander.max_uncertainty_m, 0.0, 1.0)
+
+
+def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], cfg: LsdConfig,
+                weights: NDArray[np.floating]) -> tuple[int, int]:
+    """Refine a site towards the weighted centre of the safe cells around it (weights of
+    :func:`_mean_shift_weights`). A step that would leave the safe area is not taken."""
     H, W = hz.safe.shape
     res = hz.resolution
-    dmax = dmax or 1.0
     for _ in range(cfg.mean_shift_iterations):
         w = max(1, int(round(max(dist[i, j], res) * cfg.mean_shift_radius_factor / res)))
         i0, i1, j0, j1 = max(0, i - w), min(H, i + w + 1), max(0, j - w), min(W, j + w + 1)
         s = hz.safe[i0:i1, j0:j1]
-        yy, xx = np.mgrid[i0:i1, j0:j1]
+        yy, xx = np.ogrid[i0:i1, j0:j1]
         inside = s & ((yy - i) ** 2 + (xx - j) ** 2 <= w * w)
         if not inside.any():
             break
-        rough = np.clip(np.nan_to_num(hz.roughness_m[i0:i1, j0:j1], nan=hz.max_roughness_m), 0, None)
-        wt = (dist[i0:i1, j0:j1] / dmax) * np.clip(1.0 - rough / hz.max_roughness_m, 0.0, 1.0)
-        wt = wt * np.clip(1.0 - hz.uncertainty_m[i0:i1, j0:j1] / lander.max_uncertainty_m, 0.0, 1.0)
-        wt = np.where(inside, wt + 1e-6, 0.0)
+        wt = np.where(inside, weights[i0:i1, j0:j1] + 1e-6, 0.0)
         tot = float(wt.sum())
         ni = int(round(float((wt * yy).sum()) / tot))
         nj = int(round(float((wt * xx).sum()) / tot))
@@ -315,9 +319,9 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
     fh = np.asarray(finest.height)
     fobs = None if finest.observed is None else np.asarray(finest.observed, bool)
     scored: list[tuple[float, int, int, LandingSite]] = []
-    dmax = float(dist.max())
+    weights = _mean_shift_weights(hz, dist, lander, float(dist.max()))
     for ci, cj in cands:
-        i, j = _mean_shift(ci, cj, hz, dist, lander, cfg, dmax)
+        i, j = _mean_shift(ci, cj, hz, dist, cfg, weights)
         st = _site_stats(d, lander, cfg, i, j, hz)
         if st is None or st.p_safe < cfg.min_p_safe:
             continue

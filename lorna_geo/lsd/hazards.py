@@ -116,15 +116,14 @@ def _disk_moments(img: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[n
     m = int(max(np.abs(di).max(), np.abs(dj).max()))
     NH = cv2.getOptimalDFTSize(H + m)
     NW = cv2.getOptimalDFTSize(W + m)
-    P = np.zeros((NH, NW), np.float32)
-    P[:H, :W] = img
+    P = cv2.copyMakeBorder(img, 0, NH - H, 0, NW - W, cv2.BORDER_CONSTANT, value=0.0)
     F = cv2.dft(P, nonzeroRows=H)
     out = []
     for w in weights:
         w32 = np.ascontiguousarray(w, dtype=np.float32)
         K = _kernel_spectrum(NH, NW, di.tobytes(), dj.tobytes(), w32.tobytes())
         r = cv2.idft(cv2.mulSpectrums(F, K, 0), flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
-        out.append(np.ascontiguousarray(r[:H, :W]))
+        out.append(r[:H, :W])  # a view: rows of the padded grid
     return out
 
 
@@ -710,11 +709,13 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     if filled is not None and filled.any():
         (nf,) = _disk_moments(filled.astype(np.float32), di, dj, (np.ones(len(di)),))
         complete &= nf <= np.float32(cfg.max_filled_fraction * n + 0.5)
-    a, sx, sy = _disk_moments(hz, di, dj, (np.ones(len(di)), dx, dy))
-    a /= np.float32(n)
+    sa, sx, sy = _disk_moments(hz, di, dj, (np.ones(len(di)), dx, dy))
+    a = sa / np.float32(n)
     gx = sx / np.float32(np.sum(dx * dx))
     gy = sy / np.float32(np.sum(dy * dy))
-    gn = np.hypot(gx, gy)
+    gn = gx * gx
+    gn += gy * gy
+    np.sqrt(gn, out=gn)
     slope = np.arctan(gn)
     slope *= np.float32(180.0 / math.pi)
     if dem.sigma is not None:
