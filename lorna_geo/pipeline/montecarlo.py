@@ -216,7 +216,8 @@ def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tup
 
 COLUMNS = ["trial", "seed", "scenario", "fault", "pose_noise_scale", "sun_elevation_deg",
            "outcome", "landed", "safe_in_ground_truth", "landed_on_hazard", "miss_distance_m",
-           "flight_seconds", "wall_seconds", "realtime_factor", "sites_discarded", "x", "y", "z"]
+           "flight_seconds", "wall_seconds", "realtime_factor", "cpu_seconds",
+           "realtime_factor_cpu", "sites_discarded", "x", "y", "z"]
 
 
 def load_results(out: Path, specs: list[TrialSpec]) -> list[dict[str, Any]]:
@@ -239,6 +240,8 @@ def load_results(out: Path, specs: list[TrialSpec]) -> list[dict[str, Any]]:
             "miss_distance_m": r.get("miss_distance_m", math.nan),
             "flight_seconds": fs, "wall_seconds": ws,
             "realtime_factor": fs / ws if ws and ws > 0 else math.nan,
+            "cpu_seconds": r.get("cpu_seconds", math.nan),
+            "realtime_factor_cpu": fs / r["cpu_seconds"] if r.get("cpu_seconds") else math.nan,
             "sites_discarded": r.get("sites_discarded", 0),
             "x": pos[0], "y": pos[1], "z": pos[2],
         })
@@ -263,8 +266,9 @@ def summarize(out: Path, specs: list[TrialSpec]) -> dict[str, Any]:
         v = v[np.isfinite(v)]
         if v.size == 0:
             return {}
-        return {"median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
-                "max": float(v.max()), "mean": float(v.mean())}
+        return {"median": float(np.median(v)), "p5": float(np.percentile(v, 5)),
+                "p95": float(np.percentile(v, 95)), "max": float(v.max()),
+                "mean": float(v.mean())}
 
     per_fault: dict[str, dict[str, Any]] = {}
     for r in rows:
@@ -284,6 +288,7 @@ def summarize(out: Path, specs: list[TrialSpec]) -> dict[str, Any]:
         "not_landed": sum(not r["landed"] for r in rows),
         "miss_distance_m": stats("miss_distance_m"), "time_to_land_s": stats("flight_seconds"),
         "realtime_factor": stats("realtime_factor"),
+        "realtime_factor_cpu": stats("realtime_factor_cpu"),
         "sites_discarded_total": int(sum(r["sites_discarded"] for r in rows)),
         "per_fault": per_fault, "per_scenario": per_scenario,
     }
@@ -305,6 +310,8 @@ def _summary_md(s: dict[str, Any]) -> str:
         f"- miss distance (m): {_fmt(s['miss_distance_m'])}",
         f"- time to land (s, simulated): {_fmt(s['time_to_land_s'])}",
         f"- real-time factor (simulated s per wall s): {_fmt(s['realtime_factor'])}",
+        f"- real-time factor on CPU time (simulated s per CPU s of the trial's process): "
+        f"{_fmt(s.get('realtime_factor_cpu', {}))}",
         f"- sites discarded in all: {s['sites_discarded_total']}", "",
         "| fault | trials | success | outcomes |", "|---|---|---|---|",
     ]

@@ -177,6 +177,7 @@ def fly(
     if outputs not in ("full", "light"):
         raise LornaError(f"outputs must be 'full' or 'light', got {outputs!r}")
     wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     cfg = cfg or LornaConfig()
     rc = cfg.runner
     out = prepare_run_dir(out_dir, cfg)
@@ -320,8 +321,12 @@ def fly(
         for _ in range(5):
             step()
         wall = time.perf_counter() - wall0
+        cpu = time.process_time() - cpu0
         result = _landing_result(autonomy, vehicle, link, truth, terrain.dem, lander, sites,
                                  perception, clock(), wall)
+        # CPU seconds of this process (all its threads): what a flight costs on a machine
+        # shared with other work, where the wall time also holds the waits for a core
+        result["cpu_seconds"] = float(cpu)
         if truth is not None:
             _write_outputs(out, result, rec, perception, sites, autonomy, truth, terrain,
                            scn.name, seed)
