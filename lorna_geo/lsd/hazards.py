@@ -223,6 +223,23 @@ def _greedy_rects(cells: NDArray[np.bool_], sides: tuple[int, ...] = (4, 2, 1)
 
 
 @dataclass(frozen=True, eq=False)
+class _Piece:
+    """A piece read from ``src`` at (entry base + ``rel``); its box centre (cx, cy) and
+    half extents (ex, ey) in metres relative to the entry's origin, its top-left cell
+    (oy, ox) there, and the key of its own children (None for a single cell)."""
+
+    src: NDArray[np.float32]
+    rel: int
+    cx: float
+    cy: float
+    ex: float
+    ey: float
+    oy: int
+    ox: int
+    child: tuple | None
+
+
+@dataclass(frozen=True, eq=False)
 class _Group:
     """Pieces read from one map: flat offsets (+ the read origin), box centres and half
     extents (m)."""
@@ -282,6 +299,7 @@ class _DiskBlocks:
         self.rho_all = float(np.sqrt((di ** 2 + dj ** 2).max())) * res
         self.sectors = _sector_maps(hm, di, dj, m, res, sectors)
         self._groups: dict[tuple[int, ...], list[_Group]] = {}
+        self._pieces: dict[tuple, list[_Piece]] = {}
 
     def argmax_lower(self, idx: NDArray[np.int64], gx: NDArray[np.float32],
                      gy: NDArray[np.float32]) -> NDArray[np.float32] | None:
@@ -303,6 +321,38 @@ class _DiskBlocks:
         z -= gx * dxl[o]
         z -= gy * dyl[o]
         return z
+
+    def pieces(self, key: tuple) -> list[_Piece]:
+        """The pieces an entry of ``key`` evaluates (cached): the children of a level-1 node
+        (``("top", id)``, origin = the cell, offsets shifted by −omin) or the quadrants of
+        a rectangle (``("rect", (h, w))``, origin = its top-left cell)."""
+        got = self._pieces.get(key)
+        if got is not None:
+            return got
+        res = self.res
+        out = []
+        if key[0] == "top":
+            for k in self.nodes[key[1]].kids:
+                nd = self.nodes[k]
+                oy, ox = nd.off
+                out.append(self._piece(nd.kernel, oy, ox, oy * self.W + ox - self.omin, res))
+        else:
+            h, w = key[1]
+            im, jm = (h + 1) // 2, (w + 1) // 2
+            rows = [(0, im), (im, h)] if h > 1 else [(0, h)]
+            cols = [(0, jm), (jm, w)] if w > 1 else [(0, w)]
+            for a0, a1 in rows:
+                for b0, b1 in cols:
+                    out.append(self._piece((a1 - a0, b1 - b0), a0, b0, a0 * self.W + b0, res))
+        self._pieces[key] = out
+        return out
+
+    def _piece(self, shape: tuple[int, int] | bytes, oy: int, ox: int, rel: int, res: float) -> _Piece:
+        assert isinstance(shape, tuple)
+        kh, kw = shape
+        return _Piece(self.maps[shape].ravel(), rel, (ox + (kw - 1) / 2) * res, (oy + (kh - 1) / 2) * res,
+                      (kw - 1) / 2 * res, (kh - 1) / 2 * res, oy, ox,
+                      None if shape == (1, 1) else ("rect", shape))
 
     def groups(self, kids: tuple[int, ...]) -> list[_Group]:
         """The pieces ``kids`` grouped by map (cached): one gather per group."""
@@ -422,7 +472,10 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
     if idx.size == 0:
         return value, exact, 0
     ub, ex, n_leaf = _refine(blocks, idx, ai, gxi, gyi, lo0, up_t, lo_t)
-    vflat[idx] = np.minimum(vflat[idx], ub)
+    vi = np.minimum(vflat[idx], ub)
+    # unsafe cells (ub = inf) keep the level-0 bound, strictly above the limit
+    np.maximum(vi, np.where(np.isinf(ub), np.nextafter(lo_t, np.float32(np.inf)), vi), out=vi)
+    vflat[idx] = vi
     exact.ravel()[idx] = ex
     return value, exact, n_leaf
 
@@ -439,6 +492,7 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
     bound (relative to the plane), whether it is exact, and how many cells reached single
     cells."""
     n = ic.size
+    res = blocks.res
     i0 = ic + blocks.omin
     agx, agy = np.abs(gx), np.abs(gy)
     t_lo = a + up_t   # a piece is hot above this (heights relative to the median)
@@ -467,7 +521,7 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
 
     U = np.empty((len(blocks.top), n), np.float32)
     cold_n = np.full(n, np.inf, np.float32)
-    nxt: list[tuple[tuple[int, ...], NDArray[np.int64]]] = []
+    nxt_top: list[tuple[int, NDArray[np.int64]]] = []
     r_all = 0
     for grp in top:
         for r, kid in enumerate(grp.ids):
@@ -478,7 +532,7 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
             np.greater(t, t_lo, out=hb)
             Sh = np.flatnonzero(hb)
             if Sh.size:
-                nxt.append((blocks.nodes[kid].kids, Sh))
+                nxt_top.append((kid, Sh))
             np.multiply(hb, big, out=ub)
             ub -= t
             np.minimum(cold_n, ub, out=cold_n)  # −(max upper bound of the pieces not refined)
@@ -489,74 +543,91 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
     # decided cells: every level-1 piece's upper bound; undecided: the pieces not refined
     cold = np.where(und, -cold_n, up1)
     del U
-    hot_up = np.empty(n, np.float32)
     acc = [np.empty(n, np.float32) for _ in range(4)]
-    frontier: list[tuple[tuple[int, ...], NDArray[np.int64]]] = []
-    for kids, Sh in nxt:
+    has_hot = np.zeros(n, bool)
+    # Levels ≥ 2. An entry (S, base, btilt) under a key (a level-1 node, or a rectangle
+    # shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece reads its map
+    # at base + its offset; btilt is −g·(the entry's origin − c) (None: origin = c).
+    entries: dict[tuple, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None]]] = {}
+    for k, Sh in nxt_top:
         Sh = Sh[und[Sh]]
         if Sh.size:
-            frontier.append((kids, Sh))
-    while frontier:
-        nxt = []
-        hot_up.fill(ninf)
-        for kids, S in frontier:
-            i0s, gxs, gys, tl = i0[S], gx[S], gy[S], t_lo[S]
+            entries.setdefault(("top", k), []).append((Sh, i0[Sh], None))
+    while entries:
+        nxt: dict[tuple, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None]]] = {}
+        has_hot.fill(False)
+        for key, parts in entries.items():
+            if len(parts) == 1:
+                S, base, btilt = parts[0]
+            else:
+                S = np.concatenate([p[0] for p in parts])
+                base = np.concatenate([p[1] for p in parts])
+                btilt = None if parts[0][2] is None else np.concatenate([p[2] for p in parts])
+            gxs, gys, tl = gx[S], gy[S], t_lo[S]
             ns = S.size
+            if ns > tb.size:  # a merged entry may hold a cell more than once
+                tb, ub, eb = (np.empty(ns, np.float32) for _ in range(3))
+                hb = np.empty(ns, bool)
+                acc = [np.empty(ns, np.float32) for _ in range(3)]
             t, u, e, h = tb[:ns], ub[:ns], eb[:ns], hb[:ns]
-            lo_k, cold_k, up_k, lf_k = (x[:ns] for x in acc)
-            for x in (lo_k, cold_k, up_k, lf_k):
+            lo_k, cold_k, lf_k = (x[:ns] for x in acc[:3])
+            for x in (lo_k, cold_k, lf_k):
                 x.fill(ninf)
             agxs, agys = np.abs(gxs), np.abs(gys)
             e_key = None
-            for grp in blocks.groups(kids):
-                for r, kid in enumerate(grp.ids):
-                    np.take(grp.src[grp.offs[r]:], i0s, out=t)
-                    cv2.scaleAdd(gxs, -float(grp.cx[r]), t, dst=t)
-                    cv2.scaleAdd(gys, -float(grp.cy[r]), t, dst=t)
-                    if grp.leaf:
-                        np.maximum(lf_k, t, out=lf_k)
-                        continue
-                    if e_key != (grp.ex[r], grp.ey[r]):
-                        e_key = (grp.ex[r], grp.ey[r])
-                        cv2.addWeighted(agxs, float(grp.ex[r]), agys, float(grp.ey[r]), 0.0, dst=e)
-                    np.subtract(t, e, out=u)
-                    np.maximum(lo_k, u, out=lo_k)
-                    t += e
-                    np.maximum(up_k, t, out=up_k)
-                    np.greater(t, tl, out=h)
-                    Sh = S[h]
-                    if Sh.size:
-                        nxt.append((blocks.nodes[kid].kids, Sh))
-                    np.multiply(h, big, out=u)
-                    t -= u
-                    np.maximum(cold_k, t, out=cold_k)
-                if grp.leaf:
-                    # single cells are exact: a lower bound and part of the upper bound
-                    ex_best[S] = np.maximum(ex_best[S], lf_k)
-                    reached[S] = True
-                    np.maximum(lo_k, lf_k, out=lo_k)
-                    np.maximum(cold_k, lf_k, out=cold_k)
-                    lf_k.fill(ninf)
-            lo_best[S] = np.maximum(lo_best[S], lo_k)
-            cold[S] = np.maximum(cold[S], cold_k)
-            hot_up[S] = np.maximum(hot_up[S], up_k)
+            any_leaf = False
+            for pc in blocks.pieces(key):
+                np.take(pc.src[pc.rel:], base, out=t)
+                if btilt is not None:
+                    t += btilt
+                cv2.scaleAdd(gxs, -pc.cx, t, dst=t)
+                cv2.scaleAdd(gys, -pc.cy, t, dst=t)
+                if pc.child is None:  # a single cell: exact
+                    np.maximum(lf_k, t, out=lf_k)
+                    any_leaf = True
+                    continue
+                if e_key != (pc.ex, pc.ey):
+                    e_key = (pc.ex, pc.ey)
+                    cv2.addWeighted(agxs, pc.ex, agys, pc.ey, 0.0, dst=e)
+                np.subtract(t, e, out=u)
+                np.maximum(lo_k, u, out=lo_k)
+                t += e
+                np.greater(t, tl, out=h)
+                hi = np.flatnonzero(h)
+                if hi.size:
+                    has_hot[S[hi]] = True
+                    bt = gxs[hi] * np.float32(-pc.ox * res)
+                    bt -= gys[hi] * np.float32(pc.oy * res)
+                    if btilt is not None:
+                        bt += btilt[hi]
+                    nxt.setdefault(pc.child, []).append((S[hi], base[hi] + pc.rel, bt))
+                np.multiply(h, big, out=u)
+                t -= u
+                np.maximum(cold_k, t, out=cold_k)
+            if any_leaf:
+                np.maximum.at(ex_best, S, lf_k)
+                reached[S] = True
+                np.maximum(lo_k, lf_k, out=lo_k)
+                np.maximum(cold_k, lf_k, out=cold_k)
+            np.maximum.at(lo_best, S, lo_k)
+            np.maximum.at(cold, S, cold_k)
         # undecided: no lower bound above the limit and a piece above it left to refine
         und = lo_best <= t_hi
-        und &= hot_up > t_lo
-        # a decided cell keeps the upper bound of every piece of this level
-        done = np.flatnonzero(~und)
-        cold[done] = np.maximum(cold[done], hot_up[done])
-        frontier = []
-        for kids, Sh in nxt:
-            Sh = Sh[und[Sh]]
-            if Sh.size:
-                frontier.append((kids, Sh))
+        und &= has_hot
+        entries = {}
+        for key, parts in nxt.items():
+            for S, base, bt in parts:
+                k = und[S]
+                if k.any():
+                    entries.setdefault(key, []).append((S[k], base[k], bt[k]))
     exact = ex_best >= cold
     value = cold - a
     # Keep the stored value on the side of the limit the (absolute) comparisons chose,
-    # whatever the rounding of the subtraction.
+    # whatever the rounding of the subtraction. A cell found unsafe keeps the caller's
+    # (level-0) upper bound: +inf here.
     unsafe = lo_best > t_hi
-    value[unsafe] = np.maximum(value[unsafe], np.nextafter(lo_t, np.float32(np.inf)))
+    value[unsafe] = np.inf
+    exact[unsafe] = False
     fine = ~unsafe & (cold <= t_lo)
     value[fine] = np.minimum(value[fine], up_t)
     return value, exact, int(reached.sum())
