@@ -21,10 +21,10 @@ class LsdConfig:
             the roughness map exact near the limit.
         max_filled_fraction: share of the envelope's cells that may be filled from a parent
             map layer (finite height and σ, not observed); the rest must be observed.
-        sectors: angular sectors (× 2 rings) of the first bound level after the whole disk
+        sectors: angular sectors (× 2 rings) of an optional bound level after the whole disk
             (0 = skip it: on the benchmark maps it costs more than it saves).
-        block_splits: largest square side (a power of two) of the exact disk partitions of
-            the roughness bound levels (4 → levels of side 4 and 2).
+        block_splits: largest rectangle side (a power of two) of the rectangles that cover
+            each of the 3 × 3 disk blocks in the roughness piece tree (4 → sides 4, 2, 1).
     Layer choice (list of map layers):
         min_cells_per_radius: a layer must resolve the footprint radius with this many
             cells (hazard size).

@@ -749,7 +749,9 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     filled = valid & ~np.asarray(dem.observed, dtype=bool) if dem.observed is not None else None
     # Heights relative to a central value keep float32 moments accurate on high terrain
     # (any central value will do: the median of a subsample).
-    sample = h.ravel()[::61] if all_valid else h[valid]
+    sample = h.ravel()[::61] if all_valid else h.ravel()[::61][valid.ravel()[::61]]
+    if sample.size == 0 and valid.any():
+        sample = h[valid]
     ref = float(np.median(sample)) if sample.size else 0.0
     hz = h - np.float32(ref) if h.dtype == np.float32 else (h.astype(np.float64) - ref).astype(np.float32)
     if all_valid:
