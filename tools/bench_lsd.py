@@ -1,14 +1,20 @@
 #!/usr/bin/env python
-"""Landing-site detection benchmark (lorna_geo.bench.lsd): ms per full detection on
-1000×1000 maps beside the brute-force exact reference, and on the challenge DEMs.
+"""Landing-site detection benchmark (lorna_geo.bench.lsd): CPU ms per full detection on
+1000×1000 simulator maps beside the brute-force exact reference (and whether their landing
+maps are equal), and on the challenge DEMs; medians of 7 repeats, one thread.
 
     .venv/bin/python tools/bench_lsd.py [--quick]
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
+
+# One core: BLAS / OpenMP pools must be sized before numpy and Open3D load.
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 

@@ -134,9 +134,10 @@ def sim_table(scenarios: Iterable[str], seeds: Iterable[int], size_m: float | No
 
 
 def run(quick: bool = False) -> dict[str, Any]:
-    """Figures (wall and CPU ms, medians): full detection on 1000×1000 maps beside the
-    brute-force exact hazard maps of the same map, and the challenge maps (pydem's
-    published 1.6–2.0 s for the same 500×500 → 1000×1000 job)."""
+    """Figures (wall and CPU ms, medians of 7; 3 in ``quick``): full detection on 1000×1000
+    maps beside the brute-force exact hazard maps of the same map (and whether the landing
+    maps are equal), and the challenge maps (pydem's published 1.6–2.0 s for the same
+    500×500 → 1000×1000 job). One OpenCV thread; the caller sets the BLAS/OpenMP threads."""
     from lorna_geo.sim.ground_truth import hazard_maps
     from lorna_geo.sim.scenarios import build_terrain, load_scenario
 
@@ -150,12 +151,15 @@ def run(quick: bool = False) -> dict[str, Any]:
         dem = build_terrain(load_scenario(name), seed=0, size_m=size).dem
         tag = f"{name}_{dem.shape[0]}x{dem.shape[1]}"
         t_det, c_det, det = _median_times(lambda d=dem: detect_sites(d, lander, cfg), repeats)
-        t_ref, c_ref, _ = _median_times(lambda d=dem: hazard_maps(d, lander), max(1, repeats // 3))
+        _, c_hz, _ = _median_times(lambda d=dem: compute_hazards(d, lander, cfg), repeats)
+        t_ref, c_ref, ref = _median_times(lambda d=dem: hazard_maps(d, lander), max(3, repeats // 2))
         out[f"{tag}_detect_wall_ms"] = 1e3 * t_det
         out[f"{tag}_detect_cpu_ms"] = 1e3 * c_det
+        out[f"{tag}_hazards_cpu_ms"] = 1e3 * c_hz
         out[f"{tag}_bruteforce_hazards_cpu_ms"] = 1e3 * c_ref
         out[f"{tag}_speedup_cpu_vs_bruteforce"] = c_ref / c_det
-        out[f"{tag}_exact_cells"] = det.hazards.n_exact if det.hazards is not None else 0
+        out[f"{tag}_safe_map_equals_bruteforce"] = bool(np.array_equal(det.safe_map.safe, ref.safe))
+        out[f"{tag}_cells_to_single_cells"] = det.hazards.n_exact if det.hazards is not None else 0
     d = _data_dir()
     raws = sorted(d.glob("terrain*/*.raw")) if d.is_dir() else []
     jl = load_lander("jpl2015")
@@ -168,8 +172,9 @@ def run(quick: bool = False) -> dict[str, Any]:
         t, c, _ = _median_times(lambda dm=dem: detect_sites(dm, jl, cfg), repeats)
         out[f"{tag}_detect_sites_wall_ms"] = 1e3 * t
         out[f"{tag}_detect_sites_cpu_ms"] = 1e3 * c
-        t, c, _ = _median_times(lambda dm=dem: hazard_maps(dm, jl), 1)
-        out[f"{tag}_bruteforce_hazards_cpu_ms"] = 1e3 * c
+        t, c_ref, _ = _median_times(lambda dm=dem: hazard_maps(dm, jl), 3)
+        out[f"{tag}_bruteforce_hazards_cpu_ms"] = 1e3 * c_ref
+        out[f"{tag}_speedup_cpu_vs_bruteforce"] = c_ref / c
     if raws:
         out["pydem_challenge_ms_published"] = "1600-2000 (other machine)"
     return out
