@@ -102,6 +102,22 @@ def run(quick: bool = False) -> dict[str, Any]:
             dense_pair(imgs[i], imgs[j], cam, cam, T, Tj, stock)
             ref_dense.append(time.perf_counter() - t0)
     med = lambda v: float(np.median(v)) if len(v) else float("nan")  # noqa: E731
+    # the acceptance configuration (drift prior model: motion-prior factors and window
+    # anchoring; 1×1 SGBM block) on the same frames
+    acc_cfg = acceptance_config(n, 30.0, cam.focal_px)[0].sfm
+    acc: dict[str, list[float]] = {"ba": [], "dense": [], "total": [], "cpu": []}
+    for _ in range(repeats):
+        sfm = KeyframeSfM(cam, acc_cfg)
+        c0 = time.process_time()
+        tot = []
+        for img, P, t in zip(imgs, pri, ts, strict=True):
+            r = sfm.add_frame(img, P, t)
+            tot.append(r.seconds.get("total", 0.0))
+            for k in ("ba", "dense"):
+                if k in r.seconds:
+                    acc[k].append(r.seconds[k])
+        acc["cpu"].append((time.process_time() - c0) / len(imgs))
+        acc["total"].append(float(np.sum(tot) / len(imgs)))
     kfs = max(1, len(per_frame["dense"]))
     return {
         "frames": n, "repeats": repeats, "image": f"{cam.width}x{cam.height}",
@@ -116,6 +132,10 @@ def run(quick: bool = False) -> dict[str, Any]:
         "points_per_pair": points / kfs,
         "end_to_end_s_per_frame_wall": med(per_frame["total"]),
         "end_to_end_s_per_frame_cpu": med(cpu_total),
+        "acceptance_config_ba_s_per_frame": med(acc["ba"]),
+        "acceptance_config_dense_s_per_pair": med(acc["dense"]),
+        "acceptance_config_end_to_end_s_per_frame_wall": med(acc["total"]),
+        "acceptance_config_end_to_end_s_per_frame_cpu": med(acc["cpu"]),
         "target_s_per_frame": 0.3,
     }
 
@@ -190,12 +210,13 @@ def rock_height_retention(run_dir: str | Path, dataset_dir: str | Path,
     h = np.where(L["observed"], L["height"], np.nan)
     lx0, ly0, lr = float(L["x0"]), float(L["y0"]), float(L["resolution"])
     tx0, ty0, tr = float(t["x0"]), float(t["y0"]), float(t["resolution"])
+    th = np.asarray(t["height"])  # an npz member is re-read on every access
     ratios, diam = [], []
     for x, y, d, hh in rocks:
         if not heights_m[0] <= hh <= heights_m[1]:
             continue
         e = relief(h, lx0, ly0, lr, x, y, d)
-        g = relief(t["height"], tx0, ty0, tr, x, y, d)
+        g = relief(th, tx0, ty0, tr, x, y, d)
         if np.isfinite(e) and np.isfinite(g) and g > 0.05:
             ratios.append(e / g)
             diam.append(d)
