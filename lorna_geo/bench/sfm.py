@@ -227,6 +227,34 @@ def rock_height_retention(run_dir: str | Path, dataset_dir: str | Path,
             "layer_resolution_m": lr}
 
 
+def site_failures(run_dir: str | Path, dataset_dir: str | Path) -> list[dict[str, float]]:
+    """The reported sites that are unsafe in ground truth: their estimated roughness and
+    p_safe, the true roughness at the site, and how far (m) the nearest truly safe cell
+    is — within the BA's absolute position error the failure is one of registration (the
+    sites live in the frame of the drifting priors), beyond it one of missed relief."""
+    import json
+
+    from scipy import ndimage
+
+    run, ds = Path(run_dir), Path(dataset_dir)
+    f = ds / "ground_truth" / "hazards.npz"
+    if not f.is_file() or not (run / "sites.json").is_file():
+        return []
+    hz = np.load(f)
+    safe, rough = np.asarray(hz["safe"]), np.asarray(hz["roughness_m"])
+    r, x0, y0 = float(hz["resolution"]), float(hz["x0"]), float(hz["y0"])
+    to_safe = ndimage.distance_transform_edt(~safe) * r
+    out = []
+    for s in json.loads((run / "sites.json").read_text())["sites"]:
+        x, y = s["position"][:2]
+        i, j = int((y - y0) / r), int((x - x0) / r)
+        if 0 <= i < safe.shape[0] and 0 <= j < safe.shape[1] and not safe[i, j]:
+            out.append({"roughness_est_m": s["roughness_m"], "p_safe": s["p_safe"],
+                        "roughness_true_m": float(rough[i, j]),
+                        "distance_to_true_safe_m": float(to_safe[i, j])})
+    return out
+
+
 def acceptance(out_dir: str | Path, altitudes: tuple[float, ...] = (30.0, 100.0),
                seeds: tuple[int, ...] = (1,), frames: dict[float, int] | None = None,
                stereo_alt: float = 5.0) -> dict[str, Any]:
@@ -262,7 +290,8 @@ def acceptance(out_dir: str | Path, altitudes: tuple[float, ...] = (30.0, 100.0)
             cfgmod.save(lander, run_dir / "lander.yaml")
             key = f"{alt:.0f}m_seed{seed}"
             results[key] = {"simulate_s": t_sim, **_summary(rep),
-                            "rock_height_retention": rock_height_retention(run_dir, ds)}
+                            "rock_height_retention": rock_height_retention(run_dir, ds),
+                            "site_failures": site_failures(run_dir, ds)}
             log.info("%s: %s", key, results[key])
     # stereo rig
     scn = load_scenario("jezero")
@@ -288,6 +317,8 @@ def _summary(rep: dict[str, Any]) -> dict[str, Any]:
         s["rpe_prior_m"] = pe["before_ba"].get("rpe_translation_median_m")
         s["rpe_ba_m"] = pe["after_ba"].get("rpe_translation_median_m")
         s["rpe_ratio"] = pe["rpe_ratio"]
+        s["position_prior_median_m"] = pe["before_ba"].get("position_median_m")
+        s["position_ba_median_m"] = pe["after_ba"].get("position_median_m")
     if "pose_error_keyframes_window" in rep:
         s["rel_disp_ratio_sliding_window"] = rep["pose_error_keyframes_window"][
             "relative_displacement_ratio"]
