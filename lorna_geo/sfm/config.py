@@ -119,7 +119,10 @@ class KeyframeConfig:
     besides those absolute priors the graph holds the priors' motion between consecutive
     frames (MotionPrior: world displacement and relative rotation) with the walk's
     increment covariance: per frame step drift_sigma_pos_m (per world axis),
-    drift_sigma_tilt_deg and drift_sigma_yaw_deg, times √(frame steps). Independent
+    drift_sigma_tilt_deg and drift_sigma_yaw_deg, times √(frame steps); the absolute
+    priors then grow from prior_sigma_* (the initial error) as σ_k² = σ_0² + k·σ_step² for
+    frame k, and a keyframe that becomes the oldest of a full buffer keeps its refined pose
+    and marginal covariance as its prior (what the keyframes leaving knew). Independent
     absolute priors on such input wrongly treat the drift as independent per frame and
     leave the scale between keyframes to the (scale-free) images.
     """
