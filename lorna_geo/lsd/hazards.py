@@ -23,11 +23,13 @@ What is exact and what is a bound:
   p* holding it, so M − a + |g|ρ ≥ r ≥ z(p*) − a − g·(p* − c) (ρ = max |d|; the lower
   bound is an exact value);
   optional sector level (``cfg.sectors``): annular sectors with analytic tilt extremes;
-  then a tree of pieces of the disk (:func:`_piece_tree`): a 3 × 3 grid of blocks cut by
-  the disk, each covered by rectangles (sides ≤ ``cfg.block_splits``), each rectangle
-  split into quadrants down to single cells. A piece P of box centre d_P and half extents
-  (ex, ey) has D_P = max over P (one dilation per block, one per rectangle shape, read at
-  c + offset) and D_P − g·d_P ∓ (|gx|·ex + |gy|·ey) − a bound the maximum over P. Only the
+  then a tree of pieces of the disk (:func:`_piece_tree`): a 3 × 3 grid of blocks, each
+  the bounding box of the disk cells in it (it may hold cells outside the disk, so it
+  gives an upper bound only), covered by rectangles inside the disk (sides ≤
+  ``cfg.block_splits``), each rectangle split into quadrants down to single cells. A
+  piece P of box centre d_P and half extents (ex, ey) has D_P = max over P (one rectangle
+  dilation per shape, read at c + offset) and D_P − g·d_P ∓ (|gx|·ex + |gy|·ey) − a
+  bound the maximum over P. Only the
   pieces whose upper bound exceeds the limit (− ``cfg.exact_band_m``) are split; a cell
   is decided when a lower bound exceeds the limit (+ band) or no such piece is left;
   single cells are exact values. ``roughness_m`` holds the exact value where
@@ -140,10 +142,11 @@ def _kernel_spectrum(NH: int, NW: int, di_b: bytes, dj_b: bytes, w_b: bytes) -> 
 
 @dataclass(frozen=True)
 class _Node:
-    """A piece of the envelope disk: its cells' maximum is map ``kernel`` read at c + ``off``
-    (``off`` = (di, dj)); bbox centre (cy, cx) and half extents (ey, ex) in cells."""
+    """A rectangle of disk offsets: its cells' maximum is the map of shape ``kernel``
+    (rows, cols; anchored top-left) read at c + ``off`` (top-left (di, dj)); box centre
+    (cy, cx) and half extents (ey, ex) in cells."""
 
-    kernel: tuple[int, int] | bytes  # (rows, cols) of a rectangle anchored top-left; or a mask
+    kernel: tuple[int, int]
     off: tuple[int, int]
     cy: float
     cx: float
@@ -160,8 +163,9 @@ class _Node:
 def _piece_tree(mask: bytes, side: int, smax: int = 4) -> tuple[tuple[_Node, ...], tuple[int, ...]]:
     """(nodes, level-1 node ids) of the disk mask (side × side, centre = offset 0).
 
-    Level 1 is a 3 × 3 grid of blocks cut by the disk (one dilation each). A level-1
-    node's children cover it with few rectangles inside it (sides powers of two ≤ smax; greedy,
+    Level 1 is a 3 × 3 grid of blocks, each the bounding box of the disk cells in it (a
+    superset of them: upper bounds only). A level-1 node's children cover its disk cells
+    with few rectangles inside the disk (sides powers of two ≤ smax; greedy,
     overlaps allowed — the bounds only need the union); a rectangle's children are its
     quadrants, down to single cells. Rectangles share one dilation per shape."""
     m = side // 2
@@ -197,7 +201,8 @@ def _piece_tree(mask: bytes, side: int, smax: int = 4) -> tuple[tuple[_Node, ...
             ii, jj = np.nonzero(sub)
             sides = tuple(1 << k for k in range(int(smax).bit_length() - 1, -1, -1))
             kids = tuple(rect(a, a + h, b, b + w) for a, b, h, w in _greedy_rects(sub, sides))
-            nodes.append(_Node(sub.tobytes(), (0, 0), (ii.min() + ii.max()) / 2 - m,
+            nodes.append(_Node((int(ii.max() - ii.min() + 1), int(jj.max() - jj.min() + 1)),
+                               (int(ii.min()) - m, int(jj.min()) - m), (ii.min() + ii.max()) / 2 - m,
                                (jj.min() + jj.max()) / 2 - m, (ii.max() - ii.min()) / 2,
                                (jj.max() - jj.min()) / 2, kids))
             top.append(len(nodes) - 1)
@@ -257,9 +262,9 @@ class _Group:
 class _DiskBlocks:
     """The envelope disk and its coarse-to-fine bounding structures on one height map.
 
-    ``maps[k]`` is the grey dilation of the heights with piece kernel k (``_piece_tree``):
-    a rectangle anchored at its top-left cell (shared by every piece of that shape) or a
-    level-1 mask; the piece maximum at cell c is the map read at c + the piece offset.
+    ``maps[k]`` is the grey dilation of the heights with the rectangle k (``_piece_tree``),
+    anchored at its top-left cell and shared by every piece of that shape; the piece
+    maximum at cell c is the map read at c + the piece offset.
     Level 0 is the whole disk: ``M`` an upper bound of its maximum (within 2 height
     quanta, see :func:`_argmax_dilate`) and ``arg`` the flat offset of a cell that holds
     it (None for disks too large to encode), whose exact value is a lower bound.
@@ -277,16 +282,11 @@ class _DiskBlocks:
         inside[di + m, dj + m] = True
         self.nodes, self.top = _piece_tree(inside.tobytes(), side, max(1, splits))
         border = dict(borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
-        self.maps: dict[tuple[int, int] | bytes, NDArray[np.float32]] = {(1, 1): hm}
+        self.maps: dict[tuple[int, int], NDArray[np.float32]] = {(1, 1): hm}
         for nd in self.nodes:
-            kk = nd.kernel
-            if kk in self.maps:
-                continue
-            if isinstance(kk, tuple):
-                self.maps[kk] = cv2.dilate(hm, np.ones(kk, np.uint8), anchor=(0, 0), **border)
-            else:
-                k8 = np.frombuffer(kk, dtype=bool).reshape(side, side).astype(np.uint8)
-                self.maps[kk] = cv2.dilate(hm, k8, **border)
+            if nd.kernel not in self.maps:
+                self.maps[nd.kernel] = cv2.dilate(hm, np.ones(nd.kernel, np.uint8), anchor=(0, 0),
+                                                  **border)
         disk = _kernel(di, dj, m, dtype=np.uint8)
         enc = _argmax_dilate(hm, disk, m)
         if enc is None:
@@ -347,8 +347,7 @@ class _DiskBlocks:
         self._pieces[key] = out
         return out
 
-    def _piece(self, shape: tuple[int, int] | bytes, oy: int, ox: int, rel: int, res: float) -> _Piece:
-        assert isinstance(shape, tuple)
+    def _piece(self, shape: tuple[int, int], oy: int, ox: int, rel: int, res: float) -> _Piece:
         kh, kw = shape
         return _Piece(self.maps[shape].ravel(), rel, (ox + (kw - 1) / 2) * res, (oy + (kh - 1) / 2) * res,
                       (kw - 1) / 2 * res, (kh - 1) / 2 * res, oy, ox,
@@ -358,7 +357,7 @@ class _DiskBlocks:
         """The pieces ``kids`` grouped by map (cached): one gather per group."""
         g = self._groups.get(kids)
         if g is None:
-            by: dict[tuple[int, int] | bytes, list[int]] = {}
+            by: dict[tuple[int, int], list[int]] = {}
             for k in kids:
                 by.setdefault(self.nodes[k].kernel, []).append(k)
             res = np.float32(self.res)
