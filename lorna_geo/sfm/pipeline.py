@@ -46,6 +46,11 @@ log = logging.getLogger(__name__)
 
 F64 = NDArray[np.float64]
 
+# prior_model "drift": variances (m², rad²) of the position and yaw of frames whose
+# absolute pose only the motion priors tie down — no information, numerically safe
+_FREE_POS_VAR = 1.0e4
+_FREE_ROT_VAR = 1.0e2
+
 
 @dataclass(eq=False)
 class FrameResult:
@@ -301,18 +306,27 @@ class KeyframeSfM:
         self.keyframe_poses[kf.index] = kf.wTc
         self.keyframe_priors[kf.index] = kf.prior
 
-    def _prior(self, T: F64, index: int = 0) -> PosePrior:
-        """The input prior of frame ``index`` (its position in the sequence): constant
-        sigmas, or with prior_model "drift" the initial sigmas grown by the walk,
-        σ_k² = σ_0² + k·σ_step²."""
+    def _prior(self, T: F64, index: int = 0, first: bool = True) -> PosePrior:
+        """The input prior of frame ``index`` (its position in the sequence).
+
+        prior_model "absolute": the configured sigmas. "drift": the priors are a random
+        walk, so given the motion priors between consecutive frames only the first frame
+        of a graph (``first``) carries absolute position and yaw, with the initial sigmas
+        grown by the walk, σ_k² = σ_0² + k·σ_step²; every other frame keeps only its
+        tilt (gravity: absolute in every frame) — further absolute priors would count the
+        same walk twice and make the solve overconfident."""
         # rotation covariance given about world axes (tilt, tilt, yaw), moved to the body
         # frame of GTSAM's Pose3 tangent: ω_world = R·ω_body
         kc = self.cfg.keyframes
-        rot, sp2 = self._rot_cov_world, self._sig_pos**2
-        if kc.prior_model == "drift" and index > 0:
-            t, y = np.radians(kc.drift_sigma_tilt_deg), np.radians(kc.drift_sigma_yaw_deg)
-            rot = rot + index * np.diag([t * t, t * t, y * y])
-            sp2 = sp2 + index * kc.drift_sigma_pos_m**2
+        rot, sp2 = self._rot_cov_world.copy(), self._sig_pos**2
+        if kc.prior_model == "drift":
+            if first:
+                t, y = np.radians(kc.drift_sigma_tilt_deg), np.radians(kc.drift_sigma_yaw_deg)
+                rot = rot + index * np.diag([t * t, t * t, y * y])
+                sp2 = sp2 + index * kc.drift_sigma_pos_m**2
+            else:
+                rot[2, 2] = _FREE_ROT_VAR
+                sp2 = np.full(3, _FREE_POS_VAR)
         R = T[:3, :3]
         cov = np.zeros((6, 6))
         cov[:3, :3] = R.T @ rot @ R
@@ -320,8 +334,10 @@ class KeyframeSfM:
         sr = np.sqrt(np.clip(np.diag(cov[:3, :3]), 1e-12, None))
         return PosePrior(T, sr, np.sqrt(sp2), cov=cov)
 
-    def _window_prior(self, k: _Keyframe) -> PosePrior:
-        return k.anchor if k.anchor is not None else self._prior(k.prior, k.index)
+    def _window_prior(self, k: _Keyframe, first: bool) -> PosePrior:
+        if first and k.anchor is not None:
+            return k.anchor
+        return self._prior(k.prior, k.index, first)
 
     def _anchor_next(self, ba: BAResult, kfs: list[_Keyframe]) -> None:
         """Before the oldest keyframe leaves a full buffer (prior_model "drift"), the next
@@ -379,8 +395,8 @@ class KeyframeSfM:
         init = [k.wTc for k in kfs] + [guess]
         pts0 = np.array([self._points.get(int(t), (np.nan,) * 3) for t in uniq_kept]).reshape(-1, 3)
         motion = self._motion([(k.index, k.prior) for k in kfs] + [(res.index, prior)])
-        ba = bundle_adjust(self.camera, [self._window_prior(k) for k in kfs]
-                           + [self._prior(prior, res.index)],
+        ba = bundle_adjust(self.camera, [self._window_prior(k, i == 0) for i, k in enumerate(kfs)]
+                           + [self._prior(prior, res.index, first=False)],
                            tracks, pts0, self._ba_cfg, wTc_init=init, motion=motion)
         res.seconds["ba"] = time.perf_counter() - ts
         res.ba = ba
@@ -524,7 +540,8 @@ class KeyframeSfM:
         tracks = Tracks(obs_f[keep], tidx, obs_uv[keep])
         plans = [p for p in self.pair_plans if p.index in pos and p.pair_index in pos]
         pairs = [(pos[p.index], pos[p.pair_index]) for p in plans] if dense else []
-        ba = bundle_adjust(self.camera, [self._prior(k.prior, k.index) for k in kfs], tracks, None,
+        ba = bundle_adjust(self.camera, [self._prior(k.prior, k.index, i == 0) for i, k in enumerate(kfs)],
+                           tracks, None,
                            self._ba_cfg, wTc_init=[k.wTc for k in kfs],
                            motion=self._motion([(k.index, k.prior) for k in kfs]))
         out.ba = ba
