@@ -74,6 +74,7 @@ class Hazards:
     gx, gy: plane gradient dz/dx, dz/dy.
     complete: envelope inside the grid on known cells only.
     safe: the landing map.
+    n_exact: cells whose roughness evaluation reached single cells (exact values).
     """
 
     slope_deg: NDArray[np.float32]
