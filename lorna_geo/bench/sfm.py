@@ -156,7 +156,8 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
     axis and 1/√(n−1) deg, starting at the true pose: initial 1-σ 0.1 m, 0.1°), SGBM with a
     1×1 block and light smoothing (keeps more of small rocks' height), detection on the
     finest layer the camera resolves (cell ≥ altitude/f) and the lander with
-    :data:`ROUGHNESS_MARGIN_M`. Nothing depends on the seed."""
+    :data:`ROUGHNESS_MARGIN_M` where the ground pixel (altitude/f) is no larger than the
+    lander's roughness limit. Nothing depends on the seed."""
     from lorna_geo.config import LornaConfig
     from lorna_geo.core.lander import load_lander
 
@@ -174,8 +175,14 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
         finest_resolution_m=0.1 if altitude_m < 50 else 0.2))
     lsd = dataclasses.replace(cfg.lsd, altitude_cell_ratio=float(1.0 / focal_px))
     cfg = dataclasses.replace(cfg, sfm=sfm, map=mp, lsd=lsd)
-    lander = dataclasses.replace(load_lander("default"), roughness_margin_m=ROUGHNESS_MARGIN_M)
-    return cfg, lander
+    # The margin is for hazards at the roughness limit that the camera sees but under-reads
+    # (a ground pixel no larger than the limit height: such a rock spans a few pixels).
+    # From higher up those hazards are below resolution anyway (not "resolvable"), and the
+    # resolvable ones (≥ 2 px tall) read above the limit even at half their height.
+    base = load_lander("default")
+    gsd = altitude_m / focal_px
+    margin = ROUGHNESS_MARGIN_M if gsd <= base.max_roughness_m else 0.0
+    return cfg, dataclasses.replace(base, roughness_margin_m=margin)
 
 
 def rock_height_retention(run_dir: str | Path, dataset_dir: str | Path,
