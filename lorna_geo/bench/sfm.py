@@ -154,7 +154,8 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
     """(LornaConfig, Lander) of the acceptance flights: the flights' drift as the prior
     model (a random walk of 0.5 m / 1° over the sequence: per-frame steps 0.5/√(n−1) m per
     axis and 1/√(n−1) deg, starting at the true pose: initial 1-σ 0.1 m, 0.1°), SGBM with a
-    1×1 block and light smoothing (keeps more of small rocks' height), detection on the
+    1×1 block and light smoothing for the moving camera (keeps more of small rocks'
+    height; the stereo rig keeps the default 3×3 block), detection on the
     finest layer the camera resolves (cell ≥ altitude/f) and the lander with
     :data:`ROUGHNESS_MARGIN_M` where the ground pixel (altitude/f) is no larger than the
     lander's roughness limit. Nothing depends on the seed."""
@@ -167,7 +168,10 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
                              drift_sigma_pos_m=float(0.5 / np.sqrt(steps)),
                              drift_sigma_yaw_deg=float(1.0 / np.sqrt(steps)),
                              prior_sigma_pos_m=0.1, prior_sigma_yaw_deg=0.1)
-    dc = dataclasses.replace(cfg.sfm.dense, block_size=1, p1_per_area=1.0, p2_per_area=4.0)
+    # the moving camera's wide pairs (tens of px of disparity) keep more of small rocks
+    # with a 1×1 block; the rig's 0.1 m baseline (a few px at 5 m) needs the 3×3 default
+    dc = cfg.sfm.dense if stereo else dataclasses.replace(
+        cfg.sfm.dense, block_size=1, p1_per_area=1.0, p2_per_area=4.0)
     sfm = dataclasses.replace(cfg.sfm, keyframes=kc, dense=dc)
     length = 1.5 * steps
     mp = (dataclasses.replace(cfg.map, size_m=30.0) if stereo else dataclasses.replace(
