@@ -400,17 +400,16 @@ def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
     top = max(abs(lo), abs(hi))
     # ≥ 8 float32 ulps, so that rounding in the packing stays inside the 2-quanta margin
     q = max((hi - lo) / float(1 << kbits) * (1 + 1e-6), 8 * float(np.spacing(np.float32(top))), 1e-30)
-    x = hm * np.float32(1.0 / q)
-    x -= np.float32(lo / q)
-    np.maximum(x, np.float32(0.0), out=x)  # unknown cells: 0, the lowest key
+    x = cv2.addWeighted(hm, 1.0 / q, hm, 0.0, -lo / q)
+    if float(hm.min()) <= _NEG / 2:
+        np.maximum(x, np.float32(0.0), out=x)  # unknown cells: 0, the lowest key
     key = x.astype(np.int32)
     key <<= b
     key += _pos_pattern(H, W, b)
     Mk = cv2.dilate(key.view(np.float32), disk, borderType=cv2.BORDER_CONSTANT,
                     borderValue=0.0).view(np.int32)
-    Mup = (Mk >> b).astype(np.float32)
-    Mup *= np.float32(q)
-    Mup += np.float32(lo + q * (2.5 - (1 << (23 - b))))
+    hq = Mk >> b
+    Mup = cv2.addWeighted(hq, q, hq, 0.0, lo + q * (2.5 - (1 << (23 - b))), dtype=cv2.CV_32F)
     return Mup, Mk, b, q
 
 
@@ -452,9 +451,8 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
     low = value - rg
     low -= rg
     low -= np.float32(blocks.M_slack)
+    # (low > lo_t implies value > lo_t: value ≥ low in float arithmetic too)
     idx = np.flatnonzero(consider & (value > up_t) & (low <= lo_t))
-    gone = np.flatnonzero(consider & (low > lo_t))
-    vflat[gone] = np.maximum(vflat[gone], np.nextafter(lo_t, np.float32(np.inf)))
     if idx.size == 0:
         return value, exact, 0
     ai, gxi, gyi = a.ravel()[idx], gx.ravel()[idx], gy.ravel()[idx]
