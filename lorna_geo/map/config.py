@@ -62,4 +62,5 @@ class MapConfig:
     upper_quantile: float = 0.0
     upper_min_points: int = 4
     upper_max_sigma_m: float = 1.0e9  # only points this certain (σ, m) enter the statistic
+    upper_subcells: int = 1  # > 1: quantile per sub-cell (n × n), the cell takes the highest
     fuse: FuseConfig = field(default_factory=FuseConfig)

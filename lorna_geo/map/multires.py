@@ -409,18 +409,35 @@ class MultiResMap:
             return
         flat, inside = self._flat_one_layer(x, y, L - 1)
         if inside is not None:
-            flat, z, sig = flat[inside], z[inside], sig[inside]
+            flat, x, y, z, sig = flat[inside], x[inside], y[inside], z[inside], sig[inside]
             if z.size == 0:
                 return
         c = flat - self._offsets[L - 1]
-        order = np.lexsort((z, c))
-        cs, zs = c[order], z[order]
-        cells, start, count = np.unique(cs, return_index=True, return_counts=True)
+        ns = max(1, int(self.cfg.upper_subcells))
+        if ns > 1:
+            # the quantile per sub-cell (ns × ns of them), the cell's value their highest:
+            # a relief peak in one corner of a cell is then not diluted by the rest of it
+            h = self.r_finest / ns
+            sub = (np.floor(y / h).astype(np.int64) % ns) * ns + np.floor(x / h).astype(np.int64) % ns
+            key = c * (ns * ns) + sub
+        else:
+            key = c
+        order = np.lexsort((z, key))
+        ks, zs = key[order], z[order]
+        keys, start, count = np.unique(ks, return_index=True, return_counts=True)
         ok = count >= max(1, self.cfg.upper_min_points)
         if not ok.any():
             return
-        cells, start, count = cells[ok], start[ok], count[ok]
+        keys, start, count = keys[ok], start[ok], count[ok]
         q = zs[start + np.floor(self.cfg.upper_quantile * (count - 1)).astype(np.int64)]
+        if ns > 1:
+            cells_of = keys // (ns * ns)
+            cells = np.unique(cells_of)
+            qc = np.full(self._U.size, -np.inf)
+            np.maximum.at(qc, cells_of, q)
+            q = qc[cells]
+        else:
+            cells = keys
         w = np.bincount(c, 1.0 / np.square(sig), minlength=self._U.size)[cells]
         self._U[cells] += w * q
         self._UW[cells] += w

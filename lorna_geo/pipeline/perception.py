@@ -89,7 +89,8 @@ class LivePerception:
         self.rng = rng
         if cfg.clearance_quantile > 0:
             map_cfg = dataclasses.replace(map_cfg, upper_quantile=cfg.clearance_quantile,
-                                          upper_max_sigma_m=cfg.clearance_max_sigma_m)
+                                          upper_max_sigma_m=cfg.clearance_max_sigma_m,
+                                          upper_subcells=cfg.clearance_subcells)
         self.map = MultiResMap(map_cfg, center_xy=start_xy)
         # (xmin, xmax, ymin, ymax) the sites must lie in (the operating area), or None
         self.area = area

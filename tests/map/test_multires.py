@@ -416,3 +416,18 @@ def test_upper_dem_ignores_uncertain_points_and_is_off_by_default() -> None:
     off = MultiResMap(SMALL)
     off.fuse_arrays(xyz, sig, 0.05)
     np.testing.assert_array_equal(off.upper_dem(-1).height, off.layer_dem(-1).height)
+
+
+def test_upper_subcells_keep_a_corner_peak() -> None:
+    """A peak in one 5 cm corner of a 10 cm cell: the cell's 0.5 quantile misses it, the
+    highest of its 2 × 2 sub-cell quantiles keeps it."""
+    rng = np.random.default_rng(2)
+    xy = rng.uniform(0.0, 0.25, (40000, 2))
+    z = np.where((xy[:, 0] < 0.125) & (xy[:, 1] < 0.125), 0.2, 0.0)
+    one = MultiResMap(_cfg(upper_quantile=0.5))
+    four = MultiResMap(_cfg(upper_quantile=0.5, upper_subcells=2))
+    for m in (one, four):
+        m.fuse_arrays(np.c_[xy, z], 0.02, 0.05)
+    i, j = one.layer_dem(-1).world_to_cell(0.1, 0.1)
+    assert one.upper_dem(-1).height[i, j] == 0.0
+    assert four.upper_dem(-1).height[i, j] == pytest.approx(0.2)
