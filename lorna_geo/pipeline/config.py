@@ -46,7 +46,10 @@ class RunnerConfig:
         most this (i.e. seen from about the final approach altitude), not on the cell mean
         that flattens rock tops; 0 turns it off. clearance_subcells: the quantile is taken
         per sub-cell (n × n per map cell, 5 cm for n = 2) and the cell keeps the highest, so
-        a rock top in one corner of a cell is not diluted by the rest of the cell.
+        a rock top in one corner of a cell is not diluted by the rest of the cell. Off (1)
+        by default: together with a 0.01 m margin and a 0.8 m landing margin it made
+        verification so strict that more flights ended in emergency landings (Monte Carlo
+        trials 0-19: 12/20 safe against 17/20 with these defaults).
     rig_num_disparities: SGBM disparity band of the stereo rig (0 = the sfm dense config's);
         64 px reaches down to f·b/64 = 0.4 m for the thesis rig.
     max_site_attempts: sites tried before the search pattern, and again after it (an
@@ -76,8 +79,8 @@ class RunnerConfig:
     detect_window_m: float = 60.0
     candidate_max_uncertainty_m: float = 0.6
     verify_window_m: float = 10.0
-    landing_margin_m: float = 0.8
-    verify_roughness_margin_m: float = 0.01
+    landing_margin_m: float = 0.6
+    verify_roughness_margin_m: float = 0.0
     stereo_frames: int = 2
     verify_frames: int = 4
     stereo_rate_hz: float = 1.0
@@ -85,7 +88,7 @@ class RunnerConfig:
     final_check_margin: float = 0.45
     clearance_quantile: float = 0.9
     clearance_max_sigma_m: float = 0.07
-    clearance_subcells: int = 2
+    clearance_subcells: int = 1
     operating_area_margin_m: float | None = 2.0
     transit_altitude_m: float = 10.0
     rig_num_disparities: int = 64
