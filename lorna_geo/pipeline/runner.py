@@ -151,7 +151,10 @@ def place_under_home(terrain: Terrain, home_xyz: tuple[float, float, float]) -> 
     dx, dy, dz = home_xyz[0] - cx, home_xyz[1] - cy, home_xyz[2] - h0
     dem = Dem(np.asarray(d.height) + np.float32(dz), d.x0 + dx, d.y0 + dy, d.resolution,
               d.sigma, d.observed, d.safe)
-    return dataclasses.replace(terrain, dem=dem)
+    # the placed rocks and craters move with the DEM (resolvable-hazard scoring reads them)
+    rocks = [dataclasses.replace(r, x=r.x + dx, y=r.y + dy) for r in terrain.rocks]
+    craters = [dataclasses.replace(c, x=c.x + dx, y=c.y + dy) for c in terrain.craters]
+    return dataclasses.replace(terrain, dem=dem, rocks=rocks, craters=craters)
 
 
 def fly(

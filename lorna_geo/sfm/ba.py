@@ -189,7 +189,9 @@ class BAResult:
             try:
                 self._marg = gtsam.Marginals(self._graph, self._values)
             except RuntimeError as e:
-                log.warning("bundle_adjust: marginal covariances not computable: %s", e)
+                # GTSAM's message runs to ten lines of advice; its first two name the variable
+                log.warning("bundle_adjust: marginal covariances not computable: %s",
+                            " ".join(str(e).split("\n")[:3]).strip() or type(e).__name__)
                 self._graph = None
         return self._marg  # type: ignore[return-value]
 

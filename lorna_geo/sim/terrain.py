@@ -51,8 +51,8 @@ class TerrainConfig:
     resolution_m: cell size.
     rms_slope_deg: RMS slope of the fractal relief over ``slope_baseline_m`` (0 = flat).
     hurst: Hurst exponent of the relief (0.5–0.9 is typical of Mars at metre scales).
-    tilt_deg / tilt_azimuth_deg: a regional plane added to the relief (direction of the
-        downhill... of the uphill gradient, from east counter-clockwise).
+    tilt_deg / tilt_azimuth_deg: a regional plane added to the relief; the azimuth is the
+        direction of the uphill gradient, from east counter-clockwise.
     crater_density_per_km2: craters with D ≥ crater_d_min_m per km² (0 = none).
     crater_depth_ratio: (min, max) depth/diameter, rim crest to floor.
     crater_rim_ratio: rim height / diameter.

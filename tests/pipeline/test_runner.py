@@ -15,7 +15,8 @@ import pytest
 from lorna_geo.config import LornaConfig
 from lorna_geo.core.dem import Dem
 from lorna_geo.core.landing_site import load_sites
-from lorna_geo.pipeline.runner import PoseDrift, faults_for, fly, summary_text
+from lorna_geo.pipeline.runner import PoseDrift, faults_for, fly, place_under_home, summary_text
+from lorna_geo.sim.terrain import TerrainConfig, generate_terrain
 
 LANDING_KEYS = {"landed", "position", "safe_in_ground_truth", "flight_seconds", "wall_seconds",
                 "sites_discarded", "outcome"}
@@ -104,3 +105,23 @@ def test_demo_and_fly_commands_parse_and_write_summary(flight, tmp_path):
     assert args.command == "demo" and args.seed == 2
     args = build_parser().parse_args(["fly", "--scenario", "rocky", "--fault", "battery_drop@30,value=25"])
     assert args.fault == ["battery_drop@30,value=25"]
+
+
+def test_place_under_home_moves_dem_rocks_and_craters_together() -> None:
+    ter = generate_terrain(TerrainConfig(size_m=20.0, resolution_m=0.2, rock_abundance_k=0.05,
+                                         crater_density_per_km2=2.0e4),
+                           np.random.default_rng(3))
+    assert ter.rocks, "the test terrain needs rocks"
+    home = (105.0, -42.0, 7.5)
+    moved = place_under_home(ter, home)
+    assert float(moved.dem.sample(home[0], home[1])) == pytest.approx(home[2], abs=1e-4)
+    dx, dy = moved.dem.x0 - ter.dem.x0, moved.dem.y0 - ter.dem.y0
+    assert (dx, dy) == pytest.approx((105.0, -42.0))
+    for a, b in zip(ter.rocks, moved.rocks, strict=True):
+        assert (b.x - a.x, b.y - a.y) == pytest.approx((dx, dy))
+        # the rock's top is still on the moved DEM where it was on the original
+        assert float(moved.dem.sample(b.x, b.y)) - float(ter.dem.sample(a.x, a.y)) == \
+            pytest.approx(home[2] - float(ter.dem.sample(0.0, 0.0)), abs=1e-3)
+    assert len(moved.craters) == len(ter.craters)
+    for a, b in zip(ter.craters, moved.craters, strict=True):
+        assert (b.x - a.x, b.y - a.y) == pytest.approx((dx, dy))
