@@ -202,9 +202,11 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
         # the live (sliding-window) estimate: consecutive keyframes as last solved together
         T = [f.wTc for f in ds.true_frames]
         disp, rpe, disp0 = [], [], []
-        for (i, j), (A, B) in sorted(sfm.pair_poses.items()):
-            if (i, j) not in set(zip(sorted(g.wTc)[:-1], sorted(g.wTc)[1:], strict=True)):
+        ks = sorted(g.wTc)
+        for i, j in zip(ks[:-1], ks[1:], strict=True):
+            if (i, j) not in sfm.pair_poses:
                 continue
+            A, B = sfm.pair_poses[(i, j)]
             e2 = pose_errors({0: A, 1: B}, [T[i], T[j]])
             e0 = pose_errors({0: ds.frames[i].wTc, 1: ds.frames[j].wTc}, [T[i], T[j]])
             disp.append(e2["relative_displacement_median_m"])
