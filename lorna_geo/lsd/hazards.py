@@ -155,10 +155,6 @@ class _Node:
     ex: float
     kids: tuple[int, ...]
 
-    @property
-    def leaf(self) -> bool:
-        return self.kernel == (1, 1)
-
 
 @functools.lru_cache(maxsize=16)
 def _piece_tree(mask: bytes, side: int, smax: int = 4) -> tuple[tuple[_Node, ...], tuple[int, ...]]:
@@ -257,7 +253,6 @@ class _Group:
     ex: NDArray[np.float32]
     ey: NDArray[np.float32]
     ids: tuple[int, ...]
-    leaf: bool
 
 
 class _DiskBlocks:
@@ -273,7 +268,7 @@ class _DiskBlocks:
 
     def __init__(self, hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
                  m: int, res: float, splits: int = 4, sectors: int = 0) -> None:
-        self.di, self.dj, self.m, self.res = di, dj, m, res
+        self.m, self.res = m, res
         H, W = hm.shape
         self.W = W
         self.hm = hm
@@ -372,7 +367,7 @@ class _DiskBlocks:
                     cy=np.array([q.cy for q in nd], np.float32) * res,
                     ex=np.array([q.ex for q in nd], np.float32) * res,
                     ey=np.array([q.ey for q in nd], np.float32) * res,
-                    ids=tuple(ids), leaf=kern == (1, 1)))
+                    ids=tuple(ids)))
             self._groups[kids] = g
         return g
 
@@ -541,7 +536,7 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
     # decided cells: every level-1 piece's upper bound; undecided: the pieces not refined
     cold = np.where(und, -cold_n, up1)
     del U
-    acc = [np.empty(n, np.float32) for _ in range(4)]
+    acc = [np.empty(n, np.float32) for _ in range(3)]
     has_hot = np.zeros(n, bool)
     # Levels ≥ 2. An entry (S, base, btilt) under a key (a level-1 node, or a rectangle
     # shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece reads its map
@@ -568,7 +563,7 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
                 hb = np.empty(ns, bool)
                 acc = [np.empty(ns, np.float32) for _ in range(3)]
             t, u, e, h = tb[:ns], ub[:ns], eb[:ns], hb[:ns]
-            lo_k, cold_k, lf_k = (x[:ns] for x in acc[:3])
+            lo_k, cold_k, lf_k = (x[:ns] for x in acc)
             for x in (lo_k, cold_k, lf_k):
                 x.fill(ninf)
             agxs, agys = np.abs(gxs), np.abs(gys)
