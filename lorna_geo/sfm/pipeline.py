@@ -149,6 +149,9 @@ class KeyframeSfM:
         t, y = np.radians(kc.prior_sigma_tilt_deg), np.radians(kc.prior_sigma_yaw_deg)
         self._rot_cov_world = np.diag([t * t, t * t, y * y])
         self._sig_pos = np.full(3, kc.prior_sigma_pos_m)
+        # prior_model "drift": covariance (rad², world axes) of the walk's rotation per frame
+        t, y = np.radians(kc.drift_sigma_tilt_deg), np.radians(kc.drift_sigma_yaw_deg)
+        self._drift_rot_step = np.diag([t * t, t * t, y * y])
         self.dense_online = dense_online
         # per-frame solves skip the marginals; keyframes ask for the ones they need
         self._ba_cfg = dataclasses.replace(self.cfg.ba, compute_covariance=False)
@@ -321,8 +324,7 @@ class KeyframeSfM:
         rot, sp2 = self._rot_cov_world.copy(), self._sig_pos**2
         if kc.prior_model == "drift":
             if first:
-                t, y = np.radians(kc.drift_sigma_tilt_deg), np.radians(kc.drift_sigma_yaw_deg)
-                rot = rot + index * np.diag([t * t, t * t, y * y])
+                rot = rot + index * self._drift_rot_step
                 sp2 = sp2 + index * kc.drift_sigma_pos_m**2
             else:
                 rot[2, 2] = _FREE_ROT_VAR
@@ -359,8 +361,7 @@ class KeyframeSfM:
         kc = self.cfg.keyframes
         if kc.prior_model != "drift":
             return None
-        t, y = np.radians(kc.drift_sigma_tilt_deg), np.radians(kc.drift_sigma_yaw_deg)
-        step = np.diag([t * t, t * t, y * y])
+        step = self._drift_rot_step
         out = []
         for a in range(len(frames) - 1):
             (ia, Ta), (ib, Tb) = frames[a], frames[a + 1]
