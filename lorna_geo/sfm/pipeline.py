@@ -194,6 +194,7 @@ class KeyframeSfM:
                 return res
             ts = time.perf_counter()
             uv, ok = features.track(self._prev, img, self._prev_uv, fc)
+            pred = None
             if ok.sum() < max(fc.min_features, 0.5 * ok.size):
                 # a big step (photos, dropped frames): start the search where the pose
                 # priors put the points, on the scene depth seen so far
@@ -206,7 +207,7 @@ class KeyframeSfM:
             uv, ids = uv[ok], self._prev_ids[ok]
             if ids.size < fc.min_features and fc.match_fallback and self.keyframes:
                 ts = time.perf_counter()
-                got = self._match_to_keyframe(img, prior)
+                got = self._match_to_keyframe(img, pred)
                 res.seconds["match"] = time.perf_counter() - ts
                 if got is not None and got[1].size > ids.size:
                     uv, ids = got
@@ -259,15 +260,14 @@ class KeyframeSfM:
         uv[~front] = self._prev_uv[~front]
         return uv.astype(np.float32)
 
-    def _match_to_keyframe(self, img: NDArray[np.uint8], prior: F64
+    def _match_to_keyframe(self, img: NDArray[np.uint8], pred: NDArray[np.float32] | None
                            ) -> tuple[NDArray[np.float32], NDArray[np.int64]] | None:
         """Wide-baseline fallback: SIFT matches between the latest keyframe and ``img``
-        become new tracks (their keyframe observations are added to that keyframe)."""
+        become new tracks (their keyframe observations are added to that keyframe).
+        pred: :meth:`_predict`'s pixels of the previous frame's features in ``img`` (their
+        median motion gates the matches), or None."""
         kf = self.keyframes[-1]
-        shift = None
-        pred = self._predict(prior) if self._prev_uv.size else None
-        if pred is not None:
-            shift = np.median(pred - self._prev_uv, axis=0)
+        shift = None if pred is None else np.median(pred - self._prev_uv, axis=0)
         a, b = features.match_pair(kf.image, img, self.cfg.features, shift)
         if len(a) < max(15, self.cfg.features.min_features // 2):
             return None
