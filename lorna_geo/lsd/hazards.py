@@ -427,7 +427,7 @@ def _offset_lut(W: int, m: int, b: int, res: float) -> tuple[int, NDArray[np.flo
     return omax, (d_j * res).astype(np.float32), (d_i * res).astype(np.float32)
 
 
-def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float32],
+def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
                gx: NDArray[np.float32], gy: NDArray[np.float32], consider: NDArray[np.bool_],
                limit: float, band: float, gn: NDArray[np.float32] | None = None
                ) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
@@ -439,7 +439,7 @@ def _clearance(hz: NDArray[np.float32], blocks: _DiskBlocks, a: NDArray[np.float
     value = blocks.M - a
     value += rg
     vflat = value.ravel()
-    exact = np.zeros(hz.shape, dtype=bool)
+    exact = np.zeros(a.shape, dtype=bool)
     lo_t, up_t = np.float32(limit + band), np.float32(limit - band)
     # the whole-disk lower bound M − |g|ρ first (cheap, dense), then the exact value at
     # the disk's highest cell where that does not decide
@@ -793,7 +793,7 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     base_ok = complete & (unc <= lander.max_uncertainty_m)
     blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors)
     consider = base_ok & (slope <= slim)
-    rough, exact, n_exact = _clearance(hz, blocks, a, gx, gy, consider, rlim, cfg.exact_band_m, gn)
+    rough, exact, n_exact = _clearance(blocks, a, gx, gy, consider, rlim, cfg.exact_band_m, gn)
     if cfg.plane_model == "footpads" and lander.n_footpads >= 3:
         pdi, pdj = disk_offsets(lander.footprint_radius_m, res)
         pm = int(max(np.abs(pdi).max(), np.abs(pdj).max()))
@@ -802,7 +802,7 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
             ps = np.degrees(np.arctan(np.hypot(pgx, pgy))).astype(np.float32)
             slope = np.fmax(slope, ps)
             consider = base_ok & (slope <= slim) & (rough <= rlim)
-            pr, pe, k = _clearance(hz, plate, pa, pgx, pgy, consider, rlim, cfg.exact_band_m)
+            pr, pe, k = _clearance(plate, pa, pgx, pgy, consider, rlim, cfg.exact_band_m)
             exact &= pe | (pr <= rough)
             rough = np.fmax(rough, pr)
             n_exact += k
