@@ -27,6 +27,7 @@ from scipy.sparse.csgraph import connected_components
 
 from lorna_geo.colmap.config import OursConfig
 from lorna_geo.colmap.model import SfmRun
+from lorna_geo.core.poses import rot_z
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import Dataset
 from lorna_geo.dataset.photos import read_prior_sigmas
@@ -208,9 +209,7 @@ def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple],
             b = wTc[j][:3, 3] - wTc[i][:3, 3]
             if np.hypot(b[0], b[1]) < min_gauge_baseline_m:
                 continue
-            c, s_ = np.cos(psi[i]), np.sin(psi[i])
-            Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-            d = Rz @ wTc[i][:3, :3] @ (-np.asarray(v[0]).T @ np.asarray(v[2], float))
+            d = rot_z(psi[i]) @ wTc[i][:3, :3] @ (-np.asarray(v[0]).T @ np.asarray(v[2], float))
             if np.hypot(d[0], d[1]) < 0.5 * np.linalg.norm(d):
                 continue  # mostly along the optical axis: no horizontal direction
             off.append(np.arctan2(b[1], b[0]) - np.arctan2(d[1], d[0]))
@@ -405,9 +404,7 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
         psi = yaw_corrections(prior_wTc, rel, info=run.yaw_check)
         for k, a in enumerate(psi):
             if abs(np.degrees(a)) >= cfg.yaw_fix_min_deg:
-                c, s_ = np.cos(a), np.sin(a)
-                Rz = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
-                prior_wTc[k][:3, :3] = Rz @ prior_wTc[k][:3, :3]
+                prior_wTc[k][:3, :3] = rot_z(a) @ prior_wTc[k][:3, :3]
                 run.notes.append(f"ours: prior yaw of {names[k]} contradicts the image geometry "
                                  f"by {np.degrees(a):+.1f} deg; corrected before the BA")
         run.prior_wTc = prior_wTc

@@ -66,7 +66,7 @@ from numpy.typing import NDArray
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.errors import DatasetError
 from lorna_geo.core.io import atomic_write_json, atomic_write_text
-from lorna_geo.core.poses import make_pose
+from lorna_geo.core.poses import make_pose, rot_z
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import Frame, read_camera_yaml, write_dataset
 
@@ -600,8 +600,7 @@ def _check_yaws(out: Path, frames: list[Frame], cfg: ImportConfig, rep: ImportRe
     for fr, a in zip(frames, psi, strict=True):
         T = fr.wTc.copy()
         if abs(np.degrees(a)) >= cfg.yaw_fix_min_deg:
-            c, s_ = np.cos(a), np.sin(a)
-            T[:3, :3] = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]) @ T[:3, :3]
+            T[:3, :3] = rot_z(a) @ T[:3, :3]
             fixed[_src_name(rep, fr.image)] = float(np.degrees(a))
             log.info("%s: EXIF/XMP yaw contradicts the image geometry by %+.1f deg; prior "
                      "corrected", fr.image, np.degrees(a))
