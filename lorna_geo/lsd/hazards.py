@@ -459,7 +459,7 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     vflat[gone] = np.maximum(vflat[gone], np.nextafter(lo_t, np.float32(np.inf)))
     idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
     if blocks.sectors and idx.size:
-        sel = _sector_level(blocks, idx, a, gx, gy, np.hypot(gx, gy), vflat, up_t, lo_t)
+        sel = _sector_level(blocks, idx, ai, gxi, gyi, vflat, up_t, lo_t)
         keep = np.isin(idx, sel, assume_unique=True)
         idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
     if idx.size == 0:
@@ -657,15 +657,16 @@ def _sector_maps(hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.
     return out
 
 
-def _sector_level(blocks: _DiskBlocks, idx: NDArray[np.int64], a: NDArray[np.float32],
-                  gx: NDArray[np.float32], gy: NDArray[np.float32], gn: NDArray[np.float32],
+def _sector_level(blocks: _DiskBlocks, idx: NDArray[np.int64], ai: NDArray[np.float32],
+                  gxi: NDArray[np.float32], gyi: NDArray[np.float32],
                   vflat: NDArray[np.float32], up_t: np.float32, lo_t: np.float32) -> NDArray[np.int64]:
     """Annular-sector bounds at the cells ``idx``: over a piece (radii [r0, r1], angles
     [φ0, φ1]) the tilt term −g·d ranges over |g|·r·cos(φ − ψ), ψ the direction of −g, whose
     extremes are analytic (1 / −1 when ±g points into the wedge, else the edge values).
     Exact extremes over a region containing the piece's cells, so the bounds are sound.
-    Updates the upper bounds in ``vflat``; returns the cells still undecided."""
-    gxi, gyi, gni, ai = gx.ravel()[idx], gy.ravel()[idx], gn.ravel()[idx], a.ravel()[idx]
+    ``ai``, ``gxi``, ``gyi``: the plane at those cells. Updates the upper bounds in
+    ``vflat``; returns the cells still undecided."""
+    gni = np.hypot(gxi, gyi)
     up = np.full(idx.size, -np.inf, np.float32)
     lo = np.full(idx.size, -np.inf, np.float32)
     for c0, s0, c1, s1, rings in blocks.sectors:
