@@ -431,14 +431,15 @@ class MultiResMap:
         keys, start, count = keys[ok], start[ok], count[ok]
         q = zs[start + np.floor(self.cfg.upper_quantile * (count - 1)).astype(np.int64)]
         if ns > 1:
-            cells_of = keys // (ns * ns)
-            cells = np.unique(cells_of)
-            qc = np.full(self._U.size, -np.inf)
-            np.maximum.at(qc, cells_of, q)
-            q = qc[cells]
+            cells, of = np.unique(keys // (ns * ns), return_inverse=True)
+            qc = np.full(cells.size, -np.inf)
+            np.maximum.at(qc, of, q)
+            q = qc
         else:
             cells = keys
-        w = np.bincount(c, 1.0 / np.square(sig), minlength=self._U.size)[cells]
+        # the weights on the cells this call touches only (not a whole-layer bincount)
+        cc, ci = np.unique(c, return_inverse=True)
+        w = np.bincount(ci, 1.0 / np.square(sig))[np.searchsorted(cc, cells)]
         self._U[cells] += w * q
         self._UW[cells] += w
         self._cache = None
