@@ -80,7 +80,6 @@ class LivePerception:
         self.verify_lander = dataclasses.replace(
             lander, roughness_margin_m=max(lander.roughness_margin_m, cfg.verify_roughness_margin_m))
         self.verify_lsd_cfg = dataclasses.replace(lsd_cfg, max_filled_fraction=0.0)
-        self.screen_lander = lander
         self.candidate_lander = dataclasses.replace(
             lander, max_uncertainty_m=max(lander.max_uncertainty_m, cfg.candidate_max_uncertainty_m))
         self.sites = sites
@@ -150,7 +149,7 @@ class LivePerception:
                                self.candidate_lander)
             # a candidate whose safe area cannot hold the landing margin would fail its
             # verification anyway: do not spend a descent on it
-            det.sites[:] = [s for s in det.sites if s.size_m >= self.cfg.landing_margin_m]
+            self._keep_landable(det)
             if det.sites:
                 ids = self.sites.add(det.sites)
                 for s, i in zip(det.sites, ids, strict=True):
@@ -184,25 +183,23 @@ class LivePerception:
         # resolves the footprint best) decide with the clearance statistic and the margin;
         # from higher up the lander's own limits screen (there the stereo noise alone
         # makes rough patches out of good ground)
-        final = strict and agl_m <= 1.25 * self.verify_altitude_m  # a close-range check
-        lander = (self.verify_lander if final else self.screen_lander) if strict \
-            else self.candidate_lander
         close = agl_m <= 1.25 * self.verify_altitude_m
+        final = strict and close  # a close-range check
+        lander = (self.verify_lander if final else self.lander) if strict \
+            else self.candidate_lander
         if req.purpose == "emergency" and close:
             # close to the ground an emergency spot gets the verification's own check
             # first; only when none passes does the relaxed candidate check choose
             det = self._detect(centre, wTc_est[2, 3], t, self.verify_lander,
                                self.cfg.verify_window_m, self.verify_lsd_cfg)
-            det.sites[:] = [s for s in det.sites if s.size_m >= self.cfg.landing_margin_m]
+            self._keep_landable(det)
             if not det.sites:
                 det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
         else:
             det = self._detect(centre, wTc_est[2, 3], t, lander, window,
                                self.verify_lsd_cfg if strict else None)
         if req.purpose in ("verify", "descent"):
-            # the safe area around a site must cover the navigation error of the touchdown:
-            # the safe map is of footprint centres, so a centre within size_m stays safe
-            det.sites[:] = [s for s in det.sites if s.size_m >= self.cfg.landing_margin_m]
+            self._keep_landable(det)
         if req.purpose in ("verify", "descent") and req.target is not None:
             here = self._site_at_target(det, req.target, lander=lander, t=t,
                                         altitude_z=wTc_est[2, 3])
@@ -224,6 +221,12 @@ class LivePerception:
         self._result = list(det.sites)
 
     # ------------------------------------------------------------------ internals
+    def _keep_landable(self, det: Detection) -> None:
+        """Drop the sites whose safe area is smaller than the landing margin: it must cover
+        the touchdown's navigation error (the safe map is of footprint centres, so a centre
+        within ``size_m`` of the site stays safe)."""
+        det.sites[:] = [s for s in det.sites if s.size_m >= self.cfg.landing_margin_m]
+
     def _site_at_target(self, det: Detection, target: tuple[float, float, float], lander: Lander,
                         t: float, altitude_z: float) -> LandingSite | None:
         """A site at the target itself when the fresh landing map says its cell is safe."""
