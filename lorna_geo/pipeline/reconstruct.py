@@ -191,9 +191,10 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
         for idx, d in g.clouds:
             plan = next(p for p in sfm.pair_plans if p.index == idx)
             ref = idx if d.ref == 0 else plan.pair_index
-            e, sz = depth_errors(d, ds.camera, ds.load_depth(ref, true=True))
+            true_z = ds.load_depth(ref, true=True)
+            e, sz = depth_errors(d, ds.camera, true_z)
             _, szd = depth_errors(dataclasses.replace(d, sigma_z=d.sigma_z_disparity), ds.camera,
-                                  ds.load_depth(ref, true=True))
+                                  true_z)
             errs.append(e)
             sig.append(sz)
             sig_d.append(szd)
