@@ -210,19 +210,14 @@ class MultiResMap:
             old_o, new_o = self._origin >> s, new >> s
             rows = _scrolled_out(int(old_o[0]), int(new_o[0]), n)
             cols = _scrolled_out(int(old_o[1]), int(new_o[1]), n)
-            for arr in (self._S, self._mu, self._var, self._n, self._t):
-                v = self._view(arr, k)
+            views = [self._view(a, k) for a in (self._S, self._mu, self._var, self._n, self._t)]
+            if k == self.n_layers - 1 and self._U.size:  # the finest layer's clearance statistic
+                views += [self._U.reshape(n, n), self._UW.reshape(n, n)]
+            for v in views:
                 if rows.size:
                     v[rows, :] = 0
                 if cols.size:
                     v[:, cols] = 0
-            if k == self.n_layers - 1 and self._U.size:
-                for arr in (self._U, self._UW):
-                    v = arr.reshape(n, n)
-                    if rows.size:
-                        v[rows, :] = 0
-                    if cols.size:
-                        v[:, cols] = 0
             cleared += rows.size * n + cols.size * n - rows.size * cols.size
         self._set_origin(new)
         return cleared
