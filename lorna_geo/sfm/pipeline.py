@@ -169,6 +169,8 @@ class KeyframeSfM:
         self._prev_ids = np.zeros(0, np.int64)
         self._next_id = 0
         self._match_id0 = 1 << 62  # first track id of the latest wide-baseline match
+        # verified wide-baseline matches are fewer than tracks but each is reliable
+        self._min_matches = max(15, self.cfg.features.min_features // 2)
         self._last_wTc: F64 | None = None
         self._last_prior: F64 | None = None
         self._index = -1
@@ -212,9 +214,8 @@ class KeyframeSfM:
                 if got is not None and got[1].size > ids.size:
                     uv, ids = got
             res.n_tracked = int(ids.size)
-            # verified wide-baseline matches are fewer than tracks but each is reliable
             need = fc.min_features if ids.size == 0 or ids[0] < self._match_id0 else \
-                max(15, fc.min_features // 2)
+                self._min_matches
             if ids.size < need:
                 n_det = len(features.detect(img, fc, n_max=fc.min_features))
                 if n_det < fc.min_features:
@@ -269,7 +270,7 @@ class KeyframeSfM:
         kf = self.keyframes[-1]
         shift = None if pred is None else np.median(pred - self._prev_uv, axis=0)
         a, b = features.match_pair(kf.image, img, self.cfg.features, shift)
-        if len(a) < max(15, self.cfg.features.min_features // 2):
+        if len(a) < self._min_matches:
             return None
         self._match_id0 = self._next_id
         new_ids = np.arange(self._next_id, self._next_id + len(a), dtype=np.int64)
