@@ -185,9 +185,11 @@ class _SiteStats:
     p_safe: float
 
 
-def _site_stats(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int, hz: Hazards) -> _SiteStats | None:
+def site_stats_at(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int, hz: Hazards) -> _SiteStats | None:
     """Exact (float64) plane, roughness, mean σ and the ALHAT-style probability of safety
-    at cell (i, j): heights with independent N(0, σ²) errors; the plane gradient has per
+    of a lander centred on cell (i, j) of ``dem`` (None when its footprint leaves the grid
+    or holds unknown cells; also how a caller evaluates one given position, e.g. a site
+    being verified): heights with independent N(0, σ²) errors; the plane gradient has per
     axis σ_g = σ̄/√Σdx²; the roughness the σ of its highest cell plus the plane's;
     p_safe = P(|g| ≤ tan θmax) · P(r ≤ rmax) with normal approximations."""
     h = np.asarray(dem.height)
@@ -223,14 +225,6 @@ def _site_stats(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int, hz: Ha
         pr = _phi((hz.max_roughness_m - r) / sr) if sr > 0 else float(r <= hz.max_roughness_m)
         p = ps * pr
     return _SiteStats(r, math.degrees(math.atan(g)), a, g, float(np.mean(sig)), float(min(max(p, 0.0), 1.0)))
-
-
-def site_stats_at(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int,
-                  hz: Hazards) -> _SiteStats | None:
-    """Exact plane, roughness, mean σ and p_safe of a lander centred on cell (i, j) of
-    ``dem`` (None when its footprint leaves the grid or holds unknown cells): how a caller
-    evaluates one given position, e.g. a site being verified."""
-    return _site_stats(dem, lander, cfg, i, j, hz)
 
 
 def _ransac_ok(xyz: NDArray[np.float64], lander: Lander, hz: Hazards, cfg: LsdConfig
@@ -322,7 +316,7 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
     weights = _mean_shift_weights(hz, dist, lander, float(dist.max()))
     for ci, cj in cands:
         i, j = _mean_shift(ci, cj, hz, dist, cfg, weights)
-        st = _site_stats(d, lander, cfg, i, j, hz)
+        st = site_stats_at(d, lander, cfg, i, j, hz)
         if st is None or st.p_safe < cfg.min_p_safe:
             continue
         x = d.x0 + (j + 0.5) * res
