@@ -126,6 +126,12 @@ def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64, cfg: OursCon
     return (m, R, t) if len(m) >= cfg.min_inliers else _NONE
 
 
+def _circular_medoid(z: NDArray[np.complex128]) -> int:
+    """Index of the unit phasor in ``z`` closest (in summed angle) to all the others: a
+    circular median that is one of the samples."""
+    return int(np.argmin([np.abs(np.angle(z / zk)).sum() for zk in z]))
+
+
 def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple],
                     max_tilt_deg: float = 10.0, min_gauge_baseline_m: float = 5.0,
                     info: dict | None = None) -> F64:
@@ -182,7 +188,7 @@ def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple],
                 if np.isnan(psi[k]):
                     heapq.heappush(heap, (-rel[(min(b, k), max(b, k))][1], b, k, d2))
     # Robust refinement: each image takes the circular mean of its neighbours' predictions
-    # that agree with its current value within 15° (a wrong pair in the tree is outvoted).
+    # that agree within 15° with their medoid (a wrong pair in the tree is outvoted).
     for _ in range(10):
         for i in range(n):
             if i not in adj or np.isnan(psi[i]):
@@ -191,11 +197,9 @@ def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple],
             if pred.size < 2:
                 continue
             z = np.exp(1j * pred)
-            ref = np.exp(1j * psi[i])
-            # start from the neighbours' circular median-like consensus
-            best = pred[np.argmin([np.abs(np.angle(z / zk)).sum() for zk in z])]
+            best = pred[_circular_medoid(z)]  # never far from itself: ``near`` is not empty
             near = np.abs(np.angle(z / np.exp(1j * best))) < np.radians(15.0)
-            psi[i] = float(np.angle(z[near].mean())) if near.any() else float(np.angle(ref))
+            psi[i] = float(np.angle(z[near].mean()))
     ok = np.isfinite(psi)
     info = {} if info is None else info
     info["unchecked"] = [int(k) for k in np.flatnonzero(~ok)]  # no verified pair: left as is
@@ -215,8 +219,7 @@ def yaw_corrections(wTc: list[F64], rel: dict[tuple[int, int], tuple],
             off.append(np.arctan2(b[1], b[0]) - np.arctan2(d[1], d[0]))
         if len(off) >= 2:
             z = np.exp(1j * np.array(off))
-            # circular median: the offset closest (in summed angle) to all others
-            med = float(np.angle(z[np.argmin([np.abs(np.angle(z / zk)).sum() for zk in z])]))
+            med = float(np.angle(z[_circular_medoid(z)]))
             gauge = -med
             spread = np.degrees(np.abs(np.angle(z * np.exp(-1j * med))))
             info.update({"gauge": "GPS baselines vs image baselines", "gauge_pairs": len(off),
