@@ -97,20 +97,20 @@ def align_sim3(src: dict[str, F64], ref: dict[str, F64], max_error_ratio: float 
                 best, ninl = fit or (s, R, t), k
     if best is None:
         return None
-    best = _pose_refine(best, src, ref, names, thr, planar_ratio)
+    best = _pose_refine(best, src, ref, names, A, B, thr, planar_ratio)
     return Sim3(best[0], best[1], best[2], ninl, len(names))
 
 
 def _pose_refine(fit: tuple[float, F64, F64], src: dict[str, F64], ref: dict[str, F64],
-                 names: list[str], thr: float, planar_ratio: float) -> tuple[float, F64, F64]:
+                 names: list[str], A: F64, B: F64, thr: float,
+                 planar_ratio: float) -> tuple[float, F64, F64]:
     """When the inlier centres are (nearly) coplanar or collinear — a nadir survey at one
     altitude — a Sim(3) fitted on centres leaves the rotation about the in-plane axes set
     by centre noise (0.2 m over 85 m ≈ 0.3°). Then refit with the camera orientations too:
     Umeyama on each inlier centre plus virtual points one spread along each camera axis
-    (ref at s× that length, so the scale of ``fit`` is kept)."""
+    (ref at s× that length, so the scale of ``fit`` is kept). ``A``/``B``: the centres of
+    ``names`` in ``src``/``ref``."""
     s, R, t = fit
-    A = np.array([src[n][:3, 3] for n in names])
-    B = np.array([ref[n][:3, 3] for n in names])
     inl = np.linalg.norm(s * A @ R.T + t - B, axis=1) <= thr
     if inl.sum() < 2:
         return fit
@@ -119,11 +119,11 @@ def _pose_refine(fit: tuple[float, F64, F64], src: dict[str, F64], ref: dict[str
         return fit
     L = float(np.sqrt(np.mean(np.sum((A[inl] - A[inl].mean(0)) ** 2, axis=1)))) or 1.0
     P, Q = [], []
-    for n in np.array(names)[inl]:
-        P.append(src[n][:3, 3])
-        Q.append(ref[n][:3, 3])
+    for n, a, b in zip(np.array(names)[inl], A[inl], B[inl], strict=True):
+        P.append(a)
+        Q.append(b)
         for k in range(3):
-            P.append(src[n][:3, 3] + L * src[n][:3, k])
-            Q.append(ref[n][:3, 3] + s * L * ref[n][:3, k])
+            P.append(a + L * src[n][:3, k])
+            Q.append(b + s * L * ref[n][:3, k])
     out = _umeyama(np.array(P), np.array(Q))
     return out or fit
