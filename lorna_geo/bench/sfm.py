@@ -43,6 +43,23 @@ def _flight(n: int, alt: float, seed: int, size_m: float | None = None) -> tuple
     return cam, imgs, pri, [t for t, _ in traj]
 
 
+def _timed_pass(cam: Any, cfg: Any, imgs: list, pri: list, ts: list,
+                on_frame: Any = None) -> tuple[float, float]:
+    """One KeyframeSfM pass over the frames (``on_frame(result)`` after each): CPU and
+    wall seconds per frame (wall: the frames' own ``seconds["total"]``)."""
+    from lorna_geo.sfm.pipeline import KeyframeSfM
+
+    sfm = KeyframeSfM(cam, cfg)
+    c0 = time.process_time()
+    tot = []
+    for img, P, t in zip(imgs, pri, ts, strict=True):
+        r = sfm.add_frame(img, P, t)
+        tot.append(r.seconds.get("total", 0.0))
+        if on_frame is not None:
+            on_frame(r)
+    return (time.process_time() - c0) / len(imgs), float(np.sum(tot) / len(imgs))
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     """Figures of the sfm steps (see the module docstring)."""
     from lorna_geo.sfm.config import DenseConfig, KeyframeConfig, SfmConfig
@@ -58,28 +75,26 @@ def run(quick: bool = False) -> dict[str, Any]:
     windows: list[Any] = []
     dense_frames: list[Any] = []
     dense_poses: dict[int, np.ndarray] = {}
+
+    def record(r: Any) -> None:  # the first repeat's per-step figures
+        nonlocal points, dense_s
+        for k in ("track", "ba", "marginals", "dense"):
+            if k in r.seconds:
+                per_frame[k].append(r.seconds[k])
+        if r.dense is not None:
+            points += len(r.dense.cloud)
+            dense_s += r.seconds["dense"]
+        if r.ba is not None and len(windows) < 6:
+            windows.append(r)
+        if r.dense is not None:
+            dense_frames.append(r)
+        if r.is_keyframe:
+            dense_poses[r.index] = r.wTc
+
     for rep in range(repeats):
-        sfm = KeyframeSfM(cam)
-        c0 = time.process_time()
-        tot = []
-        for img, P, t in zip(imgs, pri, ts, strict=True):
-            r = sfm.add_frame(img, P, t)
-            tot.append(r.seconds.get("total", 0.0))
-            if rep == 0:
-                for k in ("track", "ba", "marginals", "dense"):
-                    if k in r.seconds:
-                        per_frame[k].append(r.seconds[k])
-                if r.dense is not None:
-                    points += len(r.dense.cloud)
-                    dense_s += r.seconds["dense"]
-                if r.ba is not None and len(windows) < 6:
-                    windows.append(r)
-                if r.dense is not None:
-                    dense_frames.append(r)
-                if r.is_keyframe:
-                    dense_poses[r.index] = r.wTc
-        cpu_total.append((time.process_time() - c0) / len(imgs))
-        per_frame["total"].append(float(np.sum(tot) / len(imgs)))
+        cpu, wall = _timed_pass(cam, None, imgs, pri, ts, record if rep == 0 else None)
+        cpu_total.append(cpu)
+        per_frame["total"].append(wall)
     # reference BA: the same sliding-window solves with every track (no max_ba_tracks)
     kc = KeyframeConfig()
     t_ref, t_ours = [], []
@@ -106,18 +121,16 @@ def run(quick: bool = False) -> dict[str, Any]:
     # anchoring; 1×1 SGBM block) on the same frames
     acc_cfg = acceptance_config(n, 30.0, cam.focal_px)[0].sfm
     acc: dict[str, list[float]] = {"ba": [], "dense": [], "total": [], "cpu": []}
+
+    def record_acc(r: Any) -> None:
+        for k in ("ba", "dense"):
+            if k in r.seconds:
+                acc[k].append(r.seconds[k])
+
     for _ in range(repeats):
-        sfm = KeyframeSfM(cam, acc_cfg)
-        c0 = time.process_time()
-        tot = []
-        for img, P, t in zip(imgs, pri, ts, strict=True):
-            r = sfm.add_frame(img, P, t)
-            tot.append(r.seconds.get("total", 0.0))
-            for k in ("ba", "dense"):
-                if k in r.seconds:
-                    acc[k].append(r.seconds[k])
-        acc["cpu"].append((time.process_time() - c0) / len(imgs))
-        acc["total"].append(float(np.sum(tot) / len(imgs)))
+        cpu, wall = _timed_pass(cam, acc_cfg, imgs, pri, ts, record_acc)
+        acc["cpu"].append(cpu)
+        acc["total"].append(wall)
     kfs = max(1, len(per_frame["dense"]))
     return {
         "frames": n, "repeats": repeats, "image": f"{cam.width}x{cam.height}",
