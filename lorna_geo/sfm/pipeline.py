@@ -310,7 +310,7 @@ class KeyframeSfM:
         self.keyframe_poses[kf.index] = kf.wTc
         self.keyframe_priors[kf.index] = kf.prior
 
-    def _prior(self, T: F64, index: int = 0, first: bool = True) -> PosePrior:
+    def _prior(self, T: F64, index: int, first: bool) -> PosePrior:
         """The input prior of frame ``index`` (its position in the sequence).
 
         prior_model "absolute": the configured sigmas. "drift": the priors are a random
