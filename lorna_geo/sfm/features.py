@@ -57,12 +57,10 @@ def track(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: ArrayLike,
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     lk = dict(winSize=(cfg.lk_window_px, cfg.lk_window_px), maxLevel=cfg.lk_levels,
               criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
-    if predicted is not None:
-        guess = np.asarray(predicted, dtype=np.float32).reshape(-1, 1, 2).copy()
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, guess, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-                                              **lk)
-    else:
-        p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, **lk)
+    guess = None if predicted is None else \
+        np.asarray(predicted, dtype=np.float32).reshape(-1, 1, 2).copy()
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(
+        prev, cur, p0, guess, flags=0 if guess is None else cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
     p0b, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, **lk)
     fb = np.linalg.norm((p0 - p0b).reshape(-1, 2), axis=1)
     p1 = p1.reshape(-1, 2)
