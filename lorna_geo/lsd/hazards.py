@@ -177,10 +177,8 @@ def _piece_tree(mask: bytes, side: int, smax: int = 4) -> tuple[tuple[_Node, ...
             return memo[key]
         kids: list[int] = []
         if i1 - i0 > 1 or j1 - j0 > 1:
-            im, jm = (i0 + i1 + 1) // 2, (j0 + j1 + 1) // 2
-            rows = [(i0, im), (im, i1)] if i1 - i0 > 1 else [(i0, i1)]
-            cols = [(j0, jm), (jm, j1)] if j1 - j0 > 1 else [(j0, j1)]
-            kids = [rect(a0, a1, b0, b1) for a0, a1 in rows for b0, b1 in cols]
+            kids = [rect(i0 + a0, i0 + a1, j0 + b0, j0 + b1)
+                    for a0, a1 in _halves(i1 - i0) for b0, b1 in _halves(j1 - j0)]
         nodes.append(_Node((i1 - i0, j1 - j0), (i0 - m, j0 - m), (i0 + i1 - 1) / 2 - m,
                            (j0 + j1 - 1) / 2 - m, (i1 - i0 - 1) / 2, (j1 - j0 - 1) / 2, tuple(kids)))
         memo[key] = len(nodes) - 1
@@ -204,6 +202,13 @@ def _piece_tree(mask: bytes, side: int, smax: int = 4) -> tuple[tuple[_Node, ...
                                (jj.max() - jj.min()) / 2, kids))
             top.append(len(nodes) - 1)
     return tuple(nodes), tuple(top)
+
+
+def _halves(n: int) -> list[tuple[int, int]]:
+    """[0, n) split in two (the first part the larger), or whole when n = 1: how a
+    rectangle's side splits into its quadrants."""
+    im = (n + 1) // 2
+    return [(0, im), (im, n)] if n > 1 else [(0, n)]
 
 
 def _greedy_rects(cells: NDArray[np.bool_], sides: tuple[int, ...] = (4, 2, 1)
@@ -334,11 +339,8 @@ class _DiskBlocks:
                 out.append(self._piece(nd.kernel, oy, ox, oy * self.W + ox - self.omin, res))
         else:
             h, w = key[1]
-            im, jm = (h + 1) // 2, (w + 1) // 2
-            rows = [(0, im), (im, h)] if h > 1 else [(0, h)]
-            cols = [(0, jm), (jm, w)] if w > 1 else [(0, w)]
-            for a0, a1 in rows:
-                for b0, b1 in cols:
+            for a0, a1 in _halves(h):
+                for b0, b1 in _halves(w):
                     out.append(self._piece((a1 - a0, b1 - b0), a0, b0, a0 * self.W + b0, res))
         self._pieces[key] = out
         return out
