@@ -157,7 +157,7 @@ class _Node:
 
 
 @functools.lru_cache(maxsize=16)
-def _piece_tree(mask: bytes, side: int, smax: int = 4) -> tuple[tuple[_Node, ...], tuple[int, ...]]:
+def _piece_tree(mask: bytes, side: int, smax: int) -> tuple[tuple[_Node, ...], tuple[int, ...]]:
     """(nodes, level-1 node ids) of the disk mask (side × side, centre = offset 0).
 
     Level 1 is a 3 × 3 grid of blocks, each the bounding box of the disk cells in it (a
@@ -186,6 +186,7 @@ def _piece_tree(mask: bytes, side: int, smax: int = 4) -> tuple[tuple[_Node, ...
 
     s = -(-side // 3)
     edges = [0, s, side - s, side] if side >= 3 else [0, side]
+    sides = tuple(1 << k for k in range(int(smax).bit_length() - 1, -1, -1))
     top: list[int] = []
     for i0, i1 in zip(edges[:-1], edges[1:], strict=True):
         for j0, j1 in zip(edges[:-1], edges[1:], strict=True):
@@ -194,7 +195,6 @@ def _piece_tree(mask: bytes, side: int, smax: int = 4) -> tuple[tuple[_Node, ...
             if not sub.any():
                 continue
             ii, jj = np.nonzero(sub)
-            sides = tuple(1 << k for k in range(int(smax).bit_length() - 1, -1, -1))
             kids = tuple(rect(a, a + h, b, b + w) for a, b, h, w in _greedy_rects(sub, sides))
             nodes.append(_Node((int(ii.max() - ii.min() + 1), int(jj.max() - jj.min() + 1)),
                                (int(ii.min()) - m, int(jj.min()) - m), (ii.min() + ii.max()) / 2 - m,
@@ -211,8 +211,7 @@ def _halves(n: int) -> list[tuple[int, int]]:
     return [(0, im), (im, n)] if n > 1 else [(0, n)]
 
 
-def _greedy_rects(cells: NDArray[np.bool_], sides: tuple[int, ...] = (4, 2, 1)
-                  ) -> list[tuple[int, int, int, int]]:
+def _greedy_rects(cells: NDArray[np.bool_], sides: tuple[int, ...]) -> list[tuple[int, int, int, int]]:
     """Rectangles (i0, j0, h, w), sides from ``sides``, inside ``cells`` that together
     cover it: greedily the one covering most uncovered cells (then the smaller)."""
     H, W = cells.shape
@@ -272,7 +271,7 @@ class _DiskBlocks:
     """
 
     def __init__(self, hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
-                 m: int, res: float, splits: int = 4, sectors: int = 0) -> None:
+                 m: int, res: float, splits: int, sectors: int) -> None:
         self.m, self.res = m, res
         H, W = hm.shape
         self.W = W
