@@ -6,9 +6,9 @@ medians over interleaved repeats (the machine is shared)."""
 from __future__ import annotations
 
 import logging
-import statistics
 import tempfile
 from pathlib import Path
+from statistics import median
 from typing import Any
 
 import numpy as np
@@ -16,6 +16,7 @@ import numpy as np
 from lorna_geo.colmap.align import align_sim3
 from lorna_geo.colmap.compare import _scene_depth
 from lorna_geo.colmap.metrics import pose_metrics
+from lorna_geo.colmap.model import SfmRun
 from lorna_geo.colmap.ours import run_ours
 from lorna_geo.colmap.pipeline import run_pycolmap
 from lorna_geo.dataset.contract import read_dataset
@@ -24,6 +25,15 @@ from lorna_geo.dataset.strecha import import_strecha
 log = logging.getLogger(__name__)
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+
+
+def _aligned_metrics(r: SfmRun, gt: dict[str, np.ndarray], names: list[str],
+                     **align: float) -> tuple[SfmRun, dict[str, Any]]:
+    """``r`` Sim(3)-aligned onto ``gt`` (as it is when the alignment fails) and its
+    :func:`pose_metrics`; ``align``: keywords of :func:`align_sim3`."""
+    s = align_sim3(r.wTc, gt, **align)
+    a = s.apply(r) if s is not None else r
+    return a, pose_metrics(a.wTc, gt, names)
 
 
 def run(quick: bool = False, width: int | None = None, repeats: int | None = None,
@@ -52,11 +62,8 @@ def run(quick: bool = False, width: int | None = None, repeats: int | None = Non
             c = run_pycolmap(ds, Path(tmp) / f"colmap{k}", seed=k)
             for name, r in (("ours", o), ("colmap", c)):
                 times[name].append(r.seconds)
-                s = align_sim3(r.wTc, gt, planar_ratio=0.0)  # GTSfM: centres only
-                a = s.apply(r) if s is not None else r
-                m = pose_metrics(a.wTc, gt, names)
-                s2 = align_sim3(r.wTc, gt)  # centres + orientations (coplanar cameras)
-                m2 = pose_metrics((s2.apply(r) if s2 is not None else r).wTc, gt, names)
+                a, m = _aligned_metrics(r, gt, names, planar_ratio=0.0)  # GTSfM: centres
+                _, m2 = _aligned_metrics(r, gt, names)  # + orientations (coplanar cameras)
                 depth = _scene_depth(a)
                 acc[name].append({
                     "registered": len(r.registered),
@@ -73,18 +80,17 @@ def run(quick: bool = False, width: int | None = None, repeats: int | None = Non
         out["priors_position_error_m"] = pm["translation_error_distance"]["median"]
         for name in ("ours", "colmap"):
             A = acc[name]
-            med = statistics.median
-            out[f"{name}_seconds_median"] = med(times[name])
+            out[f"{name}_seconds_median"] = median(times[name])
             out[f"{name}_seconds_all"] = [round(t, 3) for t in times[name]]
             out[f"{name}_registered_images"] = min(a["registered"] for a in A)
-            out[f"{name}_rotation_error_deg"] = med(a["rot"] for a in A)
+            out[f"{name}_rotation_error_deg"] = median(a["rot"] for a in A)
             out[f"{name}_rotation_error_deg_all"] = [round(a["rot"], 4) for a in A]
-            out[f"{name}_position_error_m"] = med(a["pos"] for a in A)
-            out[f"{name}_position_error_pct_depth"] = med(100 * a["pos"] / a["depth"] for a in A)
-            out[f"{name}_rotation_error_deg_pose_aligned"] = med(a["rot_pose_aligned"] for a in A)
-            out[f"{name}_position_error_m_pose_aligned"] = med(a["pos_pose_aligned"] for a in A)
-            out[f"{name}_pose_auc_1"] = med(a["auc1"] for a in A)
-            out[f"{name}_pose_auc_5"] = med(a["auc5"] for a in A)
+            out[f"{name}_position_error_m"] = median(a["pos"] for a in A)
+            out[f"{name}_position_error_pct_depth"] = median(100 * a["pos"] / a["depth"] for a in A)
+            out[f"{name}_rotation_error_deg_pose_aligned"] = median(a["rot_pose_aligned"] for a in A)
+            out[f"{name}_position_error_m_pose_aligned"] = median(a["pos_pose_aligned"] for a in A)
+            out[f"{name}_pose_auc_1"] = median(a["auc1"] for a in A)
+            out[f"{name}_pose_auc_5"] = median(a["auc5"] for a in A)
             out[f"{name}_stages_first_repeat"] = A[0]["stages"]
         out["scene_depth_m"] = depth
         out["speedup_colmap_over_ours"] = out["colmap_seconds_median"] / out["ours_seconds_median"]
