@@ -32,7 +32,7 @@ from lorna_geo.colmap.metrics import (
     summary,
 )
 from lorna_geo.colmap.model import SfmRun, write_colmap_model
-from lorna_geo.colmap.ours import run_ours
+from lorna_geo.colmap.ours import looks_down, run_ours
 from lorna_geo.colmap.pipeline import run_pycolmap
 from lorna_geo.colmap.reference import load_utm_cloud
 from lorna_geo.core.dem import Dem
@@ -84,7 +84,7 @@ def _scene_depth(run: SfmRun) -> float:
 
 def is_nadir(ds: Dataset, min_cos: float = 0.8) -> bool:
     """All cameras look down (optical axis · −z ≥ min_cos)."""
-    return bool(all(-f.wTc[2, 2] >= min_cos for f in ds.frames))
+    return looks_down([f.wTc for f in ds.frames], min_cos)
 
 
 def load_reference_cloud(ds: Dataset, path: str | Path, rng: np.random.Generator,

@@ -126,6 +126,11 @@ def _match_pair(d1: NDArray, d2: NDArray, k1: F64, k2: F64, K: F64, cfg: OursCon
     return (m, R, t) if len(m) >= cfg.min_inliers else _NONE
 
 
+def looks_down(wTc: list[F64], min_cos: float = 0.8) -> bool:
+    """All the poses' cameras look down (optical axis · −z ≥ ``min_cos``): a nadir set."""
+    return bool(all(-T[2, 2] >= min_cos for T in wTc))
+
+
 def _circular_medoid(z: NDArray[np.complex128]) -> int:
     """Index of the unit phasor in ``z`` closest (in summed angle) to all the others: a
     circular median that is one of the samples."""
@@ -339,7 +344,7 @@ def check_prior_yaws(ds: Dataset, cfg: OursConfig | None = None,
     cfg = cfg or OursConfig()
     wTc = [f.wTc for f in ds.frames]
     info: dict = {}
-    if not all(-T[2, 2] >= 0.8 for T in wTc):
+    if not looks_down(wTc):
         return np.zeros(len(wTc)), {"gauge": "not a nadir set: not checked"}
     _, _, rel = match_images(ds, cfg, progress=progress)
     if not rel:
@@ -403,7 +408,7 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
              tracks.n_tracks, len(tracks))
 
     prior_wTc = [f.wTc.copy() for f in ds.frames]
-    if cfg.fix_prior_yaw and all(-T[2, 2] >= 0.8 for T in prior_wTc) and rel:
+    if cfg.fix_prior_yaw and looks_down(prior_wTc) and rel:
         psi = yaw_corrections(prior_wTc, rel, info=run.yaw_check)
         for k, a in enumerate(psi):
             if abs(np.degrees(a)) >= cfg.yaw_fix_min_deg:
