@@ -113,7 +113,7 @@ def nadir_map_and_sites(ds: Dataset, wTc: dict[str, np.ndarray], out: str | Path
     cfg = cfg or NadirMapConfig()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    C = np.array([T[:3, 3] for n, T in wTc.items()])
+    C = np.array([T[:3, 3] for T in wTc.values()])
     centre = C[:, :2].mean(axis=0)
     size = cfg.size_m or float(np.ptp(C[:, :2], axis=0).max() + 40.0)
     mcfg = MapConfig(n_layers=cfg.n_layers, finest_resolution_m=cfg.finest_resolution_m,
