@@ -292,7 +292,7 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     from lorna_geo.colmap.photoset import photo_set_path
 
     # sparse, large-motion photo sets (import-photos) take the descriptor-matching path
-    photo = None if ds.is_stereo else photo_set_path(ds)
+    photo = photo_set_path(ds)  # None for stereo sets and video-rate flights
     if ds.is_stereo:
         clouds = _stereo_clouds(ds, cfg, timer, progress, report)
     else:
