@@ -120,7 +120,6 @@ class PhotoSetPath:
     reason: str
     compare: CompareConfig = field(default_factory=CompareConfig)
     ours: SfmRun | None = None
-    dense: dict[str, Any] | None = None
 
     def clouds(self, ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
                report: dict[str, Any]) -> tuple[list[PointCloud], dict[int, F64], dict[int, F64]]:
@@ -143,12 +142,12 @@ class PhotoSetPath:
         if len(ours.registered) >= 2:
             kf = cfg.sfm.keyframes
             with timer("photo_dense"):
-                results, self.dense = dense_clouds(
+                results, dense = dense_clouds(
                     ds, ours.wTc, cfg.sfm.dense, points=ours.points,
                     min_ratio=kf.min_baseline_ratio, max_ratio=kf.max_baseline_ratio,
                     progress=progress)
             clouds = [r.cloud for r in results if len(r.cloud)]
-            info["dense"] = self.dense
+            info["dense"] = dense
         info["clouds"] = len(clouds)
         info["dense_points"] = int(sum(len(c) for c in clouds))
         if not clouds:
