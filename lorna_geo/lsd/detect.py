@@ -106,10 +106,31 @@ def choose_layer(layers: Sequence[Dem], lander: Lander, cfg: LsdConfig,
 
 def _distance_m(safe: NDArray[np.bool_], res: float) -> NDArray[np.float32]:
     """Exact Euclidean distance (m) from each cell centre to the nearest unsafe cell centre;
-    the outside of the grid counts as unsafe."""
-    padded = np.pad(safe.astype(np.uint8), 1)
-    d = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return (d[1:-1, 1:-1] * np.float32(res)).astype(np.float32)
+    the outside of the grid counts as unsafe.
+
+    OpenCV's precise transform rounds its last float32 bit differently depending on where
+    the output buffer lies (its SIMD rows start on other boundaries), so the output goes
+    into a buffer at one fixed address alignment: the same map gives the same bits in
+    every run (ties in the non-maximum suppression, and so the sites, are reproducible)."""
+    H, W = safe.shape
+    padded = np.zeros((H + 2, W + 2), np.uint8)
+    padded[1:-1, 1:-1] = safe
+    d = _pinned_f32((H + 2, W + 2))
+    cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE, dst=d)
+    return np.multiply(d[1:-1, 1:-1], np.float32(res), out=np.empty((H, W), np.float32))
+
+
+_DT_ALIGN = 64   # the transform's results repeat with the address modulo 32 bytes
+_DT_OFFSET = 16  # the offset of a large fresh allocation (malloc'd pages + 16)
+
+
+def _pinned_f32(shape: tuple[int, int]) -> NDArray[np.float32]:
+    """An uninitialised float32 array whose data starts _DT_OFFSET bytes past a
+    _DT_ALIGN-byte boundary."""
+    n = shape[0] * shape[1]
+    raw = np.empty(4 * n + _DT_ALIGN, np.uint8)
+    start = (_DT_OFFSET - raw.ctypes.data) % _DT_ALIGN
+    return raw[start:start + 4 * n].view(np.float32).reshape(shape)
 
 
 def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: float,
@@ -138,19 +159,35 @@ def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: flo
     return kept
 
 
-def _mean_shift_weights(hz: Hazards, dist: NDArray[np.float32], lander: Lander,
-                        dmax: float) -> NDArray[np.floating]:
-    """Mean-shift weight of every cell: room (distance map), low roughness, low uncertainty."""
-    dmax = dmax or 1.0
-    rough = np.clip(np.nan_to_num(hz.roughness_m, nan=hz.max_roughness_m), 0, None)
-    wt = (dist / dmax) * np.clip(1.0 - rough / hz.max_roughness_m, 0.0, 1.0)
-    return wt * np.clip(1.0 - hz.uncertainty_m / lander.max_uncertainty_m, 0.0, 1.0)
+class _MeanShiftWeights:
+    """Mean-shift weight of a cell: room (distance map), low roughness, low uncertainty.
+    Computed on demand in bands of rows (the refinement windows cover a small part of
+    the map), each cell exactly as the whole-map expression would."""
+
+    BAND = 32
+
+    def __init__(self, hz: Hazards, dist: NDArray[np.float32], lander: Lander, dmax: float) -> None:
+        self.hz, self.dist, self.umax = hz, dist, lander.max_uncertainty_m
+        self.dmax = dmax or 1.0
+        self.w = np.empty(dist.shape, np.float32)
+        self.done = np.zeros(-(-dist.shape[0] // self.BAND), bool)
+
+    def window(self, i0: int, i1: int, j0: int, j1: int) -> NDArray[np.float32]:
+        b0, b1 = i0 // self.BAND, -(-i1 // self.BAND)
+        for b in np.flatnonzero(~self.done[b0:b1]) + b0:
+            r = slice(b * self.BAND, (b + 1) * self.BAND)
+            hz = self.hz
+            rough = np.clip(np.nan_to_num(hz.roughness_m[r], nan=hz.max_roughness_m), 0, None)
+            wt = (self.dist[r] / self.dmax) * np.clip(1.0 - rough / hz.max_roughness_m, 0.0, 1.0)
+            self.w[r] = wt * np.clip(1.0 - hz.uncertainty_m[r] / self.umax, 0.0, 1.0)
+            self.done[b] = True
+        return self.w[i0:i1, j0:j1]
 
 
 def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], cfg: LsdConfig,
-                weights: NDArray[np.floating]) -> tuple[int, int]:
+                weights: _MeanShiftWeights) -> tuple[int, int]:
     """Refine a site towards the weighted centre of the safe cells around it (weights of
-    :func:`_mean_shift_weights`). A step that would leave the safe area is not taken."""
+    :class:`_MeanShiftWeights`). A step that would leave the safe area is not taken."""
     H, W = hz.safe.shape
     res = hz.resolution
     for _ in range(cfg.mean_shift_iterations):
@@ -161,7 +198,7 @@ def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], cfg: Lsd
         inside = s & ((yy - i) ** 2 + (xx - j) ** 2 <= w * w)
         if not inside.any():
             break
-        wt = np.where(inside, weights[i0:i1, j0:j1] + 1e-6, 0.0)
+        wt = np.where(inside, weights.window(i0, i1, j0, j1) + 1e-6, 0.0)
         tot = float(wt.sum())
         ni = int(round(float((wt * yy).sum()) / tot))
         nj = int(round(float((wt * xx).sum()) / tot))
@@ -313,7 +350,7 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
     fh = np.asarray(finest.height)
     fobs = None if finest.observed is None else np.asarray(finest.observed, bool)
     scored: list[tuple[float, int, int, LandingSite]] = []
-    weights = _mean_shift_weights(hz, dist, lander, float(dist.max()))
+    weights = _MeanShiftWeights(hz, dist, lander, float(dist.max()))
     for ci, cj in cands:
         i, j = _mean_shift(ci, cj, hz, dist, cfg, weights)
         st = site_stats_at(d, lander, cfg, i, j, hz)
