@@ -22,7 +22,9 @@ class LinkConfig:
     target_system: int = 1
     target_component: int = 1
     heartbeat_period_s: float = 1.0
-    link_timeout_s: float = 3.0
+    # ArduCopter's FS_GCS_TIMEOUT default: a 1 Hz heartbeat stream with a transient outage of
+    # up to ~2.5 s leaves gaps of up to 3.5 s, which a 3 s timeout would call a lost link
+    link_timeout_s: float = 5.0
     command_timeout_s: float = 1.0
     command_retries: int = 3
     telemetry_rate_hz: float = 10.0
