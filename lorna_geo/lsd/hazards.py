@@ -520,7 +520,7 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
     for grp in top:
         for r, kid in enumerate(grp.ids):
             t = U[r_all]
-            np.take(grp.src[grp.offs[r]:], i0, out=t)
+            np.take(grp.src[grp.offs[r]:], i0, out=t, mode="clip")  # (no buffered copy)
             t += tilt_of(float(grp.cx[r]), float(grp.ex[r]), 0)
             t += tilt_of(float(grp.cy[r]), float(grp.ey[r]), 1)
             np.greater(t, t_lo, out=hb)
@@ -571,7 +571,7 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
             e_key = None
             any_leaf = False
             for pc in blocks.pieces(key):
-                np.take(pc.src[pc.rel:], base, out=t)
+                np.take(pc.src[pc.rel:], base, out=t, mode="clip")
                 if btilt is not None:
                     t += btilt
                 cv2.scaleAdd(gxs, -pc.cx, t, dst=t)
@@ -758,8 +758,8 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     di, dj = disk_offsets(R, res)
     m = int(max(np.abs(di).max(), np.abs(dj).max()))
     slim, rlim = lander.detector_max_slope_deg, lander.detector_max_roughness_m
-    nanmap = np.full((H, W), np.nan, np.float32)
     if 2 * m + 1 > min(H, W) or not valid.any():
+        nanmap = np.full((H, W), np.nan, np.float32)
         z = np.zeros((H, W), bool)
         return Hazards(nanmap, nanmap.copy(), z, np.zeros((H, W), np.float32), nanmap.copy(),
                        np.zeros((H, W), np.float32), np.zeros((H, W), np.float32), z, z.copy(),
@@ -812,8 +812,8 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     rough[~complete] = np.nan
     with np.errstate(invalid="ignore"):
         safe = base_ok & (slope <= slim) & (rough <= rlim)
-    return Hazards(slope, rough.astype(np.float32), exact & complete, unc.astype(np.float32),
-                   (a + np.float32(ref)).astype(np.float32), gx, gy, complete, safe, res, R,
+    return Hazards(slope, rough.astype(np.float32, copy=False), exact & complete,
+                   unc.astype(np.float32, copy=False), a + np.float32(ref), gx, gy, complete, safe, res, R,
                    slim, rlim, n_exact)
 
 
