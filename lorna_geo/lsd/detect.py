@@ -161,26 +161,30 @@ def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: flo
 
 class _MeanShiftWeights:
     """Mean-shift weight of a cell: room (distance map), low roughness, low uncertainty.
-    Computed on demand in bands of rows (the refinement windows cover a small part of
-    the map), each cell exactly as the whole-map expression would."""
+    Computed on demand in tiles (the refinement windows cover a small part of the map),
+    each cell exactly as the whole-map expression would."""
 
-    BAND = 32
+    TILE = 64
 
     def __init__(self, hz: Hazards, dist: NDArray[np.float32], lander: Lander, dmax: float) -> None:
         self.hz, self.dist, self.umax = hz, dist, lander.max_uncertainty_m
         self.dmax = dmax or 1.0
         self.w = np.empty(dist.shape, np.float32)
-        self.done = np.zeros(-(-dist.shape[0] // self.BAND), bool)
+        T = self.TILE
+        self.done = np.zeros((-(-dist.shape[0] // T), -(-dist.shape[1] // T)), bool)
 
     def window(self, i0: int, i1: int, j0: int, j1: int) -> NDArray[np.float32]:
-        b0, b1 = i0 // self.BAND, -(-i1 // self.BAND)
-        for b in np.flatnonzero(~self.done[b0:b1]) + b0:
-            r = slice(b * self.BAND, (b + 1) * self.BAND)
+        T = self.TILE
+        ti0, tj0 = i0 // T, j0 // T
+        todo = ~self.done[ti0:-(-i1 // T), tj0:-(-j1 // T)]
+        for a, b in zip(*np.nonzero(todo), strict=True):
+            r = slice((ti0 + a) * T, (ti0 + a + 1) * T)
+            c = slice((tj0 + b) * T, (tj0 + b + 1) * T)
             hz = self.hz
-            rough = np.clip(np.nan_to_num(hz.roughness_m[r], nan=hz.max_roughness_m), 0, None)
-            wt = (self.dist[r] / self.dmax) * np.clip(1.0 - rough / hz.max_roughness_m, 0.0, 1.0)
-            self.w[r] = wt * np.clip(1.0 - hz.uncertainty_m[r] / self.umax, 0.0, 1.0)
-            self.done[b] = True
+            rough = np.clip(np.nan_to_num(hz.roughness_m[r, c], nan=hz.max_roughness_m), 0, None)
+            wt = (self.dist[r, c] / self.dmax) * np.clip(1.0 - rough / hz.max_roughness_m, 0.0, 1.0)
+            self.w[r, c] = wt * np.clip(1.0 - hz.uncertainty_m[r, c] / self.umax, 0.0, 1.0)
+            self.done[ti0 + a, tj0 + b] = True
         return self.w[i0:i1, j0:j1]
 
 

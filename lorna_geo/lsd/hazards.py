@@ -428,13 +428,20 @@ def _offset_lut(W: int, m: int, b: int, res: float) -> tuple[int, NDArray[np.flo
     return omax, (d_j * res).astype(np.float32), (d_i * res).astype(np.float32)
 
 
+_BAND_CELLS = 1 << 16  # grid cells per band of the dense level-0 / level-1 pass (cache-sized)
+
+
 def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
                gx: NDArray[np.float32], gy: NDArray[np.float32], consider: NDArray[np.bool_],
                limit: float, band: float, gn: NDArray[np.float32] | None = None
                ) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
     """Coarse-to-fine max_d [z(c+d) − plane_c(d)] (see module doc). Cells outside
     ``consider`` keep the level-0 upper bound; ``gn`` = |g| if known. Returns (value, exact
-    mask, n cells that reached single-cell pieces)."""
+    mask, n cells that reached single-cell pieces).
+
+    Level 0, the argmax lower bound and level 1 run band by band of rows (every cell's
+    arithmetic is its own, so the bands only keep the working arrays in the caches); the
+    deeper levels then run once on the cells the bands left undecided."""
     rg = np.hypot(gx, gy) if gn is None else gn.copy()
     rg *= np.float32(blocks.rho_all)
     value = blocks.M - a
@@ -442,65 +449,87 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     vflat = value.ravel()
     exact = np.zeros(a.shape, dtype=bool)
     lo_t, up_t = np.float32(limit + band), np.float32(limit - band)
-    # the whole-disk lower bound M − |g|ρ first (cheap, dense), then the exact value at
-    # the disk's highest cell where that does not decide
-    low = value - rg
-    low -= rg
-    low -= np.float32(blocks.M_slack)
-    # (low > lo_t implies value > lo_t: value ≥ low in float arithmetic too)
-    idx = np.flatnonzero(consider & (value > up_t) & (low <= lo_t))
-    if idx.size == 0:
+    above = np.nextafter(lo_t, np.float32(np.inf))
+    af, gxf, gyf, rgf, cf, Mf = (x.ravel() for x in (a, gx, gy, rg, consider, blocks.M))
+    H, W = a.shape
+    rows = max(1, _BAND_CELLS // W)
+    tops: list[_Level1] = []
+    for r0 in range(0, H, rows):
+        s0, s1 = r0 * W, min(H, r0 + rows) * W
+        # the whole-disk lower bound M − |g|ρ first (cheap, dense), then the exact value
+        # at the disk's highest cell where that does not decide
+        v = vflat[s0:s1]
+        low = v - rgf[s0:s1]
+        low -= rgf[s0:s1]
+        low -= np.float32(blocks.M_slack)
+        # (low > lo_t implies value > lo_t: value ≥ low in float arithmetic too)
+        sel = v > up_t
+        sel &= cf[s0:s1]
+        sel &= low <= lo_t
+        idx = np.flatnonzero(sel)
+        if idx.size == 0:
+            continue
+        idx += s0
+        ai, gxi, gyi = af[idx], gxf[idx], gyf[idx]
+        lo0 = blocks.argmax_lower(idx, gxi, gyi)
+        if lo0 is None:
+            lo0 = Mf[idx] - rgf[idx]
+        keep = lo0 <= ai + lo_t
+        if not keep.all():
+            gone = idx[~keep]  # a cell above the limit: unsafe, whatever the rounding of value
+            vflat[gone] = np.maximum(vflat[gone], above)
+            idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
+        if blocks.sectors and idx.size:
+            sel_s = _sector_level(blocks, idx, ai, gxi, gyi, vflat, up_t, lo_t)
+            keep = np.isin(idx, sel_s, assume_unique=True)
+            idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
+        if idx.size:
+            tops.append(_level1(blocks, idx, ai, gxi, gyi, lo0, up_t, lo_t))
+    if not tops:
         return value, exact, 0
-    ai, gxi, gyi = a.ravel()[idx], gx.ravel()[idx], gy.ravel()[idx]
-    lo0 = blocks.argmax_lower(idx, gxi, gyi)
-    if lo0 is None:
-        lo0 = blocks.M.ravel()[idx] - rg.ravel()[idx]
-    keep = lo0 <= ai + lo_t
-    gone = idx[~keep]  # a cell above the limit: unsafe, whatever the rounding of value
-    vflat[gone] = np.maximum(vflat[gone], np.nextafter(lo_t, np.float32(np.inf)))
-    idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
-    if blocks.sectors and idx.size:
-        sel = _sector_level(blocks, idx, ai, gxi, gyi, vflat, up_t, lo_t)
-        keep = np.isin(idx, sel, assume_unique=True)
-        idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
-    if idx.size == 0:
-        return value, exact, 0
-    ub, ex, n_leaf = _refine(blocks, idx, ai, gxi, gyi, lo0, up_t, lo_t)
+    idx = np.concatenate([t.ic for t in tops])
+    ub, ex, n_leaf = _refine(blocks, tops, up_t, lo_t)
     vi = np.minimum(vflat[idx], ub)
     # unsafe cells (ub = inf) keep the level-0 bound, strictly above the limit
-    np.maximum(vi, np.where(np.isinf(ub), np.nextafter(lo_t, np.float32(np.inf)), vi), out=vi)
+    np.maximum(vi, np.where(np.isinf(ub), above, vi), out=vi)
     vflat[idx] = vi
     exact.ravel()[idx] = ex
     return value, exact, n_leaf
 
 
-def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
+@dataclass(eq=False)
+class _Level1:
+    """Level-1 state of a band's cells ``ic`` (flat): their plane (a, gx, gy), the piece
+    thresholds t_lo / t_hi (absolute), the best lower bound, the max upper bound of the
+    pieces not refined (``cold``), and per level-1 node the cells (band positions) where
+    it is hot and the cell undecided."""
+
+    ic: NDArray[np.int64]
+    gx: NDArray[np.float32]
+    gy: NDArray[np.float32]
+    a: NDArray[np.float32]
+    t_lo: NDArray[np.float32]
+    t_hi: NDArray[np.float32]
+    lo_best: NDArray[np.float32]
+    cold: NDArray[np.float32]
+    hot: list[tuple[int, NDArray[np.int64]]]
+
+
+def _level1(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
             gx: NDArray[np.float32], gy: NDArray[np.float32], lo0: NDArray[np.float32],
-            up_t: np.float32, lo_t: np.float32) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
-    """Branch and bound over the piece tree at the cells ``ic``: a piece's bounds are
-    D − g·d_c ± (|gx|·ex + |gy|·ey) (its map value, the plane at its box centre and the
-    largest change of the plane over its box). A piece whose upper bound is ≤ the limit
-    cannot make the cell unsafe and is not refined; a cell is decided when a lower bound
-    exceeds the limit or no piece above it is left. Single cells are exact. ``lo0`` is a
-    lower bound known beforehand (absolute, like the maps). Returns the tightest upper
-    bound (relative to the plane), whether it is exact, and how many cells reached single
-    cells."""
+            up_t: np.float32, lo_t: np.float32) -> _Level1:
+    """Level 1 of the branch and bound (every cell, the 3 × 3 blocks) at the cells ``ic``:
+    upper bounds only, the plane's change over a box computed once per distinct box column
+    / row. See :func:`_refine`."""
     n = ic.size
-    res = blocks.res
     i0 = ic + blocks.omin
     agx, agy = np.abs(gx), np.abs(gy)
     t_lo = a + up_t   # a piece is hot above this (heights relative to the median)
     t_hi = a + lo_t   # a lower bound above this decides "unsafe"
-    ninf = np.float32(-np.inf)
     big = np.float32(1e30)
     lo_best = lo0.astype(np.float32, copy=True)
-    ex_best = np.full(n, ninf, np.float32)   # max exact single-cell value
-    reached = np.zeros(n, bool)
-    tb, ub, eb = (np.empty(n, np.float32) for _ in range(3))
+    ub = np.empty(n, np.float32)
     hb = np.empty(n, bool)
-
-    # Level 1 (every cell, the 3 × 3 blocks): upper bounds only, the plane's change over a
-    # box computed once per distinct box column / row.
     top = blocks.groups(blocks.top)
     tilt: dict[tuple[float, float, int], NDArray[np.float32]] = {}
 
@@ -515,7 +544,7 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
 
     U = np.empty((len(blocks.top), n), np.float32)
     cold_n = np.full(n, np.inf, np.float32)
-    nxt_top: list[tuple[int, NDArray[np.int64]]] = []
+    hot: list[tuple[int, NDArray[np.int64]]] = []
     r_all = 0
     for grp in top:
         for r, kid in enumerate(grp.ids):
@@ -526,7 +555,7 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
             np.greater(t, t_lo, out=hb)
             Sh = np.flatnonzero(hb)
             if Sh.size:
-                nxt_top.append((kid, Sh))
+                hot.append((kid, Sh))
             np.multiply(hb, big, out=ub)
             ub -= t
             np.minimum(cold_n, ub, out=cold_n)  # −(max upper bound of the pieces not refined)
@@ -536,17 +565,53 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
     und &= lo_best <= t_hi
     # decided cells: every level-1 piece's upper bound; undecided: the pieces not refined
     cold = np.where(und, -cold_n, up1)
-    del U
+    hot = [(kid, Sh[und[Sh]]) for kid, Sh in hot]
+    return _Level1(ic, gx, gy, a, t_lo, t_hi, lo_best, cold, hot)
+
+
+def _refine(blocks: _DiskBlocks, tops: list[_Level1], up_t: np.float32, lo_t: np.float32
+            ) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
+    """Branch and bound over the piece tree at the cells of ``tops`` (level 1 done by
+    :func:`_level1`, band by band; their cells in that order): a piece's bounds are
+    D − g·d_c ± (|gx|·ex + |gy|·ey) (its map value, the plane at its box centre and the
+    largest change of the plane over its box). A piece whose upper bound is ≤ the limit
+    cannot make the cell unsafe and is not refined; a cell is decided when a lower bound
+    exceeds the limit or no piece above it is left. Single cells are exact. The level-0
+    lower bound (absolute, like the maps) starts each cell's best lower bound. Returns the
+    tightest upper bound (relative to the plane), whether it is exact, and how many cells
+    reached single cells."""
+    res = blocks.res
+
+    def cat(name: str) -> NDArray:
+        parts = [getattr(t, name) for t in tops]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    gx, gy, a, t_lo, t_hi, lo_best, cold = (cat(k) for k in ("gx", "gy", "a", "t_lo", "t_hi",
+                                                             "lo_best", "cold"))
+    n = a.size
+    i0 = cat("ic") + blocks.omin
+    ninf = np.float32(-np.inf)
+    big = np.float32(1e30)
+    ex_best = np.full(n, ninf, np.float32)   # max exact single-cell value
+    reached = np.zeros(n, bool)
+    tb, ub, eb = (np.empty(n, np.float32) for _ in range(3))
+    hb = np.empty(n, bool)
     acc = [np.empty(n, np.float32) for _ in range(3)]
     has_hot = np.zeros(n, bool)
     # Levels ≥ 2. An entry (S, base, btilt) under a key (a level-1 node, or a rectangle
     # shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece reads its map
     # at base + its offset; btilt is −g·(the entry's origin − c) (None: origin = c).
     entries: dict[tuple, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None]]] = {}
-    for k, Sh in nxt_top:
-        Sh = Sh[und[Sh]]
-        if Sh.size:
-            entries.setdefault(("top", k), []).append((Sh, i0[Sh], None))
+    start = np.cumsum([0] + [t.ic.size for t in tops])
+    by_kid: dict[int, list[NDArray[np.int64]]] = {}
+    for t, s0 in zip(tops, start[:-1], strict=True):
+        for kid, Sh in t.hot:
+            if Sh.size:
+                by_kid.setdefault(kid, []).append(Sh + s0)
+    for k in (kid for grp in blocks.groups(blocks.top) for kid in grp.ids):
+        if k in by_kid:
+            Sh = by_kid[k][0] if len(by_kid[k]) == 1 else np.concatenate(by_kid[k])
+            entries[("top", k)] = [(Sh, i0[Sh], None)]
     while entries:
         nxt: dict[tuple, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None]]] = {}
         has_hot.fill(False)
