@@ -453,7 +453,7 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     af, gxf, gyf, rgf, cf, Mf = (x.ravel() for x in (a, gx, gy, rg, consider, blocks.M))
     H, W = a.shape
     rows = max(1, _BAND_CELLS // W)
-    tops: list[_Level1] = []
+    cells = _Cells(int(np.count_nonzero(consider)))
     for r0 in range(0, H, rows):
         s0, s1 = r0 * W, min(H, r0 + rows) * W
         # the whole-disk lower bound M − |g|ρ first (cheap, dense), then the exact value
@@ -484,11 +484,11 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
             keep = np.isin(idx, sel_s, assume_unique=True)
             idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
         if idx.size:
-            tops.append(_level1(blocks, idx, ai, gxi, gyi, lo0, up_t, lo_t))
-    if not tops:
+            _level1(blocks, cells, idx, ai, gxi, gyi, lo0, up_t, lo_t)
+    if cells.n == 0:
         return value, exact, 0
-    idx = np.concatenate([t.ic for t in tops])
-    ub, ex, n_leaf = _refine(blocks, tops, up_t, lo_t)
+    idx = cells.ic[:cells.n]
+    ub, ex, n_leaf = _refine(blocks, cells, up_t, lo_t)
     vi = np.minimum(vflat[idx], ub)
     # unsafe cells (ub = inf) keep the level-0 bound, strictly above the limit
     np.maximum(vi, np.where(np.isinf(ub), above, vi), out=vi)
@@ -497,37 +497,41 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     return value, exact, n_leaf
 
 
-@dataclass(eq=False)
-class _Level1:
-    """Level-1 state of a band's cells ``ic`` (flat): their plane (a, gx, gy), the piece
-    thresholds t_lo / t_hi (absolute), the best lower bound, the max upper bound of the
-    pieces not refined (``cold``), and per level-1 node the cells (band positions) where
-    it is hot and the cell undecided."""
+class _Cells:
+    """The cells the branch and bound refines past level 0, filled band by band (flat
+    cell index ``ic``; their plane a, gx, gy; the piece thresholds t_lo / t_hi (absolute);
+    the best lower bound; the max upper bound of the pieces not refined, ``cold``) and per
+    level-1 node the cells (positions here) where it is hot and the cell undecided."""
 
-    ic: NDArray[np.int64]
-    gx: NDArray[np.float32]
-    gy: NDArray[np.float32]
-    a: NDArray[np.float32]
-    t_lo: NDArray[np.float32]
-    t_hi: NDArray[np.float32]
-    lo_best: NDArray[np.float32]
-    cold: NDArray[np.float32]
-    hot: list[tuple[int, NDArray[np.int64]]]
+    def __init__(self, cap: int) -> None:
+        self.n = 0
+        self.ic = np.empty(cap, np.int64)
+        f = [np.empty(cap, np.float32) for _ in range(7)]
+        self.gx, self.gy, self.a, self.t_lo, self.t_hi, self.lo_best, self.cold = f
+        self.hot: dict[int, list[NDArray[np.int64]]] = {}
 
 
-def _level1(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
+def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArray[np.float32],
             gx: NDArray[np.float32], gy: NDArray[np.float32], lo0: NDArray[np.float32],
-            up_t: np.float32, lo_t: np.float32) -> _Level1:
-    """Level 1 of the branch and bound (every cell, the 3 × 3 blocks) at the cells ``ic``:
-    upper bounds only, the plane's change over a box computed once per distinct box column
-    / row. See :func:`_refine`."""
+            up_t: np.float32, lo_t: np.float32) -> None:
+    """Level 1 of the branch and bound (every cell, the 3 × 3 blocks) at the cells ``ic``,
+    appended to ``cells``: upper bounds only, the plane's change over a box computed once
+    per distinct box column / row. See :func:`_refine`."""
     n = ic.size
+    k0 = cells.n
+    cs = slice(k0, k0 + n)
+    cells.n += n
+    cells.ic[cs] = ic
+    cells.gx[cs] = gx
+    cells.gy[cs] = gy
+    cells.a[cs] = a
     i0 = ic + blocks.omin
     agx, agy = np.abs(gx), np.abs(gy)
-    t_lo = a + up_t   # a piece is hot above this (heights relative to the median)
-    t_hi = a + lo_t   # a lower bound above this decides "unsafe"
+    t_lo = np.add(a, up_t, out=cells.t_lo[cs])   # a piece is hot above this (heights relative to the median)
+    t_hi = np.add(a, lo_t, out=cells.t_hi[cs])   # a lower bound above this decides "unsafe"
     big = np.float32(1e30)
-    lo_best = lo0.astype(np.float32, copy=True)
+    lo_best = cells.lo_best[cs]
+    lo_best[:] = lo0
     ub = np.empty(n, np.float32)
     hb = np.empty(n, bool)
     top = blocks.groups(blocks.top)
@@ -564,15 +568,19 @@ def _level1(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32],
     und = up1 > t_lo
     und &= lo_best <= t_hi
     # decided cells: every level-1 piece's upper bound; undecided: the pieces not refined
-    cold = np.where(und, -cold_n, up1)
-    hot = [(kid, Sh[und[Sh]]) for kid, Sh in hot]
-    return _Level1(ic, gx, gy, a, t_lo, t_hi, lo_best, cold, hot)
+    cold = np.negative(cold_n, out=cells.cold[cs])
+    np.copyto(cold, up1, where=~und)
+    for kid, Sh in hot:
+        Sh = Sh[und[Sh]]
+        if Sh.size:
+            Sh += k0
+            cells.hot.setdefault(kid, []).append(Sh)
 
 
-def _refine(blocks: _DiskBlocks, tops: list[_Level1], up_t: np.float32, lo_t: np.float32
+def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float32
             ) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
-    """Branch and bound over the piece tree at the cells of ``tops`` (level 1 done by
-    :func:`_level1`, band by band; their cells in that order): a piece's bounds are
+    """Branch and bound over the piece tree at ``cells`` (level 1 done by
+    :func:`_level1`, band by band): a piece's bounds are
     D − g·d_c ± (|gx|·ex + |gy|·ey) (its map value, the plane at its box centre and the
     largest change of the plane over its box). A piece whose upper bound is ≤ the limit
     cannot make the cell unsafe and is not refined; a cell is decided when a lower bound
@@ -582,14 +590,10 @@ def _refine(blocks: _DiskBlocks, tops: list[_Level1], up_t: np.float32, lo_t: np
     reached single cells."""
     res = blocks.res
 
-    def cat(name: str) -> NDArray:
-        parts = [getattr(t, name) for t in tops]
-        return parts[0] if len(parts) == 1 else np.concatenate(parts)
-
-    gx, gy, a, t_lo, t_hi, lo_best, cold = (cat(k) for k in ("gx", "gy", "a", "t_lo", "t_hi",
-                                                             "lo_best", "cold"))
-    n = a.size
-    i0 = cat("ic") + blocks.omin
+    n = cells.n
+    gx, gy, a, t_lo, t_hi, lo_best, cold = (x[:n] for x in (cells.gx, cells.gy, cells.a, cells.t_lo,
+                                                             cells.t_hi, cells.lo_best, cells.cold))
+    i0 = cells.ic[:n] + blocks.omin
     ninf = np.float32(-np.inf)
     big = np.float32(1e30)
     ex_best = np.full(n, ninf, np.float32)   # max exact single-cell value
@@ -602,15 +606,10 @@ def _refine(blocks: _DiskBlocks, tops: list[_Level1], up_t: np.float32, lo_t: np
     # shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece reads its map
     # at base + its offset; btilt is −g·(the entry's origin − c) (None: origin = c).
     entries: dict[tuple, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None]]] = {}
-    start = np.cumsum([0] + [t.ic.size for t in tops])
-    by_kid: dict[int, list[NDArray[np.int64]]] = {}
-    for t, s0 in zip(tops, start[:-1], strict=True):
-        for kid, Sh in t.hot:
-            if Sh.size:
-                by_kid.setdefault(kid, []).append(Sh + s0)
     for k in (kid for grp in blocks.groups(blocks.top) for kid in grp.ids):
-        if k in by_kid:
-            Sh = by_kid[k][0] if len(by_kid[k]) == 1 else np.concatenate(by_kid[k])
+        if k in cells.hot:
+            parts = cells.hot[k]
+            Sh = parts[0] if len(parts) == 1 else np.concatenate(parts)
             entries[("top", k)] = [(Sh, i0[Sh], None)]
     while entries:
         nxt: dict[tuple, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None]]] = {}
