@@ -20,11 +20,18 @@ def main() -> int:
     p.add_argument("--accept", metavar="DIR", help="run the acceptance flights into DIR")
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
     p.add_argument("--altitudes", type=float, nargs="+", default=[30.0, 100.0])
+    p.add_argument("--retention", metavar="DATASET", nargs="+",
+                   help="dense-step rock-height retention (true poses, acceptance dense "
+                        "settings) of these simulated 30 m datasets")
     p.add_argument("--json", help="also write the figures to this file")
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
-    res = (sfm.acceptance(a.accept, tuple(a.altitudes), tuple(a.seeds)) if a.accept
-           else sfm.run(quick=a.quick))
+    if a.retention:
+        dense = sfm.acceptance_config(40, 30.0, 500.0)[0].sfm.dense
+        res = {d: sfm.dense_rock_retention(d, dense, n_pairs=6) for d in a.retention}
+    else:
+        res = (sfm.acceptance(a.accept, tuple(a.altitudes), tuple(a.seeds)) if a.accept
+               else sfm.run(quick=a.quick))
     text = json.dumps(res, indent=2, default=float)
     print(text)
     if a.json:

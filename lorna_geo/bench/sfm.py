@@ -154,24 +154,41 @@ def run(quick: bool = False) -> dict[str, Any]:
 
 
 # --- acceptance flights -----------------------------------------------------------------
-#: Detector roughness margin of the acceptance lander (Lander.roughness_margin_m, the
-#: margin "for relief the map cannot resolve"): the dense reconstruction keeps about half
-#: the height of rocks 3–6 px wide (``rock_height_retention``; 0.1–0.2 m rocks at 30 m,
-#: f = 500 px), so a rock at the 0.10 m limit reads ≈ 0.05 m and the detector must stop
-#: there.
-ROUGHNESS_MARGIN_M = 0.05
+#: Share of a small rock's height the dense step keeps with the acceptance settings
+#: (:func:`dense_rock_retention`: true poses, 10th percentile over the rocks 0.1–0.3 m tall,
+#: 3–5 px wide at 30 m with f = 500 px), measured on two calibration flights that are NOT
+#: acceptance seeds (jezero 30 m, seeds 7 and 8: 0.38 and 0.33, 6 pairs each):
+#: ``tools/bench_sfm.py --accept DIR --seeds 7 8 --altitudes 30`` makes them,
+#: ``tools/bench_sfm.py --retention DIR/jezero_30m_s7 DIR/jezero_30m_s8`` measures.
+ROCK_RETENTION_P10 = 0.35
+
+
+def roughness_margin_m(max_roughness_m: float, gsd_m: float,
+                       retention: float = ROCK_RETENTION_P10) -> float:
+    """Detector roughness margin (Lander.roughness_margin_m, "for relief the map cannot
+    resolve") for a camera with ground pixel ``gsd_m``: a rock at the roughness limit that
+    the reconstruction keeps only ``retention`` of reads ``retention × limit``, so the
+    detector must stop there: margin = limit × (1 − retention). It applies where such a
+    rock spans a few pixels but its relief is under-read (ground pixel ≤ the limit); from
+    higher up hazards at the limit are below resolution (not "resolvable"), and the
+    resolvable ones (≥ 2 px tall) read above the limit even at the retained share."""
+    if gsd_m > max_roughness_m:
+        return 0.0
+    return float(max_roughness_m * (1.0 - retention))
 
 
 def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo: bool = False
                       ) -> tuple[Any, Any]:
     """(LornaConfig, Lander) of the acceptance flights: the flights' drift as the prior
     model (a random walk of 0.5 m / 1° over the sequence: per-frame steps 0.5/√(n−1) m per
-    axis and 1/√(n−1) deg, starting at the true pose: initial 1-σ 0.1 m, 0.1°), SGBM with a
-    1×1 block and light smoothing for the moving camera (keeps more of small rocks'
-    height; the stereo rig keeps the default 3×3 block), detection on the
-    finest layer the camera resolves (cell ≥ altitude/f) and the lander with
-    :data:`ROUGHNESS_MARGIN_M` where the ground pixel (altitude/f) is no larger than the
-    lander's roughness limit. Nothing depends on the seed."""
+    axis and 1/√(n−1) deg, starting at the true pose: initial 1-σ 0.1 m, 0.1°); for the
+    moving camera wide dense pairs (baseline/depth 0.4: half the depth noise of 0.25),
+    SGBM on images upsampled ×2 (a 0.1 m rock at 30 m is 0.5 px of disparity relief at the
+    original scale; at twice the scale SGBM's integer search and sub-pixel fit keep more of
+    it) with a 1×1 block and light smoothing, σ_d the same in original pixels; the stereo
+    rig keeps the default dense settings (3×3 block). Detection on the finest layer the
+    camera resolves (cell ≥ altitude/f) and the lander with :func:`roughness_margin_m`.
+    Nothing depends on the seed."""
     from lorna_geo.config import LornaConfig
     from lorna_geo.core.lander import load_lander
 
@@ -180,11 +197,12 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
     kc = dataclasses.replace(cfg.sfm.keyframes, prior_model="drift",
                              drift_sigma_pos_m=float(0.5 / np.sqrt(steps)),
                              drift_sigma_yaw_deg=float(1.0 / np.sqrt(steps)),
-                             prior_sigma_pos_m=0.1, prior_sigma_yaw_deg=0.1)
-    # the moving camera's wide pairs (tens of px of disparity) keep more of small rocks
-    # with a 1×1 block; the rig's 0.1 m baseline (a few px at 5 m) needs the 3×3 default
+                             prior_sigma_pos_m=0.1, prior_sigma_yaw_deg=0.1,
+                             pair_target_ratio=0.4)
+    up = 2.0
     dc = cfg.sfm.dense if stereo else dataclasses.replace(
-        cfg.sfm.dense, block_size=1, p1_per_area=1.0, p2_per_area=4.0)
+        cfg.sfm.dense, block_size=1, p1_per_area=1.0, p2_per_area=4.0, downscale=up,
+        sigma_d_px=cfg.sfm.dense.sigma_d_px * up)
     sfm = dataclasses.replace(cfg.sfm, keyframes=kc, dense=dc)
     length = 1.5 * steps
     mp = (dataclasses.replace(cfg.map, size_m=30.0) if stereo else dataclasses.replace(
@@ -192,13 +210,8 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
         finest_resolution_m=0.1 if altitude_m < 50 else 0.2))
     lsd = dataclasses.replace(cfg.lsd, altitude_cell_ratio=float(1.0 / focal_px))
     cfg = dataclasses.replace(cfg, sfm=sfm, map=mp, lsd=lsd)
-    # The margin is for hazards at the roughness limit that the camera sees but under-reads
-    # (a ground pixel no larger than the limit height: such a rock spans a few pixels).
-    # From higher up those hazards are below resolution anyway (not "resolvable"), and the
-    # resolvable ones (≥ 2 px tall) read above the limit even at half their height.
     base = load_lander("default")
-    gsd = altitude_m / focal_px
-    margin = ROUGHNESS_MARGIN_M if gsd <= base.max_roughness_m else 0.0
+    margin = roughness_margin_m(base.max_roughness_m, altitude_m / focal_px)
     return cfg, dataclasses.replace(base, roughness_margin_m=margin)
 
 
@@ -249,6 +262,78 @@ def rock_height_retention(run_dir: str | Path, dataset_dir: str | Path,
     return {"n_rocks": len(ratios), "median": float(np.median(ratios)),
             "p10": float(np.percentile(ratios, 10)), "median_diameter_m": float(np.median(diam)),
             "layer_resolution_m": lr}
+
+
+def dense_rock_retention(dataset_dir: str | Path, dense: Any, baseline_ratio: float = 0.4,
+                         resolution_m: float = 0.1, n_pairs: int = 3,
+                         heights_m: tuple[float, float] = (0.1, 0.3)) -> dict[str, float]:
+    """How much of the rocks' height the dense step itself keeps (the camera's and the
+    matcher's resolution, without pose errors): ``n_pairs`` pairs of a simulated flight at
+    baseline/depth ≈ ``baseline_ratio`` through :func:`~lorna_geo.sfm.dense.dense_pair`
+    with the TRUE poses and DenseConfig ``dense``, each gridded at ``resolution_m`` (cell
+    mean); per true rock (height in ``heights_m``) the mean over its disc above the median
+    of a ring around it, against the same on the true DEM sampled at the same cells.
+    Median and 10th percentile of the ratio over the rocks."""
+    from lorna_geo.dataset.contract import read_dataset
+    from lorna_geo.sfm.dense import dense_pair
+
+    ds = read_dataset(dataset_dir)
+    if ds.true_frames is None or not ds.has_true_dem:
+        return {}
+    rocks = np.loadtxt(Path(dataset_dir) / "ground_truth" / "rocks.csv", delimiter=",",
+                       skiprows=1, ndmin=2)
+    tdem = ds.true_dem()
+    th_all = np.asarray(tdem.height)
+    T = [f.wTc for f in ds.true_frames]
+    ground = float(np.nanmedian(th_all))
+    step = float(np.median([np.linalg.norm(b[:3, 3] - a[:3, 3]) for a, b in zip(T[:-1], T[1:], strict=True)]))
+    r = resolution_m
+    ratios: list[float] = []
+    z = float(np.median([t[2, 3] for t in T])) - ground
+    gap = max(1, int(round(baseline_ratio * z / max(step, 1e-9))))
+    refs = np.linspace(0, len(T) - 1 - gap, n_pairs).astype(int) if len(T) > gap else []
+    n_ring = int(np.ceil(1.2 / r))
+    yy, xx = np.mgrid[-n_ring:n_ring + 1, -n_ring:n_ring + 1] * r
+    rr = np.hypot(yy, xx)
+    for i in refs:
+        res = dense_pair(ds.load_image(int(i), grayscale=True), ds.load_image(int(i) + gap, grayscale=True),
+                         ds.camera, ds.camera, T[i], T[i + gap], dense,
+                         depth_range_m=(0.8 * z, 1.25 * z))
+        p = res.cloud.xyz
+        c = T[i][:3, 3]
+        x0, y0 = c[0] - 0.35 * z, c[1] - 0.25 * z
+        shape = (int(0.5 * z / r), int(0.7 * z / r))
+        ii = np.floor((p[:, 1] - y0) / r).astype(np.int64)
+        jj = np.floor((p[:, 0] - x0) / r).astype(np.int64)
+        ok = (ii >= 0) & (jj >= 0) & (ii < shape[0]) & (jj < shape[1])
+        idx = ii[ok] * shape[1] + jj[ok]
+        num = np.bincount(idx, p[ok, 2], shape[0] * shape[1])
+        cnt = np.bincount(idx, None, shape[0] * shape[1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            h = (num / cnt).reshape(shape)
+        gi, gj = np.mgrid[0:shape[0], 0:shape[1]]
+        ti = np.clip(((y0 + (gi + 0.5) * r - tdem.y0) / tdem.resolution).astype(int), 0, th_all.shape[0] - 1)
+        tj = np.clip(((x0 + (gj + 0.5) * r - tdem.x0) / tdem.resolution).astype(int), 0, th_all.shape[1] - 1)
+        th = th_all[ti, tj]
+        for x, y, d, hh in rocks:
+            if not heights_m[0] <= hh <= heights_m[1]:
+                continue
+            ci, cj = int((y - y0) / r), int((x - x0) / r)
+            if ci - n_ring < 0 or cj - n_ring < 0 or ci + n_ring >= shape[0] or cj + n_ring >= shape[1]:
+                continue
+            disc, ring = rr <= max(d / 2, r / 2), (rr >= d / 2 + 0.3) & (rr <= 1.2)
+            e_sub = h[ci - n_ring:ci + n_ring + 1, cj - n_ring:cj + n_ring + 1]
+            t_sub = th[ci - n_ring:ci + n_ring + 1, cj - n_ring:cj + n_ring + 1]
+            if not np.isfinite(e_sub[disc]).any() or np.isfinite(e_sub[ring]).sum() < 5:
+                continue
+            e = float(np.nanmean(e_sub[disc]) - np.nanmedian(e_sub[ring]))
+            g = float(np.mean(t_sub[disc]) - np.median(t_sub[ring]))
+            if g > 0.02:
+                ratios.append(e / g)
+    if not ratios:
+        return {}
+    return {"n_rocks": len(ratios), "median": float(np.median(ratios)),
+            "p10": float(np.percentile(ratios, 10)), "pairs": len(refs), "gap_frames": gap}
 
 
 def site_failures(run_dir: str | Path, dataset_dir: str | Path) -> list[dict[str, float]]:
