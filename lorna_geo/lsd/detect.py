@@ -8,8 +8,10 @@ cells are never safe) or on the layers of a multi-resolution map (k = 0 coarsest
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -113,9 +115,8 @@ def _distance_m(safe: NDArray[np.bool_], res: float) -> NDArray[np.float32]:
     into a buffer at one fixed address alignment: the same map gives the same bits in
     every run (ties in the non-maximum suppression, and so the sites, are reproducible)."""
     H, W = safe.shape
-    padded = np.zeros((H + 2, W + 2), np.uint8)
+    padded, d = _dt_buffers((H + 2, W + 2))
     padded[1:-1, 1:-1] = safe
-    d = _pinned_f32((H + 2, W + 2))
     cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE, dst=d)
     return np.multiply(d[1:-1, 1:-1], np.float32(res), out=np.empty((H, W), np.float32))
 
@@ -124,13 +125,21 @@ _DT_ALIGN = 64   # the transform's results repeat with the address modulo 32 byt
 _DT_OFFSET = 16  # the offset of a large fresh allocation (malloc'd pages + 16)
 
 
-def _pinned_f32(shape: tuple[int, int]) -> NDArray[np.float32]:
-    """An uninitialised float32 array whose data starts _DT_OFFSET bytes past a
-    _DT_ALIGN-byte boundary."""
-    n = shape[0] * shape[1]
-    raw = np.empty(4 * n + _DT_ALIGN, np.uint8)
-    start = (_DT_OFFSET - raw.ctypes.data) % _DT_ALIGN
-    return raw[start:start + 4 * n].view(np.float32).reshape(shape)
+_dt_local = threading.local()
+
+
+def _dt_buffers(shape: tuple[int, int]) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+    """Per-thread work buffers of the transform, kept between calls (fresh pages cost a
+    fault each): the input (zero border) and the output, whose data start _DT_OFFSET bytes
+    past a _DT_ALIGN-byte boundary."""
+    got = getattr(_dt_local, "bufs", None)
+    if got is None or got[0].shape != shape:
+        n = shape[0] * shape[1]
+        raw = np.empty(4 * n + _DT_ALIGN, np.uint8)
+        start = (_DT_OFFSET - raw.ctypes.data) % _DT_ALIGN
+        got = (np.zeros(shape, np.uint8), raw[start:start + 4 * n].view(np.float32).reshape(shape))
+        _dt_local.bufs = got
+    return got
 
 
 def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: float,
@@ -139,9 +148,10 @@ def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: flo
     w = max(1, int(round(radius_m / res)))
     dil = cv2.dilate(dist, np.ones((2 * w + 1, 2 * w + 1), np.uint8))
     peak = (dist >= dil) & (dist > 0) & (dist >= min_size_m)
-    ii, jj = np.nonzero(peak)
-    if ii.size == 0:
+    flat = np.flatnonzero(peak)  # (row-major, like np.nonzero; much faster on a 2-D mask)
+    if flat.size == 0:
         return []
+    ii, jj = np.divmod(flat, dist.shape[1])
     order = np.argsort(-dist[ii, jj], kind="stable")[: max(50 * n_keep, 2000)]
     ii, jj = ii[order], jj[order]
     kept: list[tuple[int, int]] = []
@@ -188,6 +198,15 @@ class _MeanShiftWeights:
         return self.w[i0:i1, j0:j1]
 
 
+@functools.lru_cache(maxsize=64)
+def _circle(w: int) -> NDArray[np.bool_]:
+    """(2w+1, 2w+1) mask of the offsets (a, b) with a² + b² ≤ w² (centre at [w, w])."""
+    a = np.arange(-w, w + 1)
+    m = a[:, None] ** 2 + a[None, :] ** 2 <= w * w
+    m.setflags(write=False)
+    return m
+
+
 def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], cfg: LsdConfig,
                 weights: _MeanShiftWeights) -> tuple[int, int]:
     """Refine a site towards the weighted centre of the safe cells around it (weights of
@@ -197,9 +216,9 @@ def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], cfg: Lsd
     for _ in range(cfg.mean_shift_iterations):
         w = max(1, int(round(max(dist[i, j], res) * cfg.mean_shift_radius_factor / res)))
         i0, i1, j0, j1 = max(0, i - w), min(H, i + w + 1), max(0, j - w), min(W, j + w + 1)
-        s = hz.safe[i0:i1, j0:j1]
-        yy, xx = np.ogrid[i0:i1, j0:j1]
-        inside = s & ((yy - i) ** 2 + (xx - j) ** 2 <= w * w)
+        yy = np.arange(i0, i1).reshape(-1, 1)
+        xx = np.arange(j0, j1).reshape(1, -1)
+        inside = hz.safe[i0:i1, j0:j1] & _circle(w)[i0 - i + w:i1 - i + w, j0 - j + w:j1 - j + w]
         if not inside.any():
             break
         wt = np.where(inside, weights.window(i0, i1, j0, j1) + 1e-6, 0.0)
@@ -210,6 +229,15 @@ def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], cfg: Lsd
             break
         i, j = ni, nj
     return i, j
+
+
+@functools.lru_cache(maxsize=16)
+def _disk(radius_m: float, resolution: float) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """:func:`disk_offsets`, cached (read-only arrays)."""
+    di, dj = disk_offsets(radius_m, resolution)
+    di.setflags(write=False)
+    dj.setflags(write=False)
+    return di, dj
 
 
 def _phi(x: float) -> float:
@@ -234,7 +262,7 @@ def site_stats_at(dem: Dem, lander: Lander, cfg: LsdConfig, i: int, j: int, hz: 
     axis σ_g = σ̄/√Σdx²; the roughness the σ of its highest cell plus the plane's;
     p_safe = P(|g| ≤ tan θmax) · P(r ≤ rmax) with normal approximations."""
     h = np.asarray(dem.height)
-    di, dj = disk_offsets(lander.envelope_radius_m, dem.resolution)
+    di, dj = _disk(lander.envelope_radius_m, dem.resolution)
     ii, jj = i + di, j + dj
     H, W = h.shape
     if ii.min() < 0 or jj.min() < 0 or ii.max() >= H or jj.max() >= W:
@@ -405,7 +433,7 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
                 sel = (pts[:, 0] - site.position[0]) ** 2 + (pts[:, 1] - site.position[1]) ** 2 <= R * R
                 xyz = pts[sel & np.isfinite(pts).all(axis=1)]
             else:
-                di, dj = disk_offsets(R, res)
+                di, dj = _disk(R, res)
                 zz = np.asarray(d.height)[i + di, j + dj].astype(np.float64)
                 xyz = np.column_stack([d.x0 + (j + dj + 0.5) * res, d.y0 + (i + di + 0.5) * res, zz])
             ok, rs, rr = _ransac_ok(xyz, lander, hz, cfg)
