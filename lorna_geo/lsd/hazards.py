@@ -130,6 +130,47 @@ def _disk_moments(img: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[n
     return out
 
 
+def _disk_dilate(img: NDArray, kernel: NDArray[np.uint8], border: float) -> NDArray:
+    """Grey dilation of ``img`` with a centred kernel (cv2.dilate, constant border), as
+    the maximum of centred rectangle dilations when the kernel is a union of them (a
+    lattice disk is: row half-widths fall off from the centre) — the same maximum over
+    the same cells, for a fraction of the cost of a non-rectangular kernel."""
+    rects = _centred_rects(kernel.tobytes(), kernel.shape[0], kernel.shape[1])
+    if rects is None:
+        return cv2.dilate(img, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=border)
+    out = None
+    for a, b in rects:
+        r = cv2.dilate(img, np.ones((2 * a + 1, 2 * b + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                       borderValue=border)
+        out = r if out is None else np.maximum(out, r, out=out)
+    return out
+
+
+@functools.lru_cache(maxsize=16)
+def _centred_rects(kb: bytes, kh: int, kw: int) -> tuple[tuple[int, int], ...] | None:
+    """Half sizes (a, b) of centred rectangles whose union is the kernel, or None when it
+    is not such a union (or is even-sized)."""
+    k = np.frombuffer(kb, dtype=np.uint8).reshape(kh, kw) != 0
+    if kh % 2 == 0 or kw % 2 == 0 or not k.any():
+        return None
+    m, n = kh // 2, kw // 2
+    half = np.full(kh, -1)
+    for i in range(kh):
+        js = np.flatnonzero(k[i])
+        if js.size:
+            if js.size != js[-1] - js[0] + 1 or js[0] - n != -(js[-1] - n):
+                return None  # not a symmetric run about the centre column
+            half[i] = js[-1] - n
+    ii = np.abs(np.arange(kh) - m)
+    for i in range(kh):  # half-widths must not grow away from the centre row, symmetrically
+        if half[i] != half[kh - 1 - i] or (ii[i] > 0 and half[i] > half[i + (1 if i < m else -1)]):
+            return None
+    rects = []
+    for b in sorted({int(v) for v in half if v >= 0}, reverse=True):
+        rects.append((int(ii[half >= b].max()), b))
+    return tuple(rects)
+
+
 @functools.lru_cache(maxsize=12)
 def _kernel_spectrum(NH: int, NW: int, di_b: bytes, dj_b: bytes, w_b: bytes) -> NDArray[np.float32]:
     di = np.frombuffer(di_b, dtype=np.int64)
@@ -290,7 +331,7 @@ class _DiskBlocks:
         disk = _kernel(di, dj, m, dtype=np.uint8)
         enc = _argmax_dilate(hm, disk, m)
         if enc is None:
-            self.M = cv2.dilate(hm, disk, **border)
+            self.M = _disk_dilate(hm, disk, float(_NEG))
             self.Mbits: NDArray[np.int32] | None = None
             self.M_slack = 0.0
         else:
@@ -402,8 +443,7 @@ def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
     key = x.astype(np.int32)
     key <<= b
     key += _pos_pattern(H, W, b)
-    Mk = cv2.dilate(key.view(np.float32), disk, borderType=cv2.BORDER_CONSTANT,
-                    borderValue=0.0).view(np.int32)
+    Mk = _disk_dilate(key.view(np.float32), disk, 0.0).view(np.int32)
     hq = Mk >> b
     Mup = cv2.addWeighted(hq, q, hq, 0.0, lo + q * (2.5 - (1 << (23 - b))), dtype=cv2.CV_32F)
     return Mup, Mk, b, q
@@ -759,8 +799,7 @@ def _footpad_planes(hm: NDArray[np.float32], lander: Lander, res: float, yaws_de
     the highest terrain under its disk; pad centres on the footprint circle."""
     pdi, pdj = disk_offsets(max(lander.footpad_radius_m, 0.5 * res), res)
     pm = int(max(np.abs(pdi).max(), np.abs(pdj).max()))
-    pad_max = cv2.dilate(hm, _kernel(pdi, pdj, pm, dtype=np.uint8),
-                         borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
+    pad_max = _disk_dilate(hm, _kernel(pdi, pdj, pm, dtype=np.uint8), float(_NEG))
     H, W = hm.shape
     jj, ii = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
     R = lander.footprint_radius_m
@@ -834,8 +873,7 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         complete[m:H - m, m:W - m] = True
     else:
         inv = (~valid).astype(np.uint8)
-        complete = cv2.dilate(inv, _kernel(di, dj, m, dtype=np.uint8),
-                              borderType=cv2.BORDER_CONSTANT, borderValue=1) == 0
+        complete = _disk_dilate(inv, _kernel(di, dj, m, dtype=np.uint8), 1) == 0
     dx, dy = dj * res, di * res
     n = float(len(di))
     if filled is not None and filled.any():
@@ -852,8 +890,7 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     slope *= np.float32(180.0 / math.pi)
     if dem.sigma is not None:
         sig = np.where(valid, np.nan_to_num(np.asarray(dem.sigma, np.float32), nan=np.inf), 0)
-        unc = cv2.dilate(sig.astype(np.float32), _kernel(di, dj, m, dtype=np.uint8),
-                         borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
+        unc = _disk_dilate(sig.astype(np.float32), _kernel(di, dj, m, dtype=np.uint8), 0.0)
     else:
         unc = np.zeros((H, W), np.float32)
     base_ok = complete & (unc <= lander.max_uncertainty_m)

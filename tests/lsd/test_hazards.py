@@ -168,3 +168,25 @@ def test_fast_path_equals_brute_force(seed, tilt, rock, band):
     in_band = m & (np.abs(gt.roughness_m - lander.max_roughness_m) < band - 1e-5) & \
         (gt.slope_deg <= lander.max_slope_deg)
     assert np.max(np.abs(hz.roughness_m[in_band] - gt.roughness_m[in_band]), initial=0.0) < 1e-5
+
+
+@settings(max_examples=25, deadline=None)
+@given(radius=st.floats(0.05, 1.6), res=st.sampled_from([0.0625, 0.1, 0.2]), seed=st.integers(0, 10_000))
+def test_disk_dilation_by_rectangles_equals_the_disk_kernel(radius, res, seed):
+    # The lattice disk as a union of centred rectangles: the same maximum over the same
+    # cells as OpenCV's dilation with the disk kernel, bit for bit (heights, keys, masks).
+    import cv2
+
+    from lorna_geo.lsd.hazards import _disk_dilate, _kernel, disk_offsets
+
+    rng = np.random.default_rng(seed)
+    di, dj = disk_offsets(radius, res)
+    m = int(max(np.abs(di).max(), np.abs(dj).max()))
+    k = _kernel(di, dj, m, dtype=np.uint8)
+    img = rng.standard_normal((37, 41)).astype(np.float32)
+    img[3:6, 4:9] = np.float32(-1e30)
+    mask = (rng.random((37, 41)) > 0.9).astype(np.uint8)
+    for x, border in ((img, -1e30), (np.abs(img), 0.0), (mask, 1)):
+        want = cv2.dilate(x, k, borderType=cv2.BORDER_CONSTANT, borderValue=border)
+        got = _disk_dilate(x, k, border)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
