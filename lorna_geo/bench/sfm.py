@@ -182,7 +182,10 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
     """(LornaConfig, Lander) of the acceptance flights: the flights' drift as the prior
     model (a random walk of 0.5 m / 1° over the sequence: per-frame steps 0.5/√(n−1) m per
     axis and 1/√(n−1) deg, starting at the true pose: initial 1-σ 0.1 m, 0.1°); for the
-    moving camera wide dense pairs (baseline/depth 0.4: half the depth noise of 0.25),
+    moving camera twice the default keyframes (baseline/depth 0.05 between keyframes: twice
+    the dense pairs over each ground point, averaging their noise) in a buffer of 12 (the
+    default window's span in metres), wide dense pairs (baseline/depth 0.4: half the depth
+    noise of 0.25),
     SGBM on images upsampled ×2 (a 0.1 m rock at 30 m is 0.5 px of disparity relief at the
     original scale; at twice the scale SGBM's integer search and sub-pixel fit keep more of
     it) with a 1×1 block and light smoothing, σ_d the same in original pixels; the stereo
@@ -198,7 +201,7 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
                              drift_sigma_pos_m=float(0.5 / np.sqrt(steps)),
                              drift_sigma_yaw_deg=float(1.0 / np.sqrt(steps)),
                              prior_sigma_pos_m=0.1, prior_sigma_yaw_deg=0.1,
-                             pair_target_ratio=0.4)
+                             pair_target_ratio=0.4, keyframe_ratio=0.05, buffer_size=12)
     up = 2.0
     dc = cfg.sfm.dense if stereo else dataclasses.replace(
         cfg.sfm.dense, block_size=1, p1_per_area=1.0, p2_per_area=4.0, downscale=up,
