@@ -1,11 +1,11 @@
 """Benchmark and accuracy tables of landing-site detection.
 
 ``run``: milliseconds for a full detection (hazards + landing map + sites) on a 1000×1000
-map — the true DEM of the jezero and rocky scenarios, 100 m at 0.1 m, default lander — beside
-the brute-force exact hazard maps of ``sim.ground_truth`` (offset-by-offset, the naive
-reference) measured in the same run, and on the 500×500 challenge DEMs (jpl2015 lander,
-1000×1000 output) where pydem's published time is 1.6–2.0 s. Medians over repeats, one
-OpenCV thread (the machine is shared).
+map — the true DEM of the jezero, rocky, cratered and slope scenarios, 100 m at 0.1 m,
+default lander — beside the brute-force exact hazard maps of ``sim.ground_truth``
+(offset-by-offset, the naive reference) measured in the same run, and on the 500×500
+challenge DEMs (jpl2015 lander, 1000×1000 output) where pydem's published time is
+1.6–2.0 s. Medians over repeats, one OpenCV thread (the machine is shared).
 
 ``challenge_table`` and ``sim_table`` produce the accuracy tables of
 ``tools/score_challenge.py`` and ``tools/lsd_sim_table.py``.
@@ -147,7 +147,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     lander = load_lander("default")
     cfg = LsdConfig()
     out: dict[str, Any] = {}
-    for name in ("jezero", "rocky"):
+    for name in ("jezero", "rocky", "cratered", "slope"):
         dem = build_terrain(load_scenario(name), seed=0, size_m=size).dem
         tag = f"{name}_{dem.shape[0]}x{dem.shape[1]}"
         t_det, c_det, det = _median_times(lambda d=dem: detect_sites(d, lander, cfg), repeats)

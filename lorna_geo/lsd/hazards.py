@@ -572,8 +572,6 @@ def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArra
     big = np.float32(1e30)
     lo_best = cells.lo_best[cs]
     lo_best[:] = lo0
-    ub = np.empty(n, np.float32)
-    hb = np.empty(n, bool)
     top = blocks.groups(blocks.top)
     tilt: dict[tuple[float, float, int], NDArray[np.float32]] = {}
 
@@ -586,8 +584,8 @@ def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArra
             tilt[key] = v
         return tilt[key]
 
-    U = np.empty((len(blocks.top), n), np.float32)
-    cold_n = np.full(n, np.inf, np.float32)
+    U = np.empty((len(blocks.top), n), np.float32)   # the pieces' upper bounds
+    HB = np.empty((len(blocks.top), n), bool)        # ... above the limit (hot)
     hot: list[tuple[int, NDArray[np.int64]]] = []
     r_all = 0
     for grp in top:
@@ -596,19 +594,18 @@ def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArra
             np.take(grp.src[grp.offs[r]:], i0, out=t, mode="clip")  # (no buffered copy)
             t += tilt_of(float(grp.cx[r]), float(grp.ex[r]), 0)
             t += tilt_of(float(grp.cy[r]), float(grp.ey[r]), 1)
-            np.greater(t, t_lo, out=hb)
-            Sh = np.flatnonzero(hb)
+            np.greater(t, t_lo, out=HB[r_all])
+            Sh = np.flatnonzero(HB[r_all])
             if Sh.size:
                 hot.append((kid, Sh))
-            np.multiply(hb, big, out=ub)
-            ub -= t
-            np.minimum(cold_n, ub, out=cold_n)  # −(max upper bound of the pieces not refined)
             r_all += 1
     up1 = U.max(axis=0)
     und = up1 > t_lo
     und &= lo_best <= t_hi
-    # decided cells: every level-1 piece's upper bound; undecided: the pieces not refined
-    cold = np.negative(cold_n, out=cells.cold[cs])
+    # decided cells: every level-1 piece's upper bound; undecided: the max upper bound of
+    # the pieces not refined (−1e30 when all are)
+    cold = cells.cold[cs]
+    np.copyto(cold, np.where(HB, -big, U).max(axis=0))
     np.copyto(cold, up1, where=~und)
     for kid, Sh in hot:
         Sh = Sh[und[Sh]]
@@ -891,13 +888,15 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     if dem.sigma is not None:
         sig = np.where(valid, np.nan_to_num(np.asarray(dem.sigma, np.float32), nan=np.inf), 0)
         unc = _disk_dilate(sig.astype(np.float32), _kernel(di, dj, m, dtype=np.uint8), 0.0)
+        base_ok = complete & (unc <= lander.max_uncertainty_m)
     else:
         unc = np.zeros((H, W), np.float32)
-    base_ok = complete & (unc <= lander.max_uncertainty_m)
+        base_ok = complete & (lander.max_uncertainty_m >= 0.0)
     blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors)
     consider = base_ok & (slope <= slim)
     rough, exact, n_exact = _clearance(blocks, a, gx, gy, consider, rlim, cfg.exact_band_m, gn)
-    if cfg.plane_model == "footpads" and lander.n_footpads >= 3:
+    footpads = cfg.plane_model == "footpads" and lander.n_footpads >= 3
+    if footpads:
         pdi, pdj = disk_offsets(lander.footprint_radius_m, res)
         pm = int(max(np.abs(pdi).max(), np.abs(pdj).max()))
         plate = _DiskBlocks(hm, pdi, pdj, pm, res, cfg.block_splits, cfg.sectors)
@@ -909,10 +908,12 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
             exact &= pe | (pr <= rough)
             rough = np.fmax(rough, pr)
             n_exact += k
-    slope[~complete] = np.nan
-    rough[~complete] = np.nan
+    incomplete = ~complete
+    slope[incomplete] = np.nan
+    rough[incomplete] = np.nan
     with np.errstate(invalid="ignore"):
-        safe = base_ok & (slope <= slim) & (rough <= rlim)
+        # (the disk model's slope is unchanged on base_ok cells: consider holds its test)
+        safe = (base_ok & (slope <= slim) if footpads else consider) & (rough <= rlim)
     return Hazards(slope, rough.astype(np.float32, copy=False), exact & complete,
                    unc.astype(np.float32, copy=False), a + np.float32(ref), gx, gy, complete, safe, res, R,
                    slim, rlim, n_exact)
