@@ -63,16 +63,23 @@ def _known(dem: Dem) -> NDArray[np.bool_]:
     return k
 
 
+def known_counts(layers: Sequence[Dem]) -> list[int]:
+    """Known (finite and observed) cells of each layer."""
+    return [int(np.count_nonzero(_known(d))) for d in layers]
+
+
 def choose_layer(layers: Sequence[Dem], lander: Lander, cfg: LsdConfig,
-                 altitude_m: float | None = None) -> tuple[int, str]:
+                 altitude_m: float | None = None, counts: Sequence[int] | None = None
+                 ) -> tuple[int, str]:
     """The finest layer that (1) resolves the hazard size — envelope radius ≥
     ``min_cells_per_radius`` cells, (2) is not finer than the camera resolves from the
     altitude — cell ≥ (altitude above the terrain) × ``altitude_cell_ratio``, and (3) has
     ≥ ``min_observed_fraction`` observed cells. Without such a layer the hazard-size rule
     is dropped (the finest layer the altitude allows), then the layer with most observed
     cells that holds the footprint is taken. Returns (k, reason); k = -1 when no layer
-    has a known cell."""
-    counts = [int(_known(d).sum()) for d in layers]
+    has a known cell. ``counts``: :func:`known_counts` of the layers, when already known."""
+    if counts is None:
+        counts = known_counts(layers)
     if sum(counts) == 0:
         return -1, "the map has no observed cells"
     ground = None
@@ -358,7 +365,8 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
     layers = [dem] if isinstance(dem, Dem) else list(dem)
     if not layers:
         return _empty(None, -1, "no map layers were given", t)
-    k, why = choose_layer(layers, lander, cfg, altitude_m)
+    counts = known_counts(layers)
+    k, why = choose_layer(layers, lander, cfg, altitude_m, counts)
     if k < 0:
         return _empty(layers[-1], -1, why, t)
     d = layers[k]
@@ -378,7 +386,7 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
     cands = _nms(dist, res, cfg.nms_radius_factor * lander.envelope_radius_m, cfg.min_size_m, n_cand)
     t["distance_nms"] = time.perf_counter() - t1
     t2 = time.perf_counter()
-    finest = next((lay for lay in reversed(layers) if _known(lay).any()), d)
+    finest = next((lay for lay, c in zip(reversed(layers), reversed(counts), strict=True) if c > 0), d)
     fh = np.asarray(finest.height)
     fobs = None if finest.observed is None else np.asarray(finest.observed, bool)
     scored: list[tuple[float, int, int, LandingSite]] = []

@@ -135,3 +135,18 @@ def test_ransac_recheck_rejects_a_site_the_points_contradict(cases):
     assert det.rejected_ransac == 1
     assert all(s.distance_xy(top.position[0], top.position[1]) > 0.1 for s in det.sites)
     assert len(det.sites) == len(first.sites)
+
+
+def test_detection_is_reproducible_bit_for_bit(cases):
+    # OpenCV's precise distance transform rounds its last bit by the output's address;
+    # detect_sites pins that, so a map gives the same distances and sites every time
+    # (here between calls with other allocations in between).
+    lander = load_lander("default")
+    _, _, dem, _ = cases[0]
+    first = detect_sites(dem, lander, LsdConfig())
+    junk = []
+    for k in range(4):
+        junk.append(np.empty(1 + 4099 * k, np.uint8))
+        again = detect_sites(dem, lander, LsdConfig())
+        assert np.array_equal(again.distance_m.view(np.uint32), first.distance_m.view(np.uint32))
+        assert [s.to_dict() for s in again.sites] == [s.to_dict() for s in first.sites]
