@@ -482,8 +482,7 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     Level 0, the argmax lower bound and level 1 run band by band of rows (every cell's
     arithmetic is its own, so the bands only keep the working arrays in the caches); the
     deeper levels then run once on the cells the bands left undecided."""
-    rg = np.hypot(gx, gy) if gn is None else gn.copy()
-    rg *= np.float32(blocks.rho_all)
+    rg = np.multiply(np.hypot(gx, gy) if gn is None else gn, np.float32(blocks.rho_all))
     value = blocks.M - a
     value += rg
     vflat = value.ravel()
