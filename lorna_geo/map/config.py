@@ -59,8 +59,15 @@ class MapConfig:
     # cell (a rock top one cell wide keeps 25-56 % of its height); this statistic keeps
     # it, for belly clearance (``MultiResMap.upper_dem``). Points with σ above
     # ``upper_max_sigma_m`` do not enter it (e.g. stereo from too high up).
-    upper_quantile: float = 0.0
+    upper_quantile: float = 0.0  # > 0 turns the statistic on (also for "centre")
     upper_min_points: int = 4
     upper_max_sigma_m: float = 1.0e9  # only points this certain (σ, m) enter the statistic
     upper_subcells: int = 1  # > 1: quantile per sub-cell (n × n), the cell takes the highest
+    # "centre" instead of the quantile: the inverse-variance mean of the points within
+    # ±upper_centre_half_width × the cell side of the cell centre. A DEM cell is a sample of
+    # the surface at its centre (DESIGN §4, the simulator's mesh vertex), and a cell mean of
+    # a convex rock top lies below that sample (by 2-3 cm for 0.2-0.5 m rocks at 0.1 m
+    # cells); the centre points estimate the sample itself, without a quantile's noise bias.
+    upper_statistic: Literal["quantile", "centre"] = "quantile"
+    upper_centre_half_width: float = 0.25
     fuse: FuseConfig = field(default_factory=FuseConfig)

@@ -408,6 +408,9 @@ class MultiResMap:
             if z.size == 0:
                 return
         c = flat - self._offsets[L - 1]
+        if self.cfg.upper_statistic == "centre":
+            self._fuse_centre(c, x, y, z, sig)
+            return
         ns = max(1, int(self.cfg.upper_subcells))
         if ns > 1:
             # the quantile per sub-cell (ns × ns of them), the cell's value their highest:
@@ -437,6 +440,28 @@ class MultiResMap:
         w = np.bincount(ci, 1.0 / np.square(sig))[np.searchsorted(cc, cells)]
         self._U[cells] += w * q
         self._UW[cells] += w
+        self._cache = None
+
+    def _fuse_centre(self, c: NDArray[np.int64], x: F64, y: F64, z: F64, sig: F64) -> None:
+        """The "centre" clearance statistic: inverse-variance sums of the heights of the
+        points near each finest cell's centre (cells with ``upper_min_points`` of them in
+        this call). The finest grid's cell edges lie on world multiples of its side."""
+        r = self.r_finest
+        hw = self.cfg.upper_centre_half_width
+        fx = x / r - np.floor(x / r) - 0.5
+        fy = y / r - np.floor(y / r) - 0.5
+        near = (np.abs(fx) <= hw) & (np.abs(fy) <= hw)
+        if not near.any():
+            return
+        c, z, w = c[near], z[near], 1.0 / np.square(sig[near])
+        cells, of, count = np.unique(c, return_inverse=True, return_counts=True)
+        ok = count >= max(1, self.cfg.upper_min_points)
+        if not ok.any():
+            return
+        sw = np.bincount(of, w)[ok]
+        sz = np.bincount(of, w * z)[ok]
+        self._U[cells[ok]] += sz
+        self._UW[cells[ok]] += sw
         self._cache = None
 
     def upper_dem(self, k: int = -1) -> Dem:

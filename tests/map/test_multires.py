@@ -431,3 +431,33 @@ def test_upper_subcells_keep_a_corner_peak() -> None:
     i, j = one.layer_dem(-1).world_to_cell(0.1, 0.1)
     assert one.upper_dem(-1).height[i, j] == 0.0
     assert four.upper_dem(-1).height[i, j] == pytest.approx(0.2)
+
+
+def test_upper_centre_reads_the_surface_at_the_cell_centre() -> None:
+    """A cone whose apex is a finest cell's centre (a DEM cell is a sample at its centre):
+    the cell mean reads well below the apex, the "centre" statistic close to it, with noisy
+    points averaged by their σ; a cell with too few centre points keeps the mean."""
+    base = MultiResMap(SMALL)
+    r = base.r_finest
+    cx = cy = 5.5 * r  # a cell centre (cell edges on world multiples of r)
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(cx - 3 * r, cx + 3 * r, (60000, 2))
+    apex, slope = 0.3, 0.3 / (2 * r)
+    z = np.maximum(0.0, apex - slope * np.hypot(xy[:, 0] - cx, xy[:, 1] - cy))
+    sig = np.full(z.size, 0.01)
+    noisy = z + rng.normal(0.0, 0.01, z.size)
+    mean_map = MultiResMap(_cfg(upper_quantile=0.9))
+    ctr = MultiResMap(_cfg(upper_quantile=0.9, upper_statistic="centre"))
+    for m in (mean_map, ctr):
+        m.fuse_arrays(np.c_[xy, noisy], sig, 0.5 * r)
+    i, j = ctr.layer_dem(-1).world_to_cell(cx, cy)
+    cell_mean = float(ctr.layer_dem(-1).height[i, j])
+    centre = float(ctr.upper_dem(-1).height[i, j])
+    # a square of side s holds points at a mean distance of 0.383·s from its centre: the
+    # cell mean reads the cone 0.383·r·slope below its apex, the centre points a quarter of it
+    assert cell_mean == pytest.approx(apex - slope * 0.383 * r, abs=0.005)
+    assert centre == pytest.approx(apex - slope * 0.383 * 0.5 * r, abs=0.005)
+    sparse = MultiResMap(_cfg(upper_quantile=0.9, upper_statistic="centre", upper_min_points=4))
+    sparse.fuse_arrays(np.array([[cx, cy, 1.0]] * 3 + [[cx + 0.45 * r, cy, 0.0]] * 5), 0.01, 0.5 * r)
+    d = sparse.upper_dem(-1)
+    assert d.height[i, j] == pytest.approx(float(sparse.layer_dem(-1).height[i, j]))
