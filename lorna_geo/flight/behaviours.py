@@ -319,7 +319,7 @@ class DescendWatchingHazards(GoTo):
 
     def __init__(self, name: str, ctx: FlightContext) -> None:
         super().__init__(name, ctx, self._target, climb_first=False,
-                         tolerance_m=ctx.cfg.arrive_tolerance_m / 2)
+                         tolerance_m=ctx.cfg.touchdown_tolerance_m)
         self.watching = False
 
     @staticmethod
@@ -338,7 +338,8 @@ class DescendWatchingHazards(GoTo):
             assert self.ctx.perception is not None
             res = self.ctx.perception.poll_detection()
             if res is not None:
-                if _near(res, self.ctx.touchdown, self.ctx.cfg.position_tolerance_m) is None:
+                found = _near(res, self.ctx.touchdown, self.ctx.cfg.position_tolerance_m)
+                if found is None:
                     if self.ctx.target is not None:
                         self.ctx.sites.discard(self.ctx.target.id)
                     what = "final check" if self.final_requested_at is not None else "descent"
@@ -347,17 +348,41 @@ class DescendWatchingHazards(GoTo):
                     return Status.FAILURE
                 if self.final_requested_at is not None:
                     self.ctx.note("final check passed")
-                    return Status.SUCCESS
+                    # once, at the closest look (re-detections in the descent only watch)
+                    if not self._follow(found):
+                        return Status.SUCCESS
+                    # the site is where perception now sees it (the estimate drifted):
+                    # hold over that point, then LAND
+                    self.watching, self.arrived = False, False
+                    return Status.RUNNING
                 self.ctx.request("descent", self.ctx.touchdown)
         if self.arrived:
             return self._final_check()
         st = super().update()
+        if st == Status.SUCCESS and self.final_requested_at is not None:
+            return st  # over the followed site after the final check
         if st == Status.SUCCESS and self.watching and self.ctx.cfg.final_check:
             # the closest look before LAND: one more re-detection from the final approach
             # altitude, where the stereo rig resolves the footprint best
             self.arrived = True
             return self._final_check()
         return st
+
+    def _follow(self, found: LandingSite) -> bool:
+        """Touchdown onto ``found`` (the re-detected site, in the current frame of the
+        navigation estimate); True if that moved it by more than the touchdown tolerance."""
+        t = self.ctx.touchdown
+        assert t is not None
+        x, y = found.position[0], found.position[1]
+        if math.hypot(x - t[0], y - t[1]) <= self.ctx.cfg.touchdown_tolerance_m / 2:
+            return False
+        self.ctx.touchdown = (x, y, t[2])
+        new = self._target(self.ctx)
+        if new is not None:
+            self.legs = [new]
+            self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
+            self._send()
+        return math.hypot(x - t[0], y - t[1]) > self.ctx.cfg.touchdown_tolerance_m
 
     def _final_check(self) -> Status:
         now = self.ctx.clock()

@@ -90,6 +90,9 @@ class AutonomyConfig:
     hover_s: float = 2.0
     position_tolerance_m: float = 1.5  # re-detection within this of the site verifies it
     arrive_tolerance_m: float = 0.5
+    # the final approach point is held this closely before LAND, which descends straight
+    # down from wherever the vehicle then is: the whole error goes into the touchdown
+    touchdown_tolerance_m: float = 0.05
     arrive_speed_mps: float = 0.3
     setpoint_resend_s: float = 1.0
     detection_timeout_s: float = 10.0
