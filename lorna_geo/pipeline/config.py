@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -60,6 +61,12 @@ class RunnerConfig:
     operating_area_margin_m: sites must lie this far inside the mission's operating area
         (the scenario terrain; None = no limit). A mission area is a geofence: beyond it
         there is no map of the ground (a simulated world ends there).
+    register_rig_frames: terrain-relative navigation over a site (``pipeline.relnav``): the
+        rig frames of a verification and the descent after it are registered to the first
+        one's image, fused in its frame, and the touchdown point follows the drift of the
+        navigation estimate (which would otherwise move it by ~0.1-0.3 m between the
+        verification and LAND). register_min_response: phase-correlation peak below which a
+        registration is not used.
     control_dt_s: lock-step period (vehicle advanced, then the autonomy ticks).
     max_flight_s: the autonomy times out after this much simulated time.
     pose_walk_m / pose_walk_yaw_deg / pose_walk_time_s: random walk of the pose estimate
@@ -89,7 +96,10 @@ class RunnerConfig:
     clearance_quantile: float = 0.9
     clearance_max_sigma_m: float = 0.07
     clearance_subcells: int = 1
+    clearance_statistic: Literal["quantile", "centre"] = "quantile"
     operating_area_margin_m: float | None = 2.0
+    register_rig_frames: bool = True
+    register_min_response: float = 0.1
     transit_altitude_m: float = 10.0
     rig_num_disparities: int = 64
     max_site_attempts: int = 8

@@ -31,6 +31,7 @@ from lorna_geo.lsd.detect import Detection, detect_sites, site_stats_at
 from lorna_geo.map.config import MapConfig
 from lorna_geo.map.multires import MultiResMap
 from lorna_geo.pipeline.config import RunnerConfig
+from lorna_geo.pipeline.relnav import ground_shift
 from lorna_geo.sfm.config import SfmConfig
 from lorna_geo.sfm.pipeline import KeyframeSfM
 from lorna_geo.sfm.stereo_rig import StereoRigNode
@@ -60,6 +61,7 @@ class PerceptionLog:
     seconds: dict[str, float] = field(default_factory=lambda: {
         "render": 0.0, "sfm": 0.0, "stereo": 0.0, "map": 0.0, "detect": 0.0})
     verification_detection: Detection | None = None
+    registrations: list[dict[str, Any]] = field(default_factory=list)
 
 
 class LivePerception:
@@ -89,7 +91,8 @@ class LivePerception:
         if cfg.clearance_quantile > 0:
             map_cfg = dataclasses.replace(map_cfg, upper_quantile=cfg.clearance_quantile,
                                           upper_max_sigma_m=cfg.clearance_max_sigma_m,
-                                          upper_subcells=cfg.clearance_subcells)
+                                          upper_subcells=cfg.clearance_subcells,
+                                          upper_statistic=cfg.clearance_statistic)
         self.map = MultiResMap(map_cfg, center_xy=start_xy)
         # (xmin, xmax, ymin, ymax) the sites must lie in (the operating area), or None
         self.area = area
@@ -108,6 +111,13 @@ class LivePerception:
         self._result: list[LandingSite] | None = None
         self.last_offset = np.zeros(3)
         self._last_served = -np.inf
+        # terrain-relative navigation over a verified site (cfg.register_rig_frames): the
+        # first rig image of the verification, its estimated pose and the ground height;
+        # ``nav_delta`` is the estimate's drift since then (m, world xy), measured on the
+        # images. Rig frames are fused in the reference's frame (the map stays sharp while
+        # the estimate drifts) and sites go back to the autonomy in the current frame.
+        self._ref: tuple[NDArray[np.uint8], F64, float] | None = None
+        self.nav_delta = np.zeros(2)
 
     # ------------------------------------------------------------------ the interface
     def request_detection(self, request: DetectionRequest) -> None:
@@ -167,17 +177,26 @@ class LivePerception:
         # where the estimate stood against the truth when this map was seen: a site's true
         # position is its map position minus this offset (for ground-truth scoring only)
         self.last_offset = (wTc_est[:3, 3] - wTc_true[:3, 3]).copy()
-        centre = (req.target[0], req.target[1]) if req.target is not None else \
-            (wTc_est[0, 3], wTc_est[1, 3])
         # verification looks at the target's neighbourhood only: the best site there is the
         # target itself when it is still safe (a wide window would rank far sites first)
         window = self.cfg.verify_window_m if req.purpose in ("verify", "descent") else None
         # the rig itself drops depths beyond its z_max (eq. 5.4): no altitude gate here, the
         # map's height at the target may be off by the SfM error at cruise altitude
+        register = self.cfg.register_rig_frames and req.purpose in ("verify", "descent") \
+            and req.target is not None
+        if req.purpose == "verify" or not register:
+            self._ref = None  # a new site: a new reference (or none)
+            self.nav_delta = np.zeros(2)
         if req.purpose in ("verify", "descent", "emergency") and agl_m <= 3.0 * self.z_max:
             n = self.cfg.verify_frames if req.purpose == "verify" else self.cfg.stereo_frames
             for _ in range(n):
-                self._stereo_frame(t, wTc_true, wTc_est)
+                self._stereo_frame(t, wTc_true, wTc_est,
+                                   ground_z=float(req.target[2]) if register else None)  # type: ignore[index]
+        if register:
+            # the target and the sites in the map's (the reference's) frame, and back
+            req = dataclasses.replace(req, target=self._to_map(req.target))  # type: ignore[arg-type]
+        centre = (req.target[0], req.target[1]) if req.target is not None else \
+            (wTc_est[0, 3], wTc_est[1, 3])
         strict = req.purpose in ("verify", "descent")
         # close-range checks (from about the verification altitude down, where the rig
         # resolves the footprint best) decide with the clearance statistic and the margin;
@@ -214,11 +233,21 @@ class LivePerception:
                                           "passed": bool(det.sites) and det.sites[0].distance_xy(
                                               req.target[0], req.target[1]) <= 1.5
                                           if req.target is not None else False})
+        if register and self.nav_delta.any():
+            det.sites[:] = [self._from_map(s) for s in det.sites]
         if req.purpose in ("search", "emergency", "verify") and det.sites:
             # sites the rig found around a verification target are candidates too: should
             # the target fail, the next attempt is a short hop to a site already seen up close
             self.sites.add(det.sites)
         self._result = list(det.sites)
+
+    def _to_map(self, p: tuple[float, float, float]) -> tuple[float, float, float]:
+        return (p[0] - float(self.nav_delta[0]), p[1] - float(self.nav_delta[1]), p[2])
+
+    def _from_map(self, s: LandingSite) -> LandingSite:
+        x, y, z = s.position
+        return dataclasses.replace(
+            s, position=(x + float(self.nav_delta[0]), y + float(self.nav_delta[1]), z))
 
     # ------------------------------------------------------------------ internals
     def _keep_landable(self, det: Detection) -> None:
@@ -248,14 +277,31 @@ class LivePerception:
             uncertainty_m=float(st.uncertainty), obstacle_altitude_m=0.0, p_safe=float(st.p_safe),
             layer=int(det.layer), detection_altitude_m=float(altitude_z - st.z), timestamp=float(t))
 
-    def _stereo_frame(self, t: float, wTc_true: F64, wTc_est: F64) -> None:
+    def _stereo_frame(self, t: float, wTc_true: F64, wTc_est: F64,
+                      ground_z: float | None = None) -> None:
+        """One rig frame fused into the map; with ``ground_z`` registered to the reference
+        image first (terrain-relative navigation, see ``nav_delta``)."""
         if self.rng.random() < self.cfg.camera_drop_prob:
             self.log.dropped_frames += 1
             return
         t0 = time.perf_counter()
         left, right = self.render_stereo(self.stereo_camera, wTc_true)
         t1 = time.perf_counter()
-        cloud = self.rig.process(left, right, wTc_est, t)
+        wTc_map = wTc_est
+        if ground_z is not None:
+            if self._ref is None:
+                self._ref = (left, wTc_est.copy(), ground_z)
+            else:
+                ref_img, ref_wTc, gz = self._ref
+                shift = ground_shift(self.stereo_camera, ref_img, ref_wTc, left, wTc_est, gz,
+                                     min_response=self.cfg.register_min_response)
+                self.log.registrations.append({"t": t, "delta_xy": shift.delta_xy.tolist(),
+                                               "response": shift.response, "ok": shift.ok})
+                if shift.ok:
+                    self.nav_delta = shift.delta_xy
+            wTc_map = wTc_est.copy()
+            wTc_map[:2, 3] -= self.nav_delta
+        cloud = self.rig.process(left, right, wTc_map, t)
         t2 = time.perf_counter()
         self.log.seconds["render"] += t1 - t0
         self.log.seconds["stereo"] += t2 - t1

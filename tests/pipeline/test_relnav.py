@@ -1,0 +1,49 @@
+"""Terrain-relative drift measurement on rendered rig images (lorna_geo.pipeline.relnav)."""
+
+import numpy as np
+import pytest
+
+from lorna_geo.core.poses import nadir_wTc, rot_z
+from lorna_geo.pipeline.relnav import ground_shift
+from lorna_geo.sim.render import stereo_camera
+from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
+
+
+@pytest.fixture(scope="module")
+def scene():
+    scn = load_scenario("rocky")
+    ter = build_terrain(scn, 2, size_m=20.0)
+    ren = make_renderer(scn, ter)
+    g = float(ter.dem.sample(np.array([1.0]), np.array([2.0]))[0])
+    return ren, stereo_camera(), g
+
+
+@pytest.mark.parametrize(("off", "move", "yaw_drift", "dz"), [
+    ((0.15, -0.08), (0.10, 0.0), 0.0, 0.0),
+    ((-0.30, 0.20), (0.05, 0.10), 0.01, -0.8),  # descending, with a little yaw drift
+    ((0.0, 0.0), (0.30, -0.20), 0.0, -1.0),     # the vehicle moved, the estimate did not drift
+])
+def test_ground_shift_measures_the_drift_since_the_reference(scene, off, move, yaw_drift, dz) -> None:
+    ren, cam, g = scene
+    rng = np.random.default_rng(0)
+    T_ref = nadir_wTc([1.0, 2.0, g + 2.5], yaw=0.4)  # estimate = truth at the reference
+    ref = ren.render(cam, T_ref, rng).image
+    T_cur = nadir_wTc([1.0 + move[0], 2.0 + move[1], g + 2.5 + dz], yaw=0.5)
+    cur = ren.render(cam, T_cur, rng).image
+    est = T_cur.copy()
+    est[:2, 3] += off
+    est[:3, :3] = rot_z(yaw_drift) @ est[:3, :3]
+    s = ground_shift(cam, ref, T_ref, cur, est, g)
+    assert s.ok
+    np.testing.assert_allclose(s.delta_xy, off, atol=0.015)
+
+
+def test_ground_shift_rejects_unrelated_or_mismatched_images(scene) -> None:
+    ren, cam, g = scene
+    rng = np.random.default_rng(1)
+    T = nadir_wTc([1.0, 2.0, g + 2.5])
+    img = ren.render(cam, T, rng).image
+    far = ren.render(cam, nadir_wTc([-6.0, -5.0, g + 2.5]), rng).image  # other ground
+    assert not ground_shift(cam, img, T, far, T, g, min_response=0.3).ok
+    with pytest.raises(ValueError, match="grey images of one shape"):
+        ground_shift(cam, img, T, img[:100], T, g)
