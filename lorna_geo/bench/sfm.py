@@ -118,7 +118,7 @@ def run(quick: bool = False) -> dict[str, Any]:
             ref_dense.append(time.perf_counter() - t0)
     med = lambda v: float(np.median(v)) if len(v) else float("nan")  # noqa: E731
     # the acceptance configuration (drift prior model: motion-prior factors and window
-    # anchoring; 1×1 SGBM block) on the same frames
+    # anchoring; twice the keyframes, wide pairs, 1×1 SGBM on ×2 images) on the same frames
     acc_cfg = acceptance_config(n, 30.0, cam.focal_px)[0].sfm
     acc: dict[str, list[float]] = {"ba": [], "dense": [], "total": [], "cpu": []}
 
@@ -185,12 +185,12 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
     moving camera twice the default keyframes (baseline/depth 0.05 between keyframes: twice
     the dense pairs over each ground point, averaging their noise) in a buffer of 12 (the
     default window's span in metres), wide dense pairs (baseline/depth 0.4: half the depth
-    noise of 0.25),
-    SGBM on images upsampled ×2 (a 0.1 m rock at 30 m is 0.5 px of disparity relief at the
-    original scale; at twice the scale SGBM's integer search and sub-pixel fit keep more of
-    it) with a 1×1 block and light smoothing, σ_d the same in original pixels; the stereo
-    rig keeps the default dense settings (3×3 block). Detection on the finest layer the
-    camera resolves (cell ≥ altitude/f) and the lander with :func:`roughness_margin_m`.
+    noise of 0.25), SGBM on images upsampled ×2 (a 0.1 m rock at 30 m is 0.5 px of
+    disparity relief at the original scale; at twice the scale SGBM's integer search and
+    sub-pixel fit keep more of it) with a 1×1 block and light smoothing, σ_d the same in
+    original pixels; the stereo rig keeps the default dense settings (3×3 block).
+    Detection on the finest layer the camera resolves (cell ≥ altitude/f) and the lander
+    with :func:`roughness_margin_m`.
     Nothing depends on the seed."""
     from lorna_geo.config import LornaConfig
     from lorna_geo.core.lander import load_lander
