@@ -24,6 +24,8 @@ class RunnerConfig:
     landing_margin_m: a site is verified only if its safe area extends this far around it
         (the landing map marks safe footprint *centres*), covering navigation drift and
         the touchdown error.
+    touchdown_roughness_margin_m: a close-range check keeps only sites whose own roughness
+        is this far under the lander's limit (the cells around them need only the limit).
     verify_roughness_margin_m: extra roughness margin of the close-range verification (the
         clearance statistic's own upward noise bias already covers what the rig misses).
     verify_window_m: side of the square around the target searched when verifying.
@@ -66,7 +68,11 @@ class RunnerConfig:
         one's image, fused in its frame, and the touchdown point follows the drift of the
         navigation estimate (which would otherwise move it by ~0.1-0.3 m between the
         verification and LAND). register_min_response: phase-correlation peak below which a
-        registration is not used.
+        registration is not used, nor one from below register_min_altitude_ratio × the
+        reference's height, nor one that moves the correction by more than
+        register_max_step_m since the last one. verify_local_map: with registration, a verification and
+        its descent decide on a map of their own rig frames only (older data was mapped
+        under another drift of the estimate: shifted terrain that also gates fresh points out).
     control_dt_s: lock-step period (vehicle advanced, then the autonomy ticks).
     max_flight_s: the autonomy times out after this much simulated time.
     pose_walk_m / pose_walk_yaw_deg / pose_walk_time_s: random walk of the pose estimate
@@ -86,7 +92,7 @@ class RunnerConfig:
     detect_window_m: float = 60.0
     candidate_max_uncertainty_m: float = 0.6
     verify_window_m: float = 10.0
-    landing_margin_m: float = 0.6
+    landing_margin_m: float = 0.4
     verify_roughness_margin_m: float = 0.0
     stereo_frames: int = 2
     verify_frames: int = 4
@@ -99,7 +105,11 @@ class RunnerConfig:
     clearance_statistic: Literal["quantile", "centre"] = "quantile"
     operating_area_margin_m: float | None = 2.0
     register_rig_frames: bool = True
-    register_min_response: float = 0.1
+    verify_local_map: bool = True
+    touchdown_roughness_margin_m: float = 0.03
+    register_min_response: float = 0.15
+    register_min_altitude_ratio: float = 0.9
+    register_max_step_m: float = 0.05
     transit_altitude_m: float = 10.0
     rig_num_disparities: int = 64
     max_site_attempts: int = 8

@@ -94,6 +94,11 @@ class LivePerception:
                                           upper_subcells=cfg.clearance_subcells,
                                           upper_statistic=cfg.clearance_statistic)
         self.map = MultiResMap(map_cfg, center_xy=start_xy)
+        self._map_cfg = map_cfg
+        # the verification's own map (cfg.verify_local_map): only this site's registered rig
+        # frames, so that older data — seen under another drift of the estimate, and
+        # shifting the terrain by it — neither blurs the check nor gates the fresh frames out
+        self._local: MultiResMap | None = None
         # (xmin, xmax, ymin, ymax) the sites must lie in (the operating area), or None
         self.area = area
         self.sfm = KeyframeSfM(mono_camera, sfm_cfg, keep_history=False)
@@ -116,7 +121,7 @@ class LivePerception:
         # ``nav_delta`` is the estimate's drift since then (m, world xy), measured on the
         # images. Rig frames are fused in the reference's frame (the map stays sharp while
         # the estimate drifts) and sites go back to the autonomy in the current frame.
-        self._ref: tuple[NDArray[np.uint8], F64, float] | None = None
+        self._ref: tuple[NDArray[np.uint8], F64, float, F64] | None = None
         self.nav_delta = np.zeros(2)
 
     # ------------------------------------------------------------------ the interface
@@ -187,6 +192,11 @@ class LivePerception:
         if req.purpose == "verify" or not register:
             self._ref = None  # a new site: a new reference (or none)
             self.nav_delta = np.zeros(2)
+            self._local = None
+            if register and self.cfg.verify_local_map:
+                side = self.cfg.verify_window_m + 2.0 * self.lander.envelope_radius_m
+                self._local = MultiResMap(dataclasses.replace(self._map_cfg, size_m=side),
+                                          center_xy=(req.target[0], req.target[1]))  # type: ignore[index]
         if req.purpose in ("verify", "descent", "emergency") and agl_m <= 3.0 * self.z_max:
             n = self.cfg.verify_frames if req.purpose == "verify" else self.cfg.stereo_frames
             for _ in range(n):
@@ -206,6 +216,7 @@ class LivePerception:
         final = strict and close  # a close-range check
         lander = (self.verify_lander if final else self.lander) if strict \
             else self.candidate_lander
+        local = self._local if register else None
         if req.purpose == "emergency" and close:
             # close to the ground an emergency spot gets the verification's own check
             # first; only when none passes does the relaxed candidate check choose
@@ -216,7 +227,7 @@ class LivePerception:
                 det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
         else:
             det = self._detect(centre, wTc_est[2, 3], t, lander, window,
-                               self.verify_lsd_cfg if strict else None)
+                               self.verify_lsd_cfg if strict else None, source=local)
         if req.purpose in ("verify", "descent"):
             self._keep_landable(det)
         if req.purpose in ("verify", "descent") and req.target is not None:
@@ -226,6 +237,12 @@ class LivePerception:
                 # the question is whether the target's footprint is still safe; where the
                 # detector's mean shift put its maximum this time does not matter
                 det.sites.insert(0, here)
+        if final and self.cfg.touchdown_roughness_margin_m > 0:
+            # the touchdown point itself with a margin for what the rig under-reads (its
+            # belly-clearance estimate is off by ~0.02-0.03 m 1-σ against ground truth),
+            # while the landing margin around it needs only the lander's own limit
+            lim = lander.max_roughness_m - self.cfg.touchdown_roughness_margin_m
+            det.sites[:] = [s for s in det.sites if s.roughness_m <= lim]
         if req.purpose == "verify" or final:
             self.log.verification_detection = det
         if final:
@@ -288,17 +305,29 @@ class LivePerception:
         left, right = self.render_stereo(self.stereo_camera, wTc_true)
         t1 = time.perf_counter()
         wTc_map = wTc_est
+        registered = False
         if ground_z is not None:
+            # the estimate's true offset (scoring only: how well the images measure it)
+            off = (wTc_est[:2, 3] - wTc_true[:2, 3]).copy()
             if self._ref is None:
-                self._ref = (left, wTc_est.copy(), ground_z)
+                self._ref = (left, wTc_est.copy(), ground_z, off)
+                registered = True  # the reference itself
             else:
-                ref_img, ref_wTc, gz = self._ref
+                ref_img, ref_wTc, gz, off_ref = self._ref
                 shift = ground_shift(self.stereo_camera, ref_img, ref_wTc, left, wTc_est, gz,
                                      min_response=self.cfg.register_min_response)
-                self.log.registrations.append({"t": t, "delta_xy": shift.delta_xy.tolist(),
-                                               "response": shift.response, "ok": shift.ok})
-                if shift.ok:
+                # a view much lower than the reference sees relief parallax the ground-plane
+                # warp does not model, and the drift between two frames a second apart is
+                # centimetres: a larger jump is a false correlation peak
+                low = wTc_est[2, 3] - gz < self.cfg.register_min_altitude_ratio * (ref_wTc[2, 3] - gz)
+                jump = float(np.hypot(*(shift.delta_xy - self.nav_delta)))
+                used = shift.ok and not low and jump <= self.cfg.register_max_step_m
+                self.log.registrations.append({
+                    "t": t, "delta_xy": shift.delta_xy.tolist(), "response": shift.response,
+                    "ok": used, "true_delta_xy": (off - off_ref).tolist()})
+                if used:
                     self.nav_delta = shift.delta_xy
+                registered = used
             wTc_map = wTc_est.copy()
             wTc_map[:2, 3] -= self.nav_delta
         cloud = self.rig.process(left, right, wTc_map, t)
@@ -308,6 +337,11 @@ class LivePerception:
         self.log.stereo_frames += 1
         if len(cloud):
             self._fuse(cloud, t, wTc_est)
+            # the verification's own map takes only frames placed in its frame
+            if registered and self._local is not None:
+                t0 = time.perf_counter()
+                self._local.fuse(cloud, t)
+                self.log.seconds["map"] += time.perf_counter() - t0
 
     def _fuse(self, cloud: PointCloud, t: float, wTc_est: F64) -> None:
         t0 = time.perf_counter()
@@ -318,15 +352,17 @@ class LivePerception:
 
     def _detect(self, centre: tuple[float, float], altitude_z: float, t: float,
                 lander: Lander, window_m: float | None = None,
-                lsd_cfg: LsdConfig | None = None) -> Detection:
+                lsd_cfg: LsdConfig | None = None, source: MultiResMap | None = None) -> Detection:
+        """Sites on ``source`` (default: the flight's map) around ``centre``."""
         t0 = time.perf_counter()
         h = 0.5 * (window_m or self.cfg.detect_window_m)
         layers = []
-        dems = self.map.layer_dems()
+        m = source if source is not None else self.map
+        dems = m.layer_dems()
         if lander is self.verify_lander and self.cfg.clearance_quantile > 0:
             # belly clearance on the per-cell height quantile of the close-range rig points
             # where there are such points (the cell mean flattens rock tops)
-            dems[-1] = self.map.upper_dem(-1)
+            dems[-1] = m.upper_dem(-1)
         for d in dems:
             try:
                 layers.append(d.crop(centre[0] - h, centre[0] + h, centre[1] - h, centre[1] + h))

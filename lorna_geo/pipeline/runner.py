@@ -488,6 +488,7 @@ def _report(result: dict[str, Any], perception: LivePerception, autonomy: Autono
         "states": [{"t": t, "state": s.value, "reason": r} for t, s, r in autonomy.history],
         "events": [{"t": t, "text": x} for t, x in autonomy.ctx.events],
         "final_checks": lg.final_checks,
+        "registrations": lg.registrations,
     }
 
 

@@ -40,7 +40,14 @@ def test_lands_safely_in_ground_truth(flight):
     assert truth.safe[int(i), int(j)]
     # touched down on the terrain, near the site it verified
     assert abs(r["position"][2] - truth.sample(r["position"][0], r["position"][1])) < 0.1
-    assert r["miss_distance_m"] < 0.5
+    # terrain-relative navigation over the site: the rig images measure the drift of the
+    # estimate since the verification began, and the touchdown follows it
+    assert r["miss_distance_m"] < 0.15
+    reg = json.loads((out / "report.json").read_text())["registrations"]
+    ok = [g for g in reg if g["ok"]]
+    assert len(ok) >= 3
+    err = [np.hypot(*np.subtract(g["delta_xy"], g["true_delta_xy"])) for g in ok]
+    assert np.median(err) < 0.02 and max(err) < 0.08, err
     # lock-step never waits on the wall clock: the flight costs less CPU than it simulates
     # (CPU, not wall, time: the machine is shared)
     assert r["flight_seconds"] > r["cpu_seconds"]
