@@ -53,6 +53,8 @@ class RunnerConfig:
         by default: together with a 0.01 m margin and a 0.8 m landing margin it made
         verification so strict that more flights ended in emergency landings (Monte Carlo
         trials 0-19: 12/20 safe against 17/20 with these defaults).
+    clearance_statistic: "quantile" (above) or "centre" (MapConfig.upper_statistic: the
+        mean of the points near each cell centre; measured no better against ground truth).
     rig_num_disparities: SGBM disparity band of the stereo rig (0 = the sfm dense config's);
         64 px reaches down to f·b/64 = 0.4 m for the thesis rig.
     max_site_attempts: sites tried before the search pattern, and again after it (an
