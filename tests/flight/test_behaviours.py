@@ -101,3 +101,22 @@ def test_landing_tree_is_a_py_trees_tree(lockstep) -> None:
               "DescendAndWatch", "Land", "ConfirmLanded", "SearchPattern"):
         assert n in names
     assert isinstance(tree, py_trees.composites.Selector)
+
+
+def test_final_check_moves_the_touchdown_to_where_it_sees_the_site(lockstep) -> None:
+    """With the final check on, the site the closest look finds (here 0.3 m east of where it
+    was verified: the estimate drifted) becomes the touchdown, held to the touchdown
+    tolerance before LAND; a re-detection 1.5 m away or more would be a new hazard."""
+    seen = (A[0] + 0.3, A[1])
+
+    def drifted(req: DetectionRequest) -> list:
+        if req.purpose == "descent":
+            return [make_site(*seen, altitude=req.altitude_m)]
+        return [make_site(*A, altitude=req.altitude_m)]
+
+    cfg = AutonomyConfig(search_legs=4, search_spacing_m=8.0, hover_s=1.0, final_check=True)
+    v, auto, _, perception = fly(lockstep, [make_site(*A, size=4.0)], drifted, cfg)
+    assert auto.outcome == "landed"
+    assert any("final check passed" in e for _, e in auto.ctx.events)
+    assert math.hypot(v.pos[0] - seen[0], v.pos[1] - seen[1]) < 2 * cfg.touchdown_tolerance_m
+    assert [r.purpose for r in perception.requests].count("verify") == 1
