@@ -339,7 +339,6 @@ class _DiskBlocks:
             self.M_slack = 4.5 * q  # M − 4.5q is below the true maximum
         self.rho_all = float(np.sqrt((di ** 2 + dj ** 2).max())) * res
         self.sectors = _sector_maps(hm, di, dj, m, res, sectors)
-        self._groups: dict[tuple[int, ...], list[_Group]] = {}
         self._pieces: dict[tuple, list[_Piece]] = {}
 
     def argmax_lower(self, idx: NDArray[np.int64], gx: NDArray[np.float32],
@@ -391,26 +390,24 @@ class _DiskBlocks:
                       (kw - 1) / 2 * res, (kh - 1) / 2 * res, oy, ox,
                       None if shape == (1, 1) else ("rect", shape))
 
-    def groups(self, kids: tuple[int, ...]) -> list[_Group]:
-        """The pieces ``kids`` grouped by map (cached): one gather per group."""
-        g = self._groups.get(kids)
-        if g is None:
-            by: dict[tuple[int, int], list[int]] = {}
-            for k in kids:
-                by.setdefault(self.nodes[k].kernel, []).append(k)
-            res = np.float32(self.res)
-            g = []
-            for kern, ids in by.items():
-                nd = [self.nodes[k] for k in ids]
-                g.append(_Group(
-                    src=self.maps[kern].ravel(),
-                    offs=np.array([q.off[0] * self.W + q.off[1] for q in nd], np.int64) - self.omin,
-                    cx=np.array([q.cx for q in nd], np.float32) * res,
-                    cy=np.array([q.cy for q in nd], np.float32) * res,
-                    ex=np.array([q.ex for q in nd], np.float32) * res,
-                    ey=np.array([q.ey for q in nd], np.float32) * res,
-                    ids=tuple(ids)))
-            self._groups[kids] = g
+    @functools.cached_property
+    def top_groups(self) -> list[_Group]:
+        """The level-1 pieces grouped by map: one gather per group."""
+        by: dict[tuple[int, int], list[int]] = {}
+        for k in self.top:
+            by.setdefault(self.nodes[k].kernel, []).append(k)
+        res = np.float32(self.res)
+        g = []
+        for kern, ids in by.items():
+            nd = [self.nodes[k] for k in ids]
+            g.append(_Group(
+                src=self.maps[kern].ravel(),
+                offs=np.array([q.off[0] * self.W + q.off[1] for q in nd], np.int64) - self.omin,
+                cx=np.array([q.cx for q in nd], np.float32) * res,
+                cy=np.array([q.cy for q in nd], np.float32) * res,
+                ex=np.array([q.ex for q in nd], np.float32) * res,
+                ey=np.array([q.ey for q in nd], np.float32) * res,
+                ids=tuple(ids)))
         return g
 
 
@@ -571,7 +568,7 @@ def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArra
     big = np.float32(1e30)
     lo_best = cells.lo_best[cs]
     lo_best[:] = lo0
-    top = blocks.groups(blocks.top)
+    top = blocks.top_groups
     tilt: dict[tuple[float, float, int], NDArray[np.float32]] = {}
 
     def tilt_of(c: float, e: float, axis: int) -> NDArray[np.float32]:
@@ -642,7 +639,7 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     # shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece reads its map
     # at base + its offset; btilt is −g·(the entry's origin − c) (None: origin = c).
     entries: dict[tuple, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None]]] = {}
-    for k in (kid for grp in blocks.groups(blocks.top) for kid in grp.ids):
+    for k in (kid for grp in blocks.top_groups for kid in grp.ids):
         if k in cells.hot:
             parts = cells.hot[k]
             Sh = parts[0] if len(parts) == 1 else np.concatenate(parts)
