@@ -298,6 +298,12 @@ def dense_rock_retention(dataset_dir: str | Path, dense: Any, baseline_ratio: fl
     n_ring = int(np.ceil(1.2 / r))
     yy, xx = np.mgrid[-n_ring:n_ring + 1, -n_ring:n_ring + 1] * r
     rr = np.hypot(yy, xx)
+    # the rocks of the height band with their disc and ring masks, and the grid: the same
+    # for every pair
+    sel = [(x, y, rr <= max(d / 2, r / 2), (rr >= d / 2 + 0.3) & (rr <= 1.2))
+           for x, y, d, hh in rocks if heights_m[0] <= hh <= heights_m[1]]
+    shape = (int(0.5 * z / r), int(0.7 * z / r))
+    gi, gj = np.mgrid[0:shape[0], 0:shape[1]]
     for i in refs:
         res = dense_pair(ds.load_image(int(i), grayscale=True), ds.load_image(int(i) + gap, grayscale=True),
                          ds.camera, ds.camera, T[i], T[i + gap], dense,
@@ -305,7 +311,6 @@ def dense_rock_retention(dataset_dir: str | Path, dense: Any, baseline_ratio: fl
         p = res.cloud.xyz
         c = T[i][:3, 3]
         x0, y0 = c[0] - 0.35 * z, c[1] - 0.25 * z
-        shape = (int(0.5 * z / r), int(0.7 * z / r))
         ii = np.floor((p[:, 1] - y0) / r).astype(np.int64)
         jj = np.floor((p[:, 0] - x0) / r).astype(np.int64)
         ok = (ii >= 0) & (jj >= 0) & (ii < shape[0]) & (jj < shape[1])
@@ -314,17 +319,13 @@ def dense_rock_retention(dataset_dir: str | Path, dense: Any, baseline_ratio: fl
         cnt = np.bincount(idx, None, shape[0] * shape[1])
         with np.errstate(invalid="ignore", divide="ignore"):
             h = (num / cnt).reshape(shape)
-        gi, gj = np.mgrid[0:shape[0], 0:shape[1]]
         ti = np.clip(((y0 + (gi + 0.5) * r - tdem.y0) / tdem.resolution).astype(int), 0, th_all.shape[0] - 1)
         tj = np.clip(((x0 + (gj + 0.5) * r - tdem.x0) / tdem.resolution).astype(int), 0, th_all.shape[1] - 1)
         th = th_all[ti, tj]
-        for x, y, d, hh in rocks:
-            if not heights_m[0] <= hh <= heights_m[1]:
-                continue
+        for x, y, disc, ring in sel:
             ci, cj = int((y - y0) / r), int((x - x0) / r)
             if ci - n_ring < 0 or cj - n_ring < 0 or ci + n_ring >= shape[0] or cj + n_ring >= shape[1]:
                 continue
-            disc, ring = rr <= max(d / 2, r / 2), (rr >= d / 2 + 0.3) & (rr <= 1.2)
             e_sub = h[ci - n_ring:ci + n_ring + 1, cj - n_ring:cj + n_ring + 1]
             t_sub = th[ci - n_ring:ci + n_ring + 1, cj - n_ring:cj + n_ring + 1]
             if not np.isfinite(e_sub[disc]).any() or np.isfinite(e_sub[ring]).sum() < 5:
