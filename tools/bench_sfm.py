@@ -27,8 +27,9 @@ def main() -> int:
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
     if a.retention:
-        dense = sfm.acceptance_config(40, 30.0, 500.0)[0].sfm.dense
-        res = {d: sfm.dense_rock_retention(d, dense, n_pairs=6) for d in a.retention}
+        acc = sfm.acceptance_config(40, 30.0, 500.0)[0].sfm  # its dense settings and pairs
+        res = {d: sfm.dense_rock_retention(d, acc.dense, acc.keyframes.pair_target_ratio,
+                                           n_pairs=6) for d in a.retention}
     else:
         res = (sfm.acceptance(a.accept, tuple(a.altitudes), tuple(a.seeds)) if a.accept
                else sfm.run(quick=a.quick))
