@@ -370,19 +370,18 @@ class DescendWatchingHazards(GoTo):
 
     def _follow(self, found: LandingSite) -> bool:
         """Touchdown onto ``found`` (the re-detected site, in the current frame of the
-        navigation estimate); True if that moved it by more than the touchdown tolerance."""
+        navigation estimate); True if that moved it by more than the touchdown tolerance,
+        and then the vehicle is sent over the new point (within it, LAND starts here)."""
         t = self.ctx.touchdown
         assert t is not None
         x, y = found.position[0], found.position[1]
-        if math.hypot(x - t[0], y - t[1]) <= self.ctx.cfg.touchdown_tolerance_m / 2:
+        if math.hypot(x - t[0], y - t[1]) <= self.ctx.cfg.touchdown_tolerance_m:
             return False
         self.ctx.touchdown = (x, y, t[2])
-        new = self._target(self.ctx)
-        if new is not None:
-            self.legs = [new]
-            self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
-            self._send()
-        return math.hypot(x - t[0], y - t[1]) > self.ctx.cfg.touchdown_tolerance_m
+        self.legs = [self._target(self.ctx)]  # type: ignore[list-item]
+        self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
+        self._send()
+        return True
 
     def _final_check(self) -> Status:
         now = self.ctx.clock()
