@@ -94,7 +94,6 @@ class LivePerception:
                                           upper_subcells=cfg.clearance_subcells,
                                           upper_statistic=cfg.clearance_statistic)
         self.map = MultiResMap(map_cfg, center_xy=start_xy)
-        self._map_cfg = map_cfg
         # the verification's own map (cfg.verify_local_map): only this site's registered rig
         # frames, so that older data — seen under another drift of the estimate, and
         # shifting the terrain by it — neither blurs the check nor gates the fresh frames out
@@ -195,7 +194,7 @@ class LivePerception:
             self._local = None
             if register and self.cfg.verify_local_map:
                 side = self.cfg.verify_window_m + 2.0 * self.lander.envelope_radius_m
-                self._local = MultiResMap(dataclasses.replace(self._map_cfg, size_m=side),
+                self._local = MultiResMap(dataclasses.replace(self.map.cfg, size_m=side),
                                           center_xy=(req.target[0], req.target[1]))  # type: ignore[index]
         if req.purpose in ("verify", "descent", "emergency") and agl_m <= 3.0 * self.z_max:
             n = self.cfg.verify_frames if req.purpose == "verify" else self.cfg.stereo_frames
@@ -216,7 +215,6 @@ class LivePerception:
         final = strict and close  # a close-range check
         lander = (self.verify_lander if final else self.lander) if strict \
             else self.candidate_lander
-        local = self._local if register else None
         if req.purpose == "emergency" and close:
             # close to the ground an emergency spot gets the verification's own check
             # first; only when none passes does the relaxed candidate check choose
@@ -227,7 +225,7 @@ class LivePerception:
                 det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
         else:
             det = self._detect(centre, wTc_est[2, 3], t, lander, window,
-                               self.verify_lsd_cfg if strict else None, source=local)
+                               self.verify_lsd_cfg if strict else None, source=self._local)
         if req.purpose in ("verify", "descent"):
             self._keep_landable(det)
         if req.purpose in ("verify", "descent") and req.target is not None:
