@@ -14,6 +14,7 @@ world displacement. Shapes: images (H, W) uint8 grey; poses 4×4 ``wTc`` (DESIGN
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -34,6 +35,12 @@ class GroundShift:
     delta_xy: F64
     response: float
     ok: bool
+
+
+@lru_cache(maxsize=4)
+def _hanning(width: int, height: int) -> NDArray[np.float32]:
+    """The correlation window of one image size (the rig's size does not change)."""
+    return cv2.createHanningWindow((width, height), cv2.CV_32F)
 
 
 def ground_homography(camera: Camera, wTc: F64, ground_z: float) -> F64:
@@ -65,8 +72,7 @@ def ground_shift(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: F64,
     warped = cv2.warpPerspective(ref, H_ref @ cur_to_plane, (cur.shape[1], cur.shape[0]),
                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                  borderMode=cv2.BORDER_REFLECT)
-    win = cv2.createHanningWindow((cur.shape[1], cur.shape[0]), cv2.CV_32F)
-    (sx, sy), response = cv2.phaseCorrelate(warped, cur, win)
+    (sx, sy), response = cv2.phaseCorrelate(warped, cur, _hanning(cur.shape[1], cur.shape[0]))
     # the ground the warp put at the image centre appears (sx, sy) pixels further on: in
     # the current frame's estimate it lies that much further on the ground plane
     c = np.array([0.5 * cur.shape[1], 0.5 * cur.shape[0], 1.0])
