@@ -185,19 +185,17 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
         report["sfm"]["no_cloud_reason"] = (g.reasons[0] if g.reasons else
                                             st.reasons.most_common(1)[0][0] if st.reasons else "")
     if ds.has_true_depth and g.clouds:
-        from lorna_geo.sfm.dense import depth_errors
+        from lorna_geo.sfm.dense import true_depth_at
 
         errs, sig, sig_d = [], [], []
         for idx, d in g.clouds:
             plan = next(p for p in sfm.pair_plans if p.index == idx)
             ref = idx if d.ref == 0 else plan.pair_index
-            true_z = ds.load_depth(ref, true=True)
-            e, sz = depth_errors(d, ds.camera, true_z)
-            _, szd = depth_errors(dataclasses.replace(d, sigma_z=d.sigma_z_disparity), ds.camera,
-                                  true_z)
-            errs.append(e)
-            sig.append(sz)
-            sig_d.append(szd)
+            # one lookup of the truth for the errors and both σ_z (with / without pose)
+            tz, ok = true_depth_at(d, ds.camera, ds.load_depth(ref, true=True))
+            errs.append(d.points_cam[ok, 2] - tz[ok])
+            sig.append(d.sigma_z[ok])
+            sig_d.append(d.sigma_z_disparity[ok])
         report["depth_error"] = _depth_stats(errs, sig, sig_d)
     if ds.true_frames is not None and sfm.pair_poses:
         # the live (sliding-window) estimate: consecutive keyframes as last solved together

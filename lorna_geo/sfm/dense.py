@@ -244,10 +244,11 @@ def dense_pair(
     return res
 
 
-def depth_errors(res: DenseResult, camera_ref: Camera, true_depth: ArrayLike) -> tuple[F64, F64]:
-    """Signed depth errors (N,) of the points of ``res`` against a true depth image of the
-    reference camera (nearest pixel), and the matching predicted σ_z (N,). Points that
-    project outside the image or onto NaN truth are dropped."""
+def true_depth_at(res: DenseResult, camera_ref: Camera, true_depth: ArrayLike
+                  ) -> tuple[F64, NDArray[np.bool_]]:
+    """The true depth image of the reference camera at each point of ``res`` (nearest
+    pixel; NaN where none) and the mask of the points that have one (they project inside
+    the image onto finite truth)."""
     td = np.asarray(true_depth, dtype=float)
     uv = camera_ref.project(res.points_cam)
     fin = np.isfinite(uv).all(axis=1)
@@ -256,7 +257,14 @@ def depth_errors(res: DenseResult, camera_ref: Camera, true_depth: ArrayLike) ->
     ok = fin & (u >= 0) & (v >= 0) & (u < td.shape[1]) & (v < td.shape[0])
     tz = np.full(len(uv), np.nan)
     tz[ok] = td[v[ok], u[ok]]
-    ok &= np.isfinite(tz)
+    return tz, ok & np.isfinite(tz)
+
+
+def depth_errors(res: DenseResult, camera_ref: Camera, true_depth: ArrayLike) -> tuple[F64, F64]:
+    """Signed depth errors (N,) of the points of ``res`` against a true depth image of the
+    reference camera (nearest pixel), and the matching predicted σ_z (N,). Points that
+    project outside the image or onto NaN truth are dropped (:func:`true_depth_at`)."""
+    tz, ok = true_depth_at(res, camera_ref, true_depth)
     return res.points_cam[ok, 2] - tz[ok], res.sigma_z[ok]
 
 
