@@ -186,7 +186,8 @@ def _kernel_spectrum(NH: int, NW: int, di_b: bytes, dj_b: bytes, w_b: bytes) -> 
 class _Node:
     """A rectangle of disk offsets: its cells' maximum is the map of shape ``kernel``
     (rows, cols; anchored top-left) read at c + ``off`` (top-left (di, dj)); box centre
-    (cy, cx) and half extents (ey, ex) in cells."""
+    (cy, cx) and half extents (ey, ex) in cells; ``kids``: a level-1 node's rectangles
+    (a rectangle's own children, its quadrants, come from :meth:`_DiskBlocks.pieces`)."""
 
     kernel: tuple[int, int]
     off: tuple[int, int]
@@ -204,24 +205,22 @@ def _piece_tree(mask: bytes, side: int, smax: int) -> tuple[tuple[_Node, ...], t
     Level 1 is a 3 × 3 grid of blocks, each the bounding box of the disk cells in it (a
     superset of them: upper bounds only). A level-1 node's children cover its disk cells
     with few rectangles inside the disk (sides powers of two ≤ smax; greedy,
-    overlaps allowed — the bounds only need the union); a rectangle's children are its
-    quadrants, down to single cells. Rectangles share one dilation per shape."""
+    overlaps allowed — the bounds only need the union); a rectangle's children, its
+    quadrants down to single cells, are left to :meth:`_DiskBlocks.pieces`. Rectangles
+    share one dilation per shape."""
     m = side // 2
     inside = np.frombuffer(mask, dtype=bool).reshape(side, side)
     nodes: list[_Node] = []
     memo: dict[tuple[int, int, int, int], int] = {}
 
     def rect(i0: int, i1: int, j0: int, j1: int) -> int:
-        # full rectangle of cells [i0, i1) × [j0, j1) (mask coordinates)
+        # full rectangle of cells [i0, i1) × [j0, j1) (mask coordinates); its quadrants
+        # are not nodes (_DiskBlocks.pieces derives them from its shape)
         key = (i0, i1, j0, j1)
         if key in memo:
             return memo[key]
-        kids: list[int] = []
-        if i1 - i0 > 1 or j1 - j0 > 1:
-            kids = [rect(i0 + a0, i0 + a1, j0 + b0, j0 + b1)
-                    for a0, a1 in _halves(i1 - i0) for b0, b1 in _halves(j1 - j0)]
         nodes.append(_Node((i1 - i0, j1 - j0), (i0 - m, j0 - m), (i0 + i1 - 1) / 2 - m,
-                           (j0 + j1 - 1) / 2 - m, (i1 - i0 - 1) / 2, (j1 - j0 - 1) / 2, tuple(kids)))
+                           (j0 + j1 - 1) / 2 - m, (i1 - i0 - 1) / 2, (j1 - j0 - 1) / 2, ()))
         memo[key] = len(nodes) - 1
         return memo[key]
 
@@ -323,11 +322,19 @@ class _DiskBlocks:
         inside[di + m, dj + m] = True
         self.nodes, self.top = _piece_tree(inside.tobytes(), side, max(1, splits))
         border = dict(borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
+        # the level-1 boxes, and the rectangles with their quadrants down to single cells
+        shapes = {self.nodes[k].kernel for k in self.top}
+        todo = [nd.kernel for k, nd in enumerate(self.nodes) if k not in self.top]
+        split: set[tuple[int, int]] = set()
+        while todo:
+            kk = todo.pop()
+            if kk not in split:
+                split.add(kk)
+                todo += [(a1 - a0, b1 - b0) for a0, a1 in _halves(kk[0]) for b0, b1 in _halves(kk[1])]
         self.maps: dict[tuple[int, int], NDArray[np.float32]] = {(1, 1): hm}
-        for nd in self.nodes:
-            if nd.kernel not in self.maps:
-                self.maps[nd.kernel] = cv2.dilate(hm, np.ones(nd.kernel, np.uint8), anchor=(0, 0),
-                                                  **border)
+        for kk in shapes | split:
+            if kk not in self.maps:
+                self.maps[kk] = cv2.dilate(hm, np.ones(kk, np.uint8), anchor=(0, 0), **border)
         disk = _kernel(di, dj, m, dtype=np.uint8)
         enc = _argmax_dilate(hm, disk, m)
         if enc is None:
