@@ -441,6 +441,11 @@ def _summary(rep: dict[str, Any]) -> dict[str, Any]:
         # eq. 5.3 alone and with the pair's BA pose uncertainty added
         s["depth_ratio_eq53"] = rep["depth_error"].get("ratio_median_error_to_sigma_disparity")
         s["depth_ratio_with_pose"] = rep["depth_error"].get("ratio_median_error_to_sigma")
+        # diagnostic only (not the issue's measure): eq. 5.3 ratio with each pair's
+        # common-mode scale (the drifting priors' scale, unobservable in images) divided out
+        s["depth_ratio_eq53_pair_scale_removed_diagnostic"] = rep["depth_error"].get(
+            "diagnostic_ratio_to_sigma_disparity_pair_scale_removed")
+        s["pair_scale_error_median_abs"] = rep["depth_error"].get("pair_scale_error_median_abs")
     if "dem_error" in rep:
         k = f"layer{rep['map']['n_layers'] - 1}"
         s["dem_rmse_finest_m"] = rep["dem_error"][k].get("rmse_m")

@@ -130,20 +130,36 @@ def _scenario_terrain(ds: Dataset) -> Any | None:
         return None
 
 
-def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64]) -> dict[str, float]:
-    """Depth error of dense points against the true depth of their reference frame."""
+def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64],
+                 true_z: list[F64] | None = None) -> dict[str, float]:
+    """Depth error of dense points against the true depth of their reference frame.
+
+    With ``true_z`` (each cloud's true depths, the same points as ``errs``) also a
+    DIAGNOSTIC that is not the issue's measure: the ratio to the eq. 5.3 σ_z after each
+    pair's common-mode scale (median estimated/true depth of the pair) is divided out —
+    how much of the error is the flight's scale, which images cannot observe (the scale
+    of a pair's baseline comes from the drifting priors)."""
     if not errs:
         return {}
     e, s, sd = np.concatenate(errs), np.concatenate(sig), np.concatenate(sig_d)
     a = np.abs(e)
-    return {"n_points": int(e.size), "median_abs_error_m": float(np.median(a)),
-            "mean_error_m": float(e.mean()),
-            "median_sigma_z_m": float(np.median(s)),
-            "median_sigma_z_disparity_m": float(np.median(sd)),
-            "ratio_median_error_to_sigma": float(np.median(a) / np.median(s)),
-            "ratio_median_error_to_sigma_disparity": float(np.median(a) / np.median(sd)),
-            "share_within_sigma": float(np.mean(a <= s)),
-            "share_within_sigma_disparity": float(np.mean(a <= sd))}
+    out = {"n_points": int(e.size), "median_abs_error_m": float(np.median(a)),
+           "mean_error_m": float(e.mean()),
+           "median_sigma_z_m": float(np.median(s)),
+           "median_sigma_z_disparity_m": float(np.median(sd)),
+           "ratio_median_error_to_sigma": float(np.median(a) / np.median(s)),
+           "ratio_median_error_to_sigma_disparity": float(np.median(a) / np.median(sd)),
+           "share_within_sigma": float(np.mean(a <= s)),
+           "share_within_sigma_disparity": float(np.mean(a <= sd))}
+    if true_z is not None:
+        scales = [float(np.median((ei + tz) / tz)) for ei, tz in zip(errs, true_z, strict=True)
+                  if len(tz)]
+        a2 = np.abs(np.concatenate([(ei + tz) / sc - tz for ei, tz, sc in
+                                    zip(errs, true_z, scales, strict=True)]))
+        out["pair_scale_error_median_abs"] = float(np.median(np.abs(np.array(scales) - 1.0)))
+        out["diagnostic_ratio_to_sigma_disparity_pair_scale_removed"] = float(
+            np.median(a2) / np.median(sd))
+    return out
 
 
 # --- the run -----------------------------------------------------------------------------
@@ -187,16 +203,17 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
     if ds.has_true_depth and g.clouds:
         from lorna_geo.sfm.dense import true_depth_at
 
-        errs, sig, sig_d = [], [], []
+        errs, sig, sig_d, tzs = [], [], [], []
         for idx, d in g.clouds:
             plan = next(p for p in sfm.pair_plans if p.index == idx)
             ref = idx if d.ref == 0 else plan.pair_index
             # one lookup of the truth for the errors and both σ_z (with / without pose)
             tz, ok = true_depth_at(d, ds.camera, ds.load_depth(ref, true=True))
             errs.append(d.points_cam[ok, 2] - tz[ok])
+            tzs.append(tz[ok])
             sig.append(d.sigma_z[ok])
             sig_d.append(d.sigma_z_disparity[ok])
-        report["depth_error"] = _depth_stats(errs, sig, sig_d)
+        report["depth_error"] = _depth_stats(errs, sig, sig_d, tzs)
     if ds.true_frames is not None and sfm.pair_poses:
         # the live (sliding-window) estimate: consecutive keyframes as last solved together
         T = [f.wTc for f in ds.true_frames]

@@ -102,3 +102,21 @@ def test_pose_errors_identity() -> None:
     T = [nadir_wTc([x, 0.0, 10.0]) for x in range(4)]
     e = pose_errors(dict(enumerate(T)), T)
     assert e["position_median_m"] == 0.0 and e["rpe_translation_median_m"] < 1e-12
+
+
+def test_depth_stats_pair_scale_diagnostic() -> None:
+    # two pairs whose depths are off by a common scale each (+1 %, −2 %) plus small noise:
+    # the eq. 5.3 ratio sees the scale, the diagnostic with each pair's scale divided out
+    # sees only the noise
+    from lorna_geo.pipeline.reconstruct import _depth_stats
+
+    rng = np.random.default_rng(3)
+    tz = [rng.uniform(28.0, 32.0, 5000), rng.uniform(28.0, 32.0, 5000)]
+    noise = [rng.normal(0.0, 0.01, 5000), rng.normal(0.0, 0.01, 5000)]
+    errs = [0.01 * tz[0] + noise[0], -0.02 * tz[1] + noise[1]]
+    sd = [np.full(5000, 0.01), np.full(5000, 0.01)]
+    st = _depth_stats(errs, sd, sd, tz)
+    assert st["ratio_median_error_to_sigma_disparity"] > 20.0
+    assert 0.5 < st["diagnostic_ratio_to_sigma_disparity_pair_scale_removed"] < 0.9  # |N(0,1)| median 0.67
+    assert abs(st["pair_scale_error_median_abs"] - 0.015) < 1e-3
+    assert "diagnostic_ratio_to_sigma_disparity_pair_scale_removed" not in _depth_stats(errs, sd, sd)
