@@ -386,7 +386,7 @@ class DescendWatchingHazards(GoTo):
     def _final_check(self) -> Status:
         now = self.ctx.clock()
         if self.final_requested_at is None:
-            self.ctx.request("descent", self.ctx.touchdown)
+            self.ctx.request("final", self.ctx.touchdown)
             self.final_requested_at = now
         elif now - self.final_requested_at > self.ctx.cfg.detection_timeout_s:
             if self.ctx.target is not None:

@@ -12,7 +12,7 @@ from typing import Literal, Protocol, runtime_checkable
 
 from lorna_geo.core.landing_site import LandingSite
 
-Purpose = Literal["verify", "descent", "search", "emergency"]
+Purpose = Literal["verify", "descent", "final", "search", "emergency"]
 
 
 @dataclass(frozen=True)
@@ -20,7 +20,8 @@ class DetectionRequest:
     """What the autonomy asks perception for.
 
     purpose: "verify" (hovering at the verification altitude over ``target``), "descent"
-    (watching for new hazards while descending onto ``target``), "search" (a waypoint of the
+    (watching for new hazards while descending onto ``target``), "final" (hovering at the
+    final approach altitude over ``target``: the closest look before LAND), "search" (a waypoint of the
     search pattern), "emergency" (any spot near the vehicle; thresholds may be relaxed).
     vehicle_position: world ENU m; target: the site's ENU position or None;
     altitude_m: vehicle height above the target (or above home when no target);

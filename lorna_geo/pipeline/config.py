@@ -26,6 +26,8 @@ class RunnerConfig:
         the touchdown error.
     touchdown_roughness_margin_m: a close-range check keeps only sites whose own roughness
         is this far under the lander's limit (the cells around them need only the limit).
+    final_roughness_margin_m: the same for the final check (hovering at the final approach
+        altitude, the closest look before LAND, on a map of its own frames).
     verify_roughness_margin_m: extra roughness margin of the close-range verification (the
         clearance statistic's own upward noise bias already covers what the rig misses).
     verify_window_m: side of the square around the target searched when verifying.
@@ -43,7 +45,12 @@ class RunnerConfig:
         envelope plus the landing margin.
     final_check_margin: the final approach altitude (where LAND takes over) is this ×
         z_max; requests from up to 1.25 × the verification altitude are close-range checks
-        (strict lander, clearance statistic).
+        (strict lander, clearance statistic). Below the verification altitude (by > 0.5 m)
+        the autonomy hovers there for a final check before LAND. At 0.3·z_max ≈ 1.7 m the
+        rig's belly-clearance error against ground truth has a third less spread than at
+        the verification altitude (rocky, 40 spots, 4 frames: p99 of truth − estimate
+        0.040 m against 0.056 m), while the view (4.2 × 3.1 m) still holds the lander's
+        disk and the landing margin around the touchdown point.
     clearance_quantile / clearance_max_sigma_m: belly clearance is judged on the map's
         per-cell height quantile (MapConfig.upper_quantile) of the rig points with σ at
         most this (i.e. seen from about the final approach altitude), not on the cell mean
@@ -100,7 +107,7 @@ class RunnerConfig:
     verify_frames: int = 4
     stereo_rate_hz: float = 1.0
     verification_margin: float = 0.45
-    final_check_margin: float = 0.45
+    final_check_margin: float = 0.3
     clearance_quantile: float = 0.9
     clearance_max_sigma_m: float = 0.07
     clearance_subcells: int = 1
@@ -109,6 +116,7 @@ class RunnerConfig:
     register_rig_frames: bool = True
     verify_local_map: bool = True
     touchdown_roughness_margin_m: float = 0.03
+    final_roughness_margin_m: float = 0.04
     register_min_response: float = 0.15
     register_min_altitude_ratio: float = 0.9
     register_max_step_m: float = 0.05

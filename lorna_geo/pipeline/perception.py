@@ -183,21 +183,24 @@ class LivePerception:
         self.last_offset = (wTc_est[:3, 3] - wTc_true[:3, 3]).copy()
         # verification looks at the target's neighbourhood only: the best site there is the
         # target itself when it is still safe (a wide window would rank far sites first)
-        window = self.cfg.verify_window_m if req.purpose in ("verify", "descent") else None
+        window = self.cfg.verify_window_m if req.purpose in ("verify", "descent", "final") else None
         # the rig itself drops depths beyond its z_max (eq. 5.4): no altitude gate here, the
         # map's height at the target may be off by the SfM error at cruise altitude
-        register = self.cfg.register_rig_frames and req.purpose in ("verify", "descent") \
+        register = self.cfg.register_rig_frames and req.purpose in ("verify", "descent", "final") \
             and req.target is not None
-        if req.purpose == "verify" or not register:
-            self._ref = None  # a new site: a new reference (or none)
+        if req.purpose in ("verify", "final") or not register:
+            # a new site — or the final look, lower than the verification's reference, where
+            # registration to that reference fails (relief parallax): a new reference, in the
+            # estimate's frame of now, which is the frame the touchdown is flown in
+            self._ref = None
             self.nav_delta = np.zeros(2)
             self._local = None
             if register and self.cfg.verify_local_map:
                 side = self.cfg.verify_window_m + 2.0 * self.lander.envelope_radius_m
                 self._local = MultiResMap(dataclasses.replace(self.map.cfg, size_m=side),
                                           center_xy=(req.target[0], req.target[1]))  # type: ignore[index]
-        if req.purpose in ("verify", "descent", "emergency") and agl_m <= 3.0 * self.z_max:
-            n = self.cfg.verify_frames if req.purpose == "verify" else self.cfg.stereo_frames
+        if req.purpose in ("verify", "descent", "final", "emergency") and agl_m <= 3.0 * self.z_max:
+            n = self.cfg.verify_frames if req.purpose in ("verify", "final") else self.cfg.stereo_frames
             for _ in range(n):
                 self._stereo_frame(t, wTc_true, wTc_est,
                                    ground_z=float(req.target[2]) if register else None)  # type: ignore[index]
@@ -206,7 +209,7 @@ class LivePerception:
             req = dataclasses.replace(req, target=self._to_map(req.target))  # type: ignore[arg-type]
         centre = (req.target[0], req.target[1]) if req.target is not None else \
             (wTc_est[0, 3], wTc_est[1, 3])
-        strict = req.purpose in ("verify", "descent")
+        strict = req.purpose in ("verify", "descent", "final")
         # close-range checks (from about the verification altitude down, where the rig
         # resolves the footprint best) decide with the clearance statistic and the margin;
         # from higher up the lander's own limits screen (there the stereo noise alone
@@ -226,24 +229,27 @@ class LivePerception:
         else:
             det = self._detect(centre, wTc_est[2, 3], t, lander, window,
                                self.verify_lsd_cfg if strict else None, source=self._local)
-        if req.purpose in ("verify", "descent"):
+        if strict:
             self._keep_landable(det)
-        if req.purpose in ("verify", "descent") and req.target is not None:
+        if strict and req.target is not None:
             here = self._site_at_target(det, req.target, lander=lander, t=t,
                                         altitude_z=wTc_est[2, 3])
             if here is not None:
                 # the question is whether the target's footprint is still safe; where the
                 # detector's mean shift put its maximum this time does not matter
                 det.sites.insert(0, here)
-        if final and self.cfg.touchdown_roughness_margin_m > 0:
+        margin = self.cfg.final_roughness_margin_m if req.purpose == "final" \
+            else self.cfg.touchdown_roughness_margin_m
+        if final and margin > 0:
             # the touchdown point itself with a margin for what the rig under-reads (its
-            # belly-clearance estimate is off by ~0.02-0.03 m 1-σ against ground truth),
-            # while the landing margin around it needs only the lander's own limit
-            lim = lander.max_roughness_m - self.cfg.touchdown_roughness_margin_m
+            # belly-clearance estimate reads low against ground truth: a bias of 1-2 cm, with
+            # a spread that shrinks as z²), while the landing margin around it needs only the
+            # lander's own limit
+            lim = lander.max_roughness_m - margin
             det.sites[:] = [s for s in det.sites if s.roughness_m <= lim]
         if req.purpose == "verify" or final:
             self.log.verification_detection = det
-        if final:
+        if req.purpose == "final":
             self.log.final_checks.append({"t": t, "altitude_m": agl_m, "target": req.target,
                                           "passed": bool(det.sites) and det.sites[0].distance_xy(
                                               req.target[0], req.target[1]) <= 1.5

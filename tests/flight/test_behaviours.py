@@ -110,7 +110,7 @@ def test_final_check_moves_the_touchdown_to_where_it_sees_the_site(lockstep) -> 
     seen = (A[0] + 0.3, A[1])
 
     def drifted(req: DetectionRequest) -> list:
-        if req.purpose == "descent":
+        if req.purpose == "final":
             return [make_site(*seen, altitude=req.altitude_m)]
         return [make_site(*A, altitude=req.altitude_m)]
 
@@ -120,3 +120,4 @@ def test_final_check_moves_the_touchdown_to_where_it_sees_the_site(lockstep) -> 
     assert any("final check passed" in e for _, e in auto.ctx.events)
     assert math.hypot(v.pos[0] - seen[0], v.pos[1] - seen[1]) < 2 * cfg.touchdown_tolerance_m
     assert [r.purpose for r in perception.requests].count("verify") == 1
+    assert [r.purpose for r in perception.requests].count("final") == 1
