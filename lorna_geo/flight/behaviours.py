@@ -613,7 +613,17 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
         t, p = c.touchdown, c.position()
         return None if t is None or p is None else (t[0], t[1], p[2])
 
+    def look_down(c: FlightContext) -> Vec3 | None:
+        # from high up (a transit), first down to where the stereo rig sees the ground well
+        p = c.position()
+        agl = c.rangefinder() if c.rangefinder is not None and p is not None else None
+        if p is None or agl is None or not math.isfinite(agl) \
+                or agl <= c.cfg.verification_altitude_m + 0.5:
+            return p
+        return (p[0], p[1], p[2] - agl + c.cfg.verification_altitude_m)
+
     return py_trees.composites.Sequence("EmergencyLandAtSpot", memory=True, children=[
+        GoTo("DescendToLook", ctx, look_down, climb_first=False),
         FindEmergencySpot("FindEmergencySpot", ctx),
         GoTo("GoToEmergencySpot", ctx, spot, climb_first=False),
         _land_cmd(ctx, "EmergencyLandCommand"),

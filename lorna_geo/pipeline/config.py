@@ -28,6 +28,9 @@ class RunnerConfig:
         is this far under the lander's limit (the cells around them need only the limit).
     final_roughness_margin_m: the same for the final check (hovering at the final approach
         altitude, the closest look before LAND, on a map of its own frames).
+    touchdown_radius_m: those margins hold on every landing-map cell within this of the
+        touchdown point (the touchdown error: 0.04 m median, 0.07 m p90 miss with the final
+        check), not on that one cell only.
     verify_roughness_margin_m: extra roughness margin of the close-range verification (the
         clearance statistic's own upward noise bias already covers what the rig misses).
     verify_window_m: side of the square around the target searched when verifying.
@@ -101,7 +104,7 @@ class RunnerConfig:
     detect_window_m: float = 60.0
     candidate_max_uncertainty_m: float = 0.6
     verify_window_m: float = 10.0
-    landing_margin_m: float = 0.4
+    landing_margin_m: float = 0.3
     verify_roughness_margin_m: float = 0.0
     stereo_frames: int = 2
     verify_frames: int = 4
@@ -117,6 +120,7 @@ class RunnerConfig:
     verify_local_map: bool = True
     touchdown_roughness_margin_m: float = 0.03
     final_roughness_margin_m: float = 0.04
+    touchdown_radius_m: float = 0.1
     register_min_response: float = 0.15
     register_min_altitude_ratio: float = 0.9
     register_max_step_m: float = 0.05

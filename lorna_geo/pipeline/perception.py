@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -199,11 +200,21 @@ class LivePerception:
                 side = self.cfg.verify_window_m + 2.0 * self.lander.envelope_radius_m
                 self._local = MultiResMap(dataclasses.replace(self.map.cfg, size_m=side),
                                           center_xy=(req.target[0], req.target[1]))  # type: ignore[index]
+        look = req.purpose == "emergency" and agl_m <= 1.25 * self.verify_altitude_m
+        if look:
+            # an emergency spot close to the ground is chosen on a map of fresh rig frames
+            # only (taken together, in the estimate's frame of now), like a verification
+            side = self.cfg.verify_window_m + 2.0 * self.lander.envelope_radius_m
+            self._ref, self.nav_delta = None, np.zeros(2)
+            self._local = MultiResMap(dataclasses.replace(self.map.cfg, size_m=side),
+                                      center_xy=(wTc_est[0, 3], wTc_est[1, 3]))
         if req.purpose in ("verify", "descent", "final", "emergency") and agl_m <= 3.0 * self.z_max:
-            n = self.cfg.verify_frames if req.purpose in ("verify", "final") else self.cfg.stereo_frames
+            n = self.cfg.verify_frames if req.purpose in ("verify", "final") or look \
+                else self.cfg.stereo_frames
             for _ in range(n):
                 self._stereo_frame(t, wTc_true, wTc_est,
-                                   ground_z=float(req.target[2]) if register else None)  # type: ignore[index]
+                                   ground_z=float(req.target[2]) if register else None,  # type: ignore[index]
+                                   local=look)
         if register:
             # the target and the sites in the map's (the reference's) frame, and back
             req = dataclasses.replace(req, target=self._to_map(req.target))  # type: ignore[arg-type]
@@ -222,8 +233,10 @@ class LivePerception:
             # close to the ground an emergency spot gets the verification's own check
             # first; only when none passes does the relaxed candidate check choose
             det = self._detect(centre, wTc_est[2, 3], t, self.verify_lander,
-                               self.cfg.verify_window_m, self.verify_lsd_cfg)
+                               self.cfg.verify_window_m, self.verify_lsd_cfg, source=self._local)
             self._keep_landable(det)
+            self._touchdown_margin(det, self.verify_lander, self.cfg.touchdown_roughness_margin_m)
+            self._local = None
             if not det.sites:
                 det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
         else:
@@ -238,15 +251,9 @@ class LivePerception:
                 # the question is whether the target's footprint is still safe; where the
                 # detector's mean shift put its maximum this time does not matter
                 det.sites.insert(0, here)
-        margin = self.cfg.final_roughness_margin_m if req.purpose == "final" \
-            else self.cfg.touchdown_roughness_margin_m
-        if final and margin > 0:
-            # the touchdown point itself with a margin for what the rig under-reads (its
-            # belly-clearance estimate reads low against ground truth: a bias of 1-2 cm, with
-            # a spread that shrinks as z²), while the landing margin around it needs only the
-            # lander's own limit
-            lim = lander.max_roughness_m - margin
-            det.sites[:] = [s for s in det.sites if s.roughness_m <= lim]
+        if final:
+            self._touchdown_margin(det, lander, self.cfg.final_roughness_margin_m
+                                   if req.purpose == "final" else self.cfg.touchdown_roughness_margin_m)
         if req.purpose == "verify" or final:
             self.log.verification_detection = det
         if req.purpose == "final":
@@ -271,6 +278,38 @@ class LivePerception:
             s, position=(x + float(self.nav_delta[0]), y + float(self.nav_delta[1]), z))
 
     # ------------------------------------------------------------------ internals
+    def _touchdown_margin(self, det: Detection, lander: Lander, margin_m: float) -> None:
+        """Keep the sites whose touchdown area (:meth:`_touchdown_roughness`) is ``margin_m``
+        under the lander's roughness limit: a margin for what the rig under-reads (its
+        belly-clearance estimate reads low against ground truth, by 1-2 cm with a spread
+        that shrinks as z²); the landing margin around it needs only the lander's limit."""
+        if margin_m <= 0:
+            return
+        lim = lander.max_roughness_m - margin_m
+        det.sites[:] = [s for s in det.sites
+                        if self._touchdown_roughness(det, s.position[0], s.position[1]) <= lim]
+
+    def _touchdown_roughness(self, det: Detection, x: float, y: float) -> float:
+        """Largest roughness (m) of the landing map's cells within ``cfg.touchdown_radius_m``
+        of (x, y) in the map's frame — where the lander may actually touch down — and at
+        least the cell at (x, y) itself; inf where one is unknown."""
+        sm = det.safe_map
+        xs, ys = sm.cell_centers()
+        i, j = sm.world_to_cell(x, y)
+        i, j = int(i), int(j)
+        H, W = sm.shape
+        if not (0 <= i < H and 0 <= j < W):
+            return math.inf
+        r = self.cfg.touchdown_radius_m
+        k = int(math.ceil(r / sm.resolution))
+        i0, i1, j0, j1 = max(0, i - k), min(H, i + k + 1), max(0, j - k), min(W, j + k + 1)
+        dx = xs[j0:j1][None, :] - x
+        dy = ys[i0:i1][:, None] - y
+        near = dx * dx + dy * dy <= r * r
+        near[i - i0, j - j0] = True
+        vals = np.asarray(det.roughness_m)[i0:i1, j0:j1][near]
+        return float(vals.max()) if vals.size and np.isfinite(vals).all() else math.inf
+
     def _keep_landable(self, det: Detection) -> None:
         """Drop the sites whose safe area is smaller than the landing margin: it must cover
         the touchdown's navigation error (the safe map is of footprint centres, so a centre
@@ -299,9 +338,10 @@ class LivePerception:
             layer=int(det.layer), detection_altitude_m=float(altitude_z - st.z), timestamp=float(t))
 
     def _stereo_frame(self, t: float, wTc_true: F64, wTc_est: F64,
-                      ground_z: float | None = None) -> None:
+                      ground_z: float | None = None, local: bool = False) -> None:
         """One rig frame fused into the map; with ``ground_z`` registered to the reference
-        image first (terrain-relative navigation, see ``nav_delta``)."""
+        image first (terrain-relative navigation, see ``nav_delta``). Into the local map
+        too when registered, or with ``local`` (frames of one instant, one frame)."""
         if self.rng.random() < self.cfg.camera_drop_prob:
             self.log.dropped_frames += 1
             return
@@ -342,7 +382,7 @@ class LivePerception:
         if len(cloud):
             self._fuse(cloud, t, wTc_est)
             # the verification's own map takes only frames placed in its frame
-            if registered and self._local is not None:
+            if (registered or local) and self._local is not None:
                 t0 = time.perf_counter()
                 self._local.fuse(cloud, t)
                 self.log.seconds["map"] += time.perf_counter() - t0
