@@ -47,8 +47,11 @@ What is exact and what is a bound:
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import functools
 import math
+import sys
 from dataclasses import dataclass
 
 import cv2
@@ -60,6 +63,28 @@ from lorna_geo.core.lander import Lander
 from lorna_geo.lsd.config import LsdConfig
 
 _NEG = np.float32(-1e30)
+
+
+@functools.cache
+def _keep_freed_memory() -> bool:
+    """Ask glibc to keep freed memory for reuse instead of returning it to the system.
+
+    A detection allocates and frees many arrays of a few MB (numpy asks for transparent
+    huge pages on them); with glibc's default, adaptive thresholds the freed heap top is
+    trimmed and every later array faults its pages in again — 35 000 page faults and
+    ≈ 50 ms of system time per 1000×1000 detection on the slope map. Fixed thresholds
+    (arrays ≤ 32 MB, glibc's upper limit, from the heap; ≤ 256 MB of free heap kept) make the memory reused.
+    Process-wide and idempotent; results do not depend on it. False where it is not
+    available (not Linux/glibc)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc <malloc.h>
+        ok = libc.mallopt(m_mmap_threshold, 32 << 20) == 1
+        return libc.mallopt(m_trim_threshold, 256 << 20) == 1 and ok
+    except (OSError, AttributeError):
+        return False
 
 
 @dataclass(eq=False)
@@ -519,13 +544,13 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
             lo0 = Mf[idx] - rgf[idx]
         keep = lo0 <= ai + lo_t
         if not keep.all():
-            gone = idx[~keep]  # a cell above the limit: unsafe, whatever the rounding of value
+            gone = np.compress(~keep, idx)  # a cell above the limit: unsafe, whatever the rounding of value
             vflat[gone] = np.maximum(vflat[gone], above)
-            idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
+            idx, ai, gxi, gyi, lo0 = (np.compress(keep, x) for x in (idx, ai, gxi, gyi, lo0))
         if blocks.sectors and idx.size:
             sel_s = _sector_level(blocks, idx, ai, gxi, gyi, vflat, up_t, lo_t)
             keep = np.isin(idx, sel_s, assume_unique=True)
-            idx, ai, gxi, gyi, lo0 = idx[keep], ai[keep], gxi[keep], gyi[keep], lo0[keep]
+            idx, ai, gxi, gyi, lo0 = (np.compress(keep, x) for x in (idx, ai, gxi, gyi, lo0))
         if idx.size:
             _level1(blocks, cells, idx, ai, gxi, gyi, lo0, up_t, lo_t)
     if cells.n == 0:
@@ -611,7 +636,7 @@ def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArra
     np.copyto(cold, np.where(HB, -big, U).max(axis=0))
     np.copyto(cold, up1, where=~und)
     for kid, Sh in hot:
-        Sh = Sh[und[Sh]]
+        Sh = np.compress(und[Sh], Sh)
         if Sh.size:
             Sh += k0
             cells.hot.setdefault(kid, []).append(Sh)
@@ -642,26 +667,28 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     hb = np.empty(n, bool)
     acc = [np.empty(n, np.float32) for _ in range(3)]
     has_hot = np.zeros(n, bool)
-    # Levels ≥ 2. An entry (S, base, btilt) under a key (a level-1 node, or a rectangle
-    # shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece reads its map
-    # at base + its offset; btilt is −g·(the entry's origin − c) (None: origin = c).
-    entries: dict[tuple, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None]]] = {}
+    # Levels ≥ 2. An entry (S, base, btilt, gx, gy, t_lo) under a key (a level-1 node, or
+    # a rectangle shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece
+    # reads its map at base + its offset; btilt is −g·(the entry's origin − c) (None:
+    # origin = c); the plane and threshold of S travel with it (no gathers by S).
+    Part = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None,
+                 NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]
+    entries: dict[tuple, list[Part]] = {}
     for k in (kid for grp in blocks.top_groups for kid in grp.ids):
         if k in cells.hot:
             parts = cells.hot[k]
             Sh = parts[0] if len(parts) == 1 else np.concatenate(parts)
-            entries[("top", k)] = [(Sh, i0[Sh], None)]
+            entries[("top", k)] = [(Sh, i0[Sh], None, gx[Sh], gy[Sh], t_lo[Sh])]
     while entries:
-        nxt: dict[tuple, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None]]] = {}
+        nxt: dict[tuple, list[Part]] = {}
         has_hot.fill(False)
         for key, parts in entries.items():
             if len(parts) == 1:
-                S, base, btilt = parts[0]
+                S, base, btilt, gxs, gys, tl = parts[0]
             else:
-                S = np.concatenate([p[0] for p in parts])
-                base = np.concatenate([p[1] for p in parts])
+                S, base = (np.concatenate([p[q] for p in parts]) for q in (0, 1))
                 btilt = None if parts[0][2] is None else np.concatenate([p[2] for p in parts])
-            gxs, gys, tl = gx[S], gy[S], t_lo[S]
+                gxs, gys, tl = (np.concatenate([p[q] for p in parts]) for q in (3, 4, 5))
             ns = S.size
             if ns > tb.size:  # a merged entry may hold a cell more than once
                 tb, ub, eb = (np.empty(ns, np.float32) for _ in range(3))
@@ -693,12 +720,14 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
                 np.greater(t, tl, out=h)
                 hi = np.flatnonzero(h)
                 if hi.size:
-                    has_hot[S[hi]] = True
-                    bt = gxs[hi] * np.float32(-pc.ox * res)
-                    bt -= gys[hi] * np.float32(pc.oy * res)
+                    Sh = S[hi]
+                    has_hot[Sh] = True
+                    gh, yh = gxs[hi], gys[hi]
+                    bt = gh * np.float32(-pc.ox * res)
+                    bt -= yh * np.float32(pc.oy * res)
                     if btilt is not None:
                         bt += btilt[hi]
-                    nxt.setdefault(pc.child, []).append((S[hi], base[hi] + pc.rel, bt))
+                    nxt.setdefault(pc.child, []).append((Sh, base[hi] + pc.rel, bt, gh, yh, tl[hi]))
                 np.multiply(h, big, out=u)
                 t -= u
                 np.maximum(cold_k, t, out=cold_k)
@@ -713,21 +742,25 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
         und = lo_best <= t_hi
         und &= has_hot
         entries = {}
-        for key, parts in nxt.items():
-            for S, base, bt in parts:
-                k = und[S]
-                if k.any():
-                    entries.setdefault(key, []).append((S[k], base[k], bt[k]))
+        for key, ps in nxt.items():
+            for p in ps:
+                k = und[p[0]]
+                if k.all():
+                    entries.setdefault(key, []).append(p)
+                elif k.any():
+                    entries.setdefault(key, []).append(  # (np.compress: faster than x[k])
+                        tuple(None if x is None else np.compress(k, x) for x in p))  # type: ignore[arg-type]
     exact = ex_best >= cold
     value = cold - a
     # Keep the stored value on the side of the limit the (absolute) comparisons chose,
     # whatever the rounding of the subtraction. A cell found unsafe keeps the caller's
     # (level-0) upper bound: +inf here.
     unsafe = lo_best > t_hi
-    value[unsafe] = np.inf
-    exact[unsafe] = False
-    fine = ~unsafe & (cold <= t_lo)
-    value[fine] = np.minimum(value[fine], up_t)
+    np.copyto(value, np.float32(np.inf), where=unsafe)
+    np.copyto(exact, False, where=unsafe)
+    fine = ~unsafe
+    fine &= cold <= t_lo
+    np.minimum(value, up_t, out=value, where=fine)
     return value, exact, int(reached.sum())
 
 
@@ -839,6 +872,7 @@ def usable_cells(dem: Dem) -> NDArray[np.bool_]:
 def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> Hazards:
     """Hazard maps of ``dem`` for ``lander`` (see the module doc for what is exact)."""
     cfg = cfg or LsdConfig()
+    _keep_freed_memory()
     h = np.asarray(dem.height)
     H, W = h.shape
     res = dem.resolution
