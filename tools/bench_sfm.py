@@ -23,13 +23,19 @@ def main() -> int:
     p.add_argument("--retention", metavar="DATASET", nargs="+",
                    help="dense-step rock-height retention (true poses, acceptance dense "
                         "settings) of these simulated 30 m datasets")
+    p.add_argument("--retention-heights", type=float, nargs=2, default=[0.1, 0.3],
+                   metavar=("LO", "HI"), help="rock heights (m) of --retention")
+    p.add_argument("--retention-bins", type=float, nargs="*", default=[],
+                   help="--retention also per rock diameter bin (edges in ground pixels)")
     p.add_argument("--json", help="also write the figures to this file")
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
     if a.retention:
         acc = sfm.acceptance_config(40, 30.0, 500.0)[0].sfm  # its dense settings and pairs
         res = {d: sfm.dense_rock_retention(d, acc.dense, acc.keyframes.pair_target_ratio,
-                                           n_pairs=6) for d in a.retention}
+                                           n_pairs=6, heights_m=tuple(a.retention_heights),
+                                           size_bins_px=tuple(a.retention_bins))
+               for d in a.retention}
     else:
         res = (sfm.acceptance(a.accept, tuple(a.altitudes), tuple(a.seeds)) if a.accept
                else sfm.run(quick=a.quick))

@@ -269,14 +269,17 @@ def rock_height_retention(run_dir: str | Path, dataset_dir: str | Path,
 
 def dense_rock_retention(dataset_dir: str | Path, dense: Any, baseline_ratio: float = 0.4,
                          resolution_m: float = 0.1, n_pairs: int = 3,
-                         heights_m: tuple[float, float] = (0.1, 0.3)) -> dict[str, float]:
+                         heights_m: tuple[float, float] = (0.1, 0.3),
+                         size_bins_px: tuple[float, ...] = ()) -> dict[str, Any]:
     """How much of the rocks' height the dense step itself keeps (the camera's and the
     matcher's resolution, without pose errors): ``n_pairs`` pairs of a simulated flight at
     baseline/depth ≈ ``baseline_ratio`` through :func:`~lorna_geo.sfm.dense.dense_pair`
     with the TRUE poses and DenseConfig ``dense``, each gridded at ``resolution_m`` (cell
     mean); per true rock (height in ``heights_m``) the mean over its disc above the median
     of a ring around it, against the same on the true DEM sampled at the same cells.
-    Median and 10th percentile of the ratio over the rocks."""
+    Median and 10th percentile of the ratio over the rocks; with ``size_bins_px`` (bin
+    edges of the rock diameter in ground pixels at the flight's altitude, e.g. 2.5, 3, 3.5,
+    4.5) also per bin (``by_diameter_px``): how retention falls with a rock's size."""
     from lorna_geo.dataset.contract import read_dataset
     from lorna_geo.sfm.dense import dense_pair
 
@@ -292,6 +295,7 @@ def dense_rock_retention(dataset_dir: str | Path, dense: Any, baseline_ratio: fl
     step = float(np.median([np.linalg.norm(b[:3, 3] - a[:3, 3]) for a, b in zip(T[:-1], T[1:], strict=True)]))
     r = resolution_m
     ratios: list[float] = []
+    diam: list[float] = []
     z = float(np.median([t[2, 3] for t in T])) - ground
     gap = max(1, int(round(baseline_ratio * z / max(step, 1e-9))))
     refs = np.linspace(0, len(T) - 1 - gap, n_pairs).astype(int) if len(T) > gap else []
@@ -300,7 +304,7 @@ def dense_rock_retention(dataset_dir: str | Path, dense: Any, baseline_ratio: fl
     rr = np.hypot(yy, xx)
     # the rocks of the height band with their disc and ring masks, and the grid: the same
     # for every pair
-    sel = [(x, y, rr <= max(d / 2, r / 2), (rr >= d / 2 + 0.3) & (rr <= 1.2))
+    sel = [(x, y, rr <= max(d / 2, r / 2), (rr >= d / 2 + 0.3) & (rr <= 1.2), d)
            for x, y, d, hh in rocks if heights_m[0] <= hh <= heights_m[1]]
     shape = (int(0.5 * z / r), int(0.7 * z / r))
     gi, gj = np.mgrid[0:shape[0], 0:shape[1]]
@@ -322,7 +326,7 @@ def dense_rock_retention(dataset_dir: str | Path, dense: Any, baseline_ratio: fl
         ti = np.clip(((y0 + (gi + 0.5) * r - tdem.y0) / tdem.resolution).astype(int), 0, th_all.shape[0] - 1)
         tj = np.clip(((x0 + (gj + 0.5) * r - tdem.x0) / tdem.resolution).astype(int), 0, th_all.shape[1] - 1)
         th = th_all[ti, tj]
-        for x, y, disc, ring in sel:
+        for x, y, disc, ring, dm in sel:
             ci, cj = int((y - y0) / r), int((x - x0) / r)
             if ci - n_ring < 0 or cj - n_ring < 0 or ci + n_ring >= shape[0] or cj + n_ring >= shape[1]:
                 continue
@@ -334,10 +338,20 @@ def dense_rock_retention(dataset_dir: str | Path, dense: Any, baseline_ratio: fl
             g = float(np.mean(t_sub[disc]) - np.median(t_sub[ring]))
             if g > 0.02:
                 ratios.append(e / g)
+                diam.append(dm)
     if not ratios:
         return {}
-    return {"n_rocks": len(ratios), "median": float(np.median(ratios)),
-            "p10": float(np.percentile(ratios, 10)), "pairs": len(refs), "gap_frames": gap}
+    out: dict[str, Any] = {"n_rocks": len(ratios), "median": float(np.median(ratios)),
+                           "p10": float(np.percentile(ratios, 10)), "pairs": len(refs),
+                           "gap_frames": gap}
+    if size_bins_px:
+        rat, px = np.array(ratios), np.array(diam) * ds.camera.focal_px / z
+        out["by_diameter_px"] = {
+            f"{lo:g}-{hi:g}": {"n": int(m.sum()), "median": float(np.median(rat[m])),
+                               "p10": float(np.percentile(rat[m], 10))}
+            for lo, hi in zip(size_bins_px[:-1], size_bins_px[1:], strict=True)
+            if (m := (px >= lo) & (px < hi)).any()}
+    return out
 
 
 def site_failures(run_dir: str | Path, dataset_dir: str | Path) -> list[dict[str, float]]:
