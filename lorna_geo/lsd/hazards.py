@@ -159,16 +159,34 @@ def _disk_dilate(img: NDArray, kernel: NDArray[np.uint8], border: float) -> NDAr
     """Grey dilation of ``img`` with a centred kernel (cv2.dilate, constant border), as
     the maximum of centred rectangle dilations when the kernel is a union of them (a
     lattice disk is: row half-widths fall off from the centre) — the same maximum over
-    the same cells, for a fraction of the cost of a non-rectangular kernel."""
+    the same cells, for a fraction of the cost of a non-rectangular kernel.
+
+    The rectangles (a_k, b_k) (half height, half width; a up as b goes down) are done as
+    one chain of row dilations h_b (each the last one widened) and one nest of column
+    dilations, since dilation distributes over the maximum:
+    max_k V_{a_k}(h_{b_k}) = V_{a_1}(h_{b_1} ∨ V_{a_2 − a_1}(h_{b_2} ∨ …)). Max is exact,
+    so this equals the direct union."""
     rects = _centred_rects(kernel.tobytes(), kernel.shape[0], kernel.shape[1])
+    bc = dict(borderType=cv2.BORDER_CONSTANT, borderValue=border)
     if rects is None:
-        return cv2.dilate(img, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=border)
-    out = None
-    for a, b in rects:
-        r = cv2.dilate(img, np.ones((2 * a + 1, 2 * b + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
-                       borderValue=border)
-        out = r if out is None else np.maximum(out, r, out=out)
-    return out
+        return cv2.dilate(img, kernel, **bc)
+    by_a = sorted(rects)               # a ascending, so b descending
+    rows: dict[int, NDArray] = {}
+    cur, wid = img, 0
+    for b in sorted({b for _, b in rects}):
+        if b > wid:
+            cur = cv2.dilate(cur, np.ones((1, 2 * (b - wid) + 1), np.uint8), **bc)
+            wid = b
+        rows[b] = cur
+    a_in, b_in = by_a[-1]
+    out = rows[b_in]
+    for a, b in reversed(by_a[:-1]):
+        out = cv2.dilate(out, np.ones((2 * (a_in - a) + 1, 1), np.uint8), **bc)
+        out = np.maximum(out, rows[b], out=out if out is not img else None)
+        a_in = a
+    if a_in > 0:
+        out = cv2.dilate(out, np.ones((2 * a_in + 1, 1), np.uint8), **bc)
+    return out if out is not img else img.copy()
 
 
 @functools.lru_cache(maxsize=16)
@@ -346,7 +364,6 @@ class _DiskBlocks:
         inside = np.zeros((side, side), bool)
         inside[di + m, dj + m] = True
         self.nodes, self.top = _piece_tree(inside.tobytes(), side, max(1, splits))
-        border = dict(borderType=cv2.BORDER_CONSTANT, borderValue=float(_NEG))
         # the level-1 boxes, and the rectangles with their quadrants down to single cells
         shapes = {self.nodes[k].kernel for k in self.top}
         todo = [nd.kernel for k, nd in enumerate(self.nodes) if k not in self.top]
@@ -356,10 +373,7 @@ class _DiskBlocks:
             if kk not in split:
                 split.add(kk)
                 todo += [(a1 - a0, b1 - b0) for a0, a1 in _halves(kk[0]) for b0, b1 in _halves(kk[1])]
-        self.maps: dict[tuple[int, int], NDArray[np.float32]] = {(1, 1): hm}
-        for kk in shapes | split:
-            if kk not in self.maps:
-                self.maps[kk] = cv2.dilate(hm, np.ones(kk, np.uint8), anchor=(0, 0), **border)
+        self.maps = _box_maxima(hm, shapes | split)
         disk = _kernel(di, dj, m, dtype=np.uint8)
         enc = _argmax_dilate(hm, disk, m)
         if enc is None:
@@ -441,6 +455,46 @@ class _DiskBlocks:
                 ey=np.array([q.ey for q in nd], np.float32) * res,
                 ids=tuple(ids)))
         return g
+
+
+def _box_maxima(hm: NDArray[np.float32], shapes: set[tuple[int, int]]
+                ) -> dict[tuple[int, int], NDArray[np.float32]]:
+    """For each (h, w) of ``shapes`` the map of the maximum of ``hm`` over the box
+    [i, i + h) × [j, j + w) inside the grid (``cv2.dilate`` with a top-left anchor and a
+    −inf border, bit for bit: a maximum is exact). A box is the maximum of two overlapping
+    boxes of an already made map (h0, w0), h0 ≤ h ≤ 2·h0 and w0 ≤ w ≤ 2·w0 (one shifted
+    ``np.maximum`` per axis), the largest such map first; the rest come from the halves."""
+    maps: dict[tuple[int, int], NDArray[np.float32]] = {(1, 1): hm}
+
+    def grow(src: NDArray[np.float32], s: int, axis: int) -> NDArray[np.float32]:
+        # max of src at 0 and at +s along axis; near the far edge the window of src
+        # already reaches the grid's end (2·size ≥ size + s), so src itself is the answer
+        out = np.empty_like(src)
+        if axis == 0:
+            np.maximum(src[:-s], src[s:], out=out[:-s])
+            out[-s:] = src[-s:]
+        else:
+            np.maximum(src[:, :-s], src[:, s:], out=out[:, :-s])
+            out[:, -s:] = src[:, -s:]
+        return out
+
+    def make(h: int, w: int) -> NDArray[np.float32]:
+        got = maps.get((h, w))
+        if got is not None:
+            return got
+        base = [k for k in maps if k[0] <= h <= 2 * k[0] and k[1] <= w <= 2 * k[1] and k != (h, w)]
+        h0, w0 = max(base, key=lambda k: k[0] * k[1]) if base else ((h + 1) // 2, (w + 1) // 2)
+        out = make(h0, w0)
+        if w > w0:
+            out = maps.setdefault((h0, w), grow(out, w - w0, 1))
+        if h > h0:
+            out = grow(out, h - h0, 0)
+        maps[(h, w)] = out
+        return out
+
+    for kk in sorted(shapes, key=lambda k: k[0] * k[1]):
+        make(*kk)
+    return maps
 
 
 def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
@@ -633,7 +687,8 @@ def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArra
     # decided cells: every level-1 piece's upper bound; undecided: the max upper bound of
     # the pieces not refined (−1e30 when all are)
     cold = cells.cold[cs]
-    np.copyto(cold, np.where(HB, -big, U).max(axis=0))
+    np.copyto(U, -big, where=HB)
+    np.max(U, axis=0, out=cold)
     np.copyto(cold, up1, where=~und)
     for kid, Sh in hot:
         Sh = np.compress(und[Sh], Sh)

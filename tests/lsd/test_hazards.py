@@ -190,3 +190,23 @@ def test_disk_dilation_by_rectangles_equals_the_disk_kernel(radius, res, seed):
         want = cv2.dilate(x, k, borderType=cv2.BORDER_CONSTANT, borderValue=border)
         got = _disk_dilate(x, k, border)
         assert got.dtype == want.dtype and np.array_equal(got, want)
+
+
+@settings(max_examples=25, deadline=None)
+@given(shapes=st.sets(st.tuples(st.integers(1, 9), st.integers(1, 9)), min_size=1, max_size=8),
+       size=st.tuples(st.integers(1, 30), st.integers(1, 30)), seed=st.integers(0, 10_000))
+def test_box_maxima_equal_opencv_box_dilations(shapes, size, seed):
+    # The piece tree's rectangle maps built from overlapping smaller boxes: bit for bit
+    # cv2.dilate with a top-left anchor and a -1e30 border (boxes larger than the grid too).
+    import cv2
+
+    from lorna_geo.lsd.hazards import _NEG, _box_maxima
+
+    rng = np.random.default_rng(seed)
+    hm = rng.standard_normal(size).astype(np.float32)
+    hm[rng.random(size) < 0.1] = _NEG
+    got = _box_maxima(hm, shapes)
+    for kk in shapes:
+        want = cv2.dilate(hm, np.ones(kk, np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT,
+                          borderValue=float(_NEG))
+        assert np.array_equal(got[kk], want), kk
