@@ -630,7 +630,8 @@ class _Cells:
         self.ic = np.empty(cap, np.int64)
         f = [np.empty(cap, np.float32) for _ in range(7)]
         self.gx, self.gy, self.a, self.t_lo, self.t_hi, self.lo_best, self.cold = f
-        self.hot: dict[int, list[NDArray[np.int64]]] = {}
+        self.hot: dict[int, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32],
+                                       NDArray[np.float32], NDArray[np.float32]]]] = {}
 
 
 def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArray[np.float32],
@@ -668,19 +669,15 @@ def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArra
 
     U = np.empty((len(blocks.top), n), np.float32)   # the pieces' upper bounds
     HB = np.empty((len(blocks.top), n), bool)        # ... above the limit (hot)
-    hot: list[tuple[int, NDArray[np.int64]]] = []
-    r_all = 0
+    kids: list[int] = []
     for grp in top:
         for r, kid in enumerate(grp.ids):
-            t = U[r_all]
+            t = U[len(kids)]
             np.take(grp.src[grp.offs[r]:], i0, out=t, mode="clip")  # (no buffered copy)
             t += tilt_of(float(grp.cx[r]), float(grp.ex[r]), 0)
             t += tilt_of(float(grp.cy[r]), float(grp.ey[r]), 1)
-            np.greater(t, t_lo, out=HB[r_all])
-            Sh = np.flatnonzero(HB[r_all])
-            if Sh.size:
-                hot.append((kid, Sh))
-            r_all += 1
+            np.greater(t, t_lo, out=HB[len(kids)])
+            kids.append(kid)
     up1 = U.max(axis=0)
     und = up1 > t_lo
     und &= lo_best <= t_hi
@@ -690,11 +687,13 @@ def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArra
     np.copyto(U, -big, where=HB)
     np.max(U, axis=0, out=cold)
     np.copyto(cold, up1, where=~und)
-    for kid, Sh in hot:
-        Sh = np.compress(und[Sh], Sh)
+    HB &= und   # the pieces to refine: hot, of an undecided cell
+    for r, kid in enumerate(kids):
+        Sh = np.flatnonzero(HB[r])
         if Sh.size:
-            Sh += k0
-            cells.hot.setdefault(kid, []).append(Sh)
+            # the cell's map origin, plane and threshold gathered here, from the band's
+            # (cache-sized) arrays, not later from the whole refinement's
+            cells.hot.setdefault(kid, []).append((Sh + k0, i0[Sh], gx[Sh], gy[Sh], t_lo[Sh]))
 
 
 def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float32
@@ -711,9 +710,8 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     res = blocks.res
 
     n = cells.n
-    gx, gy, a, t_lo, t_hi, lo_best, cold = (x[:n] for x in (cells.gx, cells.gy, cells.a, cells.t_lo,
-                                                             cells.t_hi, cells.lo_best, cells.cold))
-    i0 = cells.ic[:n] + blocks.omin
+    a, t_lo, t_hi, lo_best, cold = (x[:n] for x in (cells.a, cells.t_lo, cells.t_hi, cells.lo_best,
+                                                     cells.cold))
     ninf = np.float32(-np.inf)
     big = np.float32(1e30)
     ex_best = np.full(n, ninf, np.float32)   # max exact single-cell value
@@ -732,8 +730,9 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     for k in (kid for grp in blocks.top_groups for kid in grp.ids):
         if k in cells.hot:
             parts = cells.hot[k]
-            Sh = parts[0] if len(parts) == 1 else np.concatenate(parts)
-            entries[("top", k)] = [(Sh, i0[Sh], None, gx[Sh], gy[Sh], t_lo[Sh])]
+            Sh, bh, gxh, gyh, tlh = parts[0] if len(parts) == 1 else (
+                np.concatenate([p[q] for p in parts]) for q in range(5))
+            entries[("top", k)] = [(Sh, bh, None, gxh, gyh, tlh)]
     while entries:
         nxt: dict[tuple, list[Part]] = {}
         has_hot.fill(False)
