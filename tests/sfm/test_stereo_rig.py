@@ -55,3 +55,34 @@ def test_rig_beyond_zmax_gives_empty_cloud_with_reason() -> None:
 def test_rig_needs_a_stereo_camera() -> None:
     with pytest.raises(ValueError, match="stereo"):
         StereoRigNode(Camera(320, 240, 256.0, 256.0, 159.5, 119.5))
+
+
+def test_refined_rig_is_more_accurate_than_sgbm_over_tilted_ground() -> None:
+    """The variational refinement (refine=True) removes SGBM's pixel locking: on a tilted
+    plane (disparity sweeping through sub-pixel values) the median |depth error| falls by
+    at least a third, and the refined depths stay within eq. 5.3's σ_z."""
+    tex = plane_texture(np.random.default_rng(5), 800)
+    wTl = make_pose(nadir_wTc([0.0, 0.0, 2.5])[:3, :3] @ so3_exp([0.14, 0.05, 0.0]), [0, 0, 2.5])
+    wTr = wTl @ make_pose(np.eye(3), [0.10, 0.0, 0.0])
+    left, depth = render_plane(tex, 0.01, RIG, wTl)
+    right, _ = render_plane(tex, 0.01, RIG, wTr)
+    med = {}
+    for refine in (False, True):
+        node = StereoRigNode(RIG, DenseConfig(num_disparities=32), refine=refine)
+        cloud = node.process(left, right, wTl, timestamp=2.0)
+        assert node.last.n_points == len(cloud) > 0.5 * RIG.width * RIG.height
+        assert node.last_result is not None
+        err, sig = depth_errors(node.last_result, RIG, depth)
+        assert np.mean(np.abs(err) <= sig) >= 0.9
+        med[refine] = float(np.median(np.abs(err)))
+        assert cloud.timestamp == 2.0
+    assert med[True] < 0.67 * med[False]
+
+
+def test_refined_rig_rejects_what_it_cannot_refine() -> None:
+    cam = Camera(320, 240, 256.0, 256.0, 159.5, 119.5, dist=(0.1, 0.0, 0.0, 0.0),
+                 stereo=StereoRig(0.10))
+    with pytest.raises(ValueError, match="undistorted"):
+        StereoRigNode(cam, refine=True)
+    with pytest.raises(ValueError, match="full-size"):
+        StereoRigNode(RIG, DenseConfig(downscale=0.5), refine=True)
