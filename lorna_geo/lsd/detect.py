@@ -186,6 +186,8 @@ class _MeanShiftWeights:
     def __init__(self, hz: Hazards, dist: NDArray[np.float32], lander: Lander, dmax: float) -> None:
         self.hz, self.dist, self.umax = hz, dist, lander.max_uncertainty_m
         self.dmax = dmax or 1.0
+        # without a σ map every uncertainty factor is exactly 1 (x · 1 = x): skip it
+        self.unc_factor = not (self.umax > 0 and not hz.uncertainty_m.any())
         self.w = np.empty(dist.shape, np.float32)
         T = self.TILE
         self.done = np.zeros((-(-dist.shape[0] // T), -(-dist.shape[1] // T)), bool)
@@ -200,7 +202,9 @@ class _MeanShiftWeights:
             hz = self.hz
             rough = np.clip(np.nan_to_num(hz.roughness_m[r, c], nan=hz.max_roughness_m), 0, None)
             wt = (self.dist[r, c] / self.dmax) * np.clip(1.0 - rough / hz.max_roughness_m, 0.0, 1.0)
-            self.w[r, c] = wt * np.clip(1.0 - hz.uncertainty_m[r, c] / self.umax, 0.0, 1.0)
+            if self.unc_factor:
+                wt *= np.clip(1.0 - hz.uncertainty_m[r, c] / self.umax, 0.0, 1.0)
+            self.w[r, c] = wt
             self.done[ti0 + a, tj0 + b] = True
         return self.w[i0:i1, j0:j1]
 

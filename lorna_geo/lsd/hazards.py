@@ -707,18 +707,14 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     lower bound (absolute, like the maps) starts each cell's best lower bound. Returns the
     tightest upper bound (relative to the plane), whether it is exact, and how many cells
     reached single cells."""
-    res = blocks.res
-
     n = cells.n
     a, t_lo, t_hi, lo_best, cold = (x[:n] for x in (cells.a, cells.t_lo, cells.t_hi, cells.lo_best,
                                                      cells.cold))
     ninf = np.float32(-np.inf)
-    big = np.float32(1e30)
     ex_best = np.full(n, ninf, np.float32)   # max exact single-cell value
     reached = np.zeros(n, bool)
-    tb, ub, eb = (np.empty(n, np.float32) for _ in range(3))
-    hb = np.empty(n, bool)
-    acc = [np.empty(n, np.float32) for _ in range(3)]
+    nb = min(n, _CHUNK)
+    bufs = ([np.empty(nb, np.float32) for _ in range(6)], np.empty(nb, bool))
     has_hot = np.zeros(n, bool)
     # Levels ≥ 2. An entry (S, base, btilt, gx, gy, t_lo) under a key (a level-1 node, or
     # a rectangle shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece
@@ -743,55 +739,11 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
                 S, base = (np.concatenate([p[q] for p in parts]) for q in (0, 1))
                 btilt = None if parts[0][2] is None else np.concatenate([p[2] for p in parts])
                 gxs, gys, tl = (np.concatenate([p[q] for p in parts]) for q in (3, 4, 5))
-            ns = S.size
-            if ns > tb.size:  # a merged entry may hold a cell more than once
-                tb, ub, eb = (np.empty(ns, np.float32) for _ in range(3))
-                hb = np.empty(ns, bool)
-                acc = [np.empty(ns, np.float32) for _ in range(3)]
-            t, u, e, h = tb[:ns], ub[:ns], eb[:ns], hb[:ns]
-            lo_k, cold_k, lf_k = (x[:ns] for x in acc)
-            for x in (lo_k, cold_k, lf_k):
-                x.fill(ninf)
-            agxs, agys = np.abs(gxs), np.abs(gys)
-            e_key = None
-            any_leaf = False
-            for pc in blocks.pieces(key):
-                np.take(pc.src[pc.rel:], base, out=t, mode="clip")
-                if btilt is not None:
-                    t += btilt
-                cv2.scaleAdd(gxs, -pc.cx, t, dst=t)
-                cv2.scaleAdd(gys, -pc.cy, t, dst=t)
-                if pc.child is None:  # a single cell: exact
-                    np.maximum(lf_k, t, out=lf_k)
-                    any_leaf = True
-                    continue
-                if e_key != (pc.ex, pc.ey):
-                    e_key = (pc.ex, pc.ey)
-                    cv2.addWeighted(agxs, pc.ex, agys, pc.ey, 0.0, dst=e)
-                np.subtract(t, e, out=u)
-                np.maximum(lo_k, u, out=lo_k)
-                t += e
-                np.greater(t, tl, out=h)
-                hi = np.flatnonzero(h)
-                if hi.size:
-                    Sh = S[hi]
-                    has_hot[Sh] = True
-                    gh, yh = gxs[hi], gys[hi]
-                    bt = gh * np.float32(-pc.ox * res)
-                    bt -= yh * np.float32(pc.oy * res)
-                    if btilt is not None:
-                        bt += btilt[hi]
-                    nxt.setdefault(pc.child, []).append((Sh, base[hi] + pc.rel, bt, gh, yh, tl[hi]))
-                np.multiply(h, big, out=u)
-                t -= u
-                np.maximum(cold_k, t, out=cold_k)
-            if any_leaf:
-                np.maximum.at(ex_best, S, lf_k)
-                reached[S] = True
-                np.maximum(lo_k, lf_k, out=lo_k)
-                np.maximum(cold_k, lf_k, out=cold_k)
-            np.maximum.at(lo_best, S, lo_k)
-            np.maximum.at(cold, S, cold_k)
+            for c0 in range(0, S.size, _CHUNK):
+                c1 = min(S.size, c0 + _CHUNK)
+                _refine_chunk(blocks, key, S[c0:c1], base[c0:c1], None if btilt is None else btilt[c0:c1],
+                              gxs[c0:c1], gys[c0:c1], tl[c0:c1], bufs, has_hot, nxt, ex_best, reached,
+                              lo_best, cold)
         # undecided: no lower bound above the limit and a piece above it left to refine
         und = lo_best <= t_hi
         und &= has_hot
@@ -816,6 +768,69 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     fine &= cold <= t_lo
     np.minimum(value, up_t, out=value, where=fine)
     return value, exact, int(reached.sum())
+
+
+_CHUNK = 1 << 14  # cells per block of the refinement (its working arrays stay in the caches)
+
+
+def _refine_chunk(blocks: _DiskBlocks, key: tuple, S: NDArray[np.int64], base: NDArray[np.int64],
+                  btilt: NDArray[np.float32] | None, gxs: NDArray[np.float32], gys: NDArray[np.float32],
+                  tl: NDArray[np.float32],
+                  bufs: tuple[list[NDArray[np.float32]], NDArray[np.bool_]], has_hot: NDArray[np.bool_],
+                  nxt: dict, ex_best: NDArray[np.float32], reached: NDArray[np.bool_],
+                  lo_best: NDArray[np.float32], cold: NDArray[np.float32]) -> None:
+    """One block of cells of one entry of :func:`_refine`: the key's pieces at the cells S
+    (≤ _CHUNK; S may hold a cell twice); hot pieces of undecided-so-far cells go to ``nxt``,
+    the bounds into ``lo_best`` / ``cold`` / ``ex_best`` (element-wise maxima)."""
+    res = blocks.res
+    ninf = np.float32(-np.inf)
+    big = np.float32(1e30)
+    ns = S.size
+    fb, hb = bufs
+    t, u, e, lo_k, cold_k, lf_k = (x[:ns] for x in fb)
+    h = hb[:ns]
+    for x in (lo_k, cold_k, lf_k):
+        x.fill(ninf)
+    agxs, agys = np.abs(gxs), np.abs(gys)
+    e_key = None
+    any_leaf = False
+    for pc in blocks.pieces(key):
+        np.take(pc.src[pc.rel:], base, out=t, mode="clip")
+        if btilt is not None:
+            t += btilt
+        cv2.scaleAdd(gxs, -pc.cx, t, dst=t)
+        cv2.scaleAdd(gys, -pc.cy, t, dst=t)
+        if pc.child is None:  # a single cell: exact
+            np.maximum(lf_k, t, out=lf_k)
+            any_leaf = True
+            continue
+        if e_key != (pc.ex, pc.ey):
+            e_key = (pc.ex, pc.ey)
+            cv2.addWeighted(agxs, pc.ex, agys, pc.ey, 0.0, dst=e)
+        np.subtract(t, e, out=u)
+        np.maximum(lo_k, u, out=lo_k)
+        t += e
+        np.greater(t, tl, out=h)
+        hi = np.flatnonzero(h)
+        if hi.size:
+            Sh = S[hi]
+            has_hot[Sh] = True
+            gh, yh = gxs[hi], gys[hi]
+            bt = gh * np.float32(-pc.ox * res)
+            bt -= yh * np.float32(pc.oy * res)
+            if btilt is not None:
+                bt += btilt[hi]
+            nxt.setdefault(pc.child, []).append((Sh, base[hi] + pc.rel, bt, gh, yh, tl[hi]))
+        np.multiply(h, big, out=u)
+        t -= u
+        np.maximum(cold_k, t, out=cold_k)
+    if any_leaf:
+        np.maximum.at(ex_best, S, lf_k)
+        reached[S] = True
+        np.maximum(lo_k, lf_k, out=lo_k)
+        np.maximum(cold_k, lf_k, out=cold_k)
+    np.maximum.at(lo_best, S, lo_k)
+    np.maximum.at(cold, S, cold_k)
 
 
 def _sector_maps(hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64], m: int,
