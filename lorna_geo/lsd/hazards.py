@@ -713,8 +713,8 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     ninf = np.float32(-np.inf)
     ex_best = np.full(n, ninf, np.float32)   # max exact single-cell value
     reached = np.zeros(n, bool)
-    nb = min(n, _CHUNK)
-    bufs = ([np.empty(nb, np.float32) for _ in range(6)], np.empty(nb, bool))
+    # (a merged entry may hold a cell more than once: a block can exceed n cells)
+    bufs = ([np.empty(_CHUNK, np.float32) for _ in range(6)], np.empty(_CHUNK, bool))
     has_hot = np.zeros(n, bool)
     # Levels ≥ 2. An entry (S, base, btilt, gx, gy, t_lo) under a key (a level-1 node, or
     # a rectangle shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece
