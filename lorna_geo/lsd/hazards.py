@@ -749,13 +749,13 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
         und &= has_hot
         entries = {}
         for key, ps in nxt.items():
-            for p in ps:
-                k = und[p[0]]
-                if k.all():
-                    entries.setdefault(key, []).append(p)
-                elif k.any():
-                    entries.setdefault(key, []).append(  # (np.compress: faster than x[k])
-                        tuple(None if x is None else np.compress(k, x) for x in p))  # type: ignore[arg-type]
+            # the parts of a key as one (the order the next level would concatenate them in)
+            p = ps[0] if len(ps) == 1 else tuple(np.concatenate([q[f] for q in ps]) for f in range(6))
+            k = und[p[0]]
+            if k.all():
+                entries[key] = [p]  # type: ignore[list-item]
+            elif k.any():
+                entries[key] = [tuple(np.compress(k, x) for x in p)]  # type: ignore[list-item]
     exact = ex_best >= cold
     value = cold - a
     # Keep the stored value on the side of the limit the (absolute) comparisons chose,
