@@ -713,8 +713,9 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     ninf = np.float32(-np.inf)
     ex_best = np.full(n, ninf, np.float32)   # max exact single-cell value
     reached = np.zeros(n, bool)
-    # (a merged entry may hold a cell more than once: a block can exceed n cells)
-    bufs = ([np.empty(_CHUNK, np.float32) for _ in range(6)], np.empty(_CHUNK, bool))
+    # work buffers, grown to the largest block (a merged entry may hold a cell more than
+    # once, so a block can exceed n cells)
+    bufs: tuple[list[NDArray[np.float32]], NDArray[np.bool_]] = ([], np.empty(0, bool))
     has_hot = np.zeros(n, bool)
     # Levels ≥ 2. An entry (S, base, btilt, gx, gy, t_lo) under a key (a level-1 node, or
     # a rectangle shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece
@@ -739,6 +740,9 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
                 S, base = (np.concatenate([p[q] for p in parts]) for q in (0, 1))
                 btilt = None if parts[0][2] is None else np.concatenate([p[2] for p in parts])
                 gxs, gys, tl = (np.concatenate([p[q] for p in parts]) for q in (3, 4, 5))
+            if min(S.size, _CHUNK) > bufs[1].size:
+                nb = min(S.size, _CHUNK)
+                bufs = ([np.empty(nb, np.float32) for _ in range(6)], np.empty(nb, bool))
             for c0 in range(0, S.size, _CHUNK):
                 c1 = min(S.size, c0 + _CHUNK)
                 _refine_chunk(blocks, key, S[c0:c1], base[c0:c1], None if btilt is None else btilt[c0:c1],
@@ -770,7 +774,8 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     return value, exact, int(reached.sum())
 
 
-_CHUNK = 1 << 14  # cells per block of the refinement (its working arrays stay in the caches)
+_CHUNK = 1 << 18  # cells per block of the refinement: bounds its work arrays (16k-cell blocks
+# cost 10 % more instructions on the slope map, cachegrind, for no measurable gain)
 
 
 def _refine_chunk(blocks: _DiskBlocks, key: tuple, S: NDArray[np.int64], base: NDArray[np.int64],
