@@ -118,7 +118,7 @@ class RunnerConfig:
     operating_area_margin_m: float | None = 2.0
     register_rig_frames: bool = True
     verify_local_map: bool = True
-    touchdown_roughness_margin_m: float = 0.03
+    touchdown_roughness_margin_m: float = 0.01
     final_roughness_margin_m: float = 0.04
     touchdown_radius_m: float = 0.1
     register_min_response: float = 0.15
@@ -126,7 +126,7 @@ class RunnerConfig:
     register_max_step_m: float = 0.05
     transit_altitude_m: float = 10.0
     rig_num_disparities: int = 64
-    max_site_attempts: int = 8
+    max_site_attempts: int = 12
     control_dt_s: float = 0.1
     max_flight_s: float = 900.0
     pose_walk_m: float = 0.5

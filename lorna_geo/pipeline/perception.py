@@ -65,6 +65,10 @@ class PerceptionLog:
     registrations: list[dict[str, Any]] = field(default_factory=list)
 
 
+def _finite_or_none(v: float) -> float | None:
+    return v if math.isfinite(v) else None
+
+
 class LivePerception:
     """Implements :class:`lorna_geo.flight.perception.Perception` over real perception."""
 
@@ -82,7 +86,11 @@ class LivePerception:
         # a stereo DEM flattens (rock tops between samples)
         self.verify_lander = dataclasses.replace(
             lander, roughness_margin_m=max(lander.roughness_margin_m, cfg.verify_roughness_margin_m))
-        self.verify_lsd_cfg = dataclasses.replace(lsd_cfg, max_filled_fraction=0.0)
+        # exact roughness wherever a touchdown margin could decide (by default the detector
+        # keeps a conservative bound wherever the bound alone settles safe or unsafe)
+        band = max(cfg.touchdown_roughness_margin_m, cfg.final_roughness_margin_m, 0.0) + 0.01
+        self.verify_lsd_cfg = dataclasses.replace(lsd_cfg, max_filled_fraction=0.0,
+                                                  exact_band_m=max(lsd_cfg.exact_band_m, band))
         self.candidate_lander = dataclasses.replace(
             lander, max_uncertainty_m=max(lander.max_uncertainty_m, cfg.candidate_max_uncertainty_m))
         self.sites = sites
@@ -238,6 +246,12 @@ class LivePerception:
             self._touchdown_margin(det, self.verify_lander, self.cfg.touchdown_roughness_margin_m)
             self._local = None
             if not det.sites:
+                # nothing passes in view: the least rough spot the rig sees beats one picked
+                # on the coarser flight map, which nobody looked at up close
+                least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3])
+                if least is not None:
+                    det.sites.append(least)
+            if not det.sites:
                 det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
         else:
             det = self._detect(centre, wTc_est[2, 3], t, lander, window,
@@ -257,10 +271,15 @@ class LivePerception:
         if req.purpose == "verify" or final:
             self.log.verification_detection = det
         if req.purpose == "final":
-            self.log.final_checks.append({"t": t, "altitude_m": agl_m, "target": req.target,
-                                          "passed": bool(det.sites) and det.sites[0].distance_xy(
-                                              req.target[0], req.target[1]) <= 1.5
-                                          if req.target is not None else False})
+            tx, ty = req.target[0], req.target[1]  # type: ignore[index]
+            self.log.final_checks.append({
+                "t": t, "altitude_m": agl_m, "target": req.target,
+                # where the target truly is (the map frame minus the estimate's offset
+                # then) and what the check read there: for scoring the check
+                "true_xy": [tx + float(self.nav_delta[0]) - float(self.last_offset[0]),
+                            ty + float(self.nav_delta[1]) - float(self.last_offset[1])],
+                "touchdown_roughness_m": _finite_or_none(self._touchdown_roughness(det, tx, ty)),
+                "passed": bool(det.sites) and det.sites[0].distance_xy(tx, ty) <= 1.5})
         if register and self.nav_delta.any():
             det.sites[:] = [self._from_map(s) for s in det.sites]
         if req.purpose in ("search", "emergency", "verify") and det.sites:
@@ -327,7 +346,26 @@ class LivePerception:
         if not (0 <= i < H and 0 <= j < W) or not sm.safe[i, j] \
                 or det.distance_m[i, j] < self.cfg.landing_margin_m:
             return None
-        st = site_stats_at(sm, lander, self.lsd_cfg, int(i), int(j), det.hazards)
+        return self._site_at_cell(det, int(i), int(j), lander, t, altitude_z)
+
+    def _least_rough_site(self, det: Detection, lander: Lander, t: float,
+                          altitude_z: float) -> LandingSite | None:
+        """The cell of the landing map with the lowest roughness among those whose
+        footprint the map covers and whose slope is within the lander's limit — the spot
+        least likely to hurt when nothing passes (an emergency close to the ground)."""
+        if det.hazards is None or det.safe_map.safe is None:
+            return None
+        r = np.asarray(det.roughness_m, dtype=float)
+        ok = np.isfinite(r) & (np.asarray(det.slope_deg) <= lander.max_slope_deg)
+        if not ok.any():
+            return None
+        i, j = np.unravel_index(int(np.argmin(np.where(ok, r, np.inf))), r.shape)
+        return self._site_at_cell(det, int(i), int(j), lander, t, altitude_z)
+
+    def _site_at_cell(self, det: Detection, i: int, j: int, lander: Lander, t: float,
+                      altitude_z: float) -> LandingSite | None:
+        sm = det.safe_map
+        st = site_stats_at(sm, lander, self.lsd_cfg, i, j, det.hazards)
         if st is None:
             return None
         xs, ys = sm.cell_centers()
