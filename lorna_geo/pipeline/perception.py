@@ -65,6 +65,41 @@ class PerceptionLog:
     registrations: list[dict[str, Any]] = field(default_factory=list)
 
 
+def touchdown_roughness(det: Detection, x: float, y: float, radius_m: float) -> float:
+    """Largest roughness (m) of ``det``'s landing-map cells within ``radius_m`` of world
+    (x, y) — where the lander may actually touch down — and at least the cell at (x, y)
+    itself; inf outside the map or where one of them is unknown. Exact only where the
+    detection evaluated roughness exactly (``LsdConfig.exact_band_m``): elsewhere the map
+    holds the detector's conservative bound."""
+    sm = det.safe_map
+    xs, ys = sm.cell_centers()
+    i, j = sm.world_to_cell(x, y)
+    i, j = int(i), int(j)
+    H, W = sm.shape
+    if not (0 <= i < H and 0 <= j < W):
+        return math.inf
+    k = int(math.ceil(radius_m / sm.resolution))
+    i0, i1, j0, j1 = max(0, i - k), min(H, i + k + 1), max(0, j - k), min(W, j + k + 1)
+    dx = xs[j0:j1][None, :] - x
+    dy = ys[i0:i1][:, None] - y
+    near = dx * dx + dy * dy <= radius_m * radius_m
+    near[i - i0, j - j0] = True
+    vals = np.asarray(det.roughness_m)[i0:i1, j0:j1][near]
+    return float(vals.max()) if vals.size and np.isfinite(vals).all() else math.inf
+
+
+def least_rough_cell(det: Detection, lander: Lander) -> tuple[int, int] | None:
+    """(row, col) of the landing-map cell with the lowest roughness among those whose
+    footprint the map covers (finite roughness) and whose slope is within the lander's
+    limit — the spot least likely to hurt when nothing passes; None if there is none."""
+    r = np.asarray(det.roughness_m, dtype=float)
+    ok = np.isfinite(r) & (np.asarray(det.slope_deg) <= lander.max_slope_deg)
+    if not ok.any():
+        return None
+    i, j = np.unravel_index(int(np.argmin(np.where(ok, r, np.inf))), r.shape)
+    return int(i), int(j)
+
+
 def _finite_or_none(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
@@ -278,7 +313,8 @@ class LivePerception:
                 # then) and what the check read there: for scoring the check
                 "true_xy": [tx + float(self.nav_delta[0]) - float(self.last_offset[0]),
                             ty + float(self.nav_delta[1]) - float(self.last_offset[1])],
-                "touchdown_roughness_m": _finite_or_none(self._touchdown_roughness(det, tx, ty)),
+                "touchdown_roughness_m": _finite_or_none(touchdown_roughness(
+                    det, tx, ty, self.cfg.touchdown_radius_m)),
                 "passed": bool(det.sites) and det.sites[0].distance_xy(tx, ty) <= 1.5})
         if register and self.nav_delta.any():
             det.sites[:] = [self._from_map(s) for s in det.sites]
@@ -298,36 +334,16 @@ class LivePerception:
 
     # ------------------------------------------------------------------ internals
     def _touchdown_margin(self, det: Detection, lander: Lander, margin_m: float) -> None:
-        """Keep the sites whose touchdown area (:meth:`_touchdown_roughness`) is ``margin_m``
+        """Keep the sites whose touchdown area (:func:`touchdown_roughness`) is ``margin_m``
         under the lander's roughness limit: a margin for what the rig under-reads (its
         belly-clearance estimate reads low against ground truth, by 1-2 cm with a spread
         that shrinks as z²); the landing margin around it needs only the lander's limit."""
         if margin_m <= 0:
             return
         lim = lander.max_roughness_m - margin_m
-        det.sites[:] = [s for s in det.sites
-                        if self._touchdown_roughness(det, s.position[0], s.position[1]) <= lim]
-
-    def _touchdown_roughness(self, det: Detection, x: float, y: float) -> float:
-        """Largest roughness (m) of the landing map's cells within ``cfg.touchdown_radius_m``
-        of (x, y) in the map's frame — where the lander may actually touch down — and at
-        least the cell at (x, y) itself; inf where one is unknown."""
-        sm = det.safe_map
-        xs, ys = sm.cell_centers()
-        i, j = sm.world_to_cell(x, y)
-        i, j = int(i), int(j)
-        H, W = sm.shape
-        if not (0 <= i < H and 0 <= j < W):
-            return math.inf
         r = self.cfg.touchdown_radius_m
-        k = int(math.ceil(r / sm.resolution))
-        i0, i1, j0, j1 = max(0, i - k), min(H, i + k + 1), max(0, j - k), min(W, j + k + 1)
-        dx = xs[j0:j1][None, :] - x
-        dy = ys[i0:i1][:, None] - y
-        near = dx * dx + dy * dy <= r * r
-        near[i - i0, j - j0] = True
-        vals = np.asarray(det.roughness_m)[i0:i1, j0:j1][near]
-        return float(vals.max()) if vals.size and np.isfinite(vals).all() else math.inf
+        det.sites[:] = [s for s in det.sites
+                        if touchdown_roughness(det, s.position[0], s.position[1], r) <= lim]
 
     def _keep_landable(self, det: Detection) -> None:
         """Drop the sites whose safe area is smaller than the landing margin: it must cover
@@ -350,17 +366,8 @@ class LivePerception:
 
     def _least_rough_site(self, det: Detection, lander: Lander, t: float,
                           altitude_z: float) -> LandingSite | None:
-        """The cell of the landing map with the lowest roughness among those whose
-        footprint the map covers and whose slope is within the lander's limit — the spot
-        least likely to hurt when nothing passes (an emergency close to the ground)."""
-        if det.hazards is None or det.safe_map.safe is None:
-            return None
-        r = np.asarray(det.roughness_m, dtype=float)
-        ok = np.isfinite(r) & (np.asarray(det.slope_deg) <= lander.max_slope_deg)
-        if not ok.any():
-            return None
-        i, j = np.unravel_index(int(np.argmin(np.where(ok, r, np.inf))), r.shape)
-        return self._site_at_cell(det, int(i), int(j), lander, t, altitude_z)
+        ij = least_rough_cell(det, lander)
+        return None if ij is None else self._site_at_cell(det, ij[0], ij[1], lander, t, altitude_z)
 
     def _site_at_cell(self, det: Detection, i: int, j: int, lander: Lander, t: float,
                       altitude_z: float) -> LandingSite | None:

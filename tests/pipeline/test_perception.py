@@ -1,0 +1,74 @@
+"""Close-range checks of the live perception: the touchdown area's roughness and the
+emergency fallback, on real detections of a synthetic DEM with one rock."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from lorna_geo.core.dem import Dem
+from lorna_geo.core.lander import load_lander
+from lorna_geo.lsd import LsdConfig, compute_hazards
+from lorna_geo.lsd.detect import detect_sites
+from lorna_geo.pipeline.perception import least_rough_cell, touchdown_roughness
+
+RES = 0.1
+LANDER = load_lander("default")
+
+
+@pytest.fixture(scope="module")
+def rock_dem() -> Dem:
+    """8 m × 8 m of gently tilted ground with mild noise, a 0.25 m rock at (1.0, 0.0) and a
+    0.075 m mound at (−1.0, 2.5)."""
+    n = 80
+    xs = -4.0 + RES * (np.arange(n) + 0.5)
+    X, Y = np.meshgrid(xs, xs)
+    h = 0.02 * X + np.random.default_rng(0).normal(0.0, 0.004, X.shape)
+    h += 0.25 * np.exp(-((X - 1.0) ** 2 + Y ** 2) / (2 * 0.08 ** 2))
+    h += 0.075 * np.exp(-((X + 1.0) ** 2 + (Y - 2.5) ** 2) / (2 * 0.15 ** 2))
+    return Dem(h.astype(np.float32), -4.0, -4.0, RES, np.full(X.shape, 0.01, np.float32),
+               np.ones(X.shape, bool))
+
+
+def test_touchdown_roughness_is_the_worst_cell_near_the_point(rock_dem: Dem) -> None:
+    cfg = LsdConfig(max_filled_fraction=0.0, exact_band_m=0.05)
+    det = detect_sites(rock_dem, LANDER, cfg)
+    exact = compute_hazards(rock_dem, LANDER, dataclasses.replace(cfg, exact_band_m=1.0))
+    r = np.asarray(exact.roughness_m)
+    # far from the rock: never below the exact value, and under limit − band (there the
+    # detector may keep its conservative bound: it alone decides "safe")
+    i, j = (int(v) for v in rock_dem.world_to_cell(-1.5, 0.0))
+    far = touchdown_roughness(det, -1.5, 0.0, 0.1)
+    assert float(np.nanmax(r[i - 1:i + 2, j - 1:j + 2])) - 1e-6 <= far <= 0.05
+    # within the band below the limit the reading is exact, so a margin decides on it
+    band = np.argwhere((r > 0.06) & (r < 0.09))
+    assert len(band) > 0
+    for bi, bj in band[:: max(1, len(band) // 20)]:
+        xs, ys = det.safe_map.cell_centers()
+        assert touchdown_roughness(det, xs[bj], ys[bi], 0.0) == pytest.approx(r[bi, bj], abs=1e-6)
+    # the cell itself is the minimum of a wider radius
+    assert touchdown_roughness(det, -1.5, 0.0, 0.0) <= far
+    assert touchdown_roughness(det, -1.5, 0.0, 0.3) >= far
+    # within a footprint radius of the rock: above the limit
+    assert touchdown_roughness(det, 0.3, 0.0, 0.1) > LANDER.max_roughness_m
+    # outside the map, or where the footprint leaves the map: unknown
+    assert touchdown_roughness(det, 10.0, 0.0, 0.1) == math.inf
+    assert touchdown_roughness(det, -3.9, 0.0, 0.1) == math.inf
+
+
+def test_least_rough_cell_avoids_the_rock_and_needs_known_cells(rock_dem: Dem) -> None:
+    det = detect_sites(rock_dem, LANDER, LsdConfig(max_filled_fraction=0.0, exact_band_m=0.05))
+    ij = least_rough_cell(det, LANDER)
+    assert ij is not None
+    xs, ys = det.safe_map.cell_centers()
+    assert math.hypot(xs[ij[1]] - 1.0, ys[ij[0]]) > LANDER.footprint_radius_m + 0.08
+    assert det.roughness_m[ij] == np.nanmin(np.asarray(det.roughness_m))
+    # no cell is known: no spot
+    blank = dataclasses.replace(det, roughness_m=np.full_like(det.roughness_m, np.nan))
+    assert least_rough_cell(blank, LANDER) is None
+    # too steep everywhere: no spot either
+    steep = dataclasses.replace(det, slope_deg=np.full_like(det.slope_deg, 30.0))
+    assert least_rough_cell(steep, LANDER) is None
