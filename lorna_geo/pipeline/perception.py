@@ -254,10 +254,13 @@ class LivePerception:
         if req.purpose in ("verify", "descent", "final", "emergency") and agl_m <= 3.0 * self.z_max:
             n = self.cfg.verify_frames if req.purpose in ("verify", "final") or look \
                 else self.cfg.stereo_frames
-            for _ in range(n):
-                self._stereo_frame(t, wTc_true, wTc_est,
-                                   ground_z=float(req.target[2]) if register else None,  # type: ignore[index]
-                                   local=look)
+            # dropped frames (a camera fault) are waited for: a check decides on its n frames
+            got = tries = 0
+            while got < n and tries < 3 * n:
+                tries += 1
+                got += self._stereo_frame(t, wTc_true, wTc_est,
+                                          ground_z=float(req.target[2]) if register else None,  # type: ignore[index]
+                                          local=look)
         if register:
             # the target and the sites in the map's (the reference's) frame, and back
             req = dataclasses.replace(req, target=self._to_map(req.target))  # type: ignore[arg-type]
@@ -383,13 +386,14 @@ class LivePerception:
             layer=int(det.layer), detection_altitude_m=float(altitude_z - st.z), timestamp=float(t))
 
     def _stereo_frame(self, t: float, wTc_true: F64, wTc_est: F64,
-                      ground_z: float | None = None, local: bool = False) -> None:
+                      ground_z: float | None = None, local: bool = False) -> bool:
         """One rig frame fused into the map; with ``ground_z`` registered to the reference
         image first (terrain-relative navigation, see ``nav_delta``). Into the local map
-        too when registered, or with ``local`` (frames of one instant, one frame)."""
+        too when registered, or with ``local`` (frames of one instant, one frame). False if
+        the frame was lost (``cfg.camera_drop_prob``)."""
         if self.rng.random() < self.cfg.camera_drop_prob:
             self.log.dropped_frames += 1
-            return
+            return False
         t0 = time.perf_counter()
         left, right = self.render_stereo(self.stereo_camera, wTc_true)
         t1 = time.perf_counter()
@@ -431,6 +435,7 @@ class LivePerception:
                 t0 = time.perf_counter()
                 self._local.fuse(cloud, t)
                 self.log.seconds["map"] += time.perf_counter() - t0
+        return True
 
     def _fuse(self, cloud: PointCloud, t: float, wTc_est: F64) -> None:
         t0 = time.perf_counter()
