@@ -29,8 +29,8 @@ class RunnerConfig:
     final_roughness_margin_m: the same for the final check (hovering at the final approach
         altitude, the closest look before LAND, on a map of its own frames).
     touchdown_radius_m: those margins hold on every landing-map cell within this of the
-        touchdown point (the touchdown error: 0.04 m median, 0.07 m p90 miss with the final
-        check), not on that one cell only.
+        touchdown point (about the touchdown error of a LAND from the final check), not on
+        that one cell only.
     verify_roughness_margin_m: extra roughness margin of the close-range verification (the
         clearance statistic's own upward noise bias already covers what the rig misses).
     verify_window_m: side of the square around the target searched when verifying.
@@ -50,10 +50,13 @@ class RunnerConfig:
         z_max; requests from up to 1.25 × the verification altitude are close-range checks
         (strict lander, clearance statistic). Below the verification altitude (by > 0.5 m)
         the autonomy hovers there for a final check before LAND. At 0.3·z_max ≈ 1.7 m the
-        rig's belly-clearance error against ground truth has a third less spread than at
-        the verification altitude (rocky, 40 spots, 4 frames: p99 of truth − estimate
-        0.040 m against 0.056 m), while the view (4.2 × 3.1 m) still holds the lander's
-        disk and the landing margin around the touchdown point.
+        rig's belly-clearance error against ground truth has less spread than at the
+        verification altitude (rocky, 4 frames per spot, p99 of truth − estimate: 0.040 /
+        0.048 m on seeds 1-2 / 101-104 against 0.056 / 0.057 m at 0.45·z_max), and with a
+        0.04 m margin 0-0.4 % of the cells it accepts are truly unsafe (7-21 % at 0.45·z_max);
+        on jezero it still accepts 77 % of the truly safe cells. The view (4.2 × 3.1 m) still
+        holds the lander's disk and the landing margin around the touchdown point; lower,
+        it would not.
     clearance_quantile / clearance_max_sigma_m: belly clearance is judged on the map's
         per-cell height quantile (MapConfig.upper_quantile) of the rig points with σ at
         most this (i.e. seen from about the final approach altitude), not on the cell mean
