@@ -47,11 +47,8 @@ What is exact and what is a bound:
 
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
 import functools
 import math
-import sys
 from dataclasses import dataclass
 
 import cv2
@@ -63,28 +60,6 @@ from lorna_geo.core.lander import Lander
 from lorna_geo.lsd.config import LsdConfig
 
 _NEG = np.float32(-1e30)
-
-
-@functools.cache
-def _keep_freed_memory() -> bool:
-    """Ask glibc to keep freed memory for reuse instead of returning it to the system.
-
-    A detection allocates and frees many arrays of a few MB (numpy asks for transparent
-    huge pages on them); with glibc's default, adaptive thresholds the freed heap top is
-    trimmed and every later array faults its pages in again — 35 000 page faults and
-    ≈ 50 ms of system time per 1000×1000 detection on the slope map. Fixed thresholds
-    (arrays ≤ 32 MB, glibc's upper limit, from the heap; ≤ 256 MB of free heap kept) make the memory reused.
-    Process-wide and idempotent; results do not depend on it. False where it is not
-    available (not Linux/glibc)."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc <malloc.h>
-        ok = libc.mallopt(m_mmap_threshold, 32 << 20) == 1
-        return libc.mallopt(m_trim_threshold, 256 << 20) == 1 and ok
-    except (OSError, AttributeError):
-        return False
 
 
 @dataclass(eq=False)
@@ -946,7 +921,6 @@ def usable_cells(dem: Dem) -> NDArray[np.bool_]:
 def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> Hazards:
     """Hazard maps of ``dem`` for ``lander`` (see the module doc for what is exact)."""
     cfg = cfg or LsdConfig()
-    _keep_freed_memory()
     h = np.asarray(dem.height)
     H, W = h.shape
     res = dem.resolution

@@ -210,16 +210,3 @@ def test_box_maxima_equal_opencv_box_dilations(shapes, size, seed):
         want = cv2.dilate(hm, np.ones(kk, np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT,
                           borderValue=float(_NEG))
         assert np.array_equal(got[kk], want), kk
-
-
-def test_glibc_keeps_freed_memory_once_per_process():
-    # compute_hazards asks glibc (once, process-wide) to keep freed memory instead of
-    # trimming it, so that detections reuse pages instead of faulting them in again (page
-    # faults are not asserted: the VM's memory reclaim pages idle memory out on its own).
-    import sys
-
-    from lorna_geo.lsd.hazards import _keep_freed_memory
-
-    ok = _keep_freed_memory()
-    assert ok is _keep_freed_memory()
-    assert ok == sys.platform.startswith("linux") or not ok
