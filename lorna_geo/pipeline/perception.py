@@ -251,7 +251,8 @@ class LivePerception:
             self._ref, self.nav_delta = None, np.zeros(2)
             self._local = MultiResMap(dataclasses.replace(self.map.cfg, size_m=side),
                                       center_xy=(wTc_est[0, 3], wTc_est[1, 3]))
-        if req.purpose in ("verify", "descent", "final", "emergency") and agl_m <= 3.0 * self.z_max:
+        if req.purpose in ("verify", "descent", "final", "emergency") and agl_m <= 3.0 * self.z_max \
+                and not (req.purpose == "descent" and self._unregistrable(wTc_est)):
             n = self.cfg.verify_frames if req.purpose in ("verify", "final") or look \
                 else self.cfg.stereo_frames
             # dropped frames (a camera fault) are waited for: a check decides on its n frames
@@ -326,6 +327,15 @@ class LivePerception:
             # the target fail, the next attempt is a short hop to a site already seen up close
             self.sites.add(det.sites)
         self._result = list(det.sites)
+
+    def _unregistrable(self, wTc_est: F64) -> bool:
+        """True when a rig frame from here could not be registered to the current reference
+        (too far below it, see ``register_min_altitude_ratio``): it could not enter the
+        check's local map, so a descent watch from here re-reads that map without it."""
+        if self._ref is None or self._local is None:
+            return False
+        _, ref_wTc, gz, _ = self._ref
+        return bool(wTc_est[2, 3] - gz < self.cfg.register_min_altitude_ratio * (ref_wTc[2, 3] - gz))
 
     def _to_map(self, p: tuple[float, float, float]) -> tuple[float, float, float]:
         return (p[0] - float(self.nav_delta[0]), p[1] - float(self.nav_delta[1]), p[2])
