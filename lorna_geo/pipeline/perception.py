@@ -236,21 +236,13 @@ class LivePerception:
             # a new site — or the final look, lower than the verification's reference, where
             # registration to that reference fails (relief parallax): a new reference, in the
             # estimate's frame of now, which is the frame the touchdown is flown in
-            self._ref = None
-            self.nav_delta = np.zeros(2)
-            self._local = None
-            if register and self.cfg.verify_local_map:
-                side = self.cfg.verify_window_m + 2.0 * self.lander.envelope_radius_m
-                self._local = MultiResMap(dataclasses.replace(self.map.cfg, size_m=side),
-                                          center_xy=(req.target[0], req.target[1]))  # type: ignore[index]
+            self._new_reference((req.target[0], req.target[1])  # type: ignore[index]
+                                if register and self.cfg.verify_local_map else None)
         look = req.purpose == "emergency" and agl_m <= 1.25 * self.verify_altitude_m
         if look:
             # an emergency spot close to the ground is chosen on a map of fresh rig frames
             # only (taken together, in the estimate's frame of now), like a verification
-            side = self.cfg.verify_window_m + 2.0 * self.lander.envelope_radius_m
-            self._ref, self.nav_delta = None, np.zeros(2)
-            self._local = MultiResMap(dataclasses.replace(self.map.cfg, size_m=side),
-                                      center_xy=(wTc_est[0, 3], wTc_est[1, 3]))
+            self._new_reference((wTc_est[0, 3], wTc_est[1, 3]))
         if req.purpose in ("verify", "descent", "final", "emergency") and agl_m <= 3.0 * self.z_max \
                 and not (req.purpose == "descent" and self._unregistrable(wTc_est)):
             n = self.cfg.verify_frames if req.purpose in ("verify", "final") or look \
@@ -327,6 +319,17 @@ class LivePerception:
             # the target fail, the next attempt is a short hop to a site already seen up close
             self.sites.add(det.sites)
         self._result = list(det.sites)
+
+    def _new_reference(self, local_centre_xy: tuple[float, float] | None) -> None:
+        """Forget the registration reference (the next registered frame becomes it) and
+        start the check's own local map around ``local_centre_xy`` (None: no local map)."""
+        self._ref = None
+        self.nav_delta = np.zeros(2)
+        self._local = None
+        if local_centre_xy is not None:
+            side = self.cfg.verify_window_m + 2.0 * self.lander.envelope_radius_m
+            self._local = MultiResMap(dataclasses.replace(self.map.cfg, size_m=side),
+                                      center_xy=local_centre_xy)
 
     def _unregistrable(self, wTc_est: F64) -> bool:
         """True when a rig frame from here could not be registered to the current reference
