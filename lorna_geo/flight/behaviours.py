@@ -331,6 +331,7 @@ class DescendWatchingHazards(GoTo):
         super().initialise()
         self.watching = self.ctx.request("descent", self.ctx.touchdown)
         self.arrived = False
+        self.height_checked = False
         self.final_requested_at: float | None = None
 
     def update(self) -> Status:
@@ -364,6 +365,8 @@ class DescendWatchingHazards(GoTo):
         if st == Status.SUCCESS and self.watching and self.ctx.cfg.final_check:
             # the closest look before LAND: one more re-detection from the final approach
             # altitude, where the stereo rig resolves the footprint best
+            if self._onto_rangefinder_height():
+                return Status.RUNNING
             self.arrived = True
             return self._final_check()
         return st
@@ -378,6 +381,28 @@ class DescendWatchingHazards(GoTo):
         if math.hypot(x - t[0], y - t[1]) <= self.ctx.cfg.touchdown_tolerance_m:
             return False
         self.ctx.touchdown = (x, y, t[2])
+        self.legs = [self._target(self.ctx)]  # type: ignore[list-item]
+        self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
+        self._send()
+        return True
+
+    def _onto_rangefinder_height(self) -> bool:
+        """Once, over the site: take the ground height from the rangefinder (the verified
+        site is flat to the roughness limit) and, when the final approach height is off by
+        more than ``cfg.final_height_tolerance_m``, send the vehicle to the corrected one
+        (True). The rig's depth error grows as z², and lower the view no longer holds the
+        footprint, so the check's altitude is worth holding."""
+        if self.height_checked or self.ctx.rangefinder is None:
+            return False
+        self.height_checked = True
+        t, p, rng = self.ctx.touchdown, self.ctx.position(), self.ctx.rangefinder()
+        if t is None or p is None or rng is None or not math.isfinite(rng):
+            return False
+        z = p[2] - rng
+        if abs(z - t[2]) <= self.ctx.cfg.final_height_tolerance_m:
+            return False
+        self.ctx.note(f"final approach height set on the rangefinder ({z - t[2]:+.2f} m)")
+        self.ctx.touchdown = (t[0], t[1], z)
         self.legs = [self._target(self.ctx)]  # type: ignore[list-item]
         self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
         self._send()

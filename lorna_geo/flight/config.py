@@ -87,6 +87,9 @@ class AutonomyConfig:
     verification_altitude_m: float = 10.0  # above the site, stereo re-detection
     final_approach_altitude_m: float = 3.0  # above the site, where LAND takes over
     final_check: bool = False  # hover there for one more re-detection before LAND
+    # before that check the height is put on the rangefinder when it is off by more than
+    # this (the site's mapped height carries the estimate's vertical drift)
+    final_height_tolerance_m: float = 0.1
     hover_s: float = 2.0
     position_tolerance_m: float = 1.5  # re-detection within this of the site verifies it
     arrive_tolerance_m: float = 0.5

@@ -121,3 +121,26 @@ def test_final_check_moves_the_touchdown_to_where_it_sees_the_site(lockstep) -> 
     assert math.hypot(v.pos[0] - seen[0], v.pos[1] - seen[1]) < 2 * cfg.touchdown_tolerance_m
     assert [r.purpose for r in perception.requests].count("verify") == 1
     assert [r.purpose for r in perception.requests].count("final") == 1
+
+
+def test_final_check_altitude_is_held_on_the_rangefinder(lockstep) -> None:
+    """The verified site's mapped height is 0.5 m off (the estimate's vertical drift): over
+    the site the final approach height is corrected on the rangefinder, so the final check
+    looks from its altitude above the true ground, not 0.5 m higher."""
+    cfg = AutonomyConfig(search_legs=4, search_spacing_m=8.0, hover_s=1.0, final_check=True)
+    v, link = lockstep()
+    at_final: list[float] = []
+
+    def high_site(req: DetectionRequest) -> list:
+        if req.purpose == "final":
+            at_final.append(v.pos[2] - v.terrain_height(v.pos[0], v.pos[1]))
+        return [make_site(*A, z=0.5, altitude=req.altitude_m)]
+
+    lsm = LandingSiteManager()
+    lsm.add([make_site(*A, z=0.5, size=4.0)])
+    auto = Autonomy(link, lsm, ScriptedPerception(v.clock, high_site), v.clock, cfg)
+    auto.ctx.rangefinder = lambda: v.pos[2] - v.terrain_height(v.pos[0], v.pos[1])
+    auto.run(lambda: v.advance(0.05), timeout_s=900)
+    assert auto.outcome == "landed"
+    assert len(at_final) == 1 and abs(at_final[0] - cfg.final_approach_altitude_m) < 0.15
+    assert any("rangefinder" in e for _, e in auto.ctx.events)
