@@ -289,6 +289,7 @@ class LivePerception:
                                self.verify_lsd_cfg if strict else None, source=self._local)
         if strict:
             self._keep_landable(det)
+        here = None
         if strict and req.target is not None:
             here = self._site_at_target(det, req.target, lander=lander, t=t,
                                         altitude_z=wTc_est[2, 3])
@@ -299,6 +300,11 @@ class LivePerception:
         if final:
             self._touchdown_margin(det, lander, self.cfg.final_roughness_margin_m
                                    if req.purpose == "final" else self.cfg.touchdown_roughness_margin_m)
+        if req.purpose == "final":
+            # the final check judges the verified target itself: taking another spot of
+            # its map instead would take the cell the rig happened to under-read most (a
+            # selection bias towards rock the noise hides)
+            det.sites[:] = [s for s in det.sites if s is here]
         if req.purpose == "verify" or final:
             self.log.verification_detection = det
         if req.purpose == "final":
@@ -311,7 +317,7 @@ class LivePerception:
                             ty + float(self.nav_delta[1]) - float(self.last_offset[1])],
                 "touchdown_roughness_m": _finite_or_none(touchdown_roughness(
                     det, tx, ty, self.cfg.touchdown_radius_m)),
-                "passed": bool(det.sites) and det.sites[0].distance_xy(tx, ty) <= 1.5})
+                "passed": bool(det.sites)})
         if register and self.nav_delta.any():
             det.sites[:] = [self._from_map(s) for s in det.sites]
         if req.purpose in ("search", "emergency", "verify") and det.sites:
