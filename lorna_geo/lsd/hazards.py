@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -60,6 +61,26 @@ from lorna_geo.core.lander import Lander
 from lorna_geo.lsd.config import LsdConfig
 
 _NEG = np.float32(-1e30)
+
+_scratch_local = threading.local()
+
+
+def _scratch(name: str, shape: tuple[int, ...] | int, dtype: type | np.dtype) -> NDArray:
+    """A per-thread work array named ``name``, kept (and grown) between calls: its contents
+    are undefined, and it is valid until ``name`` is asked for again in this thread. Fresh
+    pages cost the kernel a fault each (a 1000 × 1000 map's work arrays are tens of MB per
+    detection, handed back to the system between calls), so the hot work arrays are reused;
+    nothing returned to a caller lives in one."""
+    pool = getattr(_scratch_local, "pool", None)
+    if pool is None:
+        pool = _scratch_local.pool = {}
+    dt = np.dtype(dtype)
+    shp = (shape,) if isinstance(shape, int) else tuple(shape)
+    nb = math.prod(shp) * dt.itemsize
+    buf = pool.get(name)
+    if buf is None or buf.size < nb:
+        buf = pool[name] = np.empty(max(nb, 1), np.uint8)
+    return buf[:nb].view(dt).reshape(shp)
 
 
 @dataclass(eq=False)
@@ -140,7 +161,8 @@ def _disk_dilate(img: NDArray, kernel: NDArray[np.uint8], border: float) -> NDAr
     one chain of row dilations h_b (each the last one widened) and one nest of column
     dilations, since dilation distributes over the maximum:
     max_k V_{a_k}(h_{b_k}) = V_{a_1}(h_{b_1} ∨ V_{a_2 − a_1}(h_{b_2} ∨ …)). Max is exact,
-    so this equals the direct union."""
+    so this equals the direct union. The intermediate maps live in this thread's work
+    arrays (:func:`_scratch`); the result is a new C-ordered array."""
     rects = _centred_rects(kernel.tobytes(), kernel.shape[0], kernel.shape[1])
     bc = dict(borderType=cv2.BORDER_CONSTANT, borderValue=border)
     if rects is None:
@@ -150,18 +172,26 @@ def _disk_dilate(img: NDArray, kernel: NDArray[np.uint8], border: float) -> NDAr
     cur, wid = img, 0
     for b in sorted({b for _, b in rects}):
         if b > wid:
-            cur = cv2.dilate(cur, np.ones((1, 2 * (b - wid) + 1), np.uint8), **bc)
+            cur = cv2.dilate(cur, np.ones((1, 2 * (b - wid) + 1), np.uint8),
+                             dst=_scratch(f"dd_row{len(rows)}", img.shape, img.dtype), **bc)
             wid = b
         rows[b] = cur
     a_in, b_in = by_a[-1]
     out = rows[b_in]
-    for a, b in reversed(by_a[:-1]):
-        out = cv2.dilate(out, np.ones((2 * (a_in - a) + 1, 1), np.uint8), **bc)
-        out = np.maximum(out, rows[b], out=out if out is not img else None)
+    steps = list(reversed(by_a[:-1]))
+    final: NDArray | None = None
+    for s, (a, b) in enumerate(steps):
+        last = s == len(steps) - 1 and a == 0
+        dst = np.empty(img.shape, img.dtype) if last else _scratch(f"dd_col{s % 2}", img.shape, img.dtype)
+        out = cv2.dilate(out, np.ones((2 * (a_in - a) + 1, 1), np.uint8), dst=dst, **bc)
+        np.maximum(out, rows[b], out=out)
         a_in = a
+        if last:
+            final = out
     if a_in > 0:
-        out = cv2.dilate(out, np.ones((2 * a_in + 1, 1), np.uint8), **bc)
-    return out if out is not img else img.copy()
+        final = cv2.dilate(out, np.ones((2 * a_in + 1, 1), np.uint8),
+                           dst=np.empty(img.shape, img.dtype), **bc)
+    return final if final is not None else out.copy()
 
 
 @functools.lru_cache(maxsize=16)
@@ -326,10 +356,12 @@ class _DiskBlocks:
     Level 0 is the whole disk: ``M`` an upper bound of its maximum (within 2 height
     quanta, see :func:`_argmax_dilate`) and ``arg`` the flat offset of a cell that holds
     it (None for disks too large to encode), whose exact value is a lower bound.
+    ``scratch``: a work-array prefix for the box maps (:func:`_box_maxima`); an object made
+    with one is valid until the next one made with the same prefix in the same thread.
     """
 
     def __init__(self, hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
-                 m: int, res: float, splits: int, sectors: int) -> None:
+                 m: int, res: float, splits: int, sectors: int, scratch: str | None = None) -> None:
         self.m, self.res = m, res
         H, W = hm.shape
         self.W = W
@@ -348,7 +380,7 @@ class _DiskBlocks:
             if kk not in split:
                 split.add(kk)
                 todo += [(a1 - a0, b1 - b0) for a0, a1 in _halves(kk[0]) for b0, b1 in _halves(kk[1])]
-        self.maps = _box_maxima(hm, shapes | split)
+        self.maps = _box_maxima(hm, shapes | split, scratch)
         disk = _kernel(di, dj, m, dtype=np.uint8)
         enc = _argmax_dilate(hm, disk, m)
         if enc is None:
@@ -432,19 +464,22 @@ class _DiskBlocks:
         return g
 
 
-def _box_maxima(hm: NDArray[np.float32], shapes: set[tuple[int, int]]
+def _box_maxima(hm: NDArray[np.float32], shapes: set[tuple[int, int]], scratch: str | None = None
                 ) -> dict[tuple[int, int], NDArray[np.float32]]:
     """For each (h, w) of ``shapes`` the map of the maximum of ``hm`` over the box
     [i, i + h) × [j, j + w) inside the grid (``cv2.dilate`` with a top-left anchor and a
     −inf border, bit for bit: a maximum is exact). A box is the maximum of two overlapping
     boxes of an already made map (h0, w0), h0 ≤ h ≤ 2·h0 and w0 ≤ w ≤ 2·w0 (one shifted
-    ``np.maximum`` per axis), the largest such map first; the rest come from the halves."""
+    ``np.maximum`` per axis), the largest such map first; the rest come from the halves.
+    ``scratch``: the maps live in this thread's work arrays of that prefix (:func:`_scratch`:
+    valid until the next call with the same prefix), else in new arrays."""
     maps: dict[tuple[int, int], NDArray[np.float32]] = {(1, 1): hm}
 
-    def grow(src: NDArray[np.float32], s: int, axis: int) -> NDArray[np.float32]:
+    def grow(src: NDArray[np.float32], s: int, axis: int, shape: tuple[int, int]) -> NDArray[np.float32]:
         # max of src at 0 and at +s along axis; near the far edge the window of src
         # already reaches the grid's end (2·size ≥ size + s), so src itself is the answer
-        out = np.empty_like(src)
+        out = (np.empty_like(src) if scratch is None
+               else _scratch(f"{scratch}{shape[0]}x{shape[1]}", src.shape, src.dtype))
         if axis == 0:
             np.maximum(src[:-s], src[s:], out=out[:-s])
             out[-s:] = src[-s:]
@@ -461,9 +496,10 @@ def _box_maxima(hm: NDArray[np.float32], shapes: set[tuple[int, int]]
         h0, w0 = max(base, key=lambda k: k[0] * k[1]) if base else ((h + 1) // 2, (w + 1) // 2)
         out = make(h0, w0)
         if w > w0:
-            out = maps.setdefault((h0, w), grow(out, w - w0, 1))
+            got = maps.get((h0, w))
+            out = got if got is not None else maps.setdefault((h0, w), grow(out, w - w0, 1, (h0, w)))
         if h > h0:
-            out = grow(out, h - h0, 0)
+            out = grow(out, h - h0, 0, (h, w))
         maps[(h, w)] = out
         return out
 
@@ -495,14 +531,15 @@ def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
     top = max(abs(lo), abs(hi))
     # ≥ 8 float32 ulps, so that rounding in the packing stays inside the 2-quanta margin
     q = max((hi - lo) / float(1 << kbits) * (1 + 1e-6), 8 * float(np.spacing(np.float32(top))), 1e-30)
-    x = cv2.addWeighted(hm, 1.0 / q, hm, 0.0, -lo / q)
+    x = cv2.addWeighted(hm, 1.0 / q, hm, 0.0, -lo / q, dst=_scratch("am_x", hm.shape, np.float32))
     if float(hm.min()) <= _NEG / 2:
         np.maximum(x, np.float32(0.0), out=x)  # unknown cells: 0, the lowest key
-    key = x.astype(np.int32)
+    key = _scratch("am_key", hm.shape, np.int32)
+    np.copyto(key, x, casting="unsafe")  # (truncation, as astype)
     key <<= b
     key += _pos_pattern(H, W, b)
     Mk = _disk_dilate(key.view(np.float32), disk, 0.0).view(np.int32)
-    hq = Mk >> b
+    hq = np.right_shift(Mk, b, out=_scratch("am_hq", hm.shape, np.int32))
     Mup = cv2.addWeighted(hq, q, hq, 0.0, lo + q * (2.5 - (1 << (23 - b))), dtype=cv2.CV_32F)
     return Mup, Mk, b, q
 
@@ -602,8 +639,8 @@ class _Cells:
 
     def __init__(self, cap: int) -> None:
         self.n = 0
-        self.ic = np.empty(cap, np.int64)
-        f = [np.empty(cap, np.float32) for _ in range(7)]
+        self.ic = _scratch("cells_ic", cap, np.int64)
+        f = [_scratch(f"cells_f{k}", cap, np.float32) for k in range(7)]
         self.gx, self.gy, self.a, self.t_lo, self.t_hi, self.lo_best, self.cold = f
         self.hot: dict[int, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32],
                                        NDArray[np.float32], NDArray[np.float32]]]] = {}
@@ -642,8 +679,8 @@ def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArra
             tilt[key] = v
         return tilt[key]
 
-    U = np.empty((len(blocks.top), n), np.float32)   # the pieces' upper bounds
-    HB = np.empty((len(blocks.top), n), bool)        # ... above the limit (hot)
+    U = _scratch("l1_U", (len(blocks.top), n), np.float32)   # the pieces' upper bounds
+    HB = _scratch("l1_HB", (len(blocks.top), n), bool)       # ... above the limit (hot)
     kids: list[int] = []
     for grp in top:
         for r, kid in enumerate(grp.ids):
@@ -686,12 +723,14 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     a, t_lo, t_hi, lo_best, cold = (x[:n] for x in (cells.a, cells.t_lo, cells.t_hi, cells.lo_best,
                                                      cells.cold))
     ninf = np.float32(-np.inf)
-    ex_best = np.full(n, ninf, np.float32)   # max exact single-cell value
-    reached = np.zeros(n, bool)
+    ex_best = _scratch("rf_ex_best", n, np.float32)   # max exact single-cell value
+    ex_best.fill(ninf)
+    reached = _scratch("rf_reached", n, bool)
+    reached.fill(False)
     # work buffers, grown to the largest block (a merged entry may hold a cell more than
     # once, so a block can exceed n cells)
     bufs: tuple[list[NDArray[np.float32]], NDArray[np.bool_]] = ([], np.empty(0, bool))
-    has_hot = np.zeros(n, bool)
+    has_hot = _scratch("rf_has_hot", n, bool)
     # Levels ≥ 2. An entry (S, base, btilt, gx, gy, t_lo) under a key (a level-1 node, or
     # a rectangle shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece
     # reads its map at base + its offset; btilt is −g·(the entry's origin − c) (None:
@@ -717,7 +756,8 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
                 gxs, gys, tl = (np.concatenate([p[q] for p in parts]) for q in (3, 4, 5))
             if min(S.size, _CHUNK) > bufs[1].size:
                 nb = min(S.size, _CHUNK)
-                bufs = ([np.empty(nb, np.float32) for _ in range(6)], np.empty(nb, bool))
+                bufs = ([_scratch(f"rf_buf{k}", nb, np.float32) for k in range(6)],
+                        _scratch("rf_hbuf", nb, bool))
             for c0 in range(0, S.size, _CHUNK):
                 c1 = min(S.size, c0 + _CHUNK)
                 _refine_chunk(blocks, key, S[c0:c1], base[c0:c1], None if btilt is None else btilt[c0:c1],
@@ -977,14 +1017,15 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     else:
         unc = np.zeros((H, W), np.float32)
         base_ok = complete & (lander.max_uncertainty_m >= 0.0)
-    blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors)
+    # (the box maps in work arrays: the blocks live only inside this call)
+    blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors, "box_env")
     consider = base_ok & (slope <= slim)
     rough, exact, n_exact = _clearance(blocks, a, gx, gy, consider, rlim, cfg.exact_band_m, gn)
     footpads = cfg.plane_model == "footpads" and lander.n_footpads >= 3
     if footpads:
         pdi, pdj = disk_offsets(lander.footprint_radius_m, res)
         pm = int(max(np.abs(pdi).max(), np.abs(pdj).max()))
-        plate = _DiskBlocks(hm, pdi, pdj, pm, res, cfg.block_splits, cfg.sectors)
+        plate = _DiskBlocks(hm, pdi, pdj, pm, res, cfg.block_splits, cfg.sectors, "box_plate")
         for pa, pgx, pgy in _footpad_planes(hm, lander, res, cfg.footpad_yaws_deg):
             ps = np.degrees(np.arctan(np.hypot(pgx, pgy))).astype(np.float32)
             slope = np.fmax(slope, ps)

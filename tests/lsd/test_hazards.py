@@ -186,10 +186,13 @@ def test_disk_dilation_by_rectangles_equals_the_disk_kernel(radius, res, seed):
     img = rng.standard_normal((37, 41)).astype(np.float32)
     img[3:6, 4:9] = np.float32(-1e30)
     mask = (rng.random((37, 41)) > 0.9).astype(np.uint8)
-    for x, border in ((img, -1e30), (np.abs(img), 0.0), (mask, 1)):
+    for x, border in ((img, -1e30), (np.abs(img), 0.0), (mask, 1), (np.asfortranarray(img), -1e30)):
         want = cv2.dilate(x, k, borderType=cv2.BORDER_CONSTANT, borderValue=border)
         got = _disk_dilate(x, k, border)
+        keep = got.copy()
+        _disk_dilate(np.ascontiguousarray(x[::-1]), k, border)  # reuses the work arrays
         assert got.dtype == want.dtype and np.array_equal(got, want)
+        assert np.array_equal(got, keep)  # the result is not a work array
 
 
 @settings(max_examples=25, deadline=None)
@@ -206,7 +209,25 @@ def test_box_maxima_equal_opencv_box_dilations(shapes, size, seed):
     hm = rng.standard_normal(size).astype(np.float32)
     hm[rng.random(size) < 0.1] = _NEG
     got = _box_maxima(hm, shapes)
+    in_work = _box_maxima(hm, shapes, "test_box")  # the maps in reused work arrays
     for kk in shapes:
         want = cv2.dilate(hm, np.ones(kk, np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT,
                           borderValue=float(_NEG))
         assert np.array_equal(got[kk], want), kk
+        assert np.array_equal(in_work[kk], want), kk
+
+
+@pytest.mark.parametrize("plane_model", ["disk", "footpads"])
+def test_repeated_calls_give_the_same_maps(terrains, plane_model):
+    # compute_hazards reuses per-thread work arrays between calls: a second map must not
+    # change the first one's results, and the same map must give the same bits again.
+    cfg = LsdConfig(plane_model=plane_model)
+    lander = load_lander("default")
+    names = sorted(terrains)[:2]
+    first = compute_hazards(terrains[names[0]], lander, cfg)
+    keep = {f: np.copy(getattr(first, f)) for f in ("slope_deg", "roughness_m", "roughness_exact", "safe")}
+    compute_hazards(terrains[names[1]], lander, cfg)
+    again = compute_hazards(terrains[names[0]], lander, cfg)
+    for f, v in keep.items():
+        assert np.array_equal(getattr(first, f), v, equal_nan=v.dtype != bool), f
+        assert np.array_equal(getattr(again, f), v, equal_nan=v.dtype != bool), f
