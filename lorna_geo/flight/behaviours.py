@@ -505,7 +505,8 @@ class SearchPattern(_Base):
 
 class FindEmergencySpot(_Base):
     """Ask perception for any spot near the vehicle (purpose "emergency"); the best by the
-    manager's loss, else straight below. Always SUCCESS (sets ``ctx.touchdown``)."""
+    manager's loss (away from discarded sites if any is), else straight below. Always
+    SUCCESS (sets ``ctx.touchdown``)."""
 
     def __init__(self, name: str, ctx: FlightContext) -> None:
         super().__init__(name, ctx)
@@ -522,7 +523,10 @@ class FindEmergencySpot(_Base):
             res = self.ctx.perception.poll_detection()
             if res is None and self.ctx.clock() - self.t_req <= self.ctx.cfg.detection_timeout_s:
                 return Status.RUNNING
-        cands = [s for s in (res or []) if not self.ctx.sites.is_discarded_near(*s.position[:2])]
+        found = list(res or [])
+        # a spot near a discarded site still beats landing blind: over a failed site the
+        # fresh look may find nothing else, and straight below is that site itself
+        cands = [s for s in found if not self.ctx.sites.is_discarded_near(*s.position[:2])] or found
         if cands:
             best = self.ctx.sites.rank_sites(cands, (p[0], p[1]))[0]
             self.ctx.touchdown = best.position

@@ -144,3 +144,19 @@ def test_final_check_altitude_is_held_on_the_rangefinder(lockstep) -> None:
     assert auto.outcome == "landed"
     assert len(at_final) == 1 and abs(at_final[0] - cfg.final_approach_altitude_m) < 0.15
     assert any("rangefinder" in e for _, e in auto.ctx.events)
+
+
+def test_emergency_over_a_discarded_site_takes_the_spot_it_sees(lockstep) -> None:
+    """The only site fails verification and the search finds nothing: the emergency look,
+    hovering over the discarded site, sees one spot 1 m off it (inside the discard radius).
+    That spot beats landing blind straight below, which is the discarded site itself."""
+    spot = (A[0] + 1.0, A[1])
+
+    def fail_then_spot(req: DetectionRequest) -> list:
+        return [make_site(*spot, roughness=0.08)] if req.purpose == "emergency" else []
+
+    cfg = AutonomyConfig(search_legs=0, hover_s=1.0)
+    v, auto, _, perception = fly(lockstep, [make_site(*A)], fail_then_spot, cfg)
+    assert [r.purpose for r in perception.requests] == ["verify", "emergency"]
+    assert auto.outcome == "landed (emergency)"
+    assert math.hypot(v.pos[0] - spot[0], v.pos[1] - spot[1]) < 0.3
