@@ -331,7 +331,7 @@ class DescendWatchingHazards(GoTo):
         super().initialise()
         self.watching = self.ctx.request("descent", self.ctx.touchdown)
         self.arrived = False
-        self.height_checked = False
+        self.height_fixes = 0
         self.final_requested_at: float | None = None
 
     def update(self) -> Status:
@@ -387,20 +387,22 @@ class DescendWatchingHazards(GoTo):
         return True
 
     def _onto_rangefinder_height(self) -> bool:
-        """Once, over the site: take the ground height from the rangefinder (the verified
-        site is flat to the roughness limit) and, when the final approach height is off by
-        more than ``cfg.final_height_tolerance_m``, send the vehicle to the corrected one
-        (True). The rig's depth error grows as z², and lower the view no longer holds the
+        """Over the site: take the ground height from the rangefinder (the verified site is
+        flat to the roughness limit) and, when the final approach height is off by more
+        than ``cfg.final_height_tolerance_m``, send the vehicle to the corrected one (True).
+        Checked again on arrival there, up to 3 times: the estimate the vehicle flies on
+        keeps drifting (a random walk, decimetres in the seconds the correction takes).
+        The rig's depth error grows as z², and lower the view no longer holds the
         footprint, so the check's altitude is worth holding."""
-        if self.height_checked or self.ctx.rangefinder is None:
+        if self.height_fixes >= 3 or self.ctx.rangefinder is None:
             return False
-        self.height_checked = True
         t, p, rng = self.ctx.touchdown, self.ctx.position(), self.ctx.rangefinder()
         if t is None or p is None or rng is None or not math.isfinite(rng):
             return False
         z = p[2] - rng
         if abs(z - t[2]) <= self.ctx.cfg.final_height_tolerance_m:
             return False
+        self.height_fixes += 1
         self.ctx.note(f"final approach height set on the rangefinder ({z - t[2]:+.2f} m)")
         self.ctx.touchdown = (t[0], t[1], z)
         self.legs = [self._target(self.ctx)]  # type: ignore[list-item]
