@@ -59,6 +59,7 @@ class PerceptionLog:
     sites_detected: list[dict[str, Any]] = field(default_factory=list)
     requests: list[dict[str, Any]] = field(default_factory=list)
     final_checks: list[dict[str, Any]] = field(default_factory=list)
+    verifications: list[dict[str, Any]] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=lambda: {
         "render": 0.0, "sfm": 0.0, "stereo": 0.0, "map": 0.0, "detect": 0.0})
     verification_detection: Detection | None = None
@@ -307,9 +308,11 @@ class LivePerception:
             det.sites[:] = [s for s in det.sites if s is here]
         if req.purpose == "verify" or final:
             self.log.verification_detection = det
-        if req.purpose == "final":
-            tx, ty = req.target[0], req.target[1]  # type: ignore[index]
-            self.log.final_checks.append({
+        if req.purpose in ("verify", "final") and req.target is not None:
+            tx, ty = req.target[0], req.target[1]
+            i, j = det.safe_map.world_to_cell(tx, ty)
+            inside = 0 <= i < det.safe_map.shape[0] and 0 <= j < det.safe_map.shape[1]
+            entry = {
                 "t": t, "altitude_m": agl_m, "target": req.target,
                 # where the target truly is (the map frame minus the estimate's offset
                 # then) and what the check read there: for scoring the check
@@ -317,7 +320,12 @@ class LivePerception:
                             ty + float(self.nav_delta[1]) - float(self.last_offset[1])],
                 "touchdown_roughness_m": _finite_or_none(touchdown_roughness(
                     det, tx, ty, self.cfg.touchdown_radius_m)),
-                "passed": bool(det.sites)})
+                "target_safe": bool(inside and det.safe_map.safe is not None
+                                    and det.safe_map.safe[int(i), int(j)]),
+                "target_safe_radius_m": float(det.distance_m[int(i), int(j)]) if inside else 0.0,
+                # the target itself (a verification may still pass on a site near it)
+                "passed": any(s is here for s in det.sites)}
+            (self.log.final_checks if req.purpose == "final" else self.log.verifications).append(entry)
         if register and self.nav_delta.any():
             det.sites[:] = [self._from_map(s) for s in det.sites]
         if req.purpose in ("search", "emergency", "verify") and det.sites:

@@ -463,7 +463,8 @@ def _write_outputs(out: Path, result: dict[str, Any], rec: FlightRecord, percept
     atomic_write_json(out / "sites_timeline.json", {
         "frame": "enu", "detected": perception.log.sites_detected,
         "discarded": [s.to_dict() for s in sites.discarded],
-        "requests": perception.log.requests, "final_checks": perception.log.final_checks})
+        "requests": perception.log.requests, "verifications": perception.log.verifications,
+        "final_checks": perception.log.final_checks})
     if perception.log.verification_detection is not None:
         write_detection(out / "verification", perception.log.verification_detection)
     plots.trajectory_plot(out / "trajectory.png", truth, rec, perception.log.sites_detected,
@@ -487,6 +488,7 @@ def _report(result: dict[str, Any], perception: LivePerception, autonomy: Autono
                        "seconds": lg.seconds},
         "states": [{"t": t, "state": s.value, "reason": r} for t, s, r in autonomy.history],
         "events": [{"t": t, "text": x} for t, x in autonomy.ctx.events],
+        "verifications": lg.verifications,
         "final_checks": lg.final_checks,
         "registrations": lg.registrations,
     }
