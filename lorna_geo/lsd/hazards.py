@@ -83,6 +83,18 @@ def _scratch(name: str, shape: tuple[int, ...] | int, dtype: type | np.dtype) ->
     return buf[:nb].view(dt).reshape(shp)
 
 
+def release_work_arrays() -> int:
+    """Drop this thread's work arrays (:func:`_scratch`; ≈ 120 MiB after a 1000 × 1000
+    map, kept for the next call); returns the bytes released. The next call allocates
+    them again."""
+    pool = getattr(_scratch_local, "pool", None)
+    if not pool:
+        return 0
+    n = sum(b.nbytes for b in pool.values())
+    pool.clear()
+    return int(n)
+
+
 @dataclass(eq=False)
 class Hazards:
     """Hazard maps of one DEM layer, all (H, W) on the DEM's grid.

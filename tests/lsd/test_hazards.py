@@ -228,6 +228,11 @@ def test_repeated_calls_give_the_same_maps(terrains, plane_model):
     keep = {f: np.copy(getattr(first, f)) for f in ("slope_deg", "roughness_m", "roughness_exact", "safe")}
     compute_hazards(terrains[names[1]], lander, cfg)
     again = compute_hazards(terrains[names[0]], lander, cfg)
+    from lorna_geo.lsd.hazards import release_work_arrays
+
+    assert release_work_arrays() > 0 and release_work_arrays() == 0
+    fresh = compute_hazards(terrains[names[0]], lander, cfg)
     for f, v in keep.items():
         assert np.array_equal(getattr(first, f), v, equal_nan=v.dtype != bool), f
         assert np.array_equal(getattr(again, f), v, equal_nan=v.dtype != bool), f
+        assert np.array_equal(getattr(fresh, f), v, equal_nan=v.dtype != bool), f
