@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy import ndimage
 
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.lander import Lander
@@ -89,12 +90,28 @@ def touchdown_roughness(det: Detection, x: float, y: float, radius_m: float) -> 
     return float(vals.max()) if vals.size and np.isfinite(vals).all() else math.inf
 
 
-def least_rough_cell(det: Detection, lander: Lander) -> tuple[int, int] | None:
+def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float = 0.0,
+                     min_safe_radius_m: float = 0.0) -> tuple[int, int] | None:
     """(row, col) of the landing-map cell with the lowest roughness among those whose
     footprint the map covers (finite roughness) and whose slope is within the lander's
-    limit — the spot least likely to hurt when nothing passes; None if there is none."""
+    limit — the spot least likely to hurt when nothing passes; None if there is none.
+
+    ``touchdown_radius_m`` > 0 judges each cell by the worst cell within that radius (as
+    :func:`touchdown_roughness` does: where the lander may actually touch down);
+    ``min_safe_radius_m`` > 0 prefers, when there are any, the cells whose safe area
+    (``det.distance_m``) reaches that far."""
     r = np.asarray(det.roughness_m, dtype=float)
+    r = np.where(np.isfinite(r), r, np.inf)
+    k = int(math.floor(touchdown_radius_m / det.safe_map.resolution + 1e-9))
+    if k > 0:
+        di, dj = np.mgrid[-k:k + 1, -k:k + 1]
+        disk = di * di + dj * dj <= k * k
+        # outside the map counts as unknown (inf): a spot at the map's edge is not judged
+        r = ndimage.grey_dilation(r, footprint=disk, mode="constant", cval=np.inf)
     ok = np.isfinite(r) & (np.asarray(det.slope_deg) <= lander.max_slope_deg)
+    if min_safe_radius_m > 0:
+        wide = ok & (np.asarray(det.distance_m) >= min_safe_radius_m)
+        ok = wide if wide.any() else ok
     if not ok.any():
         return None
     i, j = np.unravel_index(int(np.argmin(np.where(ok, r, np.inf))), r.shape)
@@ -270,19 +287,16 @@ class LivePerception:
         lander = (self.verify_lander if final else self.lander) if strict \
             else self.candidate_lander
         if req.purpose == "emergency" and close:
-            # close to the ground an emergency spot gets the verification's own check
-            # first; only when none passes does the relaxed candidate check choose
+            # close to the ground an emergency spot is the least rough touchdown area the
+            # rig sees (with the landing margin around it if any has one): there is no
+            # time for a final check, and a spot that merely passes the verification (the
+            # finder, 0.01 m margin) is often truly rough (the rig under-reads by 2-3 cm);
+            # and it beats a spot picked on the coarser flight map, which nobody looked at
             det = self._detect(centre, wTc_est[2, 3], t, self.verify_lander,
                                self.cfg.verify_window_m, self.verify_lsd_cfg, source=self._local)
-            self._keep_landable(det)
-            self._touchdown_margin(det, self.verify_lander, self.cfg.touchdown_roughness_margin_m)
             self._local = None
-            if not det.sites:
-                # nothing passes in view: the least rough spot the rig sees beats one picked
-                # on the coarser flight map, which nobody looked at up close
-                least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3])
-                if least is not None:
-                    det.sites.append(least)
+            least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3])
+            det.sites[:] = [] if least is None else [least]
             if not det.sites:
                 det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
         else:
@@ -396,7 +410,7 @@ class LivePerception:
 
     def _least_rough_site(self, det: Detection, lander: Lander, t: float,
                           altitude_z: float) -> LandingSite | None:
-        ij = least_rough_cell(det, lander)
+        ij = least_rough_cell(det, lander, self.cfg.touchdown_radius_m, self.cfg.landing_margin_m)
         return None if ij is None else self._site_at_cell(det, ij[0], ij[1], lander, t, altitude_z)
 
     def _site_at_cell(self, det: Detection, i: int, j: int, lander: Lander, t: float,

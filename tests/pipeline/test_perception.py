@@ -72,3 +72,25 @@ def test_least_rough_cell_avoids_the_rock_and_needs_known_cells(rock_dem: Dem) -
     # too steep everywhere: no spot either
     steep = dataclasses.replace(det, slope_deg=np.full_like(det.slope_deg, 30.0))
     assert least_rough_cell(steep, LANDER) is None
+
+
+def test_least_rough_cell_judges_the_touchdown_area_and_prefers_the_landing_margin(rock_dem: Dem) -> None:
+    det = detect_sites(rock_dem, LANDER, LsdConfig(max_filled_fraction=0.0, exact_band_m=0.05))
+    i, j = least_rough_cell(det, LANDER)
+    # a spike right next to the least rough cell: the cell alone still wins, its touchdown
+    # area (0.1 m around it) does not
+    r = np.array(det.roughness_m, copy=True)
+    r[i, j + 1] = 0.5
+    spiked = dataclasses.replace(det, roughness_m=r)
+    assert least_rough_cell(spiked, LANDER) == (i, j)
+    k = least_rough_cell(spiked, LANDER, touchdown_radius_m=RES)
+    assert k is not None and k != (i, j)
+    assert max(r[k[0], k[1] - 1:k[1] + 2].max(), r[k[0] - 1:k[0] + 2, k[1]].max()) < 0.5
+    # with a landing margin asked for, a cell whose safe area reaches that far is taken
+    wide = float(det.distance_m[i, j]) + 0.05  # more than the least rough cell has
+    assert np.nanmax(det.distance_m) >= wide
+    m = least_rough_cell(det, LANDER, min_safe_radius_m=wide)
+    assert m is not None and m != (i, j) and det.distance_m[m] >= wide
+    # ... and without any such cell, the least rough cell all the same
+    none_wide = dataclasses.replace(det, distance_m=np.zeros_like(det.distance_m))
+    assert least_rough_cell(none_wide, LANDER, min_safe_radius_m=wide) == (i, j)
