@@ -656,7 +656,8 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
     return py_trees.composites.Sequence("EmergencyLandAtSpot", memory=True, children=[
         GoTo("DescendToLook", ctx, look_down, climb_first=False),
         FindEmergencySpot("FindEmergencySpot", ctx),
-        GoTo("GoToEmergencySpot", ctx, spot, climb_first=False),
+        # held as closely as a verified touchdown: on rough ground 0.5 m is another spot
+        GoTo("GoToEmergencySpot", ctx, spot, climb_first=False, tolerance_m=ctx.cfg.touchdown_tolerance_m),
         _land_cmd(ctx, "EmergencyLandCommand"),
         ConfirmLanded("ConfirmLandedEmergency", ctx),
     ])

@@ -159,4 +159,4 @@ def test_emergency_over_a_discarded_site_takes_the_spot_it_sees(lockstep) -> Non
     v, auto, _, perception = fly(lockstep, [make_site(*A)], fail_then_spot, cfg)
     assert [r.purpose for r in perception.requests] == ["verify", "emergency"]
     assert auto.outcome == "landed (emergency)"
-    assert math.hypot(v.pos[0] - spot[0], v.pos[1] - spot[1]) < 0.3
+    assert math.hypot(v.pos[0] - spot[0], v.pos[1] - spot[1]) < 2 * cfg.touchdown_tolerance_m
