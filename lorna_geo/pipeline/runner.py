@@ -556,12 +556,15 @@ def quick_runner_config() -> Any:
 
 def montecarlo_runner_config() -> Any:
     """The Monte Carlo mission: the demo's cameras and perception at full image size, over
-    a 90 m terrain with a 40 m survey leg at 40 m, so that a trial takes about a minute."""
+    a 90 m terrain with a 40 m survey leg at 40 m, so that a trial takes about a minute.
+    Its time cap lies beyond the battery's endurance (5000 mAh at 25 A: critical at 15 %
+    after ≈ 610 s of hover, empty at 720 s), so that a long search ends the way a real one
+    does — the battery failsafe's emergency landing — and never by the harness's timeout."""
     from lorna_geo.pipeline.config import RunnerConfig
 
     return RunnerConfig(cruise_altitude_m=40.0, start_xy=(-20.0, 0.0), cruise_length_m=40.0,
                         camera_rate_hz=0.5, terrain_size_m=90.0, detect_window_m=50.0,
-                        max_flight_s=600.0)
+                        max_flight_s=900.0)
 
 
 def write_summary(out: str | Path, result: dict[str, Any]) -> None:

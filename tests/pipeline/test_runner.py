@@ -132,3 +132,15 @@ def test_place_under_home_moves_dem_rocks_and_craters_together() -> None:
     assert len(moved.craters) == len(ter.craters)
     for a, b in zip(ter.craters, moved.craters, strict=True):
         assert (b.x - a.x, b.y - a.y) == pytest.approx((dx, dy))
+
+
+def test_montecarlo_flights_end_by_the_battery_not_by_the_harness() -> None:
+    """A Monte Carlo flight that keeps searching must meet the battery failsafe (an
+    emergency landing) before the harness's time cap: the cap lies beyond the time the
+    battery takes to empty at hover current."""
+    from lorna_geo.flight.config import VehicleConfig
+    from lorna_geo.pipeline.runner import montecarlo_runner_config
+
+    v = VehicleConfig()
+    empty_s = v.battery_capacity_mah * 3.6 / v.hover_current_a
+    assert montecarlo_runner_config().max_flight_s > empty_s
