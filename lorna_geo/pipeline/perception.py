@@ -61,6 +61,7 @@ class PerceptionLog:
     requests: list[dict[str, Any]] = field(default_factory=list)
     final_checks: list[dict[str, Any]] = field(default_factory=list)
     verifications: list[dict[str, Any]] = field(default_factory=list)
+    emergency_looks: list[dict[str, Any]] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=lambda: {
         "render": 0.0, "sfm": 0.0, "stereo": 0.0, "map": 0.0, "detect": 0.0})
     verification_detection: Detection | None = None
@@ -297,6 +298,14 @@ class LivePerception:
             self._local = None
             least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3])
             det.sites[:] = [] if least is None else [least]
+            if least is not None:
+                sx, sy = least.position[0], least.position[1]
+                self.log.emergency_looks.append({
+                    "t": t, "altitude_m": agl_m, "spot": list(least.position),
+                    "true_xy": [sx - float(self.last_offset[0]), sy - float(self.last_offset[1])],
+                    "touchdown_roughness_m": _finite_or_none(touchdown_roughness(
+                        det, sx, sy, self.cfg.touchdown_radius_m)),
+                    "safe_radius_m": least.size_m})
             if not det.sites:
                 det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
         else:

@@ -490,6 +490,7 @@ def _report(result: dict[str, Any], perception: LivePerception, autonomy: Autono
         "events": [{"t": t, "text": x} for t, x in autonomy.ctx.events],
         "verifications": lg.verifications,
         "final_checks": lg.final_checks,
+        "emergency_looks": lg.emergency_looks,
         "registrations": lg.registrations,
     }
 
