@@ -66,6 +66,16 @@ class FlightContext:
     def position(self) -> Vec3 | None:
         return self.link.state.position
 
+    def ground_below(self) -> float | None:
+        """Height (m) of the ground under the vehicle in the frame the vehicle flies in (its
+        position minus the rangefinder's range); None without a rangefinder or a reading."""
+        if self.rangefinder is None:
+            return None
+        rng, p = self.rangefinder(), self.position()
+        if p is None or rng is None or not math.isfinite(rng):
+            return None
+        return p[2] - rng
+
     def home_z(self) -> float:
         h = self.link.state.home
         return h.position[2] if h is not None else 0.0
@@ -279,11 +289,9 @@ class MeasureGround(_Base):
     SUCCESS (without a rangefinder the mapped height stays)."""
 
     def update(self) -> Status:
-        t, p = self.ctx.touchdown, self.ctx.position()
-        rng = self.ctx.rangefinder() if self.ctx.rangefinder is not None else None
-        if t is None or p is None or rng is None or not math.isfinite(rng):
+        t, z = self.ctx.touchdown, self.ctx.ground_below()
+        if t is None or z is None:
             return Status.SUCCESS
-        z = p[2] - rng
         if abs(z - t[2]) > 0.5:
             self.ctx.note(f"ground under the site at z = {z:.2f} m (map said {t[2]:.2f} m)")
         self.ctx.touchdown = (t[0], t[1], z)
@@ -380,11 +388,15 @@ class DescendWatchingHazards(GoTo):
         x, y = found.position[0], found.position[1]
         if math.hypot(x - t[0], y - t[1]) <= self.ctx.cfg.touchdown_tolerance_m:
             return False
-        self.ctx.touchdown = (x, y, t[2])
+        self._retarget((x, y, t[2]))
+        return True
+
+    def _retarget(self, touchdown: Vec3) -> None:
+        """Move the touchdown and send the vehicle over it at the final approach height."""
+        self.ctx.touchdown = touchdown
         self.legs = [self._target(self.ctx)]  # type: ignore[list-item]
         self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
         self._send()
-        return True
 
     def _onto_rangefinder_height(self) -> bool:
         """Over the site: take the ground height from the rangefinder (the verified site is
@@ -394,20 +406,14 @@ class DescendWatchingHazards(GoTo):
         keeps drifting (a random walk, decimetres in the seconds the correction takes).
         The rig's depth error grows as z², and lower the view no longer holds the
         footprint, so the check's altitude is worth holding."""
-        if self.height_fixes >= 3 or self.ctx.rangefinder is None:
+        if self.height_fixes >= 3:
             return False
-        t, p, rng = self.ctx.touchdown, self.ctx.position(), self.ctx.rangefinder()
-        if t is None or p is None or rng is None or not math.isfinite(rng):
-            return False
-        z = p[2] - rng
-        if abs(z - t[2]) <= self.ctx.cfg.final_height_tolerance_m:
+        t, z = self.ctx.touchdown, self.ctx.ground_below()
+        if t is None or z is None or abs(z - t[2]) <= self.ctx.cfg.final_height_tolerance_m:
             return False
         self.height_fixes += 1
         self.ctx.note(f"final approach height set on the rangefinder ({z - t[2]:+.2f} m)")
-        self.ctx.touchdown = (t[0], t[1], z)
-        self.legs = [self._target(self.ctx)]  # type: ignore[list-item]
-        self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
-        self._send()
+        self._retarget((t[0], t[1], z))
         return True
 
     def _final_check(self) -> Status:
