@@ -297,16 +297,13 @@ class LivePerception:
                                self.cfg.verify_window_m, self.verify_lsd_cfg, source=self._local)
             self._local = None
             least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3])
-            det.sites[:] = [] if least is None else [least]
             if least is not None:
-                sx, sy = least.position[0], least.position[1]
+                det.sites[:] = [least]
                 self.log.emergency_looks.append({
                     "t": t, "altitude_m": agl_m, "spot": list(least.position),
-                    "true_xy": [sx - float(self.last_offset[0]), sy - float(self.last_offset[1])],
-                    "touchdown_roughness_m": _finite_or_none(touchdown_roughness(
-                        det, sx, sy, self.cfg.touchdown_radius_m)),
+                    **self._scoring(det, least.position[0], least.position[1]),
                     "safe_radius_m": least.size_m})
-            if not det.sites:
+            else:
                 det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
         else:
             det = self._detect(centre, wTc_est[2, 3], t, lander, window,
@@ -336,13 +333,7 @@ class LivePerception:
             i, j = det.safe_map.world_to_cell(tx, ty)
             inside = 0 <= i < det.safe_map.shape[0] and 0 <= j < det.safe_map.shape[1]
             entry = {
-                "t": t, "altitude_m": agl_m, "target": req.target,
-                # where the target truly is (the map frame minus the estimate's offset
-                # then) and what the check read there: for scoring the check
-                "true_xy": [tx + float(self.nav_delta[0]) - float(self.last_offset[0]),
-                            ty + float(self.nav_delta[1]) - float(self.last_offset[1])],
-                "touchdown_roughness_m": _finite_or_none(touchdown_roughness(
-                    det, tx, ty, self.cfg.touchdown_radius_m)),
+                "t": t, "altitude_m": agl_m, "target": req.target, **self._scoring(det, tx, ty),
                 "target_safe": bool(inside and det.safe_map.safe is not None
                                     and det.safe_map.safe[int(i), int(j)]),
                 "target_safe_radius_m": float(det.distance_m[int(i), int(j)]) if inside else 0.0,
@@ -356,6 +347,15 @@ class LivePerception:
             # the target fail, the next attempt is a short hop to a site already seen up close
             self.sites.add(det.sites)
         self._result = list(det.sites)
+
+    def _scoring(self, det: Detection, x: float, y: float) -> dict[str, Any]:
+        """Where map point (x, y) truly is (the map frame minus the estimate's offset when
+        it was seen) and the touchdown roughness ``det`` reads there: ground-truth scoring
+        of a check, never used to decide."""
+        return {"true_xy": [x + float(self.nav_delta[0]) - float(self.last_offset[0]),
+                            y + float(self.nav_delta[1]) - float(self.last_offset[1])],
+                "touchdown_roughness_m": _finite_or_none(touchdown_roughness(
+                    det, x, y, self.cfg.touchdown_radius_m))}
 
     def _new_reference(self, local_centre_xy: tuple[float, float] | None) -> None:
         """Forget the registration reference (the next registered frame becomes it) and
