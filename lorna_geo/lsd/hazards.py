@@ -508,8 +508,9 @@ def _box_maxima(hm: NDArray[np.float32], shapes: set[tuple[int, int]], scratch: 
         h0, w0 = max(base, key=lambda k: k[0] * k[1]) if base else ((h + 1) // 2, (w + 1) // 2)
         out = make(h0, w0)
         if w > w0:
-            got = maps.get((h0, w))
-            out = got if got is not None else maps.setdefault((h0, w), grow(out, w - w0, 1, (h0, w)))
+            if (h0, w) not in maps:
+                maps[(h0, w)] = grow(out, w - w0, 1, (h0, w))
+            out = maps[(h0, w)]
         if h > h0:
             out = grow(out, h - h0, 0, (h, w))
         maps[(h, w)] = out
