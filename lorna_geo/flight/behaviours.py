@@ -56,6 +56,8 @@ class FlightContext:
     no_sites: bool = False
     events: list[tuple[float, str]] = field(default_factory=list)
     landed_sites: list[Vec3] = field(default_factory=list)
+    # the roughness (m) perception read at the emergency spot chosen (inf: none, blind)
+    emergency_roughness_m: float = math.inf
     # downward range to the ground (m) when the vehicle has a rangefinder, else None
     rangefinder: Callable[[], float | None] | None = None
 
@@ -514,7 +516,7 @@ class SearchPattern(_Base):
 class FindEmergencySpot(_Base):
     """Ask perception for any spot near the vehicle (purpose "emergency"); the best by the
     manager's loss (away from discarded sites if any is), else straight below. Always
-    SUCCESS (sets ``ctx.touchdown``)."""
+    SUCCESS (sets ``ctx.touchdown`` and ``ctx.emergency_roughness_m``)."""
 
     def __init__(self, name: str, ctx: FlightContext) -> None:
         super().__init__(name, ctx)
@@ -538,10 +540,37 @@ class FindEmergencySpot(_Base):
         if cands:
             best = self.ctx.sites.rank_sites(cands, (p[0], p[1]))[0]
             self.ctx.touchdown = best.position
-            self.ctx.note(f"emergency spot at ({best.position[0]:.1f}, {best.position[1]:.1f})")
+            self.ctx.emergency_roughness_m = best.roughness_m
+            self.ctx.note(f"emergency spot at ({best.position[0]:.1f}, {best.position[1]:.1f}), "
+                          f"roughness {best.roughness_m:.3f} m")
         else:
             self.ctx.touchdown = (p[0], p[1], p[2])
+            self.ctx.emergency_roughness_m = math.inf
             self.ctx.note("no emergency spot found: landing straight below")
+        return Status.SUCCESS
+
+
+class ChooseFallback(_Base):
+    """SUCCESS when the site manager holds a fall-back (a spot seen up close earlier in the
+    flight) within ``cfg.emergency_fallback_radius_m`` that reads at least
+    ``cfg.emergency_fallback_gain_m`` less rough than the emergency spot found below; it
+    becomes the touchdown (to be looked at again on arrival: its position is in the
+    estimate's frame of when it was seen). FAILURE otherwise (stay with the spot below)."""
+
+    def update(self) -> Status:
+        c = self.ctx.cfg
+        p = self.ctx.position()
+        if p is None or c.emergency_fallback_radius_m <= 0:
+            return Status.FAILURE
+        fb = self.ctx.sites.best_fallback((p[0], p[1]), c.emergency_fallback_radius_m)
+        if fb is None or not fb.roughness_m <= self.ctx.emergency_roughness_m - c.emergency_fallback_gain_m:
+            return Status.FAILURE
+        x, y, _ = fb.position
+        d = fb.distance_xy(p[0], p[1])
+        self.ctx.note(f"emergency fall-back at ({x:.1f}, {y:.1f}), {d:.1f} m away: roughness "
+                      f"{fb.roughness_m:.3f} m against {self.ctx.emergency_roughness_m:.3f} m here")
+        self.ctx.touchdown = fb.position
+        self.ctx.emergency_roughness_m = fb.roughness_m
         return Status.SUCCESS
 
 
@@ -659,9 +688,22 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
             return p
         return (p[0], p[1], p[2] - agl + c.cfg.verification_altitude_m)
 
+    def over(c: FlightContext) -> Vec3 | None:
+        t, p = c.touchdown, c.position()
+        return None if t is None or p is None else \
+            (t[0], t[1], max(p[2], t[2] + c.cfg.transit_altitude_m))
+
+    fallback = py_trees.composites.Sequence("EmergencyFallback", memory=True, children=[
+        ChooseFallback("ChooseFallback", ctx),
+        GoTo("FlyToFallback", ctx, over, climb_first=True),
+        GoTo("DescendToLookAtFallback", ctx, look_down, climb_first=False),
+        FindEmergencySpot("FindEmergencySpotAtFallback", ctx),
+    ])
     return py_trees.composites.Sequence("EmergencyLandAtSpot", memory=True, children=[
         GoTo("DescendToLook", ctx, look_down, climb_first=False),
         FindEmergencySpot("FindEmergencySpot", ctx),
+        py_trees.composites.Selector("FallbackOrHere", memory=True, children=[
+            fallback, py_trees.behaviours.Success("SpotBelow")]),
         # held as closely as a verified touchdown: on rough ground 0.5 m is another spot
         GoTo("GoToEmergencySpot", ctx, spot, climb_first=False, tolerance_m=ctx.cfg.touchdown_tolerance_m),
         _land_cmd(ctx, "EmergencyLandCommand"),

@@ -13,6 +13,11 @@ Loss (lower is better), with h the cruise altitude (100 m) used to normalise dis
 ``max size`` is the largest size ever received (thesis: "the maximum landing site size is
 retained"). The distance term changes as the vehicle moves, so the heap is rebuilt from
 the current position when a ranking is asked for (O(n) heapify; n is tens of sites).
+
+Fall-backs are kept beside the sites: the least rough spot of every close look (verifications
+and final checks), whatever that look decided. When an emergency landing must happen, the
+best spot seen up close during the flight may lie a short hop away, while the ground below
+(late in a search over rough terrain) may hold none.
 """
 
 from __future__ import annotations
@@ -50,6 +55,7 @@ class LandingSiteManager:
         self._discarded: list[LandingSite] = []
         self._ids = itertools.count()
         self._max_size = 0.0
+        self._fallbacks: list[LandingSite] = []
 
     # ---- input
     def add(self, sites: LandingSite | Iterable[LandingSite]) -> list[int]:
@@ -97,6 +103,28 @@ class LandingSiteManager:
             m = self._sites.pop(site_id, None)
             if m is not None:
                 self._discarded.append(m.site)
+
+    def add_fallback(self, site: LandingSite) -> None:
+        """Remember a spot seen up close as an emergency fall-back; ``site.roughness_m`` is
+        the touchdown roughness read there (m). Discarding a site does not remove it: a
+        fall-back is the least bad spot, not a verified one."""
+        if not math.isfinite(site.roughness_m):
+            return
+        with self._lock:
+            self._fallbacks.append(site)
+
+    def best_fallback(self, vehicle_xy: tuple[float, float], max_distance_m: float) -> LandingSite | None:
+        """The least rough fall-back within ``max_distance_m`` (horizontal, m) of
+        ``vehicle_xy``, the nearer one on a tie; None if there is none."""
+        with self._lock:
+            near = [(s.roughness_m, s.distance_xy(*vehicle_xy), k, s)
+                    for k, s in enumerate(self._fallbacks) if s.distance_xy(*vehicle_xy) <= max_distance_m]
+        return min(near)[3] if near else None
+
+    @property
+    def fallbacks(self) -> list[LandingSite]:
+        with self._lock:
+            return list(self._fallbacks)
 
     # ---- ranking
     def loss(self, site: LandingSite, vehicle_xy: tuple[float, float]) -> float:

@@ -299,6 +299,7 @@ class LivePerception:
             least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3])
             if least is not None:
                 det.sites[:] = [least]
+                self.sites.add_fallback(least)
                 self.log.emergency_looks.append({
                     "t": t, "altitude_m": agl_m, "spot": list(least.position),
                     **self._scoring(det, least.position[0], least.position[1]),
@@ -340,6 +341,12 @@ class LivePerception:
                 # the target itself (a verification may still pass on a site near it)
                 "passed": any(s is here for s in det.sites)}
             (self.log.final_checks if req.purpose == "final" else self.log.verifications).append(entry)
+        if final:
+            # whatever this close look decides, its least rough spot is a fall-back for an
+            # emergency landing later in the flight (in the estimate's frame of now)
+            fb = self._least_rough_site(det, lander, t, wTc_est[2, 3])
+            if fb is not None:
+                self.sites.add_fallback(self._from_map(fb) if register else fb)
         if register and self.nav_delta.any():
             det.sites[:] = [self._from_map(s) for s in det.sites]
         if req.purpose in ("search", "emergency", "verify") and det.sites:
@@ -419,8 +426,14 @@ class LivePerception:
 
     def _least_rough_site(self, det: Detection, lander: Lander, t: float,
                           altitude_z: float) -> LandingSite | None:
+        """The site at :func:`least_rough_cell`, its ``roughness_m`` the touchdown roughness
+        read there (the worst cell the lander may touch down on); None if there is none."""
         ij = least_rough_cell(det, lander, self.cfg.touchdown_radius_m, self.cfg.landing_margin_m)
-        return None if ij is None else self._site_at_cell(det, ij[0], ij[1], lander, t, altitude_z)
+        site = None if ij is None else self._site_at_cell(det, ij[0], ij[1], lander, t, altitude_z)
+        if site is None:
+            return None
+        rough = touchdown_roughness(det, site.position[0], site.position[1], self.cfg.touchdown_radius_m)
+        return dataclasses.replace(site, roughness_m=max(rough, site.roughness_m))
 
     def _site_at_cell(self, det: Detection, i: int, j: int, lander: Lander, t: float,
                       altitude_z: float) -> LandingSite | None:

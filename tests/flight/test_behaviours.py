@@ -160,3 +160,49 @@ def test_emergency_over_a_discarded_site_takes_the_spot_it_sees(lockstep) -> Non
     assert [r.purpose for r in perception.requests] == ["verify", "emergency"]
     assert auto.outcome == "landed (emergency)"
     assert math.hypot(v.pos[0] - spot[0], v.pos[1] - spot[1]) < 2 * cfg.touchdown_tolerance_m
+
+
+def test_emergency_flies_to_a_less_rough_fallback_seen_earlier(lockstep) -> None:
+    """The only site fails and the search finds nothing; the spot below reads 0.09 m. A
+    fall-back seen up close earlier (0.03 m, 25 m away) is flown to and looked at again;
+    the vehicle lands on the spot that second look finds. A fall-back beyond the radius
+    is left alone: the vehicle lands on the spot below."""
+    here, there = (A[0] + 1.0, A[1]), (A[0] - 20.0, A[1] + 15.0)
+    spot_there = (there[0] + 0.3, there[1] - 0.2)
+
+    def script(v):
+        def answer(req: DetectionRequest) -> list:
+            if req.purpose != "emergency":
+                return []
+            at_there = math.hypot(v.pos[0] - there[0], v.pos[1] - there[1]) < 3.0
+            return [make_site(*spot_there, roughness=0.035)] if at_there else \
+                [make_site(*here, roughness=0.09)]
+        return answer
+
+    for radius, expect in ((40.0, spot_there), (20.0, here)):
+        cfg = AutonomyConfig(search_legs=0, hover_s=1.0, emergency_fallback_radius_m=radius)
+        v, link = lockstep()
+        lsm = LandingSiteManager()
+        lsm.add([make_site(*A)])
+        lsm.add_fallback(make_site(*there, roughness=0.03))
+        perception = ScriptedPerception(v.clock, script(v))
+        auto = Autonomy(link, lsm, perception, v.clock, cfg)
+        auto.run(lambda v=v: v.advance(0.05), timeout_s=900)
+        assert auto.outcome == "landed (emergency)"
+        n_looks = sum(r.purpose == "emergency" for r in perception.requests)
+        assert n_looks == (2 if expect is spot_there else 1)
+        assert math.hypot(v.pos[0] - expect[0], v.pos[1] - expect[1]) < 2 * cfg.touchdown_tolerance_m
+
+
+def test_fallback_store_ranks_by_roughness_within_reach() -> None:
+    lsm = LandingSiteManager()
+    assert lsm.best_fallback((0.0, 0.0), 50.0) is None
+    lsm.add_fallback(make_site(10.0, 0.0, roughness=0.05))
+    lsm.add_fallback(make_site(30.0, 0.0, roughness=0.02))
+    lsm.add_fallback(make_site(5.0, 0.0, roughness=math.inf))  # unread: never a fall-back
+    lsm.add([make_site(30.0, 0.0)])
+    lsm.discard(0)  # a discarded site keeps its fall-back: it is the least bad spot seen
+    assert lsm.best_fallback((0.0, 0.0), 50.0).position[0] == 30.0
+    assert lsm.best_fallback((0.0, 0.0), 20.0).position[0] == 10.0
+    assert lsm.best_fallback((0.0, 0.0), 4.0) is None
+    assert len(lsm.fallbacks) == 2
