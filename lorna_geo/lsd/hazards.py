@@ -51,9 +51,12 @@ import functools
 import math
 import threading
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
+from numba import njit, types
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from lorna_geo.core.dem import Dem
@@ -330,11 +333,11 @@ def _greedy_rects(cells: NDArray[np.bool_], sides: tuple[int, ...]) -> list[tupl
 
 @dataclass(frozen=True, eq=False)
 class _Piece:
-    """A piece read from ``src`` at (entry base + ``rel``); its box centre (cx, cy) and
-    half extents (ex, ey) in metres relative to the entry's origin, its top-left cell
-    (oy, ox) there, and the key of its own children (None for a single cell)."""
+    """A piece read from the map of its ``shape`` at (entry base + ``rel``); its box centre
+    (cx, cy) and half extents (ex, ey) in metres relative to the entry's origin, its
+    top-left cell (oy, ox) there, and the key of its own children (None for a single cell)."""
 
-    src: NDArray[np.float32]
+    shape: tuple[int, int]
     rel: int
     cx: float
     cy: float
@@ -392,7 +395,8 @@ class _DiskBlocks:
             if kk not in split:
                 split.add(kk)
                 todo += [(a1 - a0, b1 - b0) for a0, a1 in _halves(kk[0]) for b0, b1 in _halves(kk[1])]
-        self.maps = _box_maxima(hm, shapes | split, scratch)
+        self.maps, self.stack, self.slot = _box_maxima(hm, shapes | split,
+                                                       None if scratch is None else f"{scratch}stack")
         disk = _kernel(di, dj, m, dtype=np.uint8)
         enc = _argmax_dilate(hm, disk, m)
         if enc is None:
@@ -451,7 +455,7 @@ class _DiskBlocks:
 
     def _piece(self, shape: tuple[int, int], oy: int, ox: int, rel: int, res: float) -> _Piece:
         kh, kw = shape
-        return _Piece(self.maps[shape].ravel(), rel, (ox + (kw - 1) / 2) * res, (oy + (kh - 1) / 2) * res,
+        return _Piece(shape, rel, (ox + (kw - 1) / 2) * res, (oy + (kh - 1) / 2) * res,
                       (kw - 1) / 2 * res, (kh - 1) / 2 * res, oy, ox,
                       None if shape == (1, 1) else ("rect", shape))
 
@@ -475,50 +479,126 @@ class _DiskBlocks:
                 ids=tuple(ids)))
         return g
 
+    @functools.cached_property
+    def tables(self) -> _Tables:
+        """The piece tree as flat arrays for :func:`_bnb_cells`: keys numbered (the
+        level-1 nodes first), each key's pieces a range of the piece arrays; the constants
+        rounded to float32 as the OpenCV formulation rounds them (the map of a piece read
+        at the entry's base + rel; −d_c; half extents; −g·(child origin) per gx, gy)."""
+        def map_id(shape: tuple[int, int]) -> int:
+            return self.slot[shape]
 
-def _box_maxima(hm: NDArray[np.float32], shapes: set[tuple[int, int]], scratch: str | None = None
-                ) -> dict[tuple[int, int], NDArray[np.float32]]:
+        kid: dict[tuple, int] = {}
+        order: list[tuple] = []
+
+        def key_id(key: tuple) -> int:
+            if key not in kid:
+                kid[key] = len(order)
+                order.append(key)
+            return kid[key]
+
+        top: list[tuple[int, int, float, float, float, float, int]] = []
+        for grp in self.top_groups:
+            for r, k in enumerate(grp.ids):
+                top.append((map_id(self.nodes[k].kernel), int(grp.offs[r]), -float(grp.cx[r]),
+                            float(grp.ex[r]), -float(grp.cy[r]), float(grp.ey[r]), key_id(("top", k))))
+        rows: list[tuple[int, int, float, float, float, float, float, float, int]] = []
+        p0: list[int] = []
+        p1: list[int] = []
+        q = 0
+        while q < len(order):  # (pieces may add keys)
+            p0.append(len(rows))
+            for pc in self.pieces(order[q]):
+                rows.append((map_id(pc.shape), pc.rel, -pc.cx, -pc.cy, pc.ex, pc.ey, -pc.ox * self.res,
+                             pc.oy * self.res, -1 if pc.child is None else key_id(pc.child)))
+            p1.append(len(rows))
+            q += 1
+        @functools.cache
+        def n_below(q: int) -> int:  # piece instances under key q, all levels
+            return sum(1 + (0 if rows[r][8] < 0 else n_below(rows[r][8])) for r in range(p0[q], p1[q]))
+
+        n_inst = [n_below(q) for q in range(len(order))]
+        i64, f32 = np.int64, np.float32
+        tc = list(zip(*top, strict=True))
+        pcs = list(zip(*rows, strict=True))
+        return _Tables(
+            self.stack.reshape(self.stack.shape[0], -1),
+            (np.array(tc[0], i64), np.array(tc[1], i64), np.array(tc[2], f32), np.array(tc[3], f32),
+             np.array(tc[4], f32), np.array(tc[5], f32), np.array(tc[6], i64)),
+            (np.array(p0, i64), np.array(p1, i64), np.array(n_inst, i64), np.array(pcs[0], i64),
+             np.array(pcs[1], i64),
+             *(np.array(pcs[k], f32) for k in range(2, 8)), np.array(pcs[8], i64)))
+
+
+@dataclass(frozen=True, eq=False)
+class _Tables:
+    """:attr:`_DiskBlocks.tables`: the maps (flat), the level-1 arrays (map, offset + the
+    read origin, −cx, ex, −cy, ey, key) and the piece arrays (per key first / end piece and
+    piece instances below it; per piece map, rel, −cx, −cy, ex, ey, −ox·res, oy·res, child key or −1)."""
+
+    maps: NDArray[np.float32]
+    top: tuple[NDArray, ...]
+    pieces: tuple[NDArray, ...]
+
+
+_Shape = tuple[int, int]
+
+
+def _box_maxima(hm: NDArray[np.float32], shapes: set[_Shape], scratch: str | None = None
+                ) -> tuple[dict[_Shape, NDArray[np.float32]], NDArray[np.float32], dict[_Shape, int]]:
     """For each (h, w) of ``shapes`` the map of the maximum of ``hm`` over the box
     [i, i + h) × [j, j + w) inside the grid (``cv2.dilate`` with a top-left anchor and a
     −inf border, bit for bit: a maximum is exact). A box is the maximum of two overlapping
     boxes of an already made map (h0, w0), h0 ≤ h ≤ 2·h0 and w0 ≤ w ≤ 2·w0 (one shifted
     ``np.maximum`` per axis), the largest such map first; the rest come from the halves.
-    ``scratch``: the maps live in this thread's work arrays of that prefix (:func:`_scratch`:
-    valid until the next call with the same prefix), else in new arrays."""
+
+    Returns (maps by shape, the stack (K, H, W) holding every map — slot 0 a copy of
+    ``hm`` —, the slot of each shape). ``scratch``: the stack lives in this thread's work
+    array of that name (:func:`_scratch`: valid until the next call with the same name),
+    else in a new array."""
+    plan: dict[tuple[int, int], None] = {(1, 1): None}
+
+    def make(h: int, w: int, grow: Any) -> None:
+        if (h, w) in plan:
+            return
+        base = [k for k in plan if k[0] <= h <= 2 * k[0] and k[1] <= w <= 2 * k[1] and k != (h, w)]
+        h0, w0 = max(base, key=lambda k: k[0] * k[1]) if base else ((h + 1) // 2, (w + 1) // 2)
+        make(h0, w0, grow)
+        src = (h0, w0)
+        if w > w0:
+            if (h0, w) not in plan:
+                grow(src, w - w0, 1, (h0, w))
+                plan[(h0, w)] = None
+            src = (h0, w)
+        if h > h0:
+            grow(src, h - h0, 0, (h, w))
+        plan[(h, w)] = None
+
+    order: list[tuple[int, int]] = [(1, 1)]
+    for kk in sorted(shapes, key=lambda k: k[0] * k[1]):
+        make(*kk, lambda src, s, axis, shape: order.append(shape))
+    slot = {k: n for n, k in enumerate(order)}
+    stack = (np.empty((len(order), *hm.shape), np.float32) if scratch is None
+             else _scratch(scratch, (len(order), *hm.shape), np.float32))
+    stack[0] = hm
     maps: dict[tuple[int, int], NDArray[np.float32]] = {(1, 1): hm}
 
-    def grow(src: NDArray[np.float32], s: int, axis: int, shape: tuple[int, int]) -> NDArray[np.float32]:
+    def grow(src_k: tuple[int, int], s: int, axis: int, shape: tuple[int, int]) -> None:
         # max of src at 0 and at +s along axis; near the far edge the window of src
         # already reaches the grid's end (2·size ≥ size + s), so src itself is the answer
-        out = (np.empty_like(src) if scratch is None
-               else _scratch(f"{scratch}{shape[0]}x{shape[1]}", src.shape, src.dtype))
+        src, out = maps[src_k], stack[slot[shape]]
         if axis == 0:
             np.maximum(src[:-s], src[s:], out=out[:-s])
             out[-s:] = src[-s:]
         else:
             np.maximum(src[:, :-s], src[:, s:], out=out[:, :-s])
             out[:, -s:] = src[:, -s:]
-        return out
+        maps[shape] = out
 
-    def make(h: int, w: int) -> NDArray[np.float32]:
-        got = maps.get((h, w))
-        if got is not None:
-            return got
-        base = [k for k in maps if k[0] <= h <= 2 * k[0] and k[1] <= w <= 2 * k[1] and k != (h, w)]
-        h0, w0 = max(base, key=lambda k: k[0] * k[1]) if base else ((h + 1) // 2, (w + 1) // 2)
-        out = make(h0, w0)
-        if w > w0:
-            if (h0, w) not in maps:
-                maps[(h0, w)] = grow(out, w - w0, 1, (h0, w))
-            out = maps[(h0, w)]
-        if h > h0:
-            out = grow(out, h - h0, 0, (h, w))
-        maps[(h, w)] = out
-        return out
-
+    plan = {(1, 1): None}
     for kk in sorted(shapes, key=lambda k: k[0] * k[1]):
-        make(*kk)
-    return maps
+        make(*kk, grow)
+    return maps, stack, slot
 
 
 def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
@@ -587,9 +667,10 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     ``consider`` keep the level-0 upper bound; ``gn`` = |g| if known. Returns (value, exact
     mask, n cells that reached single-cell pieces).
 
-    Level 0, the argmax lower bound and level 1 run band by band of rows (every cell's
-    arithmetic is its own, so the bands only keep the working arrays in the caches); the
-    deeper levels then run once on the cells the bands left undecided."""
+    Level 0 and the argmax lower bound run band by band of rows (every cell's arithmetic
+    is its own, so the bands only keep the working arrays in the caches); the levels ≥ 1
+    then run once, cell by cell (:func:`_bnb_cells`), on the cells the bands left
+    undecided."""
     rg = np.multiply(np.hypot(gx, gy) if gn is None else gn, np.float32(blocks.rho_all))
     value = blocks.M - a
     value += rg
@@ -631,7 +712,7 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
             keep = np.isin(idx, sel_s, assume_unique=True)
             idx, ai, gxi, gyi, lo0 = (np.compress(keep, x) for x in (idx, ai, gxi, gyi, lo0))
         if idx.size:
-            _level1(blocks, cells, idx, ai, gxi, gyi, lo0, up_t, lo_t)
+            cells.append(idx, ai, gxi, gyi, lo0)
     if cells.n == 0:
         return value, exact, 0
     idx = cells.ic[:cells.n]
@@ -645,86 +726,155 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
 
 
 class _Cells:
-    """The cells the branch and bound refines past level 0, filled band by band (flat
-    cell index ``ic``; their plane a, gx, gy; the piece thresholds t_lo / t_hi (absolute);
-    the best lower bound; the max upper bound of the pieces not refined, ``cold``) and per
-    level-1 node the cells (positions here) where it is hot and the cell undecided."""
+    """The cells the branch and bound refines past level 0, filled band by band: flat
+    cell index ``ic``, their plane a, gx, gy and the level-0 lower bound ``lo0``."""
 
     def __init__(self, cap: int) -> None:
         self.n = 0
         self.ic = _scratch("cells_ic", cap, np.int64)
-        f = [_scratch(f"cells_f{k}", cap, np.float32) for k in range(7)]
-        self.gx, self.gy, self.a, self.t_lo, self.t_hi, self.lo_best, self.cold = f
-        self.hot: dict[int, list[tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32],
-                                       NDArray[np.float32], NDArray[np.float32]]]] = {}
+        f = [_scratch(f"cells_f{k}", cap, np.float32) for k in range(4)]
+        self.gx, self.gy, self.a, self.lo0 = f
+
+    def append(self, ic: NDArray[np.int64], a: NDArray[np.float32], gx: NDArray[np.float32],
+               gy: NDArray[np.float32], lo0: NDArray[np.float32]) -> None:
+        cs = slice(self.n, self.n + ic.size)
+        self.n += ic.size
+        self.ic[cs] = ic
+        self.a[cs] = a
+        self.gx[cs] = gx
+        self.gy[cs] = gy
+        self.lo0[cs] = lo0
 
 
-def _level1(blocks: _DiskBlocks, cells: _Cells, ic: NDArray[np.int64], a: NDArray[np.float32],
-            gx: NDArray[np.float32], gy: NDArray[np.float32], lo0: NDArray[np.float32],
-            up_t: np.float32, lo_t: np.float32) -> None:
-    """Level 1 of the branch and bound (every cell, the 3 × 3 blocks) at the cells ``ic``,
-    appended to ``cells``: upper bounds only, the plane's change over a box computed once
-    per distinct box column / row. See :func:`_refine`."""
+@intrinsic
+def _fma32(typingctx, x, y, z):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    """float32 x·y + z rounded once (LLVM ``fma``): what OpenCV's float32 ``scaleAdd`` and
+    ``addWeighted`` compute (their SIMD and scalar loops both fuse), so the bounds here
+    are bit for bit those of the OpenCV formulation they replace."""
+    sig = types.float32(types.float32, types.float32, types.float32)
+
+    def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202
+        return builder.fma(args[0], args[1], args[2])
+
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True)
+def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN202
+               t_src, t_off, t_cx, t_ex, t_cy, t_ey, t_key,
+               k_p0, k_p1, n_inst, p_src, p_rel, p_ncx, p_ncy, p_ex, p_ey, p_tbx, p_tby, p_child,
+               lo_best, cold, ex_best, reached):
+    """Levels ≥ 1 of the branch and bound (see :func:`_refine`), one cell at a time, level
+    by level: each level evaluates every hot piece's children; a cell stops when a lower
+    bound exceeds the limit or no hot piece is left. Writes the best lower bound, the max
+    upper bound of the pieces not refined (cold), the max exact single-cell value and
+    whether single cells were reached, per cell. ``maps``: (K, N) map stack; maxima keep
+    the running value on ties (as ``np.maximum(acc, x)``)."""
     n = ic.size
-    k0 = cells.n
-    cs = slice(k0, k0 + n)
-    cells.n += n
-    cells.ic[cs] = ic
-    cells.gx[cs] = gx
-    cells.gy[cs] = gy
-    cells.a[cs] = a
-    i0 = ic + blocks.omin
-    agx, agy = np.abs(gx), np.abs(gy)
-    t_lo = np.add(a, up_t, out=cells.t_lo[cs])   # a piece is hot above this (heights relative to the median)
-    t_hi = np.add(a, lo_t, out=cells.t_hi[cs])   # a lower bound above this decides "unsafe"
+    nmap = maps.shape[1]
+    flat = maps.ravel()
     big = np.float32(1e30)
-    lo_best = cells.lo_best[cs]
-    lo_best[:] = lo0
-    top = blocks.top_groups
-    tilt: dict[tuple[float, float, int], NDArray[np.float32]] = {}
-
-    def tilt_of(c: float, e: float, axis: int) -> NDArray[np.float32]:
-        key = (c, e, axis)
-        if key not in tilt:
-            g, ag = (gx, agx) if axis == 0 else (gy, agy)
-            v = g * np.float32(-c)
-            v += ag * np.float32(e)
-            tilt[key] = v
-        return tilt[key]
-
-    U = _scratch("l1_U", (len(blocks.top), n), np.float32)   # the pieces' upper bounds
-    HB = _scratch("l1_HB", (len(blocks.top), n), bool)       # ... above the limit (hot)
-    kids: list[int] = []
-    for grp in top:
-        for r, kid in enumerate(grp.ids):
-            t = U[len(kids)]
-            np.take(grp.src[grp.offs[r]:], i0, out=t, mode="clip")  # (no buffered copy)
-            t += tilt_of(float(grp.cx[r]), float(grp.ex[r]), 0)
-            t += tilt_of(float(grp.cy[r]), float(grp.ey[r]), 1)
-            np.greater(t, t_lo, out=HB[len(kids)])
-            kids.append(kid)
-    up1 = U.max(axis=0)
-    und = up1 > t_lo
-    und &= lo_best <= t_hi
-    # decided cells: every level-1 piece's upper bound; undecided: the max upper bound of
-    # the pieces not refined (−1e30 when all are)
-    cold = cells.cold[cs]
-    np.copyto(U, -big, where=HB)
-    np.max(U, axis=0, out=cold)
-    np.copyto(cold, up1, where=~und)
-    HB &= und   # the pieces to refine: hot, of an undecided cell
-    for r, kid in enumerate(kids):
-        Sh = np.flatnonzero(HB[r])
-        if Sh.size:
-            # the cell's map origin, plane and threshold gathered here, from the band's
-            # (cache-sized) arrays, not later from the whole refinement's
-            cells.hot.setdefault(kid, []).append((Sh + k0, i0[Sh], gx[Sh], gy[Sh], t_lo[Sh]))
+    zero = np.float32(0.0)
+    ninf = np.float32(-np.inf)
+    ntop = t_src.size
+    cap = ntop + 1  # the frontier holds at most every piece instance of the tree (+1: see below)
+    for r in range(ntop):
+        cap += n_inst[t_key[r]]
+    fk = np.empty(2 * cap, np.int64)
+    fb = np.empty(2 * cap, np.int64)
+    ft = np.empty(2 * cap, np.float32)
+    t_abs = t_src * nmap + t_off
+    t_lim = nmap - t_off - 1
+    p_abs = p_src * nmap + p_rel
+    p_lim = nmap - p_rel - 1
+    for c in range(n):
+        i0 = ic[c] + omin
+        g_x = gx[c]
+        g_y = gy[c]
+        agx = abs(g_x)
+        agy = abs(g_y)
+        tlo = a[c] + up_t
+        thi = a[c] + lo_t
+        lob = lo0[c]
+        up1 = ninf
+        cd = ninf
+        nf = 0
+        for r in range(ntop):
+            t = flat[t_abs[r] + min(max(i0, 0), t_lim[r])]
+            tx = g_x * t_cx[r]
+            tx = tx + agx * t_ex[r]
+            ty = g_y * t_cy[r]
+            ty = ty + agy * t_ey[r]
+            t = t + tx
+            t = t + ty
+            up1 = t if (r == 0 or t > up1) else up1
+            hot = t > tlo
+            u = -big if hot else t
+            cd = u if (r == 0 or u > cd) else cd
+            fk[nf] = t_key[r]
+            fb[nf] = i0
+            ft[nf] = zero
+            nf += hot
+        exb = ninf
+        rch = False
+        if not (up1 > tlo and lob <= thi):
+            cold[c] = up1
+            lo_best[c] = lob
+            ex_best[c] = exb
+            reached[c] = rch
+            continue
+        s = 0
+        first = True  # level-1 entries carry no tilt of their origin
+        while nf > 0:
+            o = cap - s
+            nn = 0
+            for q in range(nf):
+                key = fk[s + q]
+                base = fb[s + q]
+                bt = ft[s + q]
+                for p in range(k_p0[key], k_p1[key]):
+                    t = flat[p_abs[p] + min(max(base, 0), p_lim[p])]
+                    if not first:
+                        t = t + bt
+                    t = _fma32(g_x, p_ncx[p], t)
+                    t = _fma32(g_y, p_ncy[p], t)
+                    if p_child[p] < 0:  # a single cell: exact
+                        rch = True
+                        exb = t if t > exb else exb
+                        lob = t if t > lob else lob
+                        cd = t if t > cd else cd
+                        continue
+                    e = _fma32(agx, p_ex[p], agy * p_ey[p])
+                    u = t - e
+                    lob = u if u > lob else lob
+                    t = t + e
+                    hot = t > tlo
+                    b2 = g_x * p_tbx[p]
+                    b2 = b2 - g_y * p_tby[p]
+                    if not first:
+                        b2 = b2 + bt
+                    # written always, kept when hot (the +1 of cap)
+                    fk[o + nn] = p_child[p]
+                    fb[o + nn] = base + p_rel[p]
+                    ft[o + nn] = b2
+                    nn += hot
+                    t = t - (big if hot else zero)
+                    cd = t if t > cd else cd
+            nf = nn
+            s = o
+            first = False
+            if lob > thi:
+                break
+        cold[c] = cd
+        lo_best[c] = lob
+        ex_best[c] = exb
+        reached[c] = rch
 
 
 def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float32
             ) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
-    """Branch and bound over the piece tree at ``cells`` (level 1 done by
-    :func:`_level1`, band by band): a piece's bounds are
+    """Branch and bound over the piece tree at ``cells`` past level 0 (:func:`_bnb_cells`).
+    Level 1 is the 3 × 3 blocks (upper bounds only); a piece's bounds are
     D − g·d_c ± (|gx|·ex + |gy|·ey) (its map value, the plane at its box centre and the
     largest change of the plane over its box). A piece whose upper bound is ≤ the limit
     cannot make the cell unsafe and is not refined; a cell is decided when a lower bound
@@ -733,61 +883,16 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     tightest upper bound (relative to the plane), whether it is exact, and how many cells
     reached single cells."""
     n = cells.n
-    a, t_lo, t_hi, lo_best, cold = (x[:n] for x in (cells.a, cells.t_lo, cells.t_hi, cells.lo_best,
-                                                     cells.cold))
-    ninf = np.float32(-np.inf)
-    ex_best = _scratch("rf_ex_best", n, np.float32)   # max exact single-cell value
-    ex_best.fill(ninf)
+    a = cells.a[:n]
+    lo_best = _scratch("rf_lo_best", n, np.float32)
+    cold = _scratch("rf_cold", n, np.float32)
+    ex_best = _scratch("rf_ex_best", n, np.float32)
     reached = _scratch("rf_reached", n, bool)
-    reached.fill(False)
-    # work buffers, grown to the largest block (a merged entry may hold a cell more than
-    # once, so a block can exceed n cells)
-    bufs: tuple[list[NDArray[np.float32]], NDArray[np.bool_]] = ([], np.empty(0, bool))
-    has_hot = _scratch("rf_has_hot", n, bool)
-    # Levels ≥ 2. An entry (S, base, btilt, gx, gy, t_lo) under a key (a level-1 node, or
-    # a rectangle shape) evaluates the key's pieces (blocks.pieces) for cells S: a piece
-    # reads its map at base + its offset; btilt is −g·(the entry's origin − c) (None:
-    # origin = c); the plane and threshold of S travel with it (no gathers by S).
-    Part = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32] | None,
-                 NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]
-    entries: dict[tuple, list[Part]] = {}
-    for k in (kid for grp in blocks.top_groups for kid in grp.ids):
-        if k in cells.hot:
-            parts = cells.hot[k]
-            Sh, bh, gxh, gyh, tlh = parts[0] if len(parts) == 1 else (
-                np.concatenate([p[q] for p in parts]) for q in range(5))
-            entries[("top", k)] = [(Sh, bh, None, gxh, gyh, tlh)]
-    while entries:
-        nxt: dict[tuple, list[Part]] = {}
-        has_hot.fill(False)
-        for key, parts in entries.items():
-            if len(parts) == 1:
-                S, base, btilt, gxs, gys, tl = parts[0]
-            else:
-                S, base = (np.concatenate([p[q] for p in parts]) for q in (0, 1))
-                btilt = None if parts[0][2] is None else np.concatenate([p[2] for p in parts])
-                gxs, gys, tl = (np.concatenate([p[q] for p in parts]) for q in (3, 4, 5))
-            if min(S.size, _CHUNK) > bufs[1].size:
-                nb = min(S.size, _CHUNK)
-                bufs = ([_scratch(f"rf_buf{k}", nb, np.float32) for k in range(6)],
-                        _scratch("rf_hbuf", nb, bool))
-            for c0 in range(0, S.size, _CHUNK):
-                c1 = min(S.size, c0 + _CHUNK)
-                _refine_chunk(blocks, key, S[c0:c1], base[c0:c1], None if btilt is None else btilt[c0:c1],
-                              gxs[c0:c1], gys[c0:c1], tl[c0:c1], bufs, has_hot, nxt, ex_best, reached,
-                              lo_best, cold)
-        # undecided: no lower bound above the limit and a piece above it left to refine
-        und = lo_best <= t_hi
-        und &= has_hot
-        entries = {}
-        for key, ps in nxt.items():
-            # the parts of a key as one (the order the next level would concatenate them in)
-            p = ps[0] if len(ps) == 1 else tuple(np.concatenate([q[f] for q in ps]) for f in range(6))
-            k = und[p[0]]
-            if k.all():
-                entries[key] = [p]  # type: ignore[list-item]
-            elif k.any():
-                entries[key] = [tuple(np.compress(k, x) for x in p)]  # type: ignore[list-item]
+    tb = blocks.tables
+    _bnb_cells(tb.maps, cells.ic[:n], a, cells.gx[:n], cells.gy[:n], cells.lo0[:n], up_t, lo_t,
+               blocks.omin, *tb.top, *tb.pieces, lo_best, cold, ex_best, reached)
+    t_lo = a + up_t
+    t_hi = a + lo_t
     exact = ex_best >= cold
     value = cold - a
     # Keep the stored value on the side of the limit the (absolute) comparisons chose,
@@ -800,70 +905,6 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     fine &= cold <= t_lo
     np.minimum(value, up_t, out=value, where=fine)
     return value, exact, int(reached.sum())
-
-
-_CHUNK = 1 << 18  # cells per block of the refinement: bounds its work arrays (16k-cell blocks
-# cost 10 % more instructions on the slope map, cachegrind, for no measurable gain)
-
-
-def _refine_chunk(blocks: _DiskBlocks, key: tuple, S: NDArray[np.int64], base: NDArray[np.int64],
-                  btilt: NDArray[np.float32] | None, gxs: NDArray[np.float32], gys: NDArray[np.float32],
-                  tl: NDArray[np.float32],
-                  bufs: tuple[list[NDArray[np.float32]], NDArray[np.bool_]], has_hot: NDArray[np.bool_],
-                  nxt: dict, ex_best: NDArray[np.float32], reached: NDArray[np.bool_],
-                  lo_best: NDArray[np.float32], cold: NDArray[np.float32]) -> None:
-    """One block of cells of one entry of :func:`_refine`: the key's pieces at the cells S
-    (≤ _CHUNK; S may hold a cell twice); hot pieces of undecided-so-far cells go to ``nxt``,
-    the bounds into ``lo_best`` / ``cold`` / ``ex_best`` (element-wise maxima)."""
-    res = blocks.res
-    ninf = np.float32(-np.inf)
-    big = np.float32(1e30)
-    ns = S.size
-    fb, hb = bufs
-    t, u, e, lo_k, cold_k, lf_k = (x[:ns] for x in fb)
-    h = hb[:ns]
-    for x in (lo_k, cold_k, lf_k):
-        x.fill(ninf)
-    agxs, agys = np.abs(gxs), np.abs(gys)
-    e_key = None
-    any_leaf = False
-    for pc in blocks.pieces(key):
-        np.take(pc.src[pc.rel:], base, out=t, mode="clip")
-        if btilt is not None:
-            t += btilt
-        cv2.scaleAdd(gxs, -pc.cx, t, dst=t)
-        cv2.scaleAdd(gys, -pc.cy, t, dst=t)
-        if pc.child is None:  # a single cell: exact
-            np.maximum(lf_k, t, out=lf_k)
-            any_leaf = True
-            continue
-        if e_key != (pc.ex, pc.ey):
-            e_key = (pc.ex, pc.ey)
-            cv2.addWeighted(agxs, pc.ex, agys, pc.ey, 0.0, dst=e)
-        np.subtract(t, e, out=u)
-        np.maximum(lo_k, u, out=lo_k)
-        t += e
-        np.greater(t, tl, out=h)
-        hi = np.flatnonzero(h)
-        if hi.size:
-            Sh = S[hi]
-            has_hot[Sh] = True
-            gh, yh = gxs[hi], gys[hi]
-            bt = gh * np.float32(-pc.ox * res)
-            bt -= yh * np.float32(pc.oy * res)
-            if btilt is not None:
-                bt += btilt[hi]
-            nxt.setdefault(pc.child, []).append((Sh, base[hi] + pc.rel, bt, gh, yh, tl[hi]))
-        np.multiply(h, big, out=u)
-        t -= u
-        np.maximum(cold_k, t, out=cold_k)
-    if any_leaf:
-        np.maximum.at(ex_best, S, lf_k)
-        reached[S] = True
-        np.maximum(lo_k, lf_k, out=lo_k)
-        np.maximum(cold_k, lf_k, out=cold_k)
-    np.maximum.at(lo_best, S, lo_k)
-    np.maximum.at(cold, S, cold_k)
 
 
 def _sector_maps(hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64], m: int,

@@ -208,13 +208,16 @@ def test_box_maxima_equal_opencv_box_dilations(shapes, size, seed):
     rng = np.random.default_rng(seed)
     hm = rng.standard_normal(size).astype(np.float32)
     hm[rng.random(size) < 0.1] = _NEG
-    got = _box_maxima(hm, shapes)
-    in_work = _box_maxima(hm, shapes, "test_box")  # the maps in reused work arrays
+    got, stack, slot = _box_maxima(hm, shapes)
+    in_work, wstack, wslot = _box_maxima(hm, shapes, "test_box")  # the maps in a reused work array
     for kk in shapes:
         want = cv2.dilate(hm, np.ones(kk, np.uint8), anchor=(0, 0), borderType=cv2.BORDER_CONSTANT,
                           borderValue=float(_NEG))
         assert np.array_equal(got[kk], want), kk
         assert np.array_equal(in_work[kk], want), kk
+        # the stack the branch and bound reads holds the same maps
+        assert np.array_equal(stack[slot[kk]], want), kk
+        assert np.array_equal(wstack[wslot[kk]], want), kk
 
 
 @pytest.mark.parametrize("plane_model", ["disk", "footpads"])
