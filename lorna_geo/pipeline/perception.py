@@ -62,6 +62,7 @@ class PerceptionLog:
     final_checks: list[dict[str, Any]] = field(default_factory=list)
     verifications: list[dict[str, Any]] = field(default_factory=list)
     emergency_looks: list[dict[str, Any]] = field(default_factory=list)
+    fallbacks: list[dict[str, Any]] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=lambda: {
         "render": 0.0, "sfm": 0.0, "stereo": 0.0, "map": 0.0, "detect": 0.0})
     verification_detection: Detection | None = None
@@ -303,7 +304,7 @@ class LivePerception:
             least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3])
             if least is not None:
                 det.sites[:] = [least]
-                self.sites.add_fallback(least)
+                self._add_fallback(det, least, req.purpose, t)
                 self.log.emergency_looks.append({
                     "t": t, "altitude_m": agl_m, "spot": list(least.position),
                     **self._scoring(det, least.position[0], least.position[1]),
@@ -355,7 +356,7 @@ class LivePerception:
             # emergency landing later in the flight (in the estimate's frame of now)
             fb = self._least_rough_site(det, lander, t, wTc_est[2, 3])
             if fb is not None:
-                self.sites.add_fallback(self._from_map(fb) if register else fb)
+                self._add_fallback(det, fb, req.purpose, t, register)
         if register and self.nav_delta.any():
             det.sites[:] = [self._from_map(s) for s in det.sites]
         if req.purpose in ("search", "emergency", "verify") and det.sites:
@@ -363,6 +364,15 @@ class LivePerception:
             # the target fail, the next attempt is a short hop to a site already seen up close
             self.sites.add(det.sites)
         self._result = list(det.sites)
+
+    def _add_fallback(self, det: Detection, site: LandingSite, purpose: str, t: float,
+                      registered: bool = False) -> None:
+        """Hand ``site`` (map frame) to the site manager as an emergency fall-back, in the
+        estimate's frame of now, and log it with its ground-truth scoring."""
+        self.log.fallbacks.append({"t": t, "purpose": purpose, "spot": list(site.position),
+                                   "read_m": site.roughness_m, "safe_radius_m": site.size_m,
+                                   **self._scoring(det, site.position[0], site.position[1])})
+        self.sites.add_fallback(self._from_map(site) if registered else site)
 
     def _scoring(self, det: Detection, x: float, y: float) -> dict[str, Any]:
         """Where map point (x, y) truly is (the map frame minus the estimate's offset when

@@ -491,6 +491,7 @@ def _report(result: dict[str, Any], perception: LivePerception, autonomy: Autono
         "verifications": lg.verifications,
         "final_checks": lg.final_checks,
         "emergency_looks": lg.emergency_looks,
+        "fallbacks": lg.fallbacks,
         "registrations": lg.registrations,
     }
 
