@@ -410,27 +410,6 @@ class _DiskBlocks:
         self.sectors = _sector_maps(hm, di, dj, m, res, sectors)
         self._pieces: dict[tuple, list[_Piece]] = {}
 
-    def argmax_lower(self, idx: NDArray[np.int64], gx: NDArray[np.float32],
-                     gy: NDArray[np.float32]) -> NDArray[np.float32] | None:
-        """Exact z(p) − g·(p − c) at the cell p holding the disk maximum, at the flat cells
-        ``idx`` (gx, gy there): a lower bound of max_d [z(c+d) − g·d]. None without the
-        argmax encoding."""
-        if self.Mbits is None:
-            return None
-        b = self._pos_bits
-        mask = (1 << b) - 1
-        omax, dxl, dyl = _offset_lut(self.W, self.m, b, self.res)
-        o = self.Mbits.ravel()[idx].astype(np.int64)
-        o -= idx
-        o += omax
-        o &= mask          # o + o_max, the offset of p from c shifted to [0, 2 o_max]
-        p = idx + o
-        p -= omax
-        z = self.hm.ravel()[p]
-        z -= gx * dxl[o]
-        z -= gy * dyl[o]
-        return z
-
     def pieces(self, key: tuple) -> list[_Piece]:
         """The pieces an entry of ``key`` evaluates (cached): the children of a level-1 node
         (``("top", id)``, origin = the cell, offsets shifted by −omin) or the quadrants of
@@ -656,9 +635,6 @@ def _offset_lut(W: int, m: int, b: int, res: float) -> tuple[int, NDArray[np.flo
     return omax, (d_j * res).astype(np.float32), (d_i * res).astype(np.float32)
 
 
-_BAND_CELLS = 1 << 16  # grid cells per band of the dense level-0 / level-1 pass (cache-sized)
-
-
 def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
                gx: NDArray[np.float32], gy: NDArray[np.float32], consider: NDArray[np.bool_],
                limit: float, band: float, gn: NDArray[np.float32] | None = None
@@ -678,45 +654,28 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     exact = np.zeros(a.shape, dtype=bool)
     lo_t, up_t = np.float32(limit + band), np.float32(limit - band)
     above = np.nextafter(lo_t, np.float32(np.inf))
-    af, gxf, gyf, rgf, cf, Mf = (x.ravel() for x in (a, gx, gy, rg, consider, blocks.M))
-    H, W = a.shape
-    rows = max(1, _BAND_CELLS // W)
-    cells = _Cells(int(np.count_nonzero(consider)))
-    for r0 in range(0, H, rows):
-        s0, s1 = r0 * W, min(H, r0 + rows) * W
-        # the whole-disk lower bound M − |g|ρ first (cheap, dense), then the exact value
-        # at the disk's highest cell where that does not decide
-        v = vflat[s0:s1]
-        low = v - rgf[s0:s1]
-        low -= rgf[s0:s1]
-        low -= np.float32(blocks.M_slack)
-        # (low > lo_t implies value > lo_t: value ≥ low in float arithmetic too)
-        sel = v > up_t
-        sel &= cf[s0:s1]
-        sel &= low <= lo_t
-        idx = np.flatnonzero(sel)
-        if idx.size == 0:
-            continue
-        idx += s0
-        ai, gxi, gyi = af[idx], gxf[idx], gyf[idx]
-        lo0 = blocks.argmax_lower(idx, gxi, gyi)
-        if lo0 is None:
-            lo0 = Mf[idx] - rgf[idx]
-        keep = lo0 <= ai + lo_t
-        if not keep.all():
-            gone = np.compress(~keep, idx)  # a cell above the limit: unsafe, whatever the rounding of value
-            vflat[gone] = np.maximum(vflat[gone], above)
-            idx, ai, gxi, gyi, lo0 = (np.compress(keep, x) for x in (idx, ai, gxi, gyi, lo0))
-        if blocks.sectors and idx.size:
-            sel_s = _sector_level(blocks, idx, ai, gxi, gyi, vflat, up_t, lo_t)
-            keep = np.isin(idx, sel_s, assume_unique=True)
-            idx, ai, gxi, gyi, lo0 = (np.compress(keep, x) for x in (idx, ai, gxi, gyi, lo0))
-        if idx.size:
-            cells.append(idx, ai, gxi, gyi, lo0)
-    if cells.n == 0:
+    cap = int(np.count_nonzero(consider))
+    ic = _scratch("cells_ic", cap, np.int64)
+    ca, cgx, cgy, clo0 = (_scratch(f"cells_f{k}", cap, np.float32) for k in range(4))
+    if blocks.Mbits is None:
+        bits, omax, mask = np.empty(0, np.int32), 0, 0
+        dxl = dyl = np.empty(0, np.float32)
+    else:
+        bits = blocks.Mbits.ravel()
+        mask = (1 << blocks._pos_bits) - 1
+        omax, dxl, dyl = _offset_lut(a.shape[1], blocks.m, blocks._pos_bits, blocks.res)
+    n = _level0_cells(vflat, rg.ravel(), consider.ravel(), a.ravel(), gx.ravel(), gy.ravel(),
+                      blocks.M.ravel(), bits, blocks.hm.ravel(), dxl, dyl, omax, mask,
+                      np.float32(blocks.M_slack), up_t, lo_t, above, ic, ca, cgx, cgy, clo0)
+    ic, ca, cgx, cgy, clo0 = (x[:n] for x in (ic, ca, cgx, cgy, clo0))
+    if blocks.sectors and n:
+        sel_s = _sector_level(blocks, ic, ca, cgx, cgy, vflat, up_t, lo_t)
+        keep = np.isin(ic, sel_s, assume_unique=True)
+        ic, ca, cgx, cgy, clo0 = (np.compress(keep, x) for x in (ic, ca, cgx, cgy, clo0))
+    if ic.size == 0:
         return value, exact, 0
-    idx = cells.ic[:cells.n]
-    ub, ex, n_leaf = _refine(blocks, cells, up_t, lo_t)
+    idx = ic
+    ub, ex, n_leaf = _refine(blocks, ic, ca, cgx, cgy, clo0, up_t, lo_t)
     vi = np.minimum(vflat[idx], ub)
     # unsafe cells (ub = inf) keep the level-0 bound, strictly above the limit
     np.maximum(vi, np.where(np.isinf(ub), above, vi), out=vi)
@@ -725,25 +684,44 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     return value, exact, n_leaf
 
 
-class _Cells:
-    """The cells the branch and bound refines past level 0, filled band by band: flat
-    cell index ``ic``, their plane a, gx, gy and the level-0 lower bound ``lo0``."""
-
-    def __init__(self, cap: int) -> None:
-        self.n = 0
-        self.ic = _scratch("cells_ic", cap, np.int64)
-        f = [_scratch(f"cells_f{k}", cap, np.float32) for k in range(4)]
-        self.gx, self.gy, self.a, self.lo0 = f
-
-    def append(self, ic: NDArray[np.int64], a: NDArray[np.float32], gx: NDArray[np.float32],
-               gy: NDArray[np.float32], lo0: NDArray[np.float32]) -> None:
-        cs = slice(self.n, self.n + ic.size)
-        self.n += ic.size
-        self.ic[cs] = ic
-        self.a[cs] = a
-        self.gx[cs] = gx
-        self.gy[cs] = gy
-        self.lo0[cs] = lo0
+@njit(cache=True, nogil=True)
+def _level0_cells(vflat, rg, consider, a, gx, gy, M, bits, hm, dxl, dyl, omax, mask,  # noqa: ANN001, ANN201
+                  slack, up_t, lo_t, above, ic, ca, cgx, cgy, clo0):
+    """Level 0 of the branch and bound at every cell (see :func:`_clearance`): the cells
+    the whole-disk bounds leave undecided go to ``ic`` (their plane to ca, cgx, cgy and
+    the lower bound to clo0); a cell whose lower bound exceeds the limit gets its upper
+    bound raised above the limit. The lower bound is the exact value at the disk's highest
+    cell (``bits``: the packed argmax keys, :func:`_argmax_dilate`; empty: M − |g|ρ).
+    Returns the number of cells written."""
+    n = 0
+    enc = bits.size > 0
+    for k in range(vflat.size):
+        v = vflat[k]
+        low = v - rg[k]
+        low = low - rg[k]
+        low = low - slack
+        # (low > lo_t implies value > lo_t: value ≥ low in float arithmetic too)
+        if not (v > up_t and consider[k] and low <= lo_t):
+            continue
+        if enc:
+            # o + o_max, the offset of p from c shifted to [0, 2 o_max]
+            o = (np.int64(bits[k]) - k + omax) & mask
+            z = hm[k + o - omax]
+            z = z - gx[k] * dxl[o]
+            z = z - gy[k] * dyl[o]
+        else:
+            z = M[k] - rg[k]
+        if not (z <= a[k] + lo_t):
+            # a cell above the limit: unsafe, whatever the rounding of value
+            vflat[k] = above if above > v else v
+            continue
+        ic[n] = k
+        ca[n] = a[k]
+        cgx[n] = gx[k]
+        cgy[n] = gy[k]
+        clo0[n] = z
+        n += 1
+    return n
 
 
 @intrinsic
@@ -871,9 +849,11 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
         reached[c] = rch
 
 
-def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float32
+def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32], gx: NDArray[np.float32],
+            gy: NDArray[np.float32], lo0: NDArray[np.float32], up_t: np.float32, lo_t: np.float32
             ) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
-    """Branch and bound over the piece tree at ``cells`` past level 0 (:func:`_bnb_cells`).
+    """Branch and bound over the piece tree past level 0 at the cells ``ic`` (plane a,
+    gx, gy; level-0 lower bound lo0) (:func:`_bnb_cells`).
     Level 1 is the 3 × 3 blocks (upper bounds only); a piece's bounds are
     D − g·d_c ± (|gx|·ex + |gy|·ey) (its map value, the plane at its box centre and the
     largest change of the plane over its box). A piece whose upper bound is ≤ the limit
@@ -882,14 +862,13 @@ def _refine(blocks: _DiskBlocks, cells: _Cells, up_t: np.float32, lo_t: np.float
     lower bound (absolute, like the maps) starts each cell's best lower bound. Returns the
     tightest upper bound (relative to the plane), whether it is exact, and how many cells
     reached single cells."""
-    n = cells.n
-    a = cells.a[:n]
+    n = ic.size
     lo_best = _scratch("rf_lo_best", n, np.float32)
     cold = _scratch("rf_cold", n, np.float32)
     ex_best = _scratch("rf_ex_best", n, np.float32)
     reached = _scratch("rf_reached", n, bool)
     tb = blocks.tables
-    _bnb_cells(tb.maps, cells.ic[:n], a, cells.gx[:n], cells.gy[:n], cells.lo0[:n], up_t, lo_t,
+    _bnb_cells(tb.maps, ic, a, gx, gy, lo0, up_t, lo_t,
                blocks.omin, *tb.top, *tb.pieces, lo_best, cold, ex_best, reached)
     t_lo = a + up_t
     t_hi = a + lo_t
