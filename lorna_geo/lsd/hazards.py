@@ -598,31 +598,33 @@ def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
     lo = float(hm.min())
     if hi <= _NEG / 2:
         return None
-    if lo <= _NEG / 2:
+    unknown = lo <= _NEG / 2
+    if unknown:
         lo = float(hm[hm > np.float32(_NEG / 2)].min())
     top = max(abs(lo), abs(hi))
     # ≥ 8 float32 ulps, so that rounding in the packing stays inside the 2-quanta margin
     q = max((hi - lo) / float(1 << kbits) * (1 + 1e-6), 8 * float(np.spacing(np.float32(top))), 1e-30)
-    x = cv2.addWeighted(hm, 1.0 / q, hm, 0.0, -lo / q, dst=_scratch("am_x", hm.shape, np.float32))
-    if float(hm.min()) <= _NEG / 2:
-        np.maximum(x, np.float32(0.0), out=x)  # unknown cells: 0, the lowest key
     key = _scratch("am_key", hm.shape, np.int32)
-    np.copyto(key, x, casting="unsafe")  # (truncation, as astype)
-    key <<= b
-    key += _pos_pattern(H, W, b)
+    _pack_keys(hm.ravel(), np.float32(1.0 / q), np.float32(-lo / q), unknown, b, key.ravel())
     Mk = _disk_dilate(key.view(np.float32), disk, 0.0).view(np.int32)
     hq = np.right_shift(Mk, b, out=_scratch("am_hq", hm.shape, np.int32))
     Mup = cv2.addWeighted(hq, q, hq, 0.0, lo + q * (2.5 - (1 << (23 - b))), dtype=cv2.CV_32F)
     return Mup, Mk, b, q
 
 
-@functools.lru_cache(maxsize=4)
-def _pos_pattern(H: int, W: int, b: int) -> NDArray[np.int32]:
-    """Flat index modulo 2^b, plus 2^23 (the packed keys stay normal floats)."""
-    p = (np.arange(H * W, dtype=np.int64) & ((1 << b) - 1)) + (1 << 23)
-    p = p.astype(np.int32).reshape(H, W)
-    p.setflags(write=False)
-    return p
+@njit(cache=True, nogil=True)
+def _pack_keys(hm, alpha, gamma, unknown, b, key):  # noqa: ANN001, ANN201
+    """The argmax keys of :func:`_argmax_dilate`: the height quantised (x = hm·α + γ rounded
+    once, as OpenCV's float32 ``addWeighted``; unknown cells 0, the lowest key; truncated)
+    shifted by b bits, plus the flat index modulo 2^b, plus 2^23 (the packed keys stay
+    normal floats)."""
+    low = np.int64((1 << b) - 1)
+    zero = np.float32(0.0)
+    for k in range(hm.size):
+        x = _fma32(hm[k], alpha, gamma)
+        if unknown and not (x >= zero):
+            x = zero
+        key[k] = np.int32((np.int32(x) << b) + ((k & low) + (1 << 23)))
 
 
 @functools.lru_cache(maxsize=4)
@@ -643,13 +645,10 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     ``consider`` keep the level-0 upper bound; ``gn`` = |g| if known. Returns (value, exact
     mask, n cells that reached single-cell pieces).
 
-    Level 0 and the argmax lower bound run band by band of rows (every cell's arithmetic
-    is its own, so the bands only keep the working arrays in the caches); the levels ≥ 1
-    then run once, cell by cell (:func:`_bnb_cells`), on the cells the bands left
-    undecided."""
-    rg = np.multiply(np.hypot(gx, gy) if gn is None else gn, np.float32(blocks.rho_all))
-    value = blocks.M - a
-    value += rg
+    Level 0 and the argmax lower bound run in one pass over the grid
+    (:func:`_level0_cells`), the levels ≥ 1 then cell by cell (:func:`_bnb_cells`) on the
+    cells level 0 left undecided."""
+    value = np.empty(a.shape, np.float32)
     vflat = value.ravel()
     exact = np.zeros(a.shape, dtype=bool)
     lo_t, up_t = np.float32(limit + band), np.float32(limit - band)
@@ -664,7 +663,8 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
         bits = blocks.Mbits.ravel()
         mask = (1 << blocks._pos_bits) - 1
         omax, dxl, dyl = _offset_lut(a.shape[1], blocks.m, blocks._pos_bits, blocks.res)
-    n = _level0_cells(vflat, rg.ravel(), consider.ravel(), a.ravel(), gx.ravel(), gy.ravel(),
+    n = _level0_cells(vflat, (np.hypot(gx, gy) if gn is None else gn).ravel(), np.float32(blocks.rho_all),
+                      consider.ravel(), a.ravel(), gx.ravel(), gy.ravel(),
                       blocks.M.ravel(), bits, blocks.hm.ravel(), dxl, dyl, omax, mask,
                       np.float32(blocks.M_slack), up_t, lo_t, above, ic, ca, cgx, cgy, clo0)
     ic, ca, cgx, cgy, clo0 = (x[:n] for x in (ic, ca, cgx, cgy, clo0))
@@ -685,20 +685,23 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
 
 
 @njit(cache=True, nogil=True)
-def _level0_cells(vflat, rg, consider, a, gx, gy, M, bits, hm, dxl, dyl, omax, mask,  # noqa: ANN001, ANN201
+def _level0_cells(vflat, gn, rho, consider, a, gx, gy, M, bits, hm, dxl, dyl, omax, mask,  # noqa: ANN001, ANN201
                   slack, up_t, lo_t, above, ic, ca, cgx, cgy, clo0):
-    """Level 0 of the branch and bound at every cell (see :func:`_clearance`): the cells
-    the whole-disk bounds leave undecided go to ``ic`` (their plane to ca, cgx, cgy and
-    the lower bound to clo0); a cell whose lower bound exceeds the limit gets its upper
-    bound raised above the limit. The lower bound is the exact value at the disk's highest
-    cell (``bits``: the packed argmax keys, :func:`_argmax_dilate`; empty: M − |g|ρ).
-    Returns the number of cells written."""
+    """Level 0 of the branch and bound at every cell (see :func:`_clearance`): the upper
+    bound M − a + |g|ρ into ``vflat``; the cells the whole-disk bounds leave undecided go
+    to ``ic`` (their plane to ca, cgx, cgy and the lower bound to clo0); a cell whose
+    lower bound exceeds the limit gets its upper bound raised above the limit. The lower
+    bound is the exact value at the disk's highest cell (``bits``: the packed argmax keys,
+    :func:`_argmax_dilate`; empty: M − |g|ρ). Returns the number of cells written."""
     n = 0
     enc = bits.size > 0
     for k in range(vflat.size):
-        v = vflat[k]
-        low = v - rg[k]
-        low = low - rg[k]
+        rg = gn[k] * rho
+        v = M[k] - a[k]
+        v = v + rg
+        vflat[k] = v
+        low = v - rg
+        low = low - rg
         low = low - slack
         # (low > lo_t implies value > lo_t: value ≥ low in float arithmetic too)
         if not (v > up_t and consider[k] and low <= lo_t):
@@ -710,7 +713,7 @@ def _level0_cells(vflat, rg, consider, a, gx, gy, M, bits, hm, dxl, dyl, omax, m
             z = z - gx[k] * dxl[o]
             z = z - gy[k] * dyl[o]
         else:
-            z = M[k] - rg[k]
+            z = M[k] - rg
         if not (z <= a[k] + lo_t):
             # a cell above the limit: unsafe, whatever the rounding of value
             vflat[k] = above if above > v else v

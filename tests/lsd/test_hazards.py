@@ -239,3 +239,45 @@ def test_repeated_calls_give_the_same_maps(terrains, plane_model):
         assert np.array_equal(getattr(first, f), v, equal_nan=v.dtype != bool), f
         assert np.array_equal(getattr(again, f), v, equal_nan=v.dtype != bool), f
         assert np.array_equal(getattr(fresh, f), v, equal_nan=v.dtype != bool), f
+
+
+@settings(max_examples=15, deadline=None)
+@given(n=st.integers(1, 5000), seed=st.integers(0, 10_000), unknown=st.booleans())
+def test_numba_kernels_round_as_opencv(n, seed, unknown):
+    # The numba branch and bound relies on OpenCV's float32 scaleAdd / addWeighted rounding
+    # once (fused multiply-add) in their SIMD and scalar loops; the argmax keys likewise.
+    import cv2
+    from numba import njit
+
+    from lorna_geo.lsd.hazards import _NEG, _fma32, _pack_keys
+
+    @njit
+    def fma_all(x, y, a, out):
+        for k in range(x.size):
+            out[k] = _fma32(x[k], a, y[k])
+
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal(n).astype(np.float32)
+    y = rng.standard_normal(n).astype(np.float32)
+    alpha = float(rng.uniform(-2, 2))
+    got = np.empty(n, np.float32)
+    fma_all(x, y, np.float32(alpha), got)
+    assert np.array_equal(got, cv2.scaleAdd(x, alpha, y).ravel())
+    ex, ey = (float(v) for v in rng.uniform(0, 1, 2))
+    fma_all(x, (y * np.float32(ey)), np.float32(ex), got)
+    assert np.array_equal(got, cv2.addWeighted(x, ex, y, ey, 0.0).ravel())
+    # argmax keys: quantised heights packed with the flat index, as the OpenCV formulation
+    hm = (rng.standard_normal((7, n // 7 + 1)) * 3).astype(np.float32)
+    if unknown:
+        hm[rng.random(hm.shape) < 0.2] = _NEG
+    b = 12
+    lo = float(hm[hm > _NEG / 2].min()) if (hm > _NEG / 2).any() else 0.0
+    q = (float(hm.max()) - lo) / float(1 << (30 - b)) + 1e-6
+    x2 = cv2.addWeighted(hm, 1.0 / q, hm, 0.0, -lo / q)
+    if unknown:
+        np.maximum(x2, np.float32(0.0), out=x2)
+    want = x2.astype(np.int32) << b
+    want += ((np.arange(hm.size) & ((1 << b) - 1)) + (1 << 23)).astype(np.int32).reshape(hm.shape)
+    key = np.empty(hm.shape, np.int32)
+    _pack_keys(hm.ravel(), np.float32(1.0 / q), np.float32(-lo / q), unknown, b, key.ravel())
+    assert np.array_equal(key, want)
