@@ -980,6 +980,19 @@ def _footpad_planes(hm: NDArray[np.float32], lander: Lander, res: float, yaws_de
     return out
 
 
+@njit(cache=True, nogil=True)
+def _plane(sa, sx, sy, n, sxx, syy, a, gx, gy, gn):  # noqa: ANN001, ANN201
+    """The disk plane from its moments: a = Σz / n, g = Σ d·z / Σ d², |g| (float32)."""
+    for i in range(sa.shape[0]):
+        for j in range(sa.shape[1]):
+            x = sx[i, j] / sxx
+            y = sy[i, j] / syy
+            a[i, j] = sa[i, j] / n
+            gx[i, j] = x
+            gy[i, j] = y
+            gn[i, j] = np.sqrt(x * x + y * y)
+
+
 def usable_cells(dem: Dem) -> NDArray[np.bool_]:
     """Cells whose height may be used: finite, and observed — or, in a map, filled from a
     parent layer (finite but not observed) *with* a finite σ, which then enters the
@@ -1038,12 +1051,8 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         (nf,) = _disk_moments(filled.astype(np.float32), di, dj, (np.ones(len(di)),))
         complete &= nf <= np.float32(cfg.max_filled_fraction * n + 0.5)
     sa, sx, sy = _disk_moments(hz, di, dj, (np.ones(len(di)), dx, dy))
-    a = sa / np.float32(n)
-    gx = sx / np.float32(np.sum(dx * dx))
-    gy = sy / np.float32(np.sum(dy * dy))
-    gn = gx * gx
-    gn += gy * gy
-    np.sqrt(gn, out=gn)
+    a, gx, gy, gn = (np.empty((H, W), np.float32) for _ in range(4))
+    _plane(sa, sx, sy, np.float32(n), np.float32(np.sum(dx * dx)), np.float32(np.sum(dy * dy)), a, gx, gy, gn)
     slope = np.arctan(gn)
     slope *= np.float32(180.0 / math.pi)
     if dem.sigma is not None:
