@@ -674,13 +674,7 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
         ic, ca, cgx, cgy, clo0 = (np.compress(keep, x) for x in (ic, ca, cgx, cgy, clo0))
     if ic.size == 0:
         return value, exact, 0
-    idx = ic
-    ub, ex, n_leaf = _refine(blocks, ic, ca, cgx, cgy, clo0, up_t, lo_t)
-    vi = np.minimum(vflat[idx], ub)
-    # unsafe cells (ub = inf) keep the level-0 bound, strictly above the limit
-    np.maximum(vi, np.where(np.isinf(ub), above, vi), out=vi)
-    vflat[idx] = vi
-    exact.ravel()[idx] = ex
+    n_leaf = _refine(blocks, ic, ca, cgx, cgy, clo0, up_t, lo_t, vflat, exact.ravel(), above)
     return value, exact, n_leaf
 
 
@@ -744,14 +738,18 @@ def _fma32(typingctx, x, y, z):  # type: ignore[no-untyped-def]  # noqa: ANN001,
 def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN202
                t_src, t_off, t_cx, t_ex, t_cy, t_ey, t_key,
                k_p0, k_p1, n_inst, p_src, p_rel, p_ncx, p_ncy, p_ex, p_ey, p_tbx, p_tby, p_child,
-               lo_best, cold, ex_best, reached):
+               vflat, exact, above):
     """Levels ≥ 1 of the branch and bound (see :func:`_refine`), one cell at a time, level
     by level: each level evaluates every hot piece's children; a cell stops when a lower
     bound exceeds the limit or no hot piece is left. Writes the best lower bound, the max
     upper bound of the pieces not refined (cold), the max exact single-cell value and
-    whether single cells were reached, per cell. ``maps``: (K, N) map stack; maxima keep
-    the running value on ties (as ``np.maximum(acc, x)``)."""
+    whether single cells were reached, per cell, and from them the cell's upper bound
+    into ``vflat`` (the level-0 bound where lower) and whether it is exact into ``exact``;
+    returns the number of cells that reached single cells. ``maps``: (K, N) map stack;
+    maxima keep the running value on ties (as ``np.maximum(acc, x)``)."""
     n = ic.size
+    inf = np.float32(np.inf)
+    nreach = 0
     nmap = maps.shape[1]
     flat = maps.ravel()
     big = np.float32(1e30)
@@ -799,11 +797,8 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
         exb = ninf
         rch = False
         if not (up1 > tlo and lob <= thi):
-            cold[c] = up1
-            lo_best[c] = lob
-            ex_best[c] = exb
-            reached[c] = rch
-            continue
+            cd = up1  # decided at level 1: every piece's upper bound, nothing refined
+            nf = 0
         s = 0
         first = True  # level-1 entries carry no tilt of their origin
         while nf > 0:
@@ -846,15 +841,31 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
             first = False
             if lob > thi:
                 break
-        cold[c] = cd
-        lo_best[c] = lob
-        ex_best[c] = exb
-        reached[c] = rch
+        # The tightest upper bound relative to the plane, kept on the side of the limit
+        # the (absolute) comparisons chose whatever the rounding of the subtraction; a
+        # cell found unsafe keeps its level-0 bound, raised above the limit. (Minima and
+        # maxima as numpy's: NaN-propagating, the first operand on ties.)
+        k = ic[c]
+        ex = exb >= cd
+        val = cd - a[c]
+        if lob > thi:
+            val = inf
+            ex = False
+        elif cd <= tlo:
+            val = val if (val <= up_t or val != val) else up_t
+        v0 = vflat[k]
+        vi = v0 if (v0 <= val or v0 != v0) else val
+        if val == inf or val == -inf:
+            vi = vi if (vi >= above or vi != vi) else above
+        vflat[k] = vi
+        exact[k] = ex
+        nreach += rch
+    return nreach
 
 
 def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32], gx: NDArray[np.float32],
-            gy: NDArray[np.float32], lo0: NDArray[np.float32], up_t: np.float32, lo_t: np.float32
-            ) -> tuple[NDArray[np.float32], NDArray[np.bool_], int]:
+            gy: NDArray[np.float32], lo0: NDArray[np.float32], up_t: np.float32, lo_t: np.float32,
+            vflat: NDArray[np.float32], exact: NDArray[np.bool_], above: np.float32) -> int:
     """Branch and bound over the piece tree past level 0 at the cells ``ic`` (plane a,
     gx, gy; level-0 lower bound lo0) (:func:`_bnb_cells`).
     Level 1 is the 3 × 3 blocks (upper bounds only); a piece's bounds are
@@ -862,31 +873,13 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32], 
     largest change of the plane over its box). A piece whose upper bound is ≤ the limit
     cannot make the cell unsafe and is not refined; a cell is decided when a lower bound
     exceeds the limit or no piece above it is left. Single cells are exact. The level-0
-    lower bound (absolute, like the maps) starts each cell's best lower bound. Returns the
-    tightest upper bound (relative to the plane), whether it is exact, and how many cells
-    reached single cells."""
-    n = ic.size
-    lo_best = _scratch("rf_lo_best", n, np.float32)
-    cold = _scratch("rf_cold", n, np.float32)
-    ex_best = _scratch("rf_ex_best", n, np.float32)
-    reached = _scratch("rf_reached", n, bool)
+    lower bound (absolute, like the maps) starts each cell's best lower bound. Writes the
+    tightest upper bound (relative to the plane) into ``vflat`` where it is below the
+    level-0 bound there, and whether it is exact into ``exact`` (both flat over the grid);
+    returns how many cells reached single cells."""
     tb = blocks.tables
-    _bnb_cells(tb.maps, ic, a, gx, gy, lo0, up_t, lo_t,
-               blocks.omin, *tb.top, *tb.pieces, lo_best, cold, ex_best, reached)
-    t_lo = a + up_t
-    t_hi = a + lo_t
-    exact = ex_best >= cold
-    value = cold - a
-    # Keep the stored value on the side of the limit the (absolute) comparisons chose,
-    # whatever the rounding of the subtraction. A cell found unsafe keeps the caller's
-    # (level-0) upper bound: +inf here.
-    unsafe = lo_best > t_hi
-    np.copyto(value, np.float32(np.inf), where=unsafe)
-    np.copyto(exact, False, where=unsafe)
-    fine = ~unsafe
-    fine &= cold <= t_lo
-    np.minimum(value, up_t, out=value, where=fine)
-    return value, exact, int(reached.sum())
+    return int(_bnb_cells(tb.maps, ic, a, gx, gy, lo0, up_t, lo_t, blocks.omin, *tb.top, *tb.pieces,
+                          vflat, exact, above))
 
 
 def _sector_maps(hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64], m: int,
