@@ -685,13 +685,18 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
         return None if t is None or p is None else (t[0], t[1], p[2])
 
     def look_down(c: FlightContext) -> Vec3 | None:
-        # from high up (a transit), first down to where the stereo rig sees the ground well
+        # from higher up (a transit), first down to where the stereo rig sees the ground
+        # well; the look reads the ground as well as a verification does only at its
+        # altitude (0.3 m higher the rig's σ_z crosses the clearance statistic's gate and
+        # the touchdown roughness reads decimetres high), so it is held as closely
         p = c.position()
         agl = c.rangefinder() if c.rangefinder is not None and p is not None else None
         if p is None or agl is None or not math.isfinite(agl) \
-                or agl <= c.cfg.verification_altitude_m + 0.5:
+                or agl <= c.cfg.verification_altitude_m + c.cfg.final_height_tolerance_m:
             return p
         return (p[0], p[1], p[2] - agl + c.cfg.verification_altitude_m)
+
+    look_tol = ctx.cfg.final_height_tolerance_m
 
     def over(c: FlightContext) -> Vec3 | None:
         t, p = c.touchdown, c.position()
@@ -701,11 +706,11 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
     fallback = py_trees.composites.Sequence("EmergencyFallback", memory=True, children=[
         ChooseFallback("ChooseFallback", ctx),
         GoTo("FlyToFallback", ctx, over, climb_first=True),
-        GoTo("DescendToLookAtFallback", ctx, look_down, climb_first=False),
+        GoTo("DescendToLookAtFallback", ctx, look_down, climb_first=False, tolerance_m=look_tol),
         FindEmergencySpot("FindEmergencySpotAtFallback", ctx),
     ])
     return py_trees.composites.Sequence("EmergencyLandAtSpot", memory=True, children=[
-        GoTo("DescendToLook", ctx, look_down, climb_first=False),
+        GoTo("DescendToLook", ctx, look_down, climb_first=False, tolerance_m=look_tol),
         FindEmergencySpot("FindEmergencySpot", ctx),
         py_trees.composites.Selector("FallbackOrHere", memory=True, children=[
             fallback, py_trees.behaviours.Success("SpotBelow")]),

@@ -206,3 +206,19 @@ def test_fallback_store_ranks_by_roughness_within_reach() -> None:
     assert lsm.best_fallback((0.0, 0.0), 20.0).position[0] == 10.0
     assert lsm.best_fallback((0.0, 0.0), 4.0) is None
     assert len(lsm.fallbacks) == 2
+
+
+def test_emergency_look_is_taken_at_the_verification_altitude(lockstep) -> None:
+    """From the search altitude the emergency descends to look at the ground from the
+    verification altitude, held to the final height tolerance: the rig's reading of the
+    touchdown roughness holds only there (0.3 m higher it reads decimetres high)."""
+    cfg = AutonomyConfig(search_legs=1, search_spacing_m=5.0, hover_s=1.0, verification_altitude_m=4.0)
+    v, link = lockstep()
+    lsm = LandingSiteManager()
+    perception = ScriptedPerception(v.clock, lambda req: [])
+    auto = Autonomy(link, lsm, perception, v.clock, cfg)
+    auto.ctx.rangefinder = lambda: v.pos[2] - v.terrain_height(v.pos[0], v.pos[1])
+    auto.run(lambda: v.advance(0.05), timeout_s=900)
+    looks = [r for r in perception.requests if r.purpose == "emergency"]
+    assert auto.outcome == "landed (emergency)" and len(looks) == 1
+    assert abs(looks[0].altitude_m - cfg.verification_altitude_m) <= cfg.final_height_tolerance_m + 0.02
