@@ -24,7 +24,7 @@ from lorna_geo.core.dem import Dem
 from lorna_geo.core.lander import Lander
 from lorna_geo.core.landing_site import LandingSite
 from lorna_geo.lsd.config import LsdConfig
-from lorna_geo.lsd.hazards import Hazards, compute_hazards, disk_offsets
+from lorna_geo.lsd.hazards import Hazards, _scratch, compute_hazards, disk_offsets
 
 log = logging.getLogger(__name__)
 
@@ -153,7 +153,8 @@ def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: flo
          n_keep: int) -> list[tuple[int, int]]:
     """Local maxima of the distance map, greedily at least ``radius_m`` apart, largest first."""
     w = max(1, int(round(radius_m / res)))
-    dil = cv2.dilate(dist, np.ones((2 * w + 1, 2 * w + 1), np.uint8))
+    dil = cv2.dilate(dist, np.ones((2 * w + 1, 2 * w + 1), np.uint8),
+                     dst=_scratch("nms_dil", dist.shape, np.float32))  # (a work array: used only here)
     peak = (dist >= dil) & (dist > 0) & (dist >= min_size_m)
     flat = np.flatnonzero(peak)  # (row-major, like np.nonzero; much faster on a 2-D mask)
     if flat.size == 0:

@@ -1015,7 +1015,9 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     if sample.size == 0 and valid.any():
         sample = h[valid]
     ref = float(np.median(sample)) if sample.size else 0.0
-    hz = h - np.float32(ref) if h.dtype == np.float32 else (h.astype(np.float64) - ref).astype(np.float32)
+    # (hz, a and |g| live in this thread's work arrays: nothing returned holds them)
+    hz = (np.subtract(h, np.float32(ref), out=_scratch("hz", h.shape, np.float32)) if h.dtype == np.float32
+          else (h.astype(np.float64) - ref).astype(np.float32))
     if all_valid:
         hm = hz
     else:
@@ -1044,7 +1046,8 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         (nf,) = _disk_moments(filled.astype(np.float32), di, dj, (np.ones(len(di)),))
         complete &= nf <= np.float32(cfg.max_filled_fraction * n + 0.5)
     sa, sx, sy = _disk_moments(hz, di, dj, (np.ones(len(di)), dx, dy))
-    a, gx, gy, gn = (np.empty((H, W), np.float32) for _ in range(4))
+    gx, gy = np.empty((H, W), np.float32), np.empty((H, W), np.float32)
+    a, gn = _scratch("plane_a", (H, W), np.float32), _scratch("plane_gn", (H, W), np.float32)
     _plane(sa, sx, sy, np.float32(n), np.float32(np.sum(dx * dx)), np.float32(np.sum(dy * dy)), a, gx, gy, gn)
     slope = np.arctan(gn)
     slope *= np.float32(180.0 / math.pi)
