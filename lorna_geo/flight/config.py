@@ -115,9 +115,11 @@ class AutonomyConfig:
     # an emergency landing at a spot flies to the least rough spot seen up close during
     # the flight (the site manager's fall-backs) when it lies within this radius (m) and
     # reads at least ``emergency_fallback_gain_m`` less rough than the best spot below;
-    # 40 m is a hop of ≈ 40 s at the 15 % critical charge's ≈ 100 s of hover. 0: never
+    # 40 m is a hop of ≈ 40 s at the 15 % critical charge's ≈ 100 s of hover. 0: never.
+    # The gain is about one σ of the rig's read at the verification altitude: the best of
+    # a flight's many looks is the most under-read one, the spot below is the best of one
     emergency_fallback_radius_m: float = 40.0
-    emergency_fallback_gain_m: float = 0.01
+    emergency_fallback_gain_m: float = 0.02
     emergency_retry_limit: int = 5
     arm_retries: int = 5  # GUIDED / arm refused on the ground: try again (pre-arm checks settle)
     arm_retry_delay_s: float = 1.0
