@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from lorna_geo.core.dem import Dem
@@ -201,13 +202,43 @@ class _MeanShiftWeights:
             r = slice((ti0 + a) * T, (ti0 + a + 1) * T)
             c = slice((tj0 + b) * T, (tj0 + b + 1) * T)
             hz = self.hz
-            rough = np.clip(np.nan_to_num(hz.roughness_m[r, c], nan=hz.max_roughness_m), 0, None)
-            wt = (self.dist[r, c] / self.dmax) * np.clip(1.0 - rough / hz.max_roughness_m, 0.0, 1.0)
-            if self.unc_factor:
-                wt *= np.clip(1.0 - hz.uncertainty_m[r, c] / self.umax, 0.0, 1.0)
-            self.w[r, c] = wt
+            _weights_tile(hz.roughness_m[r, c], self.dist[r, c], hz.uncertainty_m[r, c],
+                          np.float32(hz.max_roughness_m), np.float32(self.dmax), np.float32(self.umax),
+                          self.unc_factor, self.w[r, c])
             self.done[ti0 + a, tj0 + b] = True
         return self.w[i0:i1, j0:j1]
+
+
+@njit(cache=True, nogil=True)
+def _weights_tile(rough, dist, unc, rlim, dmax, umax, use_unc, out):  # noqa: ANN001, ANN201
+    """One tile of :class:`_MeanShiftWeights` in float32, element by element as numpy's
+    (dist / dmax) · clip(1 − max(nan_to_num(rough, nan=rlim), 0) / rlim, 0, 1)
+    [· clip(1 − unc / umax, 0, 1)] (clip NaN-propagating, the bound on ties)."""
+    fmax = np.float32(3.4028234663852886e38)
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    for i in range(rough.shape[0]):
+        for j in range(rough.shape[1]):
+            r = rough[i, j]
+            if r != r:
+                r = rlim
+            elif r > fmax:
+                r = fmax
+            elif r < -fmax:
+                r = -fmax
+            r = r if r >= zero else zero
+            f = one - r / rlim
+            if f == f:
+                f = f if f > zero else zero
+                f = f if f < one else one
+            wt = (dist[i, j] / dmax) * f
+            if use_unc:
+                g = one - unc[i, j] / umax
+                if g == g:
+                    g = g if g > zero else zero
+                    g = g if g < one else one
+                wt = wt * g
+            out[i, j] = wt
 
 
 @functools.lru_cache(maxsize=64)

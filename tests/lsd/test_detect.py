@@ -150,3 +150,27 @@ def test_detection_is_reproducible_bit_for_bit(cases):
         again = detect_sites(dem, lander, LsdConfig())
         assert np.array_equal(again.distance_m.view(np.uint32), first.distance_m.view(np.uint32))
         assert [s.to_dict() for s in again.sites] == [s.to_dict() for s in first.sites]
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_mean_shift_weight_tiles_equal_the_numpy_expression(seed):
+    # _weights_tile (numba) is bit for bit the whole-map numpy expression, NaN / inf too.
+    from lorna_geo.lsd.detect import _weights_tile
+
+    rng = np.random.default_rng(seed)
+    rough = rng.uniform(-0.05, 0.2, (64, 64)).astype(np.float32)
+    rough[rng.random(rough.shape) < 0.05] = np.nan
+    rough[0, :3] = (np.inf, -np.inf, 0.1)
+    dist = rng.uniform(0, 3, (64, 64)).astype(np.float32)
+    unc = rng.uniform(0, 0.2, (64, 64)).astype(np.float32)
+    unc[1, :2] = (np.inf, 0.0)
+    rlim, dmax, umax = 0.1, float(dist.max()), 0.1
+    r = np.clip(np.nan_to_num(rough, nan=rlim), 0, None)
+    for use_unc in (False, True):
+        with np.errstate(over="ignore"):  # (the largest float32 / 0.1)
+            want = (dist / dmax) * np.clip(1.0 - r / rlim, 0.0, 1.0)
+        if use_unc:
+            want *= np.clip(1.0 - unc / umax, 0.0, 1.0)
+        got = np.empty_like(want)
+        _weights_tile(rough, dist, unc, np.float32(rlim), np.float32(dmax), np.float32(umax), use_unc, got)
+        assert np.array_equal(got, want, equal_nan=True)
