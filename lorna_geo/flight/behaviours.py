@@ -302,8 +302,7 @@ class MeasureGround(_Base):
 
 class VerifySite(_Base):
     """Verified if the re-detection still finds a safe site within ``position_tolerance_m``:
-    merge the first such (perception answers best first) into the manager (lower detection
-    altitude) and land on its position; else
+    merge it into the manager (lower detection altitude) and land on its position; else
     discard the site (it never comes back) and FAIL so the next one is tried."""
 
     def update(self) -> Status:
@@ -313,11 +312,7 @@ class VerifySite(_Base):
         if self.ctx.redetection is None:  # no perception configured
             self.ctx.note(f"site {m.id} accepted without re-detection (no perception)")
             return Status.SUCCESS
-        # perception answers best first: the first site within the tolerance, not the
-        # nearest (a smoother spot a metre off beats the cruise map's centre)
-        tol = self.ctx.cfg.position_tolerance_m
-        found = next((s for s in self.ctx.redetection
-                      if s.distance_xy(m.site.position[0], m.site.position[1]) <= tol), None)
+        found = _near(self.ctx.redetection, m.site.position, self.ctx.cfg.position_tolerance_m)
         if found is None:
             self.ctx.sites.discard(m.id)
             self.ctx.note(f"site {m.id} failed verification: discarded")

@@ -24,9 +24,6 @@ class RunnerConfig:
     landing_margin_m: a site is verified only if its safe area extends this far around it
         (the landing map marks safe footprint *centres*), covering navigation drift and
         the touchdown error.
-    verify_pick_radius_m: the verification puts first the least rough touchdown area that
-        passes within this of the target (when it reads less rough than the target's), so
-        the final check judges the best spot of the neighbourhood; 0: the target's own.
     touchdown_roughness_margin_m: a close-range check keeps only sites whose own roughness
         is this far under the lander's limit (the cells around them need only the limit).
     final_roughness_margin_m: the same for the final check (hovering at the final approach
@@ -111,7 +108,6 @@ class RunnerConfig:
     candidate_max_uncertainty_m: float = 0.6
     verify_window_m: float = 10.0
     landing_margin_m: float = 0.3
-    verify_pick_radius_m: float = 1.0
     verify_roughness_margin_m: float = 0.0
     stereo_frames: int = 2
     verify_frames: int = 4

@@ -93,8 +93,7 @@ def touchdown_roughness(det: Detection, x: float, y: float, radius_m: float) -> 
 
 
 def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float = 0.0,
-                     min_safe_radius_m: float = 0.0,
-                     among: NDArray[np.bool_] | None = None) -> tuple[int, int] | None:
+                     min_safe_radius_m: float = 0.0) -> tuple[int, int] | None:
     """(row, col) of the landing-map cell with the lowest roughness among those whose
     footprint the map covers (finite roughness) and whose slope is within the lander's
     limit — the spot least likely to hurt when nothing passes; None if there is none.
@@ -102,8 +101,7 @@ def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float =
     ``touchdown_radius_m`` > 0 judges each cell by the worst cell within that radius (as
     :func:`touchdown_roughness` does: where the lander may actually touch down);
     ``min_safe_radius_m`` > 0 prefers, when there are any, the cells whose safe area
-    (``det.distance_m``) reaches that far. ``among`` (landing-map shape) restricts the
-    choice to the cells where it is True."""
+    (``det.distance_m``) reaches that far."""
     r = np.asarray(det.roughness_m, dtype=float)
     r = np.where(np.isfinite(r), r, np.inf)
     k = int(math.floor(touchdown_radius_m / det.safe_map.resolution + 1e-9))
@@ -113,8 +111,6 @@ def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float =
         # outside the map counts as unknown (inf): a spot at the map's edge is not judged
         r = ndimage.grey_dilation(r, footprint=disk, mode="constant", cval=np.inf)
     ok = np.isfinite(r) & (np.asarray(det.slope_deg) <= lander.max_slope_deg)
-    if among is not None:
-        ok &= among
     if min_safe_radius_m > 0:
         wide = ok & (np.asarray(det.distance_m) >= min_safe_radius_m)
         ok = wide if wide.any() else ok
@@ -324,11 +320,6 @@ class LivePerception:
                 # the question is whether the target's footprint is still safe; where the
                 # detector's mean shift put its maximum this time does not matter
                 det.sites.insert(0, here)
-        if req.purpose == "verify" and final and req.target is not None:
-            pick = self._smoothest_near(det, lander, req.target, t, wTc_est[2, 3])
-            if pick is not None and (here is None or pick.roughness_m < touchdown_roughness(
-                    det, here.position[0], here.position[1], self.cfg.touchdown_radius_m)):
-                det.sites.insert(0, pick)
         if final:
             self._touchdown_margin(det, lander, self.cfg.final_roughness_margin_m
                                    if req.purpose == "final" else self.cfg.touchdown_roughness_margin_m)
@@ -448,29 +439,7 @@ class LivePerception:
         """The site at :func:`least_rough_cell`, its ``roughness_m`` the touchdown roughness
         read there (the worst cell the lander may touch down on); None if there is none."""
         ij = least_rough_cell(det, lander, self.cfg.touchdown_radius_m, self.cfg.landing_margin_m)
-        return None if ij is None else self._site_with_touchdown_roughness(det, ij, lander, t, altitude_z)
-
-    def _smoothest_near(self, det: Detection, lander: Lander, target: tuple[float, float, float],
-                        t: float, altitude_z: float) -> LandingSite | None:
-        """The least rough touchdown area among the safe cells within
-        ``cfg.verify_pick_radius_m`` of ``target`` whose safe area holds the landing margin
-        (None if none, or the radius is 0): the spot of the target's neighbourhood most
-        likely to pass the final check (the cruise map's site centre is no better placed)."""
-        R = self.cfg.verify_pick_radius_m
-        sm = det.safe_map
-        if R <= 0 or sm.safe is None:
-            return None
-        xs, ys = sm.cell_centers()
-        disk = (xs[None, :] - target[0]) ** 2 + (ys[:, None] - target[1]) ** 2 <= R * R
-        ok = disk & sm.safe & (np.asarray(det.distance_m) >= self.cfg.landing_margin_m)
-        if not ok.any():
-            return None
-        ij = least_rough_cell(det, lander, self.cfg.touchdown_radius_m, 0.0, among=ok)
-        return None if ij is None else self._site_with_touchdown_roughness(det, ij, lander, t, altitude_z)
-
-    def _site_with_touchdown_roughness(self, det: Detection, ij: tuple[int, int], lander: Lander,
-                                       t: float, altitude_z: float) -> LandingSite | None:
-        site = self._site_at_cell(det, ij[0], ij[1], lander, t, altitude_z)
+        site = None if ij is None else self._site_at_cell(det, ij[0], ij[1], lander, t, altitude_z)
         if site is None:
             return None
         rough = touchdown_roughness(det, site.position[0], site.position[1], self.cfg.touchdown_radius_m)

@@ -94,18 +94,3 @@ def test_least_rough_cell_judges_the_touchdown_area_and_prefers_the_landing_marg
     # ... and without any such cell, the least rough cell all the same
     none_wide = dataclasses.replace(det, distance_m=np.zeros_like(det.distance_m))
     assert least_rough_cell(none_wide, LANDER, min_safe_radius_m=wide) == (i, j)
-
-
-def test_least_rough_cell_among_a_region_takes_the_least_rough_there(rock_dem: Dem) -> None:
-    """Restricted to a disk 1 m around the mound (the verification's pick radius around a
-    target), the choice stays inside the disk, is the least rough cell of it and is off
-    the mound's top."""
-    det = detect_sites(rock_dem, LANDER, LsdConfig(max_filled_fraction=0.0, exact_band_m=0.05))
-    xs, ys = det.safe_map.cell_centers()
-    disk = (xs[None, :] + 1.0) ** 2 + (ys[:, None] - 2.5) ** 2 <= 1.0
-    ij = least_rough_cell(det, LANDER, among=disk)
-    assert ij is not None and disk[ij]
-    r = np.asarray(det.roughness_m)
-    assert r[ij] == np.nanmin(np.where(disk, r, np.nan))
-    assert r[ij] < r[det.safe_map.world_to_cell(-1.0, 2.5)]
-    assert least_rough_cell(det, LANDER, among=np.zeros_like(disk)) is None
