@@ -36,6 +36,13 @@ What is exact and what is a bound:
   ``roughness_exact`` and the tightest *upper* bound found elsewhere, so the map is
   conservative and ``safe`` is exactly what exact roughness would give (cells within the
   band of the limit are always exact).
+- **Compiled loops**: the plane from the moments, the argmax keys, level 0 and the levels
+  ≥ 1 of the branch and bound (cell by cell, level by level) are numba kernels
+  (``cache=True, nogil=True``: compiled once per machine into ``__pycache__``, ≈ 3 s; a
+  process then loads them in ≈ 0.4 s). Their float32 arithmetic is operation for
+  operation that of the numpy / OpenCV formulation they replaced (OpenCV's float32
+  ``scaleAdd`` / ``addWeighted`` round once: fused multiply-add, :func:`_fma32`), so the
+  results are bit for bit the same.
 - **Uncertainty**: the largest cell σ inside the envelope (grey dilation; exact).
 - **Footpad model** (``cfg.plane_model == "footpads"``, landers with ≥ 3 pads): for each
   yaw of ``cfg.footpad_yaws_deg`` every pad rests on the highest terrain under its disk
