@@ -633,14 +633,16 @@ def mission_tree(ctx: FlightContext, waypoints: Sequence[Vec3]) -> py_trees.beha
     return py_trees.composites.Sequence("Mission", memory=True, children=children)
 
 
+def _over_touchdown(c: FlightContext) -> Vec3 | None:
+    """Over the touchdown at the transit height above it (never lower than now)."""
+    t, p = c.touchdown, c.position()
+    if t is None or p is None:
+        return None
+    return (t[0], t[1], max(p[2], t[2] + c.cfg.transit_altitude_m))
+
+
 def _land_on_site(ctx: FlightContext, suffix: str) -> py_trees.behaviour.Behaviour:
     cfg = ctx.cfg
-
-    def over(c: FlightContext) -> Vec3 | None:
-        t, p = c.touchdown, c.position()
-        if t is None or p is None:
-            return None
-        return (t[0], t[1], max(p[2], t[2] + cfg.transit_altitude_m))
 
     def verify_alt(c: FlightContext) -> Vec3 | None:
         t = c.touchdown
@@ -648,7 +650,7 @@ def _land_on_site(ctx: FlightContext, suffix: str) -> py_trees.behaviour.Behavio
 
     return py_trees.composites.Sequence(f"LandOnSite{suffix}", memory=True, children=[
         SelectBestSite(f"SelectBestSite{suffix}", ctx),
-        GoTo(f"FlyOver{suffix}", ctx, over, climb_first=True),
+        GoTo(f"FlyOver{suffix}", ctx, _over_touchdown, climb_first=True),
         MeasureGround(f"MeasureGround{suffix}", ctx),
         GoTo(f"DescendToVerification{suffix}", ctx, verify_alt, climb_first=False),
         HoverAndRedetect(f"HoverAndRedetect{suffix}", ctx),
@@ -692,15 +694,9 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
         return (p[0], p[1], p[2] - agl + c.cfg.verification_altitude_m)
 
     look_tol = ctx.cfg.final_height_tolerance_m
-
-    def over(c: FlightContext) -> Vec3 | None:
-        t, p = c.touchdown, c.position()
-        return None if t is None or p is None else \
-            (t[0], t[1], max(p[2], t[2] + c.cfg.transit_altitude_m))
-
     fallback = py_trees.composites.Sequence("EmergencyFallback", memory=True, children=[
         ChooseFallback("ChooseFallback", ctx),
-        GoTo("FlyToFallback", ctx, over, climb_first=True),
+        GoTo("FlyToFallback", ctx, _over_touchdown, climb_first=True),
         GoTo("DescendToLookAtFallback", ctx, look_down, climb_first=False, tolerance_m=look_tol),
         FindEmergencySpot("FindEmergencySpotAtFallback", ctx),
     ])

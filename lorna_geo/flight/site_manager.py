@@ -14,10 +14,11 @@ Loss (lower is better), with h the cruise altitude (100 m) used to normalise dis
 retained"). The distance term changes as the vehicle moves, so the heap is rebuilt from
 the current position when a ranking is asked for (O(n) heapify; n is tens of sites).
 
-Fall-backs are kept beside the sites: the least rough spot of every close look (verifications
-and final checks), whatever that look decided. When an emergency landing must happen, the
-best spot seen up close during the flight may lie a short hop away, while the ground below
-(late in a search over rough terrain) may hold none.
+Fall-backs are kept beside the sites: the least rough spot of every close look
+(verifications, descent watches, final checks, emergency looks), whatever it decided.
+When an emergency landing must happen, the best spot seen up close during the flight may
+lie a short hop away, while the ground below (late in a search over rough terrain) may
+hold none.
 """
 
 from __future__ import annotations
