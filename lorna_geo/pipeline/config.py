@@ -31,6 +31,10 @@ class RunnerConfig:
     touchdown_radius_m: those margins hold on every landing-map cell within this of the
         touchdown point (about the touchdown error of a LAND from the final check), not on
         that one cell only.
+    emergency_touchdown_radius_m: an emergency spot (and a fall-back) is judged by its
+        worst cell within this radius: an emergency touchdown is not corrected on the rig's
+        images, and the estimate's drift from the look to the ground moved dev-trial
+        touchdowns 0.02–0.44 m (median 0.12 m) off their spots.
     verify_roughness_margin_m: extra roughness margin of the close-range verification (the
         clearance statistic's own upward noise bias already covers what the rig misses).
     verify_window_m: side of the square around the target searched when verifying.
@@ -124,6 +128,7 @@ class RunnerConfig:
     touchdown_roughness_margin_m: float = 0.01
     final_roughness_margin_m: float = 0.04
     touchdown_radius_m: float = 0.1
+    emergency_touchdown_radius_m: float = 0.3
     register_min_response: float = 0.15
     register_min_altitude_ratio: float = 0.9
     register_max_step_m: float = 0.05

@@ -436,13 +436,15 @@ class LivePerception:
 
     def _least_rough_site(self, det: Detection, lander: Lander, t: float,
                           altitude_z: float) -> LandingSite | None:
-        """The site at :func:`least_rough_cell`, its ``roughness_m`` the touchdown roughness
-        read there (the worst cell the lander may touch down on); None if there is none."""
-        ij = least_rough_cell(det, lander, self.cfg.touchdown_radius_m, self.cfg.landing_margin_m)
+        """The site at :func:`least_rough_cell` judged over the emergency touchdown radius,
+        its ``roughness_m`` the roughness read there (the worst cell within that radius,
+        where an uncorrected touchdown may end up); None if there is none."""
+        radius = self.cfg.emergency_touchdown_radius_m
+        ij = least_rough_cell(det, lander, radius, self.cfg.landing_margin_m)
         site = None if ij is None else self._site_at_cell(det, ij[0], ij[1], lander, t, altitude_z)
         if site is None:
             return None
-        rough = touchdown_roughness(det, site.position[0], site.position[1], self.cfg.touchdown_radius_m)
+        rough = touchdown_roughness(det, site.position[0], site.position[1], radius)
         return dataclasses.replace(site, roughness_m=max(rough, site.roughness_m))
 
     def _site_at_cell(self, det: Detection, i: int, j: int, lander: Lander, t: float,

@@ -94,3 +94,17 @@ def test_least_rough_cell_judges_the_touchdown_area_and_prefers_the_landing_marg
     # ... and without any such cell, the least rough cell all the same
     none_wide = dataclasses.replace(det, distance_m=np.zeros_like(det.distance_m))
     assert least_rough_cell(none_wide, LANDER, min_safe_radius_m=wide) == (i, j)
+
+
+def test_least_rough_cell_over_a_wider_touchdown_radius_keeps_clear_of_rock(rock_dem: Dem) -> None:
+    """A spike 0.3 m from the least rough cell: judged over 0.1 m the cell stays, judged
+    over the emergency touchdown radius (0.3 m) the choice moves to where no cell within
+    0.3 m is the spike."""
+    det = detect_sites(rock_dem, LANDER, LsdConfig(max_filled_fraction=0.0, exact_band_m=0.05))
+    i, j = least_rough_cell(det, LANDER, touchdown_radius_m=RES)
+    r = np.array(det.roughness_m, copy=True)
+    r[i, j + 3] = 0.5
+    spiked = dataclasses.replace(det, roughness_m=r)
+    assert least_rough_cell(spiked, LANDER, touchdown_radius_m=RES) == (i, j)
+    k = least_rough_cell(spiked, LANDER, touchdown_radius_m=3 * RES)
+    assert k is not None and math.hypot(k[0] - i, k[1] - (j + 3)) > 3.0
