@@ -574,6 +574,53 @@ class ChooseFallback(_Base):
         return Status.SUCCESS
 
 
+class DescendToLook(GoTo):
+    """From higher up (a transit), down to the verification altitude above the ground
+    below, where the stereo rig sees the ground well; stays where it is when already at
+    or below it (or without a rangefinder). The look reads the ground as well as a
+    verification does only at that altitude: 0.3 m higher the rig's σ_z crosses the
+    clearance statistic's gate and the touchdown roughness reads decimetres high. So the
+    height is held to ``cfg.final_height_tolerance_m`` on the rangefinder and checked again
+    on arrival, up to 3 times (the estimate the vehicle flies on drifts vertically too)."""
+
+    def __init__(self, name: str, ctx: FlightContext) -> None:
+        super().__init__(name, ctx, self._look_height, climb_first=False,
+                         tolerance_m=ctx.cfg.final_height_tolerance_m)
+        self.fixes = 0
+
+    @staticmethod
+    def _look_height(c: FlightContext) -> Vec3 | None:
+        p, z = c.position(), c.ground_below()
+        if p is None or z is None or not DescendToLook._above(c, p, z):
+            return p
+        return (p[0], p[1], z + c.cfg.verification_altitude_m)
+
+    @staticmethod
+    def _above(c: FlightContext, p: Vec3, z: float) -> bool:
+        return p[2] - z > c.cfg.verification_altitude_m + c.cfg.final_height_tolerance_m
+
+    def initialise(self) -> None:
+        p, z = self.ctx.position(), self.ctx.ground_below()
+        # only a descent is held on the rangefinder: from lower down (a final check's
+        # height) the look stays there, where the rig reads the ground better still
+        self.fixes = 0 if p is not None and z is not None and self._above(self.ctx, p, z) else 3
+        super().initialise()
+
+    def update(self) -> Status:
+        st = super().update()
+        if st != Status.SUCCESS or self.fixes >= 3:
+            return st
+        p, z = self.ctx.position(), self.ctx.ground_below()
+        if p is None or z is None or abs(p[2] - z - self.ctx.cfg.verification_altitude_m) \
+                <= self.ctx.cfg.final_height_tolerance_m:
+            return st
+        self.fixes += 1
+        self.legs = [(p[0], p[1], z + self.ctx.cfg.verification_altitude_m)]
+        self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
+        self._send()
+        return Status.RUNNING
+
+
 class WhileSitesRemain(py_trees.decorators.Decorator):
     """Re-run the child after each failure while sites remain (``ctx.no_sites`` false) and
     fewer than ``max_attempts`` were tried; FAILURE otherwise."""
@@ -681,27 +728,14 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
         t, p = c.touchdown, c.position()
         return None if t is None or p is None else (t[0], t[1], p[2])
 
-    def look_down(c: FlightContext) -> Vec3 | None:
-        # from higher up (a transit), first down to where the stereo rig sees the ground
-        # well; the look reads the ground as well as a verification does only at its
-        # altitude (0.3 m higher the rig's σ_z crosses the clearance statistic's gate and
-        # the touchdown roughness reads decimetres high), so it is held as closely
-        p = c.position()
-        agl = c.rangefinder() if c.rangefinder is not None and p is not None else None
-        if p is None or agl is None or not math.isfinite(agl) \
-                or agl <= c.cfg.verification_altitude_m + c.cfg.final_height_tolerance_m:
-            return p
-        return (p[0], p[1], p[2] - agl + c.cfg.verification_altitude_m)
-
-    look_tol = ctx.cfg.final_height_tolerance_m
     fallback = py_trees.composites.Sequence("EmergencyFallback", memory=True, children=[
         ChooseFallback("ChooseFallback", ctx),
         GoTo("FlyToFallback", ctx, _over_touchdown, climb_first=True),
-        GoTo("DescendToLookAtFallback", ctx, look_down, climb_first=False, tolerance_m=look_tol),
+        DescendToLook("DescendToLookAtFallback", ctx),
         FindEmergencySpot("FindEmergencySpotAtFallback", ctx),
     ])
     return py_trees.composites.Sequence("EmergencyLandAtSpot", memory=True, children=[
-        GoTo("DescendToLook", ctx, look_down, climb_first=False, tolerance_m=look_tol),
+        DescendToLook("DescendToLook", ctx),
         FindEmergencySpot("FindEmergencySpot", ctx),
         py_trees.composites.Selector("FallbackOrHere", memory=True, children=[
             fallback, py_trees.behaviours.Success("SpotBelow")]),

@@ -211,13 +211,16 @@ def test_fallback_store_ranks_by_roughness_within_reach() -> None:
 def test_emergency_look_is_taken_at_the_verification_altitude(lockstep) -> None:
     """From the search altitude the emergency descends to look at the ground from the
     verification altitude, held to the final height tolerance: the rig's reading of the
-    touchdown roughness holds only there (0.3 m higher it reads decimetres high)."""
+    touchdown roughness holds only there (0.3 m higher it reads decimetres high). The
+    height is checked again on arrival: here the range read up high is 0.3 m short (as
+    when the estimate the vehicle flies on drifts vertically during the descent)."""
     cfg = AutonomyConfig(search_legs=1, search_spacing_m=5.0, hover_s=1.0, verification_altitude_m=4.0)
     v, link = lockstep()
     lsm = LandingSiteManager()
     perception = ScriptedPerception(v.clock, lambda req: [])
     auto = Autonomy(link, lsm, perception, v.clock, cfg)
-    auto.ctx.rangefinder = lambda: v.pos[2] - v.terrain_height(v.pos[0], v.pos[1])
+    auto.ctx.rangefinder = lambda: v.pos[2] - v.terrain_height(v.pos[0], v.pos[1]) \
+        - (0.3 if v.pos[2] > cfg.verification_altitude_m + 2.0 else 0.0)
     auto.run(lambda: v.advance(0.05), timeout_s=900)
     looks = [r for r in perception.requests if r.purpose == "emergency"]
     assert auto.outcome == "landed (emergency)" and len(looks) == 1
