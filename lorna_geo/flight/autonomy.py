@@ -16,6 +16,10 @@ BATTERY_CRITICAL          PreChecks waits; Terminate at timeout  EmergencyLand i
 BATTERY_LOW               PreChecks waits; Terminate at timeout  Takeoff/Mission → Land
 ========================  =====================================  ============================
 
+An event during an emergency landing at a spot switches it to one in place, except
+BATTERY_LOW and, with battery_critical_at_spot, BATTERY_CRITICAL (the landing at a spot
+is already what that asks for).
+
 Everything is timed by the ``clock`` given (vehicle time in lock-step runs); :meth:`tick`
 does one step and never blocks, so a runner interleaves it with the simulation.
 """
@@ -147,7 +151,10 @@ class Autonomy:
             else:
                 self._emergency(True, ev.value)
         elif st is FlightState.EMERGENCY_LAND and not self._emergency_in_place \
-                and ev is not HealthEvent.BATTERY_LOW:
+                and ev is not HealthEvent.BATTERY_LOW \
+                and not (ev is HealthEvent.BATTERY_CRITICAL and self.cfg.battery_critical_at_spot):
+            # a landing at a spot is already what a critical battery asks for with
+            # battery_critical_at_spot: it carries on (in place it would land unlooked)
             self._emergency(True, ev.value)
 
     # ---- stepping

@@ -129,3 +129,33 @@ def test_critical_battery_lands_on_a_spot_near_by_when_configured(lockstep) -> N
     assert FlightState.EMERGENCY_LAND in states(auto) and auto.outcome == "landed (emergency)"
     assert v.on_ground and "xy" in spot
     assert math.hypot(v.pos[0] - spot["xy"][0], v.pos[1] - spot["xy"][1]) < 1.0
+
+
+def test_critical_battery_during_a_landing_at_a_spot_carries_on(lockstep) -> None:
+    """No site is left, so the emergency lands at a spot 15 m away; the battery turns
+    critical as it starts. With battery_critical_at_spot that landing carries on (it is
+    what a critical battery asks for) instead of switching to a landing in place."""
+    import dataclasses
+
+    spot: dict = {}
+
+    def emergency_spot(req):
+        if req.purpose == "emergency":
+            p = req.vehicle_position
+            spot.setdefault("xy", (p[0] + 15.0, p[1]))
+            return [make_site(*spot["xy"], altitude=req.altitude_m)]
+        return []
+
+    v, link = lockstep()
+    cfg = dataclasses.replace(CFG, battery_critical_at_spot=True, search_legs=0)
+    auto = Autonomy(link, LandingSiteManager(), ScriptedPerception(v.clock, emergency_spot), v.clock, cfg)
+
+    def step() -> None:
+        v.advance(0.05)
+        if auto.state is FlightState.EMERGENCY_LAND and v.battery_pct() > 12.0:
+            v.consumed_mah = 0.9 * v.params["BATT_CAPACITY"]  # 10 %: critical
+
+    auto.run(step, timeout_s=600)
+    assert any(e.value == "battery critical" for _, e in auto.events)
+    assert auto.outcome == "landed (emergency)" and "xy" in spot
+    assert math.hypot(v.pos[0] - spot["xy"][0], v.pos[1] - spot["xy"][1]) < 1.0
