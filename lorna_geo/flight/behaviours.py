@@ -201,6 +201,12 @@ class GoTo(_Base):
         self.ctx.link.goto_local_enu(*self.legs[0])
         self.sent_at = self.ctx.clock()
 
+    def _redirect(self, target: Vec3) -> None:
+        """Fly to ``target`` instead (one leg), with the deadline extended for it."""
+        self.legs = [target]
+        self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
+        self._send()
+
     def update(self) -> Status:
         if not self.legs:
             return Status.FAILURE
@@ -396,9 +402,7 @@ class DescendWatchingHazards(GoTo):
     def _retarget(self, touchdown: Vec3) -> None:
         """Move the touchdown and send the vehicle over it at the final approach height."""
         self.ctx.touchdown = touchdown
-        self.legs = [self._target(self.ctx)]  # type: ignore[list-item]
-        self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
-        self._send()
+        self._redirect(self._target(self.ctx))  # type: ignore[arg-type]
 
     def _onto_rangefinder_height(self) -> bool:
         """Over the site: take the ground height from the rangefinder (the verified site is
@@ -615,9 +619,7 @@ class DescendToLook(GoTo):
                 <= self.ctx.cfg.final_height_tolerance_m:
             return st
         self.fixes += 1
-        self.legs = [(p[0], p[1], z + self.ctx.cfg.verification_altitude_m)]
-        self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
-        self._send()
+        self._redirect((p[0], p[1], z + self.ctx.cfg.verification_altitude_m))
         return Status.RUNNING
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -43,6 +44,21 @@ def fly(lockstep, faults, tail_s: float = 0.0):
 
 def states(auto):
     return [s for _, s, _ in auto.history]
+
+
+def spot_ahead(dx: float, otherwise=confirm):
+    """Script: an emergency request gets one spot ``dx`` m east of where the vehicle asked
+    from (kept in the returned dict's "xy"); any other request ``otherwise(req)``."""
+    spot: dict = {}
+
+    def script(req):
+        if req.purpose == "emergency":
+            p = req.vehicle_position
+            spot.setdefault("xy", (p[0] + dx, p[1]))
+            return [make_site(*spot["xy"], altitude=req.altitude_m)]
+        return otherwise(req)
+
+    return script, spot
 
 
 @pytest.mark.parametrize("fault", ["heartbeat_loss@20", "estimator_fault@20", "gps_loss@20",
@@ -108,17 +124,7 @@ def test_prechecks_wait_for_a_fault_to_clear(lockstep) -> None:
 def test_critical_battery_lands_on_a_spot_near_by_when_configured(lockstep) -> None:
     """battery_critical_at_spot: the emergency landing asks perception for a spot and lands
     there (a short hop), not straight below."""
-    import dataclasses
-
-    spot: dict = {}
-
-    def emergency_spot(req):
-        if req.purpose == "emergency":
-            p = req.vehicle_position
-            spot.setdefault("xy", (p[0] + 6.0, p[1]))
-            return [make_site(*spot["xy"], altitude=req.altitude_m)]
-        return confirm(req)
-
+    emergency_spot, spot = spot_ahead(6.0)
     v, link = lockstep(faults=[parse_fault("battery_drop@20,value=10")])
     lsm = LandingSiteManager()
     lsm.add(make_site(*SITE))
@@ -135,17 +141,7 @@ def test_critical_battery_during_a_landing_at_a_spot_carries_on(lockstep) -> Non
     """No site is left, so the emergency lands at a spot 15 m away; the battery turns
     critical as it starts. With battery_critical_at_spot that landing carries on (it is
     what a critical battery asks for) instead of switching to a landing in place."""
-    import dataclasses
-
-    spot: dict = {}
-
-    def emergency_spot(req):
-        if req.purpose == "emergency":
-            p = req.vehicle_position
-            spot.setdefault("xy", (p[0] + 15.0, p[1]))
-            return [make_site(*spot["xy"], altitude=req.altitude_m)]
-        return []
-
+    emergency_spot, spot = spot_ahead(15.0, otherwise=lambda req: [])
     v, link = lockstep()
     cfg = dataclasses.replace(CFG, battery_critical_at_spot=True, search_legs=0)
     auto = Autonomy(link, LandingSiteManager(), ScriptedPerception(v.clock, emergency_spot), v.clock, cfg)
