@@ -101,11 +101,19 @@ def test_bound_and_exact_property(seed, offset, band, sectors):
     rng = np.random.default_rng(seed)
     h = np.cumsum(np.cumsum(rng.normal(0, 0.01, (40, 40)), 0), 1).astype(np.float32)
     h += (rng.random((40, 40)) < 0.02) * rng.uniform(0, 0.3, (40, 40)).astype(np.float32)
+    # heights and offset on a 2^-14 m grid, so that h + offset is exact in float32 (the
+    # same terrain; an inexact sum rounds the heights, e.g. seed 6203 at +256 m moved a
+    # cell across the limit)
+    q = np.float32(2.0 ** 14)
+    h = np.round(h * q) / q
+    offset = float(np.round(np.float32(offset) * q) / q)
     lander = Lander(footprint_radius_m=0.5, max_roughness_m=0.05, max_slope_deg=10)
     dem = Dem(h, 0, 0, 0.1)
     cfg = LsdConfig(exact_band_m=band, sectors=sectors)
     hz = compute_hazards(dem, lander, cfg)
-    hz2 = compute_hazards(Dem(h + np.float32(offset), 0, 0, 0.1), lander, cfg)
+    h2 = h + np.float32(offset)
+    assert np.array_equal(h2.astype(np.float64) - offset, h)
+    hz2 = compute_hazards(Dem(h2, 0, 0, 0.1), lander, cfg)
     assert np.array_equal(hz.safe, hz2.safe)
     for i, j in zip(*np.nonzero(hz.complete), strict=True):
         r, s, _ = exact_roughness_at(dem, lander, int(i), int(j))
