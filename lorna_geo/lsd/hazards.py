@@ -773,6 +773,11 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
     t_lim = nmap - t_off - 1
     p_abs = p_src * nmap + p_rel
     p_lim = nmap - p_rel - 1
+    # keys with a single-cell piece: what a level cut short would still have reached
+    leafy = np.zeros(k_p0.size, np.bool_)
+    for key in range(k_p0.size):
+        for p in range(k_p0[key], k_p1[key]):
+            leafy[key] = leafy[key] or p_child[p] < 0
     for c in range(n):
         i0 = ic[c] + omin
         g_x = gx[c]
@@ -843,6 +848,12 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
                     nn += hot
                     t = t - (big if hot else zero)
                     cd = t if t > cd else cd
+                if lob > thi:
+                    # unsafe: only whether this level reaches single cells is still
+                    # output (n_exact); the rest of its entries need no map read
+                    for q2 in range(q + 1, nf):
+                        rch = rch or leafy[fk[s + q2]]
+                    break
             nf = nn
             s = o
             first = False
