@@ -94,7 +94,7 @@ def _scratch(name: str, shape: tuple[int, ...] | int, dtype: type | np.dtype) ->
 
 
 def release_work_arrays() -> int:
-    """Drop this thread's work arrays (:func:`_scratch`; ≈ 120 MiB after a 1000 × 1000
+    """Drop this thread's work arrays (:func:`_scratch`; ≈ 140 MiB after a 1000 × 1000
     map, kept for the next call); returns the bytes released. The next call allocates
     them again."""
     pool = getattr(_scratch_local, "pool", None)
@@ -153,22 +153,33 @@ def _kernel(di: NDArray[np.int64], dj: NDArray[np.int64], m: int,
 
 
 def _disk_moments(img: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
-                  weights: tuple[NDArray[np.floating], ...]) -> list[NDArray[np.float32]]:
+                  weights: tuple[NDArray[np.floating], ...], scratch: str | None = None
+                  ) -> list[NDArray[np.float32]]:
     """Correlations Σ_d w(d)·img(c+d) over the offsets, zero outside the grid, one per
     weight vector: one real DFT of the image (``cv2.dft``), one spectrum product and
     inverse DFT per weight (the grid is zero-padded by the kernel radius, so nothing
-    wraps around). Kernel spectra are cached per grid size and kernel."""
+    wraps around). Kernel spectra are cached per grid size and kernel.
+
+    ``scratch``: the padded grid, the spectra and the results live in this thread's work
+    arrays of that prefix (:func:`_scratch`: the results are valid until the next call
+    with the same prefix) instead of fresh pages, ≈ 2k page faults per 1000 × 1000 map
+    (the transforms give the same bits at any buffer address)."""
     H, W = img.shape
     m = int(max(np.abs(di).max(), np.abs(dj).max()))
     NH = cv2.getOptimalDFTSize(H + m)
     NW = cv2.getOptimalDFTSize(W + m)
-    P = cv2.copyMakeBorder(img, 0, NH - H, 0, NW - W, cv2.BORDER_CONSTANT, value=0.0)
-    F = cv2.dft(P, nonzeroRows=H)
+
+    def buf(name: str) -> NDArray[np.float32] | None:
+        return None if scratch is None else _scratch(f"{scratch}_{name}", (NH, NW), np.float32)
+
+    P = cv2.copyMakeBorder(img, 0, NH - H, 0, NW - W, cv2.BORDER_CONSTANT, dst=buf("pad"), value=0.0)
+    F = cv2.dft(P, dst=buf("spec"), nonzeroRows=H)
     out = []
-    for w in weights:
+    for k, w in enumerate(weights):
         w32 = np.ascontiguousarray(w, dtype=np.float32)
         K = _kernel_spectrum(NH, NW, di.tobytes(), dj.tobytes(), w32.tobytes())
-        r = cv2.idft(cv2.mulSpectrums(F, K, 0), flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
+        r = cv2.idft(cv2.mulSpectrums(F, K, 0, c=buf("prod")), dst=buf(f"out{k}"),
+                     flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
         out.append(r[:H, :W])  # a view: rows of the padded grid
     return out
 
@@ -1061,9 +1072,10 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     dx, dy = dj * res, di * res
     n = float(len(di))
     if filled is not None and filled.any():
-        (nf,) = _disk_moments(filled.astype(np.float32), di, dj, (np.ones(len(di)),))
+        (nf,) = _disk_moments(filled.astype(np.float32), di, dj, (np.ones(len(di)),), "mom")
         complete &= nf <= np.float32(cfg.max_filled_fraction * n + 0.5)
-    sa, sx, sy = _disk_moments(hz, di, dj, (np.ones(len(di)), dx, dy))
+    # (the moments in work arrays: used only by the plane)
+    sa, sx, sy = _disk_moments(hz, di, dj, (np.ones(len(di)), dx, dy), "mom")
     gx, gy = np.empty((H, W), np.float32), np.empty((H, W), np.float32)
     a, gn = _scratch("plane_a", (H, W), np.float32), _scratch("plane_gn", (H, W), np.float32)
     _plane(sa, sx, sy, np.float32(n), np.float32(np.sum(dx * dx)), np.float32(np.sum(dy * dy)), a, gx, gy, gn)

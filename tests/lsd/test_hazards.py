@@ -249,6 +249,23 @@ def test_repeated_calls_give_the_same_maps(terrains, plane_model):
         assert np.array_equal(getattr(fresh, f), v, equal_nan=v.dtype != bool), f
 
 
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000), h=st.integers(25, 90), w=st.integers(25, 90))
+def test_moments_in_work_arrays_are_bit_identical(seed, h, w):
+    # The disk moments may run in per-thread work arrays (kept, grown, at other addresses
+    # than fresh arrays): the DFT chain gives the same bits, and each result is its own array.
+    from lorna_geo.lsd.hazards import _disk_moments, disk_offsets
+
+    img = np.random.default_rng(seed).normal(0, 1, (h, w)).astype(np.float32)
+    di, dj = disk_offsets(1.0, 0.1)
+    wts = (np.ones(len(di)), dj * 0.1, di * 0.1)
+    got = _disk_moments(img, di, dj, wts, "mom")
+    want = _disk_moments(img, di, dj, wts)
+    assert not any(np.shares_memory(got[a], got[b]) for a in range(3) for b in range(a))
+    for g, x in zip(got, want, strict=True):
+        assert g.tobytes() == x.tobytes()
+
+
 @settings(max_examples=15, deadline=None)
 @given(n=st.integers(1, 5000), seed=st.integers(0, 10_000), unknown=st.booleans())
 def test_numba_kernels_round_as_opencv(n, seed, unknown):
