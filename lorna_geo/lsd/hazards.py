@@ -763,7 +763,8 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
     upper bound of the pieces not refined (cold), the max exact single-cell value and
     whether single cells were reached, per cell, and from them the cell's upper bound
     into ``vflat`` (the level-0 bound where lower) and whether it is exact into ``exact``;
-    returns the number of cells that reached single cells. ``maps``: (K, N) map stack;
+    returns the number of cells that reached single cells. ``ic``: cells whose disk lies
+    inside the grid (reads are not clamped; :func:`_refine` checks). ``maps``: (K, N) map stack;
     maxima keep the running value on ties (as ``np.maximum(acc, x)``)."""
     n = ic.size
     inf = np.float32(np.inf)
@@ -781,9 +782,7 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
     fb = np.empty(2 * cap, np.int64)
     ft = np.empty(2 * cap, np.float32)
     t_abs = t_src * nmap + t_off
-    t_lim = nmap - t_off - 1
     p_abs = p_src * nmap + p_rel
-    p_lim = nmap - p_rel - 1
     # keys with a single-cell piece: what a level cut short would still have reached
     leafy = np.zeros(k_p0.size, np.bool_)
     for key in range(k_p0.size):
@@ -802,7 +801,7 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
         cd = ninf
         nf = 0
         for r in range(ntop):
-            t = flat[t_abs[r] + min(max(i0, 0), t_lim[r])]
+            t = flat[t_abs[r] + i0]
             tx = g_x * t_cx[r]
             tx = tx + agx * t_ex[r]
             ty = g_y * t_cy[r]
@@ -832,7 +831,7 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
                 base = fb[s + q]
                 bt = ft[s + q]
                 for p in range(k_p0[key], k_p1[key]):
-                    t = flat[p_abs[p] + min(max(base, 0), p_lim[p])]
+                    t = flat[p_abs[p] + base]
                     if not first:
                         t = t + bt
                     t = _fma32(g_x, p_ncx[p], t)
@@ -907,6 +906,11 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32], 
     level-0 bound there, and whether it is exact into ``exact`` (both flat over the grid);
     returns how many cells reached single cells."""
     tb = blocks.tables
+    # The kernel reads every piece unclamped: the cells must have their whole disk inside
+    # the grid, as complete cells do (the box of offsets ±(m·W + m) inside the map).
+    H, W = blocks.hm.shape
+    if ic.size and (ic.min() < -blocks.omin or ic.max() >= H * W + blocks.omin):
+        raise ValueError("branch and bound needs cells whose disk lies inside the grid")
     return int(_bnb_cells(tb.maps, ic, a, gx, gy, lo0, up_t, lo_t, blocks.omin, *tb.top, *tb.pieces,
                           vflat, exact, above))
 

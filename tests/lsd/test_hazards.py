@@ -306,3 +306,20 @@ def test_numba_kernels_round_as_opencv(n, seed, unknown):
     key = np.empty(hm.shape, np.int32)
     _pack_keys(hm.ravel(), np.float32(1.0 / q), np.float32(-lo / q), unknown, b, key.ravel())
     assert np.array_equal(key, want)
+
+
+def test_branch_and_bound_refuses_cells_near_the_edge():
+    # its kernel reads the pieces unclamped: a cell whose disk leaves the grid is an error
+    from lorna_geo.lsd.hazards import _DiskBlocks, _refine, disk_offsets
+
+    hm = np.zeros((30, 30), np.float32)
+    di, dj = disk_offsets(0.5, 0.1)
+    blocks = _DiskBlocks(hm, di, dj, 5, 0.1, 4, 0)
+    z = np.zeros(1, np.float32)
+    vflat = np.zeros(hm.size, np.float32)
+    exact = np.zeros(hm.size, bool)
+    lim = np.float32(0.1)
+    assert _refine(blocks, np.array([15 * 30 + 15]), z, z, z, z, lim, lim, vflat, exact, lim) >= 0
+    for k in (0, 4 * 30 + 15, 15 * 30 + 29 + 30 * 11):
+        with pytest.raises(ValueError, match="inside the grid"):
+            _refine(blocks, np.array([k]), z, z, z, z, lim, lim, vflat, exact, lim)
