@@ -801,7 +801,7 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
         cd = ninf
         nf = 0
         for r in range(ntop):
-            t = flat[t_abs[r] + i0]
+            t = flat[np.uint64(t_abs[r] + i0)]
             tx = g_x * t_cx[r]
             tx = tx + agx * t_ex[r]
             ty = g_y * t_cy[r]
@@ -812,9 +812,10 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
             hot = t > tlo
             u = -big if hot else t
             cd = u if (r == 0 or u > cd) else cd
-            fk[nf] = t_key[r]
-            fb[nf] = i0
-            ft[nf] = zero
+            w = np.uint64(nf)
+            fk[w] = t_key[r]
+            fb[w] = i0
+            ft[w] = zero
             nf += hot
         exb = ninf
         rch = False
@@ -827,11 +828,12 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
             o = cap - s
             nn = 0
             for q in range(nf):
-                key = fk[s + q]
-                base = fb[s + q]
-                bt = ft[s + q]
-                for p in range(k_p0[key], k_p1[key]):
-                    t = flat[p_abs[p] + base]
+                e0 = np.uint64(s + q)  # (unsigned indices: no negative-index wraparound)
+                key = fk[e0]
+                base = fb[e0]
+                bt = ft[e0]
+                for p in range(np.uint64(k_p0[key]), np.uint64(k_p1[key])):
+                    t = flat[np.uint64(p_abs[p] + base)]
                     if not first:
                         t = t + bt
                     t = _fma32(g_x, p_ncx[p], t)
@@ -852,9 +854,10 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
                     if not first:
                         b2 = b2 + bt
                     # written always, kept when hot (the +1 of cap)
-                    fk[o + nn] = p_child[p]
-                    fb[o + nn] = base + p_rel[p]
-                    ft[o + nn] = b2
+                    w = np.uint64(o + nn)
+                    fk[w] = p_child[p]
+                    fb[w] = base + p_rel[p]
+                    ft[w] = b2
                     nn += hot
                     t = t - (big if hot else zero)
                     cd = t if t > cd else cd
