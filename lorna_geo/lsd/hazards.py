@@ -721,20 +721,21 @@ def _level0_cells(vflat, gn, rho, consider, a, gx, gy, M, bits, hm, dxl, dyl, om
         if enc:
             # o + o_max, the offset of p from c shifted to [0, 2 o_max]
             o = (np.int64(bits[k]) - k + omax) & mask
-            z = hm[k + o - omax]
-            z = z - gx[k] * dxl[o]
-            z = z - gy[k] * dyl[o]
+            z = hm[np.uint64(k + o - omax)]  # (unsigned: no negative-index wraparound)
+            z = z - gx[k] * dxl[np.uint64(o)]
+            z = z - gy[k] * dyl[np.uint64(o)]
         else:
             z = M[k] - rg
         if not (z <= a[k] + lo_t):
             # a cell above the limit: unsafe, whatever the rounding of value
             vflat[k] = above if above > v else v
             continue
-        ic[n] = k
-        ca[n] = a[k]
-        cgx[n] = gx[k]
-        cgy[n] = gy[k]
-        clo0[n] = z
+        w = np.uint64(n)
+        ic[w] = k
+        ca[w] = a[k]
+        cgx[w] = gx[k]
+        cgy[w] = gy[k]
+        clo0[w] = z
         n += 1
     return n
 
@@ -800,7 +801,7 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
         up1 = ninf
         cd = ninf
         nf = 0
-        for r in range(ntop):
+        for r in range(np.uint64(ntop)):
             t = flat[np.uint64(t_abs[r] + i0)]
             tx = g_x * t_cx[r]
             tx = tx + agx * t_ex[r]
@@ -876,7 +877,7 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
         # the (absolute) comparisons chose whatever the rounding of the subtraction; a
         # cell found unsafe keeps its level-0 bound, raised above the limit. (Minima and
         # maxima as numpy's: NaN-propagating, the first operand on ties.)
-        k = ic[c]
+        k = np.uint64(ic[c])
         ex = exb >= cd
         val = cd - a[c]
         if lob > thi:
