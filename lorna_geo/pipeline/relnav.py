@@ -22,6 +22,8 @@ from numpy.typing import NDArray
 
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import inverse
+from lorna_geo.sfm.config import FeatureConfig
+from lorna_geo.sfm.features import match_pair
 
 F64 = NDArray[np.float64]
 
@@ -81,3 +83,34 @@ def ground_shift(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: F64,
     moved = p1[:2] / p1[2] - p0[:2] / p0[2]
     return GroundShift(delta_xy=moved, response=float(response),
                        ok=bool(response >= min_response and np.all(np.isfinite(moved))))
+
+
+def ground_shift_matched(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: F64,
+                         image: NDArray[np.uint8], wTc: F64, ground_z: float,
+                         features: FeatureConfig | None = None, min_inliers: int = 20,
+                         inlier_m: float = 0.05) -> GroundShift:
+    """:func:`ground_shift` for views far apart (an old reference re-acquired after metres
+    of drift, the views half overlapping), where phase correlation loses its peak: SIFT
+    correspondences (:func:`lorna_geo.sfm.features.match_pair`) put on the ground plane
+    through each estimated pose; ``delta_xy`` is the median of their displacements, kept
+    when at least ``min_inliers`` lie within ``inlier_m`` of it (relief off the plane moves
+    a point by height/altitude × the views' separation). ``response``: the inlier share."""
+    cfg = features or FeatureConfig()
+    a, b = match_pair(np.asarray(ref_image), np.asarray(image), cfg)
+    none = GroundShift(delta_xy=np.zeros(2), response=0.0, ok=False)
+    if len(a) < min_inliers:
+        return none
+    H_ref = ground_homography(camera, np.asarray(ref_wTc, float), ground_z)
+    H_cur = ground_homography(camera, np.asarray(wTc, float), ground_z)
+
+    def on_ground(H: F64, px: NDArray[np.float32]) -> F64:
+        q = cv2.perspectiveTransform(px.reshape(-1, 1, 2).astype(np.float64), np.linalg.inv(H))
+        return q.reshape(-1, 2)
+
+    d = on_ground(H_cur, b) - on_ground(H_ref, a)
+    delta = np.median(d, axis=0)
+    inl = np.linalg.norm(d - delta, axis=1) <= inlier_m
+    if inl.sum() < min_inliers:
+        return none
+    delta = np.median(d[inl], axis=0)
+    return GroundShift(delta_xy=delta, response=float(inl.mean()), ok=bool(np.all(np.isfinite(delta))))
