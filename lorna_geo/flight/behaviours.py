@@ -54,10 +54,15 @@ class FlightContext:
     touchdown: Vec3 | None = None  # where to land: the verified (re-detected) position
     redetection: list[LandingSite] | None = None
     no_sites: bool = False
+    search_found: bool = False  # the last search pattern found a site
     events: list[tuple[float, str]] = field(default_factory=list)
     landed_sites: list[Vec3] = field(default_factory=list)
     # the roughness (m) perception read at the emergency spot chosen (inf: none, blind)
     emergency_roughness_m: float = math.inf
+    # the spot found below (touchdown, roughness read) when an emergency left it for a
+    # fall-back, and whether the fall-back's second look sent the vehicle back to it
+    emergency_below: tuple[Vec3, float] | None = None
+    back_below: bool = False
     # downward range to the ground (m) when the vehicle has a rangefinder, else None
     rangefinder: Callable[[], float | None] | None = None
 
@@ -464,6 +469,7 @@ class SearchPattern(_Base):
         self.t_req: float | None = None
 
     def initialise(self) -> None:
+        self.ctx.search_found = False
         p = self.ctx.position() or (0.0, 0.0, 0.0)
         # never lower than now: the terrain under the pattern is unknown
         z = max(p[2], self.ctx.home_z() + self.ctx.cfg.search_altitude_m)
@@ -512,22 +518,26 @@ class SearchPattern(_Base):
         p = self.ctx.position() or (0.0, 0.0, 0.0)
         if self.ctx.sites.best((p[0], p[1])) is not None:
             self.ctx.note("search found a site")
+            self.ctx.search_found = True
             return Status.SUCCESS
         self._next()
         return Status.RUNNING
 
 
 class FindEmergencySpot(_Base):
-    """Ask perception for any spot near the vehicle (purpose "emergency"); the best by the
-    manager's loss (away from discarded sites if any is), else straight below. Always
-    SUCCESS (sets ``ctx.touchdown`` and ``ctx.emergency_roughness_m``)."""
+    """Ask perception for any spot near the vehicle (purpose "emergency"; with
+    ``at_touchdown`` the request names the touchdown, a fall-back perception may re-find on
+    its images); the best by the manager's loss (away from discarded sites if any is), else
+    straight below. Always SUCCESS (sets ``ctx.touchdown`` and ``ctx.emergency_roughness_m``)."""
 
-    def __init__(self, name: str, ctx: FlightContext) -> None:
+    def __init__(self, name: str, ctx: FlightContext, at_touchdown: bool = False) -> None:
         super().__init__(name, ctx)
+        self.at_touchdown = at_touchdown
         self.t_req: float | None = None
 
     def initialise(self) -> None:
-        self.t_req = self.ctx.clock() if self.ctx.request("emergency", None) else None
+        target = self.ctx.touchdown if self.at_touchdown else None
+        self.t_req = self.ctx.clock() if self.ctx.request("emergency", target) else None
 
     def update(self) -> Status:
         p = self.ctx.position() or (0.0, 0.0, 0.0)
@@ -564,7 +574,8 @@ class ChooseFallback(_Base):
     def update(self) -> Status:
         c = self.ctx.cfg
         p = self.ctx.position()
-        if p is None or c.emergency_fallback_radius_m <= 0:
+        self.ctx.emergency_below, self.ctx.back_below = None, False
+        if p is None or c.emergency_fallback_radius_m <= 0 or self.ctx.touchdown is None:
             return Status.FAILURE
         fb = self.ctx.sites.best_fallback((p[0], p[1]), c.emergency_fallback_radius_m)
         if fb is None or not fb.roughness_m <= self.ctx.emergency_roughness_m - c.emergency_fallback_gain_m:
@@ -573,9 +584,39 @@ class ChooseFallback(_Base):
         d = fb.distance_xy(p[0], p[1])
         self.ctx.note(f"emergency fall-back at ({x:.1f}, {y:.1f}), {d:.1f} m away: roughness "
                       f"{fb.roughness_m:.3f} m against {self.ctx.emergency_roughness_m:.3f} m here")
+        self.ctx.emergency_below = (self.ctx.touchdown, self.ctx.emergency_roughness_m)
         self.ctx.touchdown = fb.position
         self.ctx.emergency_roughness_m = fb.roughness_m
         return Status.SUCCESS
+
+
+class ConfirmFallback(_Base):
+    """After the second look at a fall-back: SUCCESS when it read the spot there no rougher
+    than the spot found below; otherwise the touchdown goes back to the spot below
+    (``ctx.back_below``) and FAILURE. The fall-back won on its best read of the flight —
+    of many looks, the one the rig under-read most — and one look decides the spot below:
+    two looks at the fall-back against one below is the fair comparison."""
+
+    def update(self) -> Status:
+        below = self.ctx.emergency_below
+        if below is None or self.ctx.emergency_roughness_m <= below[1]:
+            return Status.SUCCESS
+        self.ctx.note(f"emergency fall-back read {self.ctx.emergency_roughness_m:.3f} m on the "
+                      f"second look, against {below[1]:.3f} m below: back to the spot below")
+        self.ctx.touchdown, self.ctx.emergency_roughness_m = below
+        self.ctx.back_below = True
+        return Status.FAILURE
+
+
+class Check(_Base):
+    """SUCCESS when ``predicate(ctx)`` holds, else FAILURE (a condition in a sequence)."""
+
+    def __init__(self, name: str, ctx: FlightContext, predicate: Callable[[FlightContext], bool]) -> None:
+        super().__init__(name, ctx)
+        self.predicate = predicate
+
+    def update(self) -> Status:
+        return Status.SUCCESS if self.predicate(self.ctx) else Status.FAILURE
 
 
 class DescendToLook(GoTo):
@@ -648,6 +689,33 @@ class WhileSitesRemain(py_trees.decorators.Decorator):
         return Status.RUNNING
 
 
+class SearchRounds(py_trees.decorators.Decorator):
+    """Re-run the child (a search and the attempts on what it found) after a failure while
+    the last search pattern found a site and fewer than ``rounds`` were flown; FAILURE
+    otherwise. A round that found nothing would only fly the same pattern again."""
+
+    def __init__(self, name: str, child: py_trees.behaviour.Behaviour, ctx: FlightContext,
+                 rounds: int) -> None:
+        super().__init__(name=name, child=child)
+        self.ctx = ctx
+        self.rounds = rounds
+        self.done = 0
+
+    def initialise(self) -> None:
+        self.done = 0
+
+    def update(self) -> Status:
+        st = self.decorated.status
+        if st != Status.FAILURE:
+            return st
+        self.done += 1
+        if not self.ctx.search_found or self.done >= self.rounds:
+            return Status.FAILURE
+        self.ctx.note(f"search round {self.done + 1} of {self.rounds}")
+        self.decorated.stop(Status.INVALID)
+        return Status.RUNNING
+
+
 # ---------------------------------------------------------------- trees
 
 def _land_cmd(ctx: FlightContext, name: str = "Land") -> SendCommand:
@@ -683,11 +751,18 @@ def mission_tree(ctx: FlightContext, waypoints: Sequence[Vec3]) -> py_trees.beha
 
 
 def _over_touchdown(c: FlightContext) -> Vec3 | None:
-    """Over the touchdown at the transit height above it (never lower than now)."""
+    """Over the touchdown at the transit height above it, or in a hop (``cfg.hop_radius_m``)
+    at ``cfg.hop_altitude_m`` above the higher of the ground below and the touchdown;
+    never lower than now."""
     t, p = c.touchdown, c.position()
     if t is None or p is None:
         return None
-    return (t[0], t[1], max(p[2], t[2] + c.cfg.transit_altitude_m))
+    z = t[2] + c.cfg.transit_altitude_m
+    g = c.ground_below()
+    if c.cfg.hop_radius_m > 0 and g is not None \
+            and math.hypot(t[0] - p[0], t[1] - p[1]) <= c.cfg.hop_radius_m:
+        z = min(z, max(g, t[2]) + c.cfg.hop_altitude_m)
+    return (t[0], t[1], max(p[2], z))
 
 
 def _land_on_site(ctx: FlightContext, suffix: str) -> py_trees.behaviour.Behaviour:
@@ -714,10 +789,10 @@ def landing_tree(ctx: FlightContext) -> py_trees.behaviour.Behaviour:
     n = ctx.cfg.max_site_attempts
     return py_trees.composites.Selector("Landing", memory=True, children=[
         WhileSitesRemain("KnownSites", _land_on_site(ctx, ""), ctx, n),
-        py_trees.composites.Sequence("Search", memory=True, children=[
+        SearchRounds("SearchRounds", py_trees.composites.Sequence("Search", memory=True, children=[
             SearchPattern("SearchPattern", ctx),
             WhileSitesRemain("SearchedSites", _land_on_site(ctx, "AfterSearch"), ctx, n),
-        ]),
+        ]), ctx, ctx.cfg.search_rounds),
     ])
 
 
@@ -730,17 +805,35 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
         t, p = c.touchdown, c.position()
         return None if t is None or p is None else (t[0], t[1], p[2])
 
+    # perception may re-find the fall-back on its images yet not see all of its footprint
+    # (the drift since put it at the edge of the view): then it says where it is, unjudged
+    # (NaN roughness), and the vehicle looks again from over it
+    over_refound = py_trees.composites.Selector("JudgedOrOverIt", memory=True, children=[
+        Check("FallbackJudged", ctx, lambda c: not math.isnan(c.emergency_roughness_m)),
+        py_trees.composites.Sequence("LookFromOverIt", memory=True, children=[
+            GoTo("OverReFoundFallback", ctx, spot, climb_first=False,
+                 tolerance_m=ctx.cfg.touchdown_tolerance_m),
+            FindEmergencySpot("FindEmergencySpotOverFallback", ctx, at_touchdown=True),
+        ]),
+    ])
     fallback = py_trees.composites.Sequence("EmergencyFallback", memory=True, children=[
         ChooseFallback("ChooseFallback", ctx),
         GoTo("FlyToFallback", ctx, _over_touchdown, climb_first=True),
         DescendToLook("DescendToLookAtFallback", ctx),
-        FindEmergencySpot("FindEmergencySpotAtFallback", ctx),
+        FindEmergencySpot("FindEmergencySpotAtFallback", ctx, at_touchdown=True),
+        over_refound,
+        ConfirmFallback("ConfirmFallback", ctx),
+    ])
+    back = py_trees.composites.Sequence("BackToSpotBelow", memory=True, children=[
+        Check("LeftSpotBelow", ctx, lambda c: c.back_below),
+        GoTo("FlyBackToSpotBelow", ctx, _over_touchdown, climb_first=True),
+        DescendToLook("DescendToSpotBelow", ctx),
     ])
     return py_trees.composites.Sequence("EmergencyLandAtSpot", memory=True, children=[
         DescendToLook("DescendToLook", ctx),
         FindEmergencySpot("FindEmergencySpot", ctx),
         py_trees.composites.Selector("FallbackOrHere", memory=True, children=[
-            fallback, py_trees.behaviours.Success("SpotBelow")]),
+            fallback, back, py_trees.behaviours.Success("SpotBelow")]),
         # held as closely as a verified touchdown: on rough ground 0.5 m is another spot
         GoTo("GoToEmergencySpot", ctx, spot, climb_first=False, tolerance_m=ctx.cfg.touchdown_tolerance_m),
         _land_cmd(ctx, "EmergencyLandCommand"),

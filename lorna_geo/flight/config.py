@@ -84,6 +84,11 @@ class AutonomyConfig:
 
     takeoff_altitude_m: float = 20.0
     transit_altitude_m: float = 20.0  # above the site, for flights between sites
+    # a site within hop_radius_m of a vehicle below the transit height is reached in a hop
+    # hop_altitude_m above the higher of the ground below (rangefinder) and the site: the
+    # climb to the transit height and back is most of an attempt's time. 0: never
+    hop_radius_m: float = 0.0
+    hop_altitude_m: float = 5.0
     verification_altitude_m: float = 10.0  # above the site, stereo re-detection
     final_approach_altitude_m: float = 3.0  # above the site, where LAND takes over
     final_check: bool = False  # hover there for one more re-detection before LAND
@@ -103,6 +108,9 @@ class AutonomyConfig:
     search_altitude_m: float = 15.0  # above home
     search_spacing_m: float = 10.0
     search_legs: int = 8
+    # searches (a pattern, then up to max_site_attempts of the sites it found) flown one
+    # after another while the last one found sites; each starts where the vehicle is
+    search_rounds: int = 1
     landed_timeout_s: float = 120.0
     goto_timeout_margin_s: float = 30.0
     init_timeout_s: float = 10.0

@@ -225,3 +225,138 @@ def test_emergency_look_is_taken_at_the_verification_altitude(lockstep) -> None:
     looks = [r for r in perception.requests if r.purpose == "emergency"]
     assert auto.outcome == "landed (emergency)" and len(looks) == 1
     assert abs(looks[0].altitude_m - cfg.verification_altitude_m) <= cfg.final_height_tolerance_m + 0.02
+
+
+def test_next_site_close_by_is_reached_in_a_low_hop(lockstep) -> None:
+    """A fails verification; the next site, C, lies 6 m away. Within the hop radius the
+    vehicle flies there at the hop altitude above the ground (rangefinder) instead of
+    climbing to the transit height and back, and is at C's verification sooner; with the
+    hop off (radius 0) it climbs to the transit height."""
+    C = (A[0] + 6.0, A[1])
+
+    def reject_a(req: DetectionRequest) -> list:
+        t = req.target
+        if t is not None and math.hypot(t[0] - A[0], t[1] - A[1]) < 1:
+            return []
+        return confirm_near(req)
+
+    seen = {}
+    for radius in (15.0, 0.0):
+        cfg = AutonomyConfig(search_legs=0, hover_s=1.0, hop_radius_m=radius, hop_altitude_m=5.0,
+                             verification_altitude_m=2.5, final_approach_altitude_m=1.5)
+        v, link = lockstep()
+        lsm = LandingSiteManager()
+        lsm.add([make_site(*A, size=4.0), make_site(*C, size=3.0), make_site(*B, size=2.0)])
+        perception = ScriptedPerception(v.clock, reject_a)
+        auto = Autonomy(link, lsm, perception, v.clock, cfg)
+        auto.ctx.rangefinder = lambda v=v: v.pos[2] - v.terrain_height(v.pos[0], v.pos[1])
+        track: list[tuple[float, float]] = []
+
+        def step(v=v, track=track) -> None:
+            v.advance(0.05)
+            track.append((v.clock(), float(v.pos[2] - v.terrain_height(v.pos[0], v.pos[1]))))
+
+        auto.run(step, timeout_s=900)
+        assert auto.outcome == "landed" and math.hypot(v.pos[0] - C[0], v.pos[1] - C[1]) < 0.6
+        t_fail = next(t for t, e in auto.ctx.events if "failed verification" in e)
+        t_next = next(r.timestamp for r in perception.requests if r.purpose == "verify"
+                      and math.hypot(r.target[0] - C[0], r.target[1] - C[1]) < 1)
+        seen[radius] = (max(z for t, z in track if t_fail <= t <= t_next), t_next - t_fail)
+    (z_hop, dt_hop), (z_off, dt_off) = seen[15.0], seen[0.0]
+    assert z_hop <= 5.0 + 0.3 and z_off >= AutonomyConfig().transit_altitude_m - 0.5
+    assert dt_hop < 0.7 * dt_off
+
+
+def test_fallback_that_reads_rougher_on_its_second_look_sends_the_vehicle_back(lockstep) -> None:
+    """The fall-back (0.03 m when seen) reads 0.12 m on its second look, rougher than the
+    0.09 m spot found below: the vehicle flies back and lands on the spot below; the
+    request of the second look names the fall-back (perception may re-find it)."""
+    here, there = (A[0] + 1.0, A[1]), (A[0] - 20.0, A[1] + 15.0)
+
+    def script(v):
+        def answer(req: DetectionRequest) -> list:
+            if req.purpose != "emergency":
+                return []
+            at_there = math.hypot(v.pos[0] - there[0], v.pos[1] - there[1]) < 3.0
+            return [make_site(there[0] + 0.3, there[1], roughness=0.12)] if at_there else \
+                [make_site(*here, roughness=0.09)]
+        return answer
+
+    cfg = AutonomyConfig(search_legs=0, hover_s=1.0)
+    v, link = lockstep()
+    lsm = LandingSiteManager()
+    lsm.add([make_site(*A)])
+    lsm.add_fallback(make_site(*there, roughness=0.03))
+    perception = ScriptedPerception(v.clock, script(v))
+    auto = Autonomy(link, lsm, perception, v.clock, cfg)
+    auto.run(lambda: v.advance(0.05), timeout_s=900)
+    assert auto.outcome == "landed (emergency)"
+    looks = [r for r in perception.requests if r.purpose == "emergency"]
+    assert len(looks) == 2 and looks[0].target is None
+    assert looks[1].target is not None and math.hypot(looks[1].target[0] - there[0],
+                                                      looks[1].target[1] - there[1]) < 1e-6
+    assert any("back to the spot below" in e for _, e in auto.ctx.events)
+    assert math.hypot(v.pos[0] - here[0], v.pos[1] - here[1]) < 2 * cfg.touchdown_tolerance_m
+
+
+def test_another_search_round_when_the_sites_a_search_found_run_out(lockstep) -> None:
+    """A fails; the search finds S1, which fails too. With two search rounds a second
+    pattern, from where the vehicle then is, finds S2, which verifies: landed there. With
+    one round the sites have run out: an emergency landing."""
+    for rounds in (2, 1):
+        found: list[tuple[float, float]] = []
+
+        def script(req: DetectionRequest, found=found) -> list:
+            if req.purpose == "search":
+                p = req.vehicle_position
+                found.append((p[0] + 3.0, p[1]))
+                return [make_site(*found[-1], altitude=req.altitude_m)]
+            t = req.target
+            if req.purpose in ("verify", "descent") and t is not None and len(found) >= 2 \
+                    and math.hypot(t[0] - found[1][0], t[1] - found[1][1]) < 1:
+                return confirm_near(req)
+            return [] if req.purpose != "emergency" else [make_site(*req.vehicle_position[:2])]
+
+        cfg = AutonomyConfig(search_legs=4, search_spacing_m=8.0, hover_s=1.0, search_rounds=rounds)
+        v, auto, _, perception = fly(lockstep, [make_site(*A)], script, cfg)
+        searches = [r for r in perception.requests if r.purpose == "search"]
+        if rounds == 2:
+            assert auto.outcome == "landed" and len(searches) == 2
+            assert math.hypot(v.pos[0] - found[1][0], v.pos[1] - found[1][1]) < 0.6
+            assert any("search round 2 of 2" in e for _, e in auto.ctx.events)
+        else:
+            assert auto.outcome == "landed (emergency)" and len(searches) == 1
+
+
+def test_fallback_re_found_out_of_view_is_looked_at_from_over_it(lockstep) -> None:
+    """The second look at the fall-back re-finds it 1.5 m from where the vehicle thought
+    it was, too near the view's edge to judge (NaN roughness): the vehicle moves over it,
+    looks a third time (naming the new position) and lands there."""
+    here, there = (A[0] + 1.0, A[1]), (A[0] - 20.0, A[1] + 15.0)
+    moved = (there[0] + 1.2, there[1] - 0.9)
+
+    def script(v):
+        def answer(req: DetectionRequest) -> list:
+            if req.purpose != "emergency":
+                return []
+            t = req.target
+            if t is not None and math.hypot(t[0] - moved[0], t[1] - moved[1]) < 1e-6:
+                return [make_site(*moved, roughness=0.03)]
+            if t is not None:
+                return [make_site(*moved, roughness=math.nan)]
+            return [make_site(*here, roughness=0.09)]
+        return answer
+
+    cfg = AutonomyConfig(search_legs=0, hover_s=1.0)
+    v, link = lockstep()
+    lsm = LandingSiteManager()
+    lsm.add([make_site(*A)])
+    lsm.add_fallback(make_site(*there, roughness=0.03))
+    perception = ScriptedPerception(v.clock, script(v))
+    auto = Autonomy(link, lsm, perception, v.clock, cfg)
+    auto.run(lambda: v.advance(0.05), timeout_s=900)
+    assert auto.outcome == "landed (emergency)"
+    looks = [r for r in perception.requests if r.purpose == "emergency"]
+    assert len(looks) == 3
+    assert math.hypot(looks[2].vehicle_position[0] - moved[0], looks[2].vehicle_position[1] - moved[1]) < 0.1
+    assert math.hypot(v.pos[0] - moved[0], v.pos[1] - moved[1]) < 2 * cfg.touchdown_tolerance_m
