@@ -35,6 +35,11 @@ class RunnerConfig:
         worst cell within this radius: an emergency touchdown is not corrected on the rig's
         images, and the estimate's drift from the look to the ground moved dev-trial
         touchdowns 0.02–0.44 m (median 0.12 m) off their spots.
+    refind_radius_m: an emergency look at a fall-back that registers to the fall-back's own
+        reference image (the check that saw it) takes the least rough spot within this of
+        the fall-back's position in that image's frame: the spot itself, give or take the
+        registration's error, not the least rough spot of the whole view (which, picked
+        among many cells, is the one the rig under-reads most).
     verify_roughness_margin_m: extra roughness margin of the close-range verification (the
         clearance statistic's own upward noise bias already covers what the rig misses).
     verify_window_m: side of the square around the target searched when verifying.
@@ -74,11 +79,26 @@ class RunnerConfig:
         mean of the points near each cell centre; measured no better against ground truth).
     rig_num_disparities: SGBM disparity band of the stereo rig (0 = the sfm dense config's);
         64 px reaches down to f·b/64 = 0.4 m for the thesis rig.
-    max_site_attempts: sites tried before the search pattern, and again after it (an
-        attempt that fails costs ~15 s; close-range verification rejects most candidates
-        mapped from cruise altitude over rocky ground).
+    max_site_attempts: sites tried before the search pattern, and again after it
+        (close-range verification rejects most candidates mapped from cruise altitude over
+        rocky ground). With hops an attempt that fails costs ≈ 12.5 s (median; 17.5 s with
+        the climb to the transit height), so 2 × 18 attempts take about the ≈ 550 s of
+        flight the battery holds before it turns critical. 2 × 12 matched the battery at
+        17.5 s per attempt (the session-6 Monte Carlo's rocky emergency landings came after
+        21–24 discards at 513–633 s of flight); with hops it would end the search ≈ 130 s
+        of charge early.
+    search_rounds: searches flown one after another when the sites run out while the last
+        search found some (AutonomyConfig.search_rounds): on rocky dev trials the list ran
+        out with the battery at half (an emergency landing at 340–410 s of flight).
     transit_altitude_m: height above a site for the flight to it (between sites a short
         hop: the scenarios hold no relief this high between nearby sites).
+    hop_radius_m / hop_altitude_m: the next site within hop_radius_m is flown to
+        hop_altitude_m above the higher of the ground below and the site, instead of at the
+        transit height (AutonomyConfig.hop_*): on rocky ground a failed verification is
+        followed by a short hop to a site seen up close, and the climb to 10 m and back
+        was most of the 17.5 s (median) an attempt cost on the session-6 dev trials. 4.5 m
+        clears the scenarios' rocks and the relief within 15 m; it is below the rig's z_max,
+        so the mono camera (SfM) idles in a hop.
     operating_area_margin_m: sites must lie this far inside the mission's operating area
         (the scenario terrain; None = no limit). A mission area is a geofence: beyond it
         there is no map of the ground (a simulated world ends there).
@@ -129,12 +149,16 @@ class RunnerConfig:
     final_roughness_margin_m: float = 0.04
     touchdown_radius_m: float = 0.1
     emergency_touchdown_radius_m: float = 0.3
+    refind_radius_m: float = 0.2
     register_min_response: float = 0.15
     register_min_altitude_ratio: float = 0.9
     register_max_step_m: float = 0.05
     transit_altitude_m: float = 10.0
+    hop_radius_m: float = 15.0
+    hop_altitude_m: float = 4.5
     rig_num_disparities: int = 64
-    max_site_attempts: int = 12
+    max_site_attempts: int = 18
+    search_rounds: int = 3
     control_dt_s: float = 0.1
     max_flight_s: float = 900.0
     pose_walk_m: float = 0.5

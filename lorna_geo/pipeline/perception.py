@@ -33,7 +33,7 @@ from lorna_geo.lsd.detect import Detection, detect_sites, site_stats_at
 from lorna_geo.map.config import MapConfig
 from lorna_geo.map.multires import MultiResMap
 from lorna_geo.pipeline.config import RunnerConfig
-from lorna_geo.pipeline.relnav import ground_shift
+from lorna_geo.pipeline.relnav import ground_shift, ground_shift_matched
 from lorna_geo.sfm.config import SfmConfig
 from lorna_geo.sfm.pipeline import KeyframeSfM
 from lorna_geo.sfm.stereo_rig import StereoRigNode
@@ -93,7 +93,8 @@ def touchdown_roughness(det: Detection, x: float, y: float, radius_m: float) -> 
 
 
 def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float = 0.0,
-                     min_safe_radius_m: float = 0.0) -> tuple[int, int] | None:
+                     min_safe_radius_m: float = 0.0,
+                     within: tuple[float, float, float] | None = None) -> tuple[int, int] | None:
     """(row, col) of the landing-map cell with the lowest roughness among those whose
     footprint the map covers (finite roughness) and whose slope is within the lander's
     limit — the spot least likely to hurt when nothing passes; None if there is none.
@@ -101,7 +102,8 @@ def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float =
     ``touchdown_radius_m`` > 0 judges each cell by the worst cell within that radius (as
     :func:`touchdown_roughness` does: where the lander may actually touch down);
     ``min_safe_radius_m`` > 0 prefers, when there are any, the cells whose safe area
-    (``det.distance_m``) reaches that far."""
+    (``det.distance_m``) reaches that far; ``within`` = (x, y, r) keeps to the cells within
+    r (m) of world (x, y), and at least the cell there."""
     r = np.asarray(det.roughness_m, dtype=float)
     r = np.where(np.isfinite(r), r, np.inf)
     k = int(math.floor(touchdown_radius_m / det.safe_map.resolution + 1e-9))
@@ -111,6 +113,14 @@ def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float =
         # outside the map counts as unknown (inf): a spot at the map's edge is not judged
         r = ndimage.grey_dilation(r, footprint=disk, mode="constant", cval=np.inf)
     ok = np.isfinite(r) & (np.asarray(det.slope_deg) <= lander.max_slope_deg)
+    if within is not None:
+        xs, ys = det.safe_map.cell_centers()
+        x, y, rad = within
+        near = (xs[None, :] - x) ** 2 + (ys[:, None] - y) ** 2 <= rad * rad
+        i, j = det.safe_map.world_to_cell(x, y)
+        if 0 <= i < r.shape[0] and 0 <= j < r.shape[1]:
+            near[int(i), int(j)] = True
+        ok &= near
     if min_safe_radius_m > 0:
         wide = ok & (np.asarray(det.distance_m) >= min_safe_radius_m)
         ok = wide if wide.any() else ok
@@ -186,6 +196,18 @@ class LivePerception:
         # the estimate drifts) and sites go back to the autonomy in the current frame.
         self._ref: tuple[NDArray[np.uint8], F64, float, F64] | None = None
         self.nav_delta = np.zeros(2)
+        # each registered fall-back with the reference its map position is in: the
+        # fall-back (as handed to the site manager, estimate frame of then), that reference
+        # and the position in its frame — so an emergency re-look can register to that
+        # very image and judge the very spot, whatever the estimate drifted since
+        self._fallback_refs: list[tuple[tuple[float, float], tuple[NDArray[np.uint8], F64, float, F64],
+                                        tuple[float, float]]] = []
+        # an old reference (a fall-back's) is being re-acquired on matched features, or was
+        self._reacquire = False
+        self._refound = False
+        # the ground height under the current reference, measured (its pose's height minus
+        # the height above the ground then): a site's mapped height can be metres off
+        self._ref_ground: float | None = None
 
     # ------------------------------------------------------------------ the interface
     def request_detection(self, request: DetectionRequest) -> None:
@@ -259,26 +281,37 @@ class LivePerception:
             self._new_reference((req.target[0], req.target[1])  # type: ignore[index]
                                 if register and self.cfg.verify_local_map else None)
         look = req.purpose == "emergency" and agl_m <= 1.25 * self.verify_altitude_m
-        if look:
+        # an emergency look at a fall-back (its position as the target) registers to the
+        # fall-back's own reference image when it has one
+        refind = self._fallback_ref(req.target) if look and req.target is not None else None
+        if refind is not None:
+            self._new_reference(refind[1])
+            self._ref, self._ref_ground, self._reacquire = refind[0], refind[0][2], True
+            self._take_frames(self.cfg.verify_frames, t, wTc_true, wTc_est, ground_z=refind[0][2],
+                              agl_m=agl_m)
+            if self._reacquire:  # no frame registered to it
+                log.info("%.1f s: the fall-back's reference image was not re-found", t)
+                self._reacquire = False
+                refind = None
+        if look and refind is None:
             # an emergency spot close to the ground is chosen on a map of fresh rig frames
             # only (taken together, in the estimate's frame of now), like a verification
             self._new_reference((wTc_est[0, 3], wTc_est[1, 3]))
         if req.purpose in ("verify", "descent", "final", "emergency") and agl_m <= 3.0 * self.z_max \
-                and not (req.purpose == "descent" and self._unregistrable(wTc_est)):
+                and not (req.purpose == "descent" and self._unregistrable(wTc_est)) and refind is None:
             n = self.cfg.verify_frames if req.purpose in ("verify", "final") or look \
                 else self.cfg.stereo_frames
-            # dropped frames (a camera fault) are waited for: a check decides on its n frames
-            got = tries = 0
-            while got < n and tries < 3 * n:
-                tries += 1
-                got += self._stereo_frame(t, wTc_true, wTc_est,
-                                          ground_z=float(req.target[2]) if register else None,  # type: ignore[index]
-                                          local=look)
+            self._take_frames(n, t, wTc_true, wTc_est,
+                              ground_z=float(req.target[2]) if register else None,  # type: ignore[index]
+                              local=look)
+            if register and self._ref is not None and self._ref_ground is None:
+                # the reference was taken now, from this pose
+                self._ref_ground = float(self._ref[1][2, 3] - agl_m)
         if register:
             # the target and the sites in the map's (the reference's) frame, and back
             req = dataclasses.replace(req, target=self._to_map(req.target))  # type: ignore[arg-type]
-        centre = (req.target[0], req.target[1]) if req.target is not None else \
-            (wTc_est[0, 3], wTc_est[1, 3])
+        centre = refind[1] if refind is not None else (req.target[0], req.target[1]) \
+            if req.target is not None else (wTc_est[0, 3], wTc_est[1, 3])
         strict = req.purpose in ("verify", "descent", "final")
         # close-range checks (from about the verification altitude down, where the rig
         # resolves the footprint best) decide with the clearance statistic and the margin;
@@ -297,14 +330,31 @@ class LivePerception:
             det = self._detect(centre, wTc_est[2, 3], t, self.verify_lander,
                                self.cfg.verify_window_m, self.verify_lsd_cfg, source=self._local)
             self._local = None
-            least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3])
+            # at a re-found fall-back: that spot itself (the registration's error aside)
+            within = None if refind is None else (*refind[1], self.cfg.refind_radius_m)
+            least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3], within)
             if least is not None:
-                det.sites[:] = [least]
-                self._add_fallback(det, least, req.purpose, t)
+                self._add_fallback(det, least, req.purpose, t, registered=refind is not None)
                 self.log.emergency_looks.append({
                     "t": t, "altitude_m": agl_m, "spot": list(least.position),
                     **self._scoring(det, least.position[0], least.position[1]),
-                    "safe_radius_m": least.size_m})
+                    "safe_radius_m": least.size_m, "refound": refind is not None})
+                det.sites[:] = [self._from_map(least) if refind is not None else least]
+            elif refind is not None:
+                # re-found, but the drift put the fall-back's footprint out of this view:
+                # where it is now (unjudged, NaN roughness), to be looked at from over it
+                x, y = refind[1]
+                here = self._from_map(LandingSite(
+                    position=(x, y, float(refind[0][2])), size_m=0.0, roughness_m=math.nan,
+                    slope_deg=math.nan, uncertainty_m=math.nan, obstacle_altitude_m=0.0,
+                    p_safe=0.0, layer=int(det.layer), detection_altitude_m=float(agl_m),
+                    timestamp=float(t)))
+                self._fallback_refs.append(((here.position[0], here.position[1]), refind[0], refind[1]))
+                det.sites[:] = [here]
+                self.log.emergency_looks.append({
+                    "t": t, "altitude_m": agl_m, "spot": list(refind[1]),
+                    **self._scoring(det, x, y), "safe_radius_m": 0.0, "refound": True,
+                    "out_of_view": True})
             else:
                 det = self._detect(centre, wTc_est[2, 3], t, lander, window, None)
         else:
@@ -350,10 +400,14 @@ class LivePerception:
                 self._add_fallback(det, fb, req.purpose, t, register)
         if register and self.nav_delta.any():
             det.sites[:] = [self._from_map(s) for s in det.sites]
+        if refind is not None:
+            self._ref = None  # the next check starts a reference of its own
+            self._refound = False
+            self.nav_delta = np.zeros(2)
         if req.purpose in ("search", "emergency", "verify") and det.sites:
             # sites the rig found around a verification target are candidates too: should
             # the target fail, the next attempt is a short hop to a site already seen up close
-            self.sites.add(det.sites)
+            self.sites.add([s for s in det.sites if not math.isnan(s.roughness_m)])
         self._result = list(det.sites)
 
     def _add_fallback(self, det: Detection, site: LandingSite, purpose: str, t: float,
@@ -363,7 +417,34 @@ class LivePerception:
         self.log.fallbacks.append({"t": t, "purpose": purpose, "spot": list(site.position),
                                    "read_m": site.roughness_m, "safe_radius_m": site.size_m,
                                    **self._scoring(det, site.position[0], site.position[1])})
-        self.sites.add_fallback(self._from_map(site) if registered else site)
+        handed = self._from_map(site) if registered else site
+        self.sites.add_fallback(handed)
+        if registered and self._ref is not None and self._ref_ground is not None \
+                and math.isfinite(site.roughness_m):
+            img, ref_wTc, _, off = self._ref
+            self._fallback_refs.append(((handed.position[0], handed.position[1]),
+                                        (img, ref_wTc, self._ref_ground, off),
+                                        (site.position[0], site.position[1])))
+
+    def _fallback_ref(self, target: tuple[float, float, float]) -> tuple[
+            tuple[NDArray[np.uint8], F64, float, F64], tuple[float, float]] | None:
+        """The reference image and the position in its frame of the fall-back handed to
+        the site manager at ``target`` (x, y), if it came from a registered look."""
+        for xy, ref, p_map in reversed(self._fallback_refs):
+            if math.hypot(xy[0] - target[0], xy[1] - target[1]) < 1e-6:
+                return ref, p_map
+        return None
+
+    def _take_frames(self, n: int, t: float, wTc_true: F64, wTc_est: F64,
+                     ground_z: float | None = None, local: bool = False,
+                     agl_m: float | None = None) -> None:
+        """``n`` rig frames (:meth:`_stereo_frame`); dropped frames (a camera fault) are
+        waited for, up to 3n tries: a check decides on its n frames."""
+        got = tries = 0
+        while got < n and tries < 3 * n:
+            tries += 1
+            got += self._stereo_frame(t, wTc_true, wTc_est, ground_z=ground_z, local=local,
+                                      agl_m=agl_m)
 
     def _scoring(self, det: Detection, x: float, y: float) -> dict[str, Any]:
         """Where map point (x, y) truly is (the map frame minus the estimate's offset when
@@ -378,6 +459,8 @@ class LivePerception:
         """Forget the registration reference (the next registered frame becomes it) and
         start the check's own local map around ``local_centre_xy`` (None: no local map)."""
         self._ref = None
+        self._ref_ground = None
+        self._reacquire = self._refound = False
         self.nav_delta = np.zeros(2)
         self._local = None
         if local_centre_xy is not None:
@@ -434,13 +517,14 @@ class LivePerception:
             return None
         return self._site_at_cell(det, int(i), int(j), lander, t, altitude_z)
 
-    def _least_rough_site(self, det: Detection, lander: Lander, t: float,
-                          altitude_z: float) -> LandingSite | None:
-        """The site at :func:`least_rough_cell` judged over the emergency touchdown radius,
-        its ``roughness_m`` the roughness read there (the worst cell within that radius,
-        where an uncorrected touchdown may end up); None if there is none."""
+    def _least_rough_site(self, det: Detection, lander: Lander, t: float, altitude_z: float,
+                          within: tuple[float, float, float] | None = None) -> LandingSite | None:
+        """The site at :func:`least_rough_cell` (``within`` as there) judged over the
+        emergency touchdown radius, its ``roughness_m`` the roughness read there (the worst
+        cell within that radius, where an uncorrected touchdown may end up); None if there
+        is none."""
         radius = self.cfg.emergency_touchdown_radius_m
-        ij = least_rough_cell(det, lander, radius, self.cfg.landing_margin_m)
+        ij = least_rough_cell(det, lander, radius, self.cfg.landing_margin_m, within)
         site = None if ij is None else self._site_at_cell(det, ij[0], ij[1], lander, t, altitude_z)
         if site is None:
             return None
@@ -461,11 +545,15 @@ class LivePerception:
             layer=int(det.layer), detection_altitude_m=float(altitude_z - st.z), timestamp=float(t))
 
     def _stereo_frame(self, t: float, wTc_true: F64, wTc_est: F64,
-                      ground_z: float | None = None, local: bool = False) -> bool:
+                      ground_z: float | None = None, local: bool = False,
+                      agl_m: float | None = None) -> bool:
         """One rig frame fused into the map; with ``ground_z`` registered to the reference
         image first (terrain-relative navigation, see ``nav_delta``). Into the local map
-        too when registered, or with ``local`` (frames of one instant, one frame). False if
-        the frame was lost (``cfg.camera_drop_prob``)."""
+        too when registered, or with ``local`` (frames of one instant, one frame). With
+        ``agl_m`` (the height above the ground measured now) a re-acquisition
+        (``_reacquire``) puts the camera that high above ``ground_z``: the estimate's
+        vertical drift since an old reference would scale the ground plane. False if the
+        frame was lost (``cfg.camera_drop_prob``)."""
         if self.rng.random() < self.cfg.camera_drop_prob:
             self.log.dropped_frames += 1
             return False
@@ -480,6 +568,22 @@ class LivePerception:
             if self._ref is None:
                 self._ref = (left, wTc_est.copy(), ground_z, off)
                 registered = True  # the reference itself
+            elif self._reacquire or self._refound:
+                # an old reference, metres of drift ago: matched features, once (the
+                # frames of one look share its instant and its drift)
+                if self._reacquire:
+                    ref_img, ref_wTc, gz, off_ref = self._ref
+                    wTc_reg = wTc_est.copy()
+                    if agl_m is not None:  # the estimate's vertical drift would scale the plane
+                        wTc_reg[2, 3] = gz + agl_m
+                    shift = ground_shift_matched(self.stereo_camera, ref_img, ref_wTc, left, wTc_reg, gz)
+                    self.log.registrations.append({
+                        "t": t, "delta_xy": shift.delta_xy.tolist(), "response": shift.response,
+                        "ok": shift.ok, "true_delta_xy": (off - off_ref).tolist(), "matched": True})
+                    if shift.ok:
+                        self.nav_delta = shift.delta_xy
+                        self._reacquire, self._refound = False, True
+                registered = self._refound
             else:
                 ref_img, ref_wTc, gz, off_ref = self._ref
                 shift = ground_shift(self.stereo_camera, ref_img, ref_wTc, left, wTc_est, gz,

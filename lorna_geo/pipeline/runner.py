@@ -258,9 +258,12 @@ def fly(
             final_approach_altitude_m=min(cfg.flight.autonomy.final_approach_altitude_m,
                                           perception.final_altitude_m),
             transit_altitude_m=min(cfg.flight.autonomy.transit_altitude_m, rc.transit_altitude_m),
+            hop_radius_m=rc.hop_radius_m,
+            hop_altitude_m=rc.hop_altitude_m,
             final_check=perception.final_altitude_m < perception.verify_altitude_m - 0.5,
             battery_critical_at_spot=True,
             max_site_attempts=max(cfg.flight.autonomy.max_site_attempts, rc.max_site_attempts),
+            search_rounds=max(cfg.flight.autonomy.search_rounds, rc.search_rounds),
         )
         autonomy = Autonomy(link, sites, perception, clock, acfg, mission,
                             telemetry_rate_hz=cfg.flight.link.telemetry_rate_hz)
