@@ -354,6 +354,7 @@ class DescendWatchingHazards(GoTo):
         self.arrived = False
         self.height_fixes = 0
         self.final_requested_at: float | None = None
+        self.drop_m = 0.0  # below the final approach altitude (a second final look)
 
     def update(self) -> Status:
         if self.watching and self.ctx.touchdown is not None:
@@ -369,6 +370,8 @@ class DescendWatchingHazards(GoTo):
                     self.ctx.link.goto_local_enu(*(self.ctx.position() or self.ctx.touchdown))  # stop here
                     return Status.FAILURE
                 if self.final_requested_at is not None:
+                    if self._look_again(found):
+                        return Status.RUNNING
                     self.ctx.note("final check passed")
                     # once, at the closest look (re-detections in the descent only watch)
                     if not self._follow(found):
@@ -405,9 +408,31 @@ class DescendWatchingHazards(GoTo):
         return True
 
     def _retarget(self, touchdown: Vec3) -> None:
-        """Move the touchdown and send the vehicle over it at the final approach height."""
+        """Move the touchdown and send the vehicle over it at the final approach height
+        (``drop_m`` lower for a second final look)."""
         self.ctx.touchdown = touchdown
-        self._redirect(self._target(self.ctx))  # type: ignore[arg-type]
+        x, y, z = self._target(self.ctx)  # type: ignore[misc]
+        self._redirect((x, y, z - self.drop_m))
+
+    def _look_again(self, found: LandingSite) -> bool:
+        """A final check passed, reading the touchdown area rougher than
+        ``cfg.final_recheck_above_m``: once, move over where it saw the site,
+        ``cfg.final_recheck_drop_m`` lower, for one more final check (True). The rig's
+        error there is partly new (another height, other pixels), and the site must pass
+        both looks."""
+        c = self.ctx.cfg
+        if self.drop_m > 0 or not found.roughness_m > c.final_recheck_above_m:
+            return False
+        t = self.ctx.touchdown
+        assert t is not None
+        self.ctx.note(f"final check read {found.roughness_m:.3f} m: looking again "
+                      f"{c.final_recheck_drop_m:.2f} m lower")
+        self.drop_m = c.final_recheck_drop_m
+        self.final_requested_at = None
+        self.arrived = False
+        self.height_fixes = 3  # the height is the one just measured, less the drop
+        self._retarget((found.position[0], found.position[1], t[2]))
+        return True
 
     def _onto_rangefinder_height(self) -> bool:
         """Over the site: take the ground height from the rangefinder (the verified site is
@@ -805,29 +830,31 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
         t, p = c.touchdown, c.position()
         return None if t is None or p is None else (t[0], t[1], p[2])
 
-    # perception may re-find the fall-back on its images yet not see all of its footprint
-    # (the drift since put it at the edge of the view): then it says where it is, unjudged
-    # (NaN roughness), and the vehicle looks again from over it
-    over_refound = py_trees.composites.Selector("JudgedOrOverIt", memory=True, children=[
-        Check("FallbackJudged", ctx, lambda c: not math.isnan(c.emergency_roughness_m)),
-        py_trees.composites.Sequence("LookFromOverIt", memory=True, children=[
-            GoTo("OverReFoundFallback", ctx, spot, climb_first=False,
-                 tolerance_m=ctx.cfg.touchdown_tolerance_m),
-            FindEmergencySpot("FindEmergencySpotOverFallback", ctx, at_touchdown=True),
-        ]),
-    ])
+    def look_again(what: str) -> list[py_trees.behaviour.Behaviour]:
+        """Fly over the touchdown (a spot seen earlier), look at it again naming it, so
+        perception may re-find it on the image it was seen in; when perception re-finds it
+        yet does not see all its footprint (the drift since put it at the view's edge) it
+        says where it is, unjudged (NaN roughness), and the vehicle looks from over it."""
+        return [
+            GoTo(f"FlyTo{what}", ctx, _over_touchdown, climb_first=True),
+            DescendToLook(f"DescendToLookAt{what}", ctx),
+            FindEmergencySpot(f"FindEmergencySpotAt{what}", ctx, at_touchdown=True),
+            py_trees.composites.Selector(f"JudgedOrOver{what}", memory=True, children=[
+                Check(f"{what}Judged", ctx, lambda c: not math.isnan(c.emergency_roughness_m)),
+                py_trees.composites.Sequence(f"LookFromOver{what}", memory=True, children=[
+                    GoTo(f"OverReFound{what}", ctx, spot, climb_first=False,
+                         tolerance_m=ctx.cfg.touchdown_tolerance_m),
+                    FindEmergencySpot(f"FindEmergencySpotOver{what}", ctx, at_touchdown=True),
+                ]),
+            ]),
+        ]
+
     fallback = py_trees.composites.Sequence("EmergencyFallback", memory=True, children=[
-        ChooseFallback("ChooseFallback", ctx),
-        GoTo("FlyToFallback", ctx, _over_touchdown, climb_first=True),
-        DescendToLook("DescendToLookAtFallback", ctx),
-        FindEmergencySpot("FindEmergencySpotAtFallback", ctx, at_touchdown=True),
-        over_refound,
+        ChooseFallback("ChooseFallback", ctx), *look_again("Fallback"),
         ConfirmFallback("ConfirmFallback", ctx),
     ])
     back = py_trees.composites.Sequence("BackToSpotBelow", memory=True, children=[
-        Check("LeftSpotBelow", ctx, lambda c: c.back_below),
-        GoTo("FlyBackToSpotBelow", ctx, _over_touchdown, climb_first=True),
-        DescendToLook("DescendToSpotBelow", ctx),
+        Check("LeftSpotBelow", ctx, lambda c: c.back_below), *look_again("SpotBelow"),
     ])
     return py_trees.composites.Sequence("EmergencyLandAtSpot", memory=True, children=[
         DescendToLook("DescendToLook", ctx),

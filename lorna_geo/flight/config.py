@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -95,6 +96,12 @@ class AutonomyConfig:
     # before that check the height is put on the rangefinder when it is off by more than
     # this (the site's mapped height carries the estimate's vertical drift)
     final_height_tolerance_m: float = 0.1
+    # a final check that passes reading the touchdown area rougher than this (m; the
+    # site's roughness_m in the final check's answer) is looked at once more from
+    # final_recheck_drop_m lower, and must pass again: near the margin's edge the rig's
+    # under-read of rock tops decides. inf: never
+    final_recheck_above_m: float = math.inf
+    final_recheck_drop_m: float = 0.15
     hover_s: float = 2.0
     position_tolerance_m: float = 1.5  # re-detection within this of the site verifies it
     arrive_tolerance_m: float = 0.5

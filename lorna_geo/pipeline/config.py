@@ -28,6 +28,12 @@ class RunnerConfig:
         is this far under the lander's limit (the cells around them need only the limit).
     final_roughness_margin_m: the same for the final check (hovering at the final approach
         altitude, the closest look before LAND, on a map of its own frames).
+    final_recheck_band_m: a final check that passes with the touchdown area read within
+        this of its limit (lander limit − final_roughness_margin_m) looks once more, from
+        0.15 m lower (AutonomyConfig.final_recheck_*), and must pass again (0 = never).
+        On rocky dev trials the final checks that passed ground truly rougher than the
+        limit read 0.054–0.060 m (limit 0.06), under-reading rock tops by 4–5 cm; the
+        truly safe passes read 0.043–0.060 m.
     touchdown_radius_m: those margins hold on every landing-map cell within this of the
         touchdown point (about the touchdown error of a LAND from the final check), not on
         that one cell only.
@@ -147,6 +153,7 @@ class RunnerConfig:
     verify_local_map: bool = True
     touchdown_roughness_margin_m: float = 0.01
     final_roughness_margin_m: float = 0.04
+    final_recheck_band_m: float = 0.01
     touchdown_radius_m: float = 0.1
     emergency_touchdown_radius_m: float = 0.3
     refind_radius_m: float = 0.2

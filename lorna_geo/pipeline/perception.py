@@ -301,10 +301,11 @@ class LivePerception:
                 and not (req.purpose == "descent" and self._unregistrable(wTc_est)) and refind is None:
             n = self.cfg.verify_frames if req.purpose in ("verify", "final") or look \
                 else self.cfg.stereo_frames
-            self._take_frames(n, t, wTc_true, wTc_est,
-                              ground_z=float(req.target[2]) if register else None,  # type: ignore[index]
-                              local=look)
-            if register and self._ref is not None and self._ref_ground is None:
+            # an emergency look keeps its first image as a reference too: its spot may be
+            # flown back to (ConfirmFallback) and re-found on it
+            gz = float(req.target[2]) if register else float(wTc_est[2, 3] - agl_m) if look else None  # type: ignore[index]
+            self._take_frames(n, t, wTc_true, wTc_est, ground_z=gz, local=look)
+            if (register or look) and self._ref is not None and self._ref_ground is None:
                 # the reference was taken now, from this pose
                 self._ref_ground = float(self._ref[1][2, 3] - agl_m)
         if register:
@@ -334,12 +335,12 @@ class LivePerception:
             within = None if refind is None else (*refind[1], self.cfg.refind_radius_m)
             least = self._least_rough_site(det, self.verify_lander, t, wTc_est[2, 3], within)
             if least is not None:
-                self._add_fallback(det, least, req.purpose, t, registered=refind is not None)
+                self._add_fallback(det, least, req.purpose, t, registered=True)
                 self.log.emergency_looks.append({
                     "t": t, "altitude_m": agl_m, "spot": list(least.position),
                     **self._scoring(det, least.position[0], least.position[1]),
                     "safe_radius_m": least.size_m, "refound": refind is not None})
-                det.sites[:] = [self._from_map(least) if refind is not None else least]
+                det.sites[:] = [self._from_map(least)]
             elif refind is not None:
                 # re-found, but the drift put the fall-back's footprint out of this view:
                 # where it is now (unjudged, NaN roughness), to be looked at from over it
@@ -398,9 +399,13 @@ class LivePerception:
             fb = self._least_rough_site(det, lander, t, wTc_est[2, 3])
             if fb is not None:
                 self._add_fallback(det, fb, req.purpose, t, register)
+        if req.purpose == "final":
+            # the answer carries what the check judged: the touchdown area's roughness
+            det.sites[:] = [dataclasses.replace(s, roughness_m=max(s.roughness_m, touchdown_roughness(
+                det, s.position[0], s.position[1], self.cfg.touchdown_radius_m))) for s in det.sites]
         if register and self.nav_delta.any():
             det.sites[:] = [self._from_map(s) for s in det.sites]
-        if refind is not None:
+        if look:
             self._ref = None  # the next check starts a reference of its own
             self._refound = False
             self.nav_delta = np.zeros(2)

@@ -261,6 +261,8 @@ def fly(
             hop_radius_m=rc.hop_radius_m,
             hop_altitude_m=rc.hop_altitude_m,
             final_check=perception.final_altitude_m < perception.verify_altitude_m - 0.5,
+            final_recheck_above_m=(lander.max_roughness_m - rc.final_roughness_margin_m
+                                   - rc.final_recheck_band_m) if rc.final_recheck_band_m > 0 else math.inf,
             battery_critical_at_spot=True,
             max_site_attempts=max(cfg.flight.autonomy.max_site_attempts, rc.max_site_attempts),
             search_rounds=max(cfg.flight.autonomy.search_rounds, rc.search_rounds),

@@ -269,8 +269,9 @@ def test_next_site_close_by_is_reached_in_a_low_hop(lockstep) -> None:
 
 def test_fallback_that_reads_rougher_on_its_second_look_sends_the_vehicle_back(lockstep) -> None:
     """The fall-back (0.03 m when seen) reads 0.12 m on its second look, rougher than the
-    0.09 m spot found below: the vehicle flies back and lands on the spot below; the
-    request of the second look names the fall-back (perception may re-find it)."""
+    0.09 m spot found below: the vehicle flies back, looks at the spot below again and
+    lands there; the requests of the second and third looks name the fall-back and the
+    spot below (perception may re-find them)."""
     here, there = (A[0] + 1.0, A[1]), (A[0] - 20.0, A[1] + 15.0)
 
     def script(v):
@@ -292,9 +293,11 @@ def test_fallback_that_reads_rougher_on_its_second_look_sends_the_vehicle_back(l
     auto.run(lambda: v.advance(0.05), timeout_s=900)
     assert auto.outcome == "landed (emergency)"
     looks = [r for r in perception.requests if r.purpose == "emergency"]
-    assert len(looks) == 2 and looks[0].target is None
+    assert len(looks) == 3 and looks[0].target is None
     assert looks[1].target is not None and math.hypot(looks[1].target[0] - there[0],
                                                       looks[1].target[1] - there[1]) < 1e-6
+    assert looks[2].target is not None and math.hypot(looks[2].target[0] - here[0],
+                                                      looks[2].target[1] - here[1]) < 1e-6
     assert any("back to the spot below" in e for _, e in auto.ctx.events)
     assert math.hypot(v.pos[0] - here[0], v.pos[1] - here[1]) < 2 * cfg.touchdown_tolerance_m
 
@@ -360,3 +363,37 @@ def test_fallback_re_found_out_of_view_is_looked_at_from_over_it(lockstep) -> No
     assert len(looks) == 3
     assert math.hypot(looks[2].vehicle_position[0] - moved[0], looks[2].vehicle_position[1] - moved[1]) < 0.1
     assert math.hypot(v.pos[0] - moved[0], v.pos[1] - moved[1]) < 2 * cfg.touchdown_tolerance_m
+
+
+def test_final_check_near_its_limit_looks_again_lower_and_must_pass_twice(lockstep) -> None:
+    """A's final check passes but reads 0.055 m, above final_recheck_above_m: the vehicle
+    looks once more from 0.15 m lower, where A fails; A is discarded. B's final check
+    reads 0.03 m: one look, landed on B."""
+    cfg = AutonomyConfig(search_legs=0, hover_s=1.0, final_check=True, verification_altitude_m=2.5,
+                         final_approach_altitude_m=1.7, final_recheck_above_m=0.05)
+    v, link = lockstep()
+    finals: list[tuple[tuple[float, float], float]] = []
+
+    def script(req: DetectionRequest) -> list:
+        t = req.target
+        if t is None:
+            return []
+        at_a = math.hypot(t[0] - A[0], t[1] - A[1]) < 1.0
+        if req.purpose == "final":
+            finals.append(((t[0], t[1]), v.pos[2] - v.terrain_height(v.pos[0], v.pos[1])))
+            n_a = sum(math.hypot(x - A[0], y - A[1]) < 1.0 for (x, y), _ in finals)
+            if at_a:
+                return [make_site(*A, roughness=0.055)] if n_a == 1 else []
+            return [make_site(t[0], t[1], roughness=0.03)]
+        return [make_site(t[0], t[1], altitude=req.altitude_m)]
+
+    lsm = LandingSiteManager()
+    lsm.add([make_site(*A, size=4.0), make_site(*B, size=2.0)])
+    auto = Autonomy(link, lsm, ScriptedPerception(v.clock, script), v.clock, cfg)
+    auto.ctx.rangefinder = lambda: v.pos[2] - v.terrain_height(v.pos[0], v.pos[1])
+    auto.run(lambda: v.advance(0.05), timeout_s=900)
+    assert auto.outcome == "landed" and math.hypot(v.pos[0] - B[0], v.pos[1] - B[1]) < 0.3
+    assert len(finals) == 3
+    (_, h1), (_, h2), (_, h3) = finals
+    assert abs(h1 - 1.7) < 0.12 and abs(h2 - (1.7 - cfg.final_recheck_drop_m)) < 0.06 and abs(h3 - 1.7) < 0.12
+    assert any("looking again" in e for _, e in auto.ctx.events)

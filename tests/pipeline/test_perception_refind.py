@@ -79,5 +79,13 @@ def test_emergency_look_at_a_fallback_re_finds_the_spot_after_a_drift(seed: int,
     assert math.isfinite(res[0].roughness_m)  # read again (its first read was the least
     # rough of a whole view, so the second one is often rougher: ConfirmFallback decides)
     # a target that is no registered fall-back: an ordinary look at the whole view
-    _serve(p, 50.0, "emergency", over, o2, g, (fb.position[0] + 3.0, fb.position[1], g))
+    below = _serve(p, 50.0, "emergency", over, o2, g, (fb.position[0] + 3.0, fb.position[1], g))
     assert not p.log.emergency_looks[-1]["refound"]
+    # its spot keeps that look's image: flown back to after 0.6 m more drift, it is re-found
+    below_true = (below[0].position[0] - o2[0], below[0].position[1] - o2[1])
+    o3 = (o2[0] - 0.5, o2[1] + 0.3)
+    back = _serve(p, 70.0, "emergency", (below[0].position[0] - o3[0], below[0].position[1] - o3[1]),
+                  o3, g, below[0].position)
+    assert p.log.emergency_looks[-1]["refound"]
+    assert math.dist((back[0].position[0] - o3[0], back[0].position[1] - o3[1]), below_true) \
+        <= p.cfg.refind_radius_m + 0.05
