@@ -618,9 +618,9 @@ class ChooseFallback(_Base):
 class ConfirmFallback(_Base):
     """After the second look at a fall-back: SUCCESS when it read the spot there no rougher
     than the spot found below; otherwise the touchdown goes back to the spot below
-    (``ctx.back_below``) and FAILURE. The fall-back won on its best read of the flight —
-    of many looks, the one the rig under-read most — and one look decides the spot below:
-    two looks at the fall-back against one below is the fair comparison."""
+    (``ctx.back_below``) and FAILURE. The fall-back was chosen on its first read, the best
+    of the flight's many looks and so the one the rig most likely under-read; its second
+    read, of that spot alone, is the one to hold against the spot below."""
 
     def update(self) -> Status:
         below = self.ctx.emergency_below
