@@ -844,6 +844,9 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
                 py_trees.composites.Sequence(f"LookFromOver{what}", memory=True, children=[
                     GoTo(f"OverReFound{what}", ctx, spot, climb_first=False,
                          tolerance_m=ctx.cfg.touchdown_tolerance_m),
+                    # the ground there may lie lower: the look is taken from the verification
+                    # altitude above it, or perception takes it for no close look at all
+                    DescendToLook(f"DescendToLookOver{what}", ctx),
                     FindEmergencySpot(f"FindEmergencySpotOver{what}", ctx, at_touchdown=True),
                 ]),
             ]),

@@ -88,13 +88,15 @@ def ground_shift(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: F64,
 def ground_shift_matched(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: F64,
                          image: NDArray[np.uint8], wTc: F64, ground_z: float,
                          features: FeatureConfig | None = None, min_inliers: int = 20,
-                         inlier_m: float = 0.05) -> GroundShift:
+                         inlier_m: float = 0.05, min_share: float = 0.2) -> GroundShift:
     """:func:`ground_shift` for views far apart (an old reference re-acquired after metres
     of drift, the views half overlapping), where phase correlation loses its peak: SIFT
     correspondences (:func:`lorna_geo.sfm.features.match_pair`) put on the ground plane
     through each estimated pose; ``delta_xy`` is the median of their displacements, kept
-    when at least ``min_inliers`` lie within ``inlier_m`` of it (relief off the plane moves
-    a point by height/altitude × the views' separation). ``response``: the inlier share."""
+    when at least ``min_inliers`` and a share ``min_share`` of them lie within ``inlier_m``
+    of it (relief off the plane moves a point by height/altitude × the views' separation;
+    good re-acquisitions on rendered rocky views keep 80–100 %, and one that kept 3 % was
+    0.22 m off). ``response``: the inlier share."""
     cfg = features or FeatureConfig()
     a, b = match_pair(np.asarray(ref_image), np.asarray(image), cfg)
     none = GroundShift(delta_xy=np.zeros(2), response=0.0, ok=False)
@@ -110,7 +112,8 @@ def ground_shift_matched(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: 
     d = on_ground(H_cur, b) - on_ground(H_ref, a)
     delta = np.median(d, axis=0)
     inl = np.linalg.norm(d - delta, axis=1) <= inlier_m
-    if inl.sum() < min_inliers:
-        return none
+    if inl.sum() < min_inliers or inl.mean() < min_share:
+        return GroundShift(delta_xy=np.median(d[inl], axis=0) if inl.any() else np.zeros(2),
+                           response=float(inl.mean()), ok=False)
     delta = np.median(d[inl], axis=0)
     return GroundShift(delta_xy=delta, response=float(inl.mean()), ok=bool(np.all(np.isfinite(delta))))
