@@ -205,6 +205,7 @@ class LivePerception:
         # an old reference (a fall-back's) is being re-acquired on matched features, or was
         self._reacquire = False
         self._refound = False
+        self._reacquire_at: tuple[float, float] | None = None  # the spot, reference frame
         # the ground height under the current reference, measured (its pose's height minus
         # the height above the ground then): a site's mapped height can be metres off
         self._ref_ground: float | None = None
@@ -287,6 +288,7 @@ class LivePerception:
         if refind is not None:
             self._new_reference(refind[1])
             self._ref, self._ref_ground, self._reacquire = refind[0], refind[0][2], True
+            self._reacquire_at = refind[1]  # the drift is measured where the spot is
             self._take_frames(self.cfg.verify_frames, t, wTc_true, wTc_est, ground_z=refind[0][2],
                               agl_m=agl_m)
             if self._reacquire:  # no frame registered to it
@@ -581,7 +583,8 @@ class LivePerception:
                     wTc_reg = wTc_est.copy()
                     if agl_m is not None:  # the estimate's vertical drift would scale the plane
                         wTc_reg[2, 3] = gz + agl_m
-                    shift = ground_shift_matched(self.stereo_camera, ref_img, ref_wTc, left, wTc_reg, gz)
+                    shift = ground_shift_matched(self.stereo_camera, ref_img, ref_wTc, left, wTc_reg, gz,
+                                                 at_xy=self._reacquire_at)
                     self.log.registrations.append({
                         "t": t, "delta_xy": shift.delta_xy.tolist(), "response": shift.response,
                         "ok": shift.ok, "true_delta_xy": (off - off_ref).tolist(), "matched": True})

@@ -88,15 +88,17 @@ def ground_shift(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: F64,
 def ground_shift_matched(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: F64,
                          image: NDArray[np.uint8], wTc: F64, ground_z: float,
                          features: FeatureConfig | None = None, min_inliers: int = 20,
-                         inlier_m: float = 0.05, min_share: float = 0.2) -> GroundShift:
+                         inlier_m: float = 0.05, min_share: float = 0.2,
+                         at_xy: tuple[float, float] | None = None) -> GroundShift:
     """:func:`ground_shift` for views far apart (an old reference re-acquired after metres
     of drift, the views half overlapping), where phase correlation loses its peak: SIFT
     correspondences (:func:`lorna_geo.sfm.features.match_pair`) put on the ground plane
-    through each estimated pose; ``delta_xy`` is the median of their displacements, kept
-    when at least ``min_inliers`` and a share ``min_share`` of them lie within ``inlier_m``
-    of it (relief off the plane moves a point by height/altitude × the views' separation;
-    good re-acquisitions on rendered rocky views keep 80–100 %, and one that kept 3 % was
-    0.22 m off). ``response``: the inlier share."""
+    through each estimated pose, and a rotation + translation between the two frames fitted
+    to them (``cv2.estimateAffinePartial2D``, RANSAC at ``inlier_m``): minutes apart the
+    estimate's yaw has drifted by degrees too. ``delta_xy`` is that motion at ``at_xy``
+    (reference frame, m; default the matched points' median), kept when at least
+    ``min_inliers`` and a share ``min_share`` of the matches fit it (relief off the plane
+    moves a point by height/altitude × the views' separation). ``response``: that share."""
     cfg = features or FeatureConfig()
     a, b = match_pair(np.asarray(ref_image), np.asarray(image), cfg)
     none = GroundShift(delta_xy=np.zeros(2), response=0.0, ok=False)
@@ -109,11 +111,16 @@ def ground_shift_matched(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: 
         q = cv2.perspectiveTransform(px.reshape(-1, 1, 2).astype(np.float64), np.linalg.inv(H))
         return q.reshape(-1, 2)
 
-    d = on_ground(H_cur, b) - on_ground(H_ref, a)
-    delta = np.median(d, axis=0)
-    inl = np.linalg.norm(d - delta, axis=1) <= inlier_m
-    if inl.sum() < min_inliers or inl.mean() < min_share:
-        return GroundShift(delta_xy=np.median(d[inl], axis=0) if inl.any() else np.zeros(2),
-                           response=float(inl.mean()), ok=False)
-    delta = np.median(d[inl], axis=0)
-    return GroundShift(delta_xy=delta, response=float(inl.mean()), ok=bool(np.all(np.isfinite(delta))))
+    g_ref, g_cur = on_ground(H_ref, a), on_ground(H_cur, b)
+    M, inl = cv2.estimateAffinePartial2D(g_ref, g_cur, method=cv2.RANSAC,
+                                         ransacReprojThreshold=inlier_m, maxIters=2000,
+                                         confidence=0.999, refineIters=10)
+    if M is None or inl is None:
+        return none
+    inl = inl.reshape(-1) > 0
+    p = np.median(g_ref[inl], axis=0) if at_xy is None and inl.any() else \
+        np.asarray(at_xy if at_xy is not None else (0.0, 0.0), float)
+    delta = M[:, :2] @ p + M[:, 2] - p
+    share = float(inl.mean())
+    ok = bool(inl.sum() >= min_inliers and share >= min_share and np.all(np.isfinite(delta)))
+    return GroundShift(delta_xy=delta, response=share, ok=ok)

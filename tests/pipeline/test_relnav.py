@@ -74,3 +74,24 @@ def test_matched_ground_shift_re_acquires_an_old_reference(scene, off, move) -> 
     np.testing.assert_allclose(s.delta_xy, off, atol=0.03)
     far = ren.render(cam, nadir_wTc([-6.0, -5.0, g + 2.5]), rng).image  # other ground
     assert not ground_shift_matched(cam, ref, T_ref, far, est, g).ok
+
+
+def test_matched_ground_shift_fits_the_yaw_drift_too(scene) -> None:
+    """Minutes after the reference the estimate's yaw has drifted by degrees as well: the
+    fitted rotation + translation gives the displacement at the spot itself (here 3°)."""
+    ren, cam, g = scene
+    rng = np.random.default_rng(3)
+    T_ref = nadir_wTc([1.0, 2.0, g + 1.7], yaw=0.4)
+    ref = ren.render(cam, T_ref, rng).image
+    T_cur = nadir_wTc([2.0, 3.0, g + 2.5], yaw=0.5)
+    cur = ren.render(cam, T_cur, rng).image
+    off, dpsi = np.array([-1.55, 1.60]), np.radians(3.0)
+    est = T_cur.copy()
+    est[:2, 3] += off
+    est[:3, :3] = rot_z(dpsi) @ est[:3, :3]
+    spot = np.array([1.5, 2.5])
+    c, s = np.cos(dpsi), np.sin(dpsi)
+    truth = off + (np.array([[c, -s], [s, c]]) - np.eye(2)) @ (spot - T_cur[:2, 3])
+    m = ground_shift_matched(cam, ref, T_ref, cur, est, g, at_xy=(1.5, 2.5))
+    assert m.ok and m.response > 0.8
+    np.testing.assert_allclose(m.delta_xy, truth, atol=0.03)
