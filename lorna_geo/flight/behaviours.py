@@ -9,15 +9,17 @@ Landing tree::
 
     Landing (Selector, memory)
     ├── KnownSites: WhileSitesRemain(LandOnSite)
-    └── Search (Sequence): SearchPattern → WhileSitesRemain(LandOnSite)
+    └── SearchRounds(Search (Sequence): SearchPattern → WhileSitesRemain(LandOnSite))
 
-    LandOnSite (Sequence, memory): SelectBestSite → FlyOver (climb first) →
-        DescendToVerification → HoverAndRedetect → VerifySite (or discard) →
-        DescendWatchingHazards (abort + discard on a new hazard) → Land → ConfirmLanded
+    LandOnSite (Sequence, memory): SelectBestSite → FlyOver (climb first, or a low hop) →
+        MeasureGround → DescendToVerification → HoverAndRedetect → VerifySite (or
+        discard) → DescendWatchingHazards (abort + discard on a new hazard; final check,
+        once more lower near its limit) → Land → ConfirmLanded
 
-When the landing tree fails (no site left after the search) the state machine runs the
-emergency tree: FindEmergencySpot → GoTo spot → Land → ConfirmLanded (or, in place:
-Land → ConfirmLanded).
+When the landing tree fails (no site left after the searches) the state machine runs the
+emergency tree: DescendToLook → FindEmergencySpot → (ChooseFallback → look at it again →
+ConfirmFallback, or back to the spot below, or the spot below) → GoTo spot → Land →
+ConfirmLanded (or, in place: Land → ConfirmLanded).
 """
 
 from __future__ import annotations
@@ -689,56 +691,52 @@ class DescendToLook(GoTo):
         return Status.RUNNING
 
 
-class WhileSitesRemain(py_trees.decorators.Decorator):
+class _RetryWhile(py_trees.decorators.Decorator):
+    """Re-run the child after each failure while :meth:`again` holds and fewer than
+    ``limit`` runs failed; FAILURE otherwise."""
+
+    def __init__(self, name: str, child: py_trees.behaviour.Behaviour, ctx: FlightContext,
+                 limit: int) -> None:
+        super().__init__(name=name, child=child)
+        self.ctx = ctx
+        self.limit = limit
+        self.failures = 0
+
+    def again(self) -> bool:
+        return True
+
+    def initialise(self) -> None:
+        self.failures = 0
+
+    def update(self) -> Status:
+        st = self.decorated.status
+        if st != Status.FAILURE:
+            return st
+        self.failures += 1
+        if not self.again() or self.failures >= self.limit:
+            return Status.FAILURE
+        self.decorated.stop(Status.INVALID)
+        return Status.RUNNING
+
+
+class WhileSitesRemain(_RetryWhile):
     """Re-run the child after each failure while sites remain (``ctx.no_sites`` false) and
-    fewer than ``max_attempts`` were tried; FAILURE otherwise."""
+    fewer than ``limit`` attempts were tried; FAILURE otherwise."""
 
-    def __init__(self, name: str, child: py_trees.behaviour.Behaviour, ctx: FlightContext,
-                 max_attempts: int) -> None:
-        super().__init__(name=name, child=child)
-        self.ctx = ctx
-        self.max_attempts = max_attempts
-        self.attempts = 0
-
-    def initialise(self) -> None:
-        self.attempts = 0
-
-    def update(self) -> Status:
-        st = self.decorated.status
-        if st != Status.FAILURE:
-            return st
-        self.attempts += 1
-        if self.ctx.no_sites or self.attempts >= self.max_attempts:
-            return Status.FAILURE
-        self.decorated.stop(Status.INVALID)
-        return Status.RUNNING
+    def again(self) -> bool:
+        return not self.ctx.no_sites
 
 
-class SearchRounds(py_trees.decorators.Decorator):
+class SearchRounds(_RetryWhile):
     """Re-run the child (a search and the attempts on what it found) after a failure while
-    the last search pattern found a site and fewer than ``rounds`` were flown; FAILURE
-    otherwise. A round that found nothing would only fly the same pattern again."""
+    the last search pattern found a site and fewer than ``limit`` rounds were flown;
+    FAILURE otherwise. A round that found nothing would only fly the same pattern again."""
 
-    def __init__(self, name: str, child: py_trees.behaviour.Behaviour, ctx: FlightContext,
-                 rounds: int) -> None:
-        super().__init__(name=name, child=child)
-        self.ctx = ctx
-        self.rounds = rounds
-        self.done = 0
-
-    def initialise(self) -> None:
-        self.done = 0
-
-    def update(self) -> Status:
-        st = self.decorated.status
-        if st != Status.FAILURE:
-            return st
-        self.done += 1
-        if not self.ctx.search_found or self.done >= self.rounds:
-            return Status.FAILURE
-        self.ctx.note(f"search round {self.done + 1} of {self.rounds}")
-        self.decorated.stop(Status.INVALID)
-        return Status.RUNNING
+    def again(self) -> bool:
+        if not self.ctx.search_found or self.failures >= self.limit:
+            return False
+        self.ctx.note(f"search round {self.failures + 1} of {self.limit}")
+        return True
 
 
 # ---------------------------------------------------------------- trees

@@ -37,6 +37,20 @@ def states(auto: Autonomy) -> list[FlightState]:
     return [s for _, s, _ in auto.history]
 
 
+def fly_to_fallback(lockstep, script, fallback_xy, cfg):
+    """The only site (A) fails and the search finds nothing; a fall-back (0.03 m) was seen
+    at ``fallback_xy``. ``script(v)`` gives the scripted perception's answers."""
+    v, link = lockstep()
+    lsm = LandingSiteManager()
+    lsm.add([make_site(*A)])
+    lsm.add_fallback(make_site(*fallback_xy, roughness=0.03))
+    perception = ScriptedPerception(v.clock, script(v))
+    auto = Autonomy(link, lsm, perception, v.clock, cfg)
+    auto.run(lambda: v.advance(0.05), timeout_s=900)
+    assert auto.outcome == "landed (emergency)"
+    return v, auto, perception
+
+
 def test_best_site_is_verified_and_landed_on(lockstep) -> None:
     v, auto, lsm, perception = fly(lockstep, [make_site(*A, size=4.0), make_site(*B, size=2.0)], confirm_near)
     assert auto.outcome == "landed" and FlightState.EMERGENCY_LAND not in states(auto)
@@ -181,14 +195,7 @@ def test_emergency_flies_to_a_less_rough_fallback_seen_earlier(lockstep) -> None
 
     for radius, expect in ((40.0, spot_there), (20.0, here)):
         cfg = AutonomyConfig(search_legs=0, hover_s=1.0, emergency_fallback_radius_m=radius)
-        v, link = lockstep()
-        lsm = LandingSiteManager()
-        lsm.add([make_site(*A)])
-        lsm.add_fallback(make_site(*there, roughness=0.03))
-        perception = ScriptedPerception(v.clock, script(v))
-        auto = Autonomy(link, lsm, perception, v.clock, cfg)
-        auto.run(lambda v=v: v.advance(0.05), timeout_s=900)
-        assert auto.outcome == "landed (emergency)"
+        v, auto, perception = fly_to_fallback(lockstep, script, there, cfg)
         n_looks = sum(r.purpose == "emergency" for r in perception.requests)
         assert n_looks == (2 if expect is spot_there else 1)
         assert math.hypot(v.pos[0] - expect[0], v.pos[1] - expect[1]) < 2 * cfg.touchdown_tolerance_m
@@ -284,14 +291,7 @@ def test_fallback_that_reads_rougher_on_its_second_look_sends_the_vehicle_back(l
         return answer
 
     cfg = AutonomyConfig(search_legs=0, hover_s=1.0)
-    v, link = lockstep()
-    lsm = LandingSiteManager()
-    lsm.add([make_site(*A)])
-    lsm.add_fallback(make_site(*there, roughness=0.03))
-    perception = ScriptedPerception(v.clock, script(v))
-    auto = Autonomy(link, lsm, perception, v.clock, cfg)
-    auto.run(lambda: v.advance(0.05), timeout_s=900)
-    assert auto.outcome == "landed (emergency)"
+    v, auto, perception = fly_to_fallback(lockstep, script, there, cfg)
     looks = [r for r in perception.requests if r.purpose == "emergency"]
     assert len(looks) == 3 and looks[0].target is None
     assert looks[1].target is not None and math.hypot(looks[1].target[0] - there[0],
@@ -351,14 +351,7 @@ def test_fallback_re_found_out_of_view_is_looked_at_from_over_it(lockstep) -> No
         return answer
 
     cfg = AutonomyConfig(search_legs=0, hover_s=1.0)
-    v, link = lockstep()
-    lsm = LandingSiteManager()
-    lsm.add([make_site(*A)])
-    lsm.add_fallback(make_site(*there, roughness=0.03))
-    perception = ScriptedPerception(v.clock, script(v))
-    auto = Autonomy(link, lsm, perception, v.clock, cfg)
-    auto.run(lambda: v.advance(0.05), timeout_s=900)
-    assert auto.outcome == "landed (emergency)"
+    v, auto, perception = fly_to_fallback(lockstep, script, there, cfg)
     looks = [r for r in perception.requests if r.purpose == "emergency"]
     assert len(looks) == 3
     assert math.hypot(looks[2].vehicle_position[0] - moved[0], looks[2].vehicle_position[1] - moved[1]) < 0.1
