@@ -41,6 +41,9 @@ from lorna_geo.sfm.stereo_rig import StereoRigNode
 log = logging.getLogger(__name__)
 
 F64 = NDArray[np.float64]
+# a registration reference: its left rig image, the estimated wTc it was taken from, the
+# ground height (m) its ground plane is at, and the estimate's true xy offset then (scoring)
+Reference = tuple[NDArray[np.uint8], F64, float, F64]
 # (camera, wTc) → (image (H, W) uint8, None) for mono; for a stereo camera (left, right)
 MonoRender = Callable[[Camera, F64], NDArray[np.uint8]]
 StereoRender = Callable[[Camera, F64], tuple[NDArray[np.uint8], NDArray[np.uint8]]]
@@ -194,14 +197,13 @@ class LivePerception:
         # ``nav_delta`` is the estimate's drift since then (m, world xy), measured on the
         # images. Rig frames are fused in the reference's frame (the map stays sharp while
         # the estimate drifts) and sites go back to the autonomy in the current frame.
-        self._ref: tuple[NDArray[np.uint8], F64, float, F64] | None = None
+        self._ref: Reference | None = None
         self.nav_delta = np.zeros(2)
         # each registered fall-back with the reference its map position is in: the
         # fall-back (as handed to the site manager, estimate frame of then), that reference
         # and the position in its frame — so an emergency re-look can register to that
         # very image and judge the very spot, whatever the estimate drifted since
-        self._fallback_refs: list[tuple[tuple[float, float], tuple[NDArray[np.uint8], F64, float, F64],
-                                        tuple[float, float]]] = []
+        self._fallback_refs: list[tuple[tuple[float, float], Reference, tuple[float, float]]] = []
         # an old reference (a fall-back's) is being re-acquired on matched features, or was
         self._reacquire = False
         self._refound = False
@@ -433,8 +435,8 @@ class LivePerception:
                                         (img, ref_wTc, self._ref_ground, off),
                                         (site.position[0], site.position[1])))
 
-    def _fallback_ref(self, target: tuple[float, float, float]) -> tuple[
-            tuple[NDArray[np.uint8], F64, float, F64], tuple[float, float]] | None:
+    def _fallback_ref(self, target: tuple[float, float, float]
+                      ) -> tuple[Reference, tuple[float, float]] | None:
         """The reference image and the position in its frame of the fall-back handed to
         the site manager at ``target`` (x, y), if it came from a registered look."""
         for xy, ref, p_map in reversed(self._fallback_refs):

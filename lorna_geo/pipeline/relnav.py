@@ -115,11 +115,10 @@ def ground_shift_matched(camera: Camera, ref_image: NDArray[np.uint8], ref_wTc: 
     M, inl = cv2.estimateAffinePartial2D(g_ref, g_cur, method=cv2.RANSAC,
                                          ransacReprojThreshold=inlier_m, maxIters=2000,
                                          confidence=0.999, refineIters=10)
-    if M is None or inl is None:
+    if M is None or inl is None or not inl.any():
         return none
     inl = inl.reshape(-1) > 0
-    p = np.median(g_ref[inl], axis=0) if at_xy is None and inl.any() else \
-        np.asarray(at_xy if at_xy is not None else (0.0, 0.0), float)
+    p = np.median(g_ref[inl], axis=0) if at_xy is None else np.asarray(at_xy, float)
     delta = M[:, :2] @ p + M[:, 2] - p
     share = float(inl.mean())
     ok = bool(inl.sum() >= min_inliers and share >= min_share and np.all(np.isfinite(delta)))
