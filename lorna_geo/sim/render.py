@@ -36,6 +36,7 @@ from typing import Literal
 import cv2
 import numpy as np
 import open3d as o3d
+from numba import njit
 from numpy.typing import NDArray
 
 from lorna_geo.core.camera import Camera, StereoRig
@@ -208,16 +209,10 @@ class Renderer:
         d_c = self._camera_rays(camera)
         d_w = d_c @ T[:3, :3].T
         o = T[:3, 3]
-        rays = np.empty(d_w.shape[:2] + (6,), dtype=np.float32)
-        rays[..., :3] = o.astype(np.float32)
-        rays[..., 3:] = d_w
-        ans = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
-        t = ans["t_hit"].numpy()
-        hit = np.isfinite(t)
-        depth = np.where(hit, t, np.nan).astype(np.float32)
+        rays = _ray_table(o, d_w)
+        ans = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         # Depth is t itself: the camera-frame direction has z = 1.
-        pts = o[None, None, :] + t[..., None].astype(np.float64) * d_w
-        pts[~hit] = np.nan
+        depth, pts = _hit_points(ans["t_hit"].numpy(), d_w, o)
         return depth, pts, d_w
 
     def render(self, camera: Camera, wTc: F64, rng: np.random.Generator | None = None) -> Rendered:
@@ -225,20 +220,20 @@ class Renderer:
         depth, pts, d_w = self.cast(camera, wTc)
         hit = np.isfinite(depth)
         d = self.dem
-        u = np.where(hit, (pts[..., 0] - d.x0) / d.resolution - 0.5, -10.0).astype(np.float32)
-        v = np.where(hit, (pts[..., 1] - d.y0) / d.resolution - 0.5, -10.0).astype(np.float32)
         # Ground footprint of a pixel, in cells: range / f.
-        rng_m = np.where(hit, depth, 0.0) * np.linalg.norm(d_w, axis=-1)
-        level = np.log2(np.maximum(rng_m / (camera.focal_px * d.resolution), 1.0)).astype(np.float32)
+        u, v, level, ud, vd, lvl_d = _texel_coords(
+            pts, depth, d_w, d.x0, d.y0, d.resolution, camera.focal_px * d.resolution,
+            d.resolution / self._detail_res, camera.focal_px * self._detail_res)
         tex = _sample_trilinear(self._levels, u, v, level)
         if self._detail is not None:
-            s = d.resolution / self._detail_res
-            lvl_d = np.log2(np.maximum(rng_m / (camera.focal_px * self._detail_res), 1.0))
-            det = _sample_trilinear(self._detail, (u + 0.5) * s - 0.5, (v + 0.5) * s - 0.5,
-                                    lvl_d.astype(np.float32), wrap=True)
-            tex = tex * (1.0 + det)
+            det = _sample_trilinear(self._detail, ud, vd, lvl_d, wrap=True)
+            tex = _detailed(tex, det)
         if self.shading == "baked":
-            radiance = tex
+            if rng is not None and self.noise_sigma_dn > 0:
+                noise = rng.normal(0.0, self.noise_sigma_dn, tex.shape)
+            else:
+                noise = np.zeros((0, 0))
+            return Rendered(_sensor(tex, np.float32(self.gain), noise, hit), depth, pts)
         else:
             nrm = np.stack([cv2.remap(self.normals[..., k], u, v, cv2.INTER_LINEAR,
                                       borderMode=cv2.BORDER_REPLICATE) for k in range(3)], axis=-1)
@@ -292,17 +287,172 @@ def _sample_trilinear(levels: list[NDArray[np.float32]], u: NDArray[np.float32],
         return out
     # Trilinear weight of level k: max(0, 1 − |lv − k|).
     for k in range(int(np.floor(lv.min())), min(int(np.ceil(lv.max())), len(levels) - 1) + 1):
-        w = np.abs(lv - np.float32(k))
-        np.subtract(np.float32(1.0), w, out=w)
-        np.maximum(w, 0.0, out=w)
-        s = np.float32(2.0 ** k)
-        uk = (u + np.float32(0.5)) / s - np.float32(0.5)
-        vk = (v + np.float32(0.5)) / s - np.float32(0.5)
-        if wrap:  # periodic tile: fold coordinates into range
-            hk, wk = levels[k].shape
-            uk = np.mod(uk, np.float32(wk))
-            vk = np.mod(vk, np.float32(hk))
-        val = cv2.remap(levels[k], uk.astype(np.float32), vk.astype(np.float32), cv2.INTER_LINEAR,
+        hk, wk = levels[k].shape
+        if wrap and (hk & (hk - 1) or wk & (wk - 1)):
+            raise ValueError(f"a wrapped texture level must be a power of two in size, got {hk}×{wk}")
+        # a periodic tile (wrap) folds the coordinates into range
+        uk, vk = _level_coords(u, v, np.float32(2.0 ** k), wrap, np.float32(wk), np.float32(hk))
+        val = cv2.remap(levels[k], uk, vk, cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE)
-        out += w * val
+        _accumulate_level(out, val, lv, np.float32(k))
     return out
+
+
+# The per-pixel arithmetic around the ray cast and the texture lookups, one pass each in
+# numba: as numpy expressions its temporaries cost as much as the ray cast itself (70 of
+# 139 ms of a 640×480 frame). Each kernel does numpy's operations in numpy's order and
+# precision (no fastmath, so no fused multiply-adds): the frames are the same bits
+# (tests/sim/test_render.py).
+
+@njit(cache=True, nogil=True)
+def _ray_table(o: F64, d_w: F64) -> NDArray[np.float32]:
+    """Open3D's ray layout (H, W, 6) float32: origin, direction."""
+    H, W, _ = d_w.shape
+    rays = np.empty((H, W, 6), dtype=np.float32)
+    o32 = o.astype(np.float32)
+    for i in range(H):
+        for j in range(W):
+            for k in range(3):
+                rays[i, j, k] = o32[k]
+                rays[i, j, 3 + k] = np.float32(d_w[i, j, k])
+    return rays
+
+
+@njit(cache=True, nogil=True)
+def _hit_points(t: NDArray[np.float32], d_w: F64, o: F64) -> tuple[NDArray[np.float32], F64]:
+    """Depth (H, W) float32, NaN off the terrain, and world hit points o + t·d (H, W, 3)."""
+    H, W = t.shape
+    depth = np.empty((H, W), dtype=np.float32)
+    pts = np.empty((H, W, 3), dtype=np.float64)
+    for i in range(H):
+        for j in range(W):
+            tij = t[i, j]
+            if np.isfinite(tij):
+                depth[i, j] = tij
+                tt = np.float64(tij)
+                for k in range(3):
+                    pts[i, j, k] = o[k] + tt * d_w[i, j, k]
+            else:
+                depth[i, j] = np.nan
+                for k in range(3):
+                    pts[i, j, k] = np.nan
+    return depth, pts
+
+
+@njit(cache=True, nogil=True)
+def _texel_coords(pts: F64, depth: NDArray[np.float32], d_w: F64, x0: float, y0: float,
+                  res: float, f_res: float, s_detail: float, f_res_detail: float
+                  ) -> tuple[NDArray[np.float32], ...]:
+    """Per pixel: DEM cell coordinates (u, v) (−10 off the terrain), the mip level of its
+    ground footprint (log2 of range / f in cells, ≥ 0), and the same two for the detail
+    texture (``s_detail`` detail cells per DEM cell)."""
+    H, W = depth.shape
+    u = np.empty((H, W), dtype=np.float32)
+    v = np.empty((H, W), dtype=np.float32)
+    level = np.empty((H, W), dtype=np.float32)
+    ud = np.empty((H, W), dtype=np.float32)
+    vd = np.empty((H, W), dtype=np.float32)
+    level_d = np.empty((H, W), dtype=np.float32)
+    half = np.float32(0.5)
+    sd = np.float32(s_detail)
+    for i in range(H):
+        for j in range(W):
+            dx, dy, dz = d_w[i, j, 0], d_w[i, j, 1], d_w[i, j, 2]
+            nrm = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if np.isfinite(depth[i, j]):
+                uu = np.float32((pts[i, j, 0] - x0) / res - 0.5)
+                vv = np.float32((pts[i, j, 1] - y0) / res - 0.5)
+                r = np.float64(depth[i, j]) * nrm
+            else:
+                uu = np.float32(-10.0)
+                vv = np.float32(-10.0)
+                r = np.float64(np.float32(0.0)) * nrm
+            u[i, j] = uu
+            v[i, j] = vv
+            level[i, j] = _log2_at_least_1(r / f_res)
+            level_d[i, j] = _log2_at_least_1(r / f_res_detail)
+            ud[i, j] = (uu + half) * sd - half
+            vd[i, j] = (vv + half) * sd - half
+    return u, v, level, ud, vd, level_d
+
+
+@njit(cache=True, nogil=True)
+def _log2_at_least_1(x: float) -> np.float32:
+    """float32(log2(max(x, 1))); most pixels of a low view need no logarithm (log2(1) = 0)."""
+    return np.float32(0.0) if x <= 1.0 else np.float32(np.log2(x))
+
+
+@njit(cache=True, nogil=True)
+def _fold(x: np.float32, n: np.float32) -> np.float32:
+    """numpy's float32 ``mod`` for a power of two n > 0: the result in [0, n). x − ⌊x/n⌋·n
+    is exact here (dividing and multiplying by 2^k only moves the exponent, and the
+    difference lies on x's own grid), so it equals fmod's answer without its cost."""
+    m = np.float32(np.float64(x) - np.floor(np.float64(x) / np.float64(n)) * np.float64(n))
+    return m if m != 0 else np.float32(0.0)
+
+
+@njit(cache=True, nogil=True)
+def _level_coords(u: NDArray[np.float32], v: NDArray[np.float32], s: np.float32, wrap: bool,
+                  wk: np.float32, hk: np.float32) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Level-0 pixel coordinates → coordinates in a level of pixel size ``s`` (a power of
+    two: dividing by it is multiplying by 1/s, exactly); ``wrap`` folds them into a
+    periodic tile of wk × hk pixels (powers of two)."""
+    H, W = u.shape
+    uk = np.empty((H, W), dtype=np.float32)
+    vk = np.empty((H, W), dtype=np.float32)
+    half = np.float32(0.5)
+    inv_s = np.float32(1.0) / s
+    for i in range(H):
+        for j in range(W):
+            a = (u[i, j] + half) * inv_s - half
+            b = (v[i, j] + half) * inv_s - half
+            if wrap:
+                a = _fold(a, wk)
+                b = _fold(b, hk)
+            uk[i, j] = a
+            vk[i, j] = b
+    return uk, vk
+
+
+@njit(cache=True, nogil=True)
+def _accumulate_level(out: NDArray[np.float32], val: NDArray[np.float32],
+                      lv: NDArray[np.float32], k: np.float32) -> None:
+    """out += max(0, 1 − |lv − k|) · val (the trilinear weight of level k)."""
+    H, W = out.shape
+    one = np.float32(1.0)
+    for i in range(H):
+        for j in range(W):
+            w = max(one - abs(lv[i, j] - k), np.float32(0.0))
+            out[i, j] += w * val[i, j]
+
+
+@njit(cache=True, nogil=True)
+def _detailed(tex: NDArray[np.float32], det: NDArray[np.float32]) -> NDArray[np.float32]:
+    """tex · (1 + det)."""
+    out = np.empty_like(tex)
+    one = np.float32(1.0)
+    H, W = tex.shape
+    for i in range(H):
+        for j in range(W):
+            out[i, j] = tex[i, j] * (one + det[i, j])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _sensor(radiance: NDArray[np.float32], gain: np.float32, noise: F64,
+            hit: NDArray[np.bool_]) -> NDArray[np.uint8]:
+    """DN = gain × radiance (+ noise, when ``noise`` is not empty), 0 off the terrain,
+    rounded half to even and clipped to uint8."""
+    H, W = radiance.shape
+    img = np.empty((H, W), dtype=np.uint8)
+    noisy = noise.size > 0
+    for i in range(H):
+        for j in range(W):
+            dn = np.float64(gain * radiance[i, j])
+            if noisy:
+                dn = dn + noise[i, j]
+            if not hit[i, j]:
+                dn = 0.0
+            dn = min(max(np.rint(dn), 0.0), 255.0)
+            img[i, j] = np.uint8(dn)
+    return img

@@ -130,3 +130,111 @@ def test_bad_input(flat):
         Renderer(flat.terrain, sun_elevation_deg=0.0)
     with pytest.raises(ValueError, match="shading"):
         Renderer(flat.terrain, shading="raytraced")  # type: ignore[arg-type]
+
+
+# ---- the numba kernels do numpy's arithmetic, bit for bit --------------------------------
+
+def _numpy_render(R: Renderer, camera: Camera, wTc: np.ndarray,
+                  rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The baked-shading frame as the numpy expressions the kernels replaced (reference)."""
+    import cv2
+
+    T = np.asarray(wTc, dtype=float)
+    d_w = camera.rays() @ T[:3, :3].T
+    o = T[:3, 3]
+    rays = np.empty(d_w.shape[:2] + (6,), dtype=np.float32)
+    rays[..., :3] = o.astype(np.float32)
+    rays[..., 3:] = d_w
+    import open3d as o3d
+
+    t = R.scene.cast_rays(o3d.core.Tensor(rays), nthreads=1)["t_hit"].numpy()
+    hit = np.isfinite(t)
+    depth = np.where(hit, t, np.nan).astype(np.float32)
+    pts = o[None, None, :] + t[..., None].astype(np.float64) * d_w
+    pts[~hit] = np.nan
+    d = R.dem
+    u = np.where(hit, (pts[..., 0] - d.x0) / d.resolution - 0.5, -10.0).astype(np.float32)
+    v = np.where(hit, (pts[..., 1] - d.y0) / d.resolution - 0.5, -10.0).astype(np.float32)
+    rng_m = np.where(hit, depth, 0.0) * np.linalg.norm(d_w, axis=-1)
+
+    def trilinear(levels, u, v, level, wrap=False):  # noqa: ANN001, ANN202
+        lv = np.clip(level, 0.0, len(levels) - 1.0).astype(np.float32)
+        out = np.zeros(u.shape, dtype=np.float32)
+        for k in range(int(np.floor(lv.min())), min(int(np.ceil(lv.max())), len(levels) - 1) + 1):
+            w = np.abs(lv - np.float32(k))
+            np.subtract(np.float32(1.0), w, out=w)
+            np.maximum(w, 0.0, out=w)
+            s = np.float32(2.0 ** k)
+            uk = (u + np.float32(0.5)) / s - np.float32(0.5)
+            vk = (v + np.float32(0.5)) / s - np.float32(0.5)
+            if wrap:
+                hk, wk = levels[k].shape
+                uk, vk = np.mod(uk, np.float32(wk)), np.mod(vk, np.float32(hk))
+            val = cv2.remap(levels[k], uk, vk, cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_WRAP if wrap else cv2.BORDER_REPLICATE)
+            out += w * val
+        return out
+
+    level = np.log2(np.maximum(rng_m / (camera.focal_px * d.resolution), 1.0)).astype(np.float32)
+    tex = trilinear(R._levels, u, v, level)
+    s = d.resolution / R._detail_res
+    lvl_d = np.log2(np.maximum(rng_m / (camera.focal_px * R._detail_res), 1.0))
+    det = trilinear(R._detail, (u + 0.5) * s - 0.5, (v + 0.5) * s - 0.5,
+                    lvl_d.astype(np.float32), wrap=True)
+    dn = R.gain * (tex * (1.0 + det))
+    if rng is not None:
+        dn = dn + rng.normal(0.0, R.noise_sigma_dn, dn.shape)
+    img = np.clip(np.rint(np.where(hit, dn, 0.0)), 0, 255).astype(np.uint8)
+    return img, depth, pts
+
+
+@pytest.mark.parametrize("camera", [default_camera(), stereo_camera()])
+def test_frames_are_the_numpy_expressions_bit_for_bit(camera):
+    """Relief, shadows, every mip level (1.5–150 m), tilt, the edge of the terrain."""
+    from lorna_geo.sim.terrain import spectral_noise
+
+    rng = np.random.default_rng(11)
+    n = 400
+    h = 3.0 * spectral_noise((n, n), 3.0, rng) + 0.4 * spectral_noise((n, n), 1.5, rng)
+    terrain = Terrain(Dem(h.astype(np.float32), -20.0, -20.0, 0.1), albedo_texture((n, n), rng))
+    R = Renderer(terrain, 210.0, 30.0, nthreads=1)
+    for agl, xy, yaw, tilt in [(1.5, (1, 2), 0.3, 0.0), (5.0, (-4, 3), 2.0, 0.05),
+                               (20.0, (6, -5), 4.0, -0.1), (60.0, (0, 0), 1.0, 0.0),
+                               (150.0, (15, 18), 5.5, 0.2)]:
+        wTc = nadir_wTc([xy[0], xy[1], float(terrain.dem.sample(*xy)) + agl], yaw)
+        wTc = wTc @ make_pose(_rot_x(tilt), [0.0, 0.0, 0.0])
+        for noisy in (False, True):
+            got = R.render(camera, wTc, np.random.default_rng(5) if noisy else None)
+            img, depth, pts = _numpy_render(R, camera, wTc, np.random.default_rng(5) if noisy else None)
+            assert np.array_equal(got.image, img), (agl, noisy, int((got.image != img).sum()))
+            assert np.array_equal(got.depth, depth, equal_nan=True)
+            assert np.array_equal(got.points, pts, equal_nan=True)
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def test_wrapped_texture_folds_as_numpy_mod():
+    from lorna_geo.sim.render import _level_coords
+
+    rng = np.random.default_rng(2)
+    u = rng.uniform(-5000, 5000, (64, 64)).astype(np.float32)
+    u[0, :4] = [-1024.0, 0.0, -0.0, 1023.9999]
+    v = rng.uniform(-3, 3000, (64, 64)).astype(np.float32)
+    for k, size in ((0, 1024.0), (2, 256.0), (5, 32.0)):
+        s = np.float32(2.0 ** k)
+        uk, vk = _level_coords(u, v, s, True, np.float32(size), np.float32(size / 2))
+        ref_u = np.mod((u + np.float32(0.5)) / s - np.float32(0.5), np.float32(size))
+        ref_v = np.mod((v + np.float32(0.5)) / s - np.float32(0.5), np.float32(size / 2))
+        assert np.array_equal(uk, ref_u) and np.array_equal(vk, ref_v)
+        assert np.all(np.signbit(uk) == np.signbit(ref_u))
+
+
+def test_frames_do_not_depend_on_the_thread_count():
+    terrain = flat_terrain(z=0.5)
+    wTc = nadir_wTc([1.0, -2.0, 6.0], 0.4)
+    a = Renderer(terrain, nthreads=1).render(stereo_camera(), wTc, np.random.default_rng(1))
+    b = Renderer(terrain, nthreads=0).render(stereo_camera(), wTc, np.random.default_rng(1))
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.depth, b.depth)
