@@ -125,6 +125,10 @@ class RunnerConfig:
     camera_drop_prob: share of camera frames lost (fault injection).
     terrain_size_m: override of the scenario's terrain size (None = the preset's).
     image_scale: rendered image size × this (1 = the cameras' native 640×480).
+    threads: CPU threads a flight may use for ray casting and OpenCV (0 = all cores).
+        Monte Carlo trials run one per worker process and get cores ÷ workers: with every
+        process on all cores, the 2-worker run on 2 cores spent 18 % more CPU per render
+        (thread hand-offs and spinning) than one thread per process.
     """
 
     cruise_altitude_m: float = 100.0
@@ -174,6 +178,7 @@ class RunnerConfig:
     camera_drop_prob: float = 0.0
     terrain_size_m: float | None = None
     image_scale: float = 1.0
+    threads: int = 0
 
     def __post_init__(self) -> None:
         if not self.cruise_altitude_m > 0:
@@ -188,5 +193,7 @@ class RunnerConfig:
             raise ValueError(f"stereo_rate_hz must be > 0, got {self.stereo_rate_hz}")
         if self.detect_every_frames < 1 or self.stereo_frames < 1:
             raise ValueError("detect_every_frames and stereo_frames must be >= 1")
+        if self.threads < 0:
+            raise ValueError(f"threads must be >= 0 (0 = all cores), got {self.threads}")
         if not 0 < self.image_scale <= 1:
             raise ValueError(f"image_scale must be in (0, 1], got {self.image_scale}")

@@ -15,6 +15,7 @@ import io
 import json
 import logging
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -95,8 +96,9 @@ TrialFn = Callable[[TrialSpec, dict[str, Any]], dict[str, Any]]
 def run_trial(spec: TrialSpec, options: dict[str, Any]) -> dict[str, Any]:
     """A full closed-loop flight for ``spec`` (the default trial function; runs on a
     worker). ``options`` may hold ``out_dir`` (keep the trial's run folder there),
-    ``quick`` (small terrain and images, for tests) and ``max_flight_s`` (cap on the
-    simulated time of a flight)."""
+    ``quick`` (small terrain and images, for tests), ``max_flight_s`` (cap on the
+    simulated time of a flight) and ``threads`` (CPU threads of one flight, 0 = all
+    cores; :func:`run_montecarlo` gives each of its local workers cores ÷ workers)."""
     import tempfile
 
     from lorna_geo.pipeline.runner import fly_trial
@@ -106,7 +108,8 @@ def run_trial(spec: TrialSpec, options: dict[str, Any]) -> dict[str, Any]:
         out = Path(keep) / spec.name if keep else Path(tmp)
         return fly_trial(spec, out, quick=bool(options.get("quick", False)),
                          max_flight_s=options.get("max_flight_s"),
-                         outputs="full" if keep else "light")
+                         outputs="full" if keep else "light",
+                         threads=int(options.get("threads", 0)))
 
 
 def _trial_path(out: Path, spec: TrialSpec) -> Path:
@@ -168,6 +171,10 @@ def run_montecarlo(
     specs = plan_trials(n_trials, cfg)
     todo = pending_trials(out, specs)
     opts = dict(options or {})
+    # One flight per worker process: each takes its share of the cores, not all of them
+    # (a scheduler's workers are one thread each unless told otherwise).
+    nw = workers or max(1, os.cpu_count() or 1)
+    opts.setdefault("threads", 1 if scheduler else max(1, (os.cpu_count() or 1) // nw))
     atomic_write_json(out / "plan.json", {"config": asdict(cfg), "n_trials": n_trials,
                                           "options": opts})
     log.info("%d trials planned, %d already done, %d to run", len(specs),
@@ -180,9 +187,6 @@ def run_montecarlo(
             if scheduler:
                 client = Client(scheduler, timeout=30)
             else:
-                import os
-
-                nw = workers or max(1, os.cpu_count() or 1)
                 cluster = LocalCluster(n_workers=nw, threads_per_worker=1, processes=True,
                                        dashboard_address=None)
                 client = Client(cluster)

@@ -15,14 +15,17 @@ Two ways to run:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -179,9 +182,30 @@ def fly(
     """
     if outputs not in ("full", "light"):
         raise LornaError(f"outputs must be 'full' or 'light', got {outputs!r}")
+    cfg = cfg or LornaConfig()
+    with _opencv_threads(cfg.runner.threads):
+        return _fly(scenario, out_dir, cfg, seed, connect, faults, sun, progress, outputs)
+
+
+@contextlib.contextmanager
+def _opencv_threads(n: int) -> Iterator[None]:
+    """OpenCV's thread count (process-wide) set to ``n`` for a block (0 = leave it)."""
+    if n <= 0:
+        yield
+        return
+    prev = cv2.getNumThreads()
+    cv2.setNumThreads(n)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(prev)
+
+
+def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connect: str | None,
+         faults: list[Fault] | None, sun: tuple[float, float] | None, progress: ProgressFn,
+         outputs: str) -> dict[str, Any]:
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
-    cfg = cfg or LornaConfig()
     rc = cfg.runner
     out = prepare_run_dir(out_dir, cfg)
     scn = load_scenario(scenario)
@@ -224,7 +248,7 @@ def fly(
                         terrain.dem.resolution, safe=hz.safe)
             truth.save_npz(out / "ground_truth" / "dem.npz")
         progress(10, 100, "scene")
-        renderer = make_renderer(scn, terrain)
+        renderer = make_renderer(scn, terrain, nthreads=rc.threads)
         render_rng = np.random.default_rng([seed, 1])
 
         def render_mono(cam: Any, wTc: F64) -> NDArray[np.uint8]:
@@ -525,10 +549,12 @@ def _report_md(r: dict[str, Any]) -> str:
 
 
 def fly_trial(spec: Any, out: Path, quick: bool = False,
-              max_flight_s: float | None = None, outputs: str = "full") -> dict[str, Any]:
+              max_flight_s: float | None = None, outputs: str = "full",
+              threads: int = 0) -> dict[str, Any]:
     """One Monte Carlo trial (:class:`lorna_geo.pipeline.montecarlo.TrialSpec`);
     ``max_flight_s`` caps its simulated time (the autonomy then times out); ``outputs`` as
-    :func:`fly` ("light" when the trial's folder is not kept)."""
+    :func:`fly` ("light" when the trial's folder is not kept); ``threads`` as
+    ``RunnerConfig.threads`` (the flight is the same for any number)."""
     rng = np.random.default_rng([spec.seed, 7])
     vfaults, drop = faults_for(spec.fault, rng)
     cfg = LornaConfig()
@@ -538,7 +564,7 @@ def fly_trial(spec: Any, out: Path, quick: bool = False,
         base, start_xy=(sx + spec.start_offset_m[0], sy + spec.start_offset_m[1]),
         pose_walk_m=base.pose_walk_m * spec.pose_noise_scale,
         pose_walk_yaw_deg=base.pose_walk_yaw_deg * spec.pose_noise_scale,
-        camera_drop_prob=drop,
+        camera_drop_prob=drop, threads=int(threads),
         max_flight_s=float(max_flight_s) if max_flight_s is not None else base.max_flight_s)
     # the rolling map need only hold the detection window around the vehicle
     cfg = dataclasses.replace(cfg, seed=spec.seed, runner=rc,

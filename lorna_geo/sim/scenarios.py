@@ -190,11 +190,12 @@ def scenario_camera(scn: ScenarioConfig) -> Camera:
     return default_camera()
 
 
-def make_renderer(scn: ScenarioConfig, terrain: Terrain) -> Renderer:
+def make_renderer(scn: ScenarioConfig, terrain: Terrain, nthreads: int = 0) -> Renderer:
+    """The scenario's renderer; ``nthreads`` ray-casting threads (0 = all cores)."""
     from lorna_geo.sim.render import Renderer
 
     return Renderer(terrain, scn.sun_azimuth_deg, scn.sun_elevation_deg, shadows=scn.shadows,
-                    ambient=scn.ambient, noise_sigma_dn=scn.noise_sigma_dn)
+                    ambient=scn.ambient, noise_sigma_dn=scn.noise_sigma_dn, nthreads=nthreads)
 
 
 def scenario_trajectory(scn: ScenarioConfig, ground_z: float = 0.0,

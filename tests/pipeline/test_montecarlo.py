@@ -5,6 +5,7 @@ a run killed midway finishes only the remaining trials when started again."""
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 import socket
@@ -54,6 +55,9 @@ def test_local_run_writes_table_summary_and_plots(local_run):
     for name in ("results.csv", "summary.json", "summary.md", "montecarlo.png", "plan.json"):
         assert (out / name).is_file(), name
     assert "Wilson" in (out / "summary.md").read_text()
+    # two local workers share the cores instead of each taking all of them
+    plan = json.loads((out / "plan.json").read_text())
+    assert plan["options"]["threads"] == max(1, (os.cpu_count() or 1) // 2)
     assert all(float(r["flight_seconds"]) > 0 for r in _rows(out))
 
 

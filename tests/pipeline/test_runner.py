@@ -144,3 +144,10 @@ def test_montecarlo_flights_end_by_the_battery_not_by_the_harness() -> None:
     v = VehicleConfig()
     empty_s = v.battery_capacity_mah * 3.6 / v.hover_current_a
     assert montecarlo_runner_config().max_flight_s > empty_s
+
+
+def test_runner_config_refuses_a_negative_thread_count():
+    from lorna_geo.pipeline.config import RunnerConfig
+
+    with pytest.raises(ValueError, match="threads"):
+        RunnerConfig(threads=-1)
