@@ -664,8 +664,8 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     mask, n cells that reached single-cell pieces).
 
     Level 0 and the argmax lower bound run in one pass over the grid
-    (:func:`_level0_cells`), the levels ≥ 1 then cell by cell (:func:`_bnb_cells`) on the
-    cells level 0 left undecided."""
+    (:func:`_level0_cells`), the levels ≥ 1 then (:func:`_bnb_cells`: level 1 over runs
+    of cells, the rest cell by cell) on the cells level 0 left undecided."""
     value = np.empty(a.shape, np.float32)
     vflat = value.ravel()
     exact = np.zeros(a.shape, dtype=bool)
@@ -673,7 +673,8 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     above = np.nextafter(lo_t, np.float32(np.inf))
     cap = int(np.count_nonzero(consider))
     ic = _scratch("cells_ic", cap, np.int64)
-    ca, cgx, cgy, clo0 = (_scratch(f"cells_f{k}", cap, np.float32) for k in range(4))
+    # (the level-0 lower bound on the grid, written at the cells of ic only)
+    lo0 = _scratch("cells_lo0", a.size, np.float32)
     if blocks.Mbits is None:
         bits, omax, mask = np.empty(0, np.int32), 0, 0
         dxl = dyl = np.empty(0, np.float32)
@@ -684,24 +685,25 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     n = _level0_cells(vflat, (np.hypot(gx, gy) if gn is None else gn).ravel(), np.float32(blocks.rho_all),
                       consider.ravel(), a.ravel(), gx.ravel(), gy.ravel(),
                       blocks.M.ravel(), bits, blocks.hm.ravel(), dxl, dyl, omax, mask,
-                      np.float32(blocks.M_slack), up_t, lo_t, above, ic, ca, cgx, cgy, clo0)
-    ic, ca, cgx, cgy, clo0 = (x[:n] for x in (ic, ca, cgx, cgy, clo0))
+                      np.float32(blocks.M_slack), up_t, lo_t, above, ic, lo0)
+    ic = ic[:n]
     if blocks.sectors and n:
-        sel_s = _sector_level(blocks, ic, ca, cgx, cgy, vflat, up_t, lo_t)
-        keep = np.isin(ic, sel_s, assume_unique=True)
-        ic, ca, cgx, cgy, clo0 = (np.compress(keep, x) for x in (ic, ca, cgx, cgy, clo0))
+        sel_s = _sector_level(blocks, ic, a.ravel()[ic], gx.ravel()[ic], gy.ravel()[ic], vflat, up_t, lo_t)
+        ic = np.compress(np.isin(ic, sel_s, assume_unique=True), ic)  # (still ascending)
     if ic.size == 0:
         return value, exact, 0
-    n_leaf = _refine(blocks, ic, ca, cgx, cgy, clo0, up_t, lo_t, vflat, exact.ravel(), above)
+    n_leaf = _refine(blocks, ic, a.ravel(), gx.ravel(), gy.ravel(), lo0, up_t, lo_t, vflat, exact.ravel(),
+                     above)
     return value, exact, n_leaf
 
 
 @njit(cache=True, nogil=True)
 def _level0_cells(vflat, gn, rho, consider, a, gx, gy, M, bits, hm, dxl, dyl, omax, mask,  # noqa: ANN001, ANN201
-                  slack, up_t, lo_t, above, ic, ca, cgx, cgy, clo0):
+                  slack, up_t, lo_t, above, ic, lo0):
     """Level 0 of the branch and bound at every cell (see :func:`_clearance`): the upper
     bound M − a + |g|ρ into ``vflat``; the cells the whole-disk bounds leave undecided go
-    to ``ic`` (their plane to ca, cgx, cgy and the lower bound to clo0); a cell whose
+    to ``ic`` (ascending) and their lower bound to ``lo0`` (flat over the grid, written
+    there only); a cell whose
     lower bound exceeds the limit gets its upper bound raised above the limit. The lower
     bound is the exact value at the disk's highest cell (``bits``: the packed argmax keys,
     :func:`_argmax_dilate`; empty: M − |g|ρ). Returns the number of cells written."""
@@ -730,12 +732,8 @@ def _level0_cells(vflat, gn, rho, consider, a, gx, gy, M, bits, hm, dxl, dyl, om
             # a cell above the limit: unsafe, whatever the rounding of value
             vflat[k] = above if above > v else v
             continue
-        w = np.uint64(n)
-        ic[w] = k
-        ca[w] = a[k]
-        cgx[w] = gx[k]
-        cgy[w] = gy[k]
-        clo0[w] = z
+        ic[np.uint64(n)] = k
+        lo0[np.uint64(k)] = z
         n += 1
     return n
 
@@ -753,20 +751,34 @@ def _fma32(typingctx, x, y, z):  # type: ignore[no-untyped-def]  # noqa: ANN001,
     return sig, codegen
 
 
+_BNB_CHUNK = 256  # grid cells per level-1 pass at most: its work rows stay in L1
+_BNB_GAP = 8  # a run ends at a larger gap between cells (computing the cells between costs more)
+
+
 @njit(cache=True, nogil=True)
 def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN202
                t_src, t_off, t_cx, t_ex, t_cy, t_ey, t_key,
                k_p0, k_p1, n_inst, p_src, p_rel, p_ncx, p_ncy, p_ex, p_ey, p_tbx, p_tby, p_child,
                vflat, exact, above):
-    """Levels ≥ 1 of the branch and bound (see :func:`_refine`), one cell at a time, level
-    by level: each level evaluates every hot piece's children; a cell stops when a lower
-    bound exceeds the limit or no hot piece is left. Writes the best lower bound, the max
-    upper bound of the pieces not refined (cold), the max exact single-cell value and
-    whether single cells were reached, per cell, and from them the cell's upper bound
-    into ``vflat`` (the level-0 bound where lower) and whether it is exact into ``exact``;
-    returns the number of cells that reached single cells. ``ic``: cells whose disk lies
-    inside the grid (reads are not clamped; :func:`_refine` checks). ``maps``: (K, N) map stack;
-    maxima keep the running value on ties (as ``np.maximum(acc, x)``)."""
+    """Levels ≥ 1 of the branch and bound (see :func:`_refine`), level by level: each
+    level evaluates every hot piece's children; a cell stops when a lower bound exceeds
+    the limit or no hot piece is left. Writes the best lower bound, the max upper bound of
+    the pieces not refined (cold), the max exact single-cell value and whether single
+    cells were reached, per cell, and from them the cell's upper bound into ``vflat`` (the
+    level-0 bound where lower) and whether it is exact into ``exact``; returns the number
+    of cells that reached single cells. ``ic``: the cells (flat grid indices, ascending),
+    whose disk lies inside the grid (reads are not clamped; :func:`_refine` checks).
+    ``a``, ``gx``, ``gy`` (the plane) and ``lo0`` (the level-0 lower bound) are flat over
+    the grid, read at ``ic`` only (other cells may hold anything). ``maps``: (K, N) map
+    stack; maxima keep the running value on ties (as ``np.maximum(acc, x)``).
+
+    Level 1 (the 3 × 3 blocks, every cell) runs over runs of consecutive grid cells (up
+    to ``_BNB_CHUNK``, from one cell of ``ic`` to the last one within that span, cut
+    where two cells of ``ic`` lie more than ``_BNB_GAP`` apart) with the
+    cell innermost, so its map reads are contiguous and the loop is vectorised (cells of
+    the span not in ``ic`` are computed and ignored); the levels ≥ 2 then go cell by
+    cell from the hot blocks. Every cell sees the same operations in the same order as
+    one cell at a time would, so the results are the same bits."""
     n = ic.size
     inf = np.float32(np.inf)
     nreach = 0
@@ -782,124 +794,183 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
     fk = np.empty(2 * cap, np.int64)
     fb = np.empty(2 * cap, np.int64)
     ft = np.empty(2 * cap, np.float32)
-    t_abs = t_src * nmap + t_off
+    t_abs = t_src * nmap + t_off + omin  # (read at the cell itself: ≥ 0 for cells of ic)
     p_abs = p_src * nmap + p_rel
     # keys with a single-cell piece: what a level cut short would still have reached
     leafy = np.zeros(k_p0.size, np.bool_)
     for key in range(k_p0.size):
         for p in range(k_p0[key], k_p1[key]):
             leafy[key] = leafy[key] or p_child[p] < 0
-    for c in range(n):
-        i0 = ic[c] + omin
-        g_x = gx[c]
-        g_y = gy[c]
-        agx = abs(g_x)
-        agy = abs(g_y)
-        tlo = a[c] + up_t
-        thi = a[c] + lo_t
-        lob = lo0[c]
-        up1 = ninf
-        cd = ninf
-        nf = 0
-        for r in range(np.uint64(ntop)):
-            t = flat[np.uint64(t_abs[r] + i0)]
-            tx = g_x * t_cx[r]
-            tx = tx + agx * t_ex[r]
-            ty = g_y * t_cy[r]
-            ty = ty + agy * t_ey[r]
-            t = t + tx
-            t = t + ty
-            up1 = t if (r == 0 or t > up1) else up1
-            hot = t > tlo
-            u = -big if hot else t
-            cd = u if (r == 0 or u > cd) else cd
-            w = np.uint64(nf)
-            fk[w] = t_key[r]
-            fb[w] = i0
-            ft[w] = zero
-            nf += hot
-        exb = ninf
-        rch = False
-        if not (up1 > tlo and lob <= thi):
-            cd = up1  # decided at level 1: every piece's upper bound, nothing refined
-            nf = 0
-        s = 0
-        first = True  # level-1 entries carry no tilt of their origin
-        while nf > 0:
-            o = cap - s
-            nn = 0
-            for q in range(nf):
-                e0 = np.uint64(s + q)  # (unsigned indices: no negative-index wraparound)
-                key = fk[e0]
-                base = fb[e0]
-                bt = ft[e0]
-                for p in range(np.uint64(k_p0[key]), np.uint64(k_p1[key])):
-                    t = flat[np.uint64(p_abs[p] + base)]
-                    if not first:
-                        t = t + bt
-                    t = _fma32(g_x, p_ncx[p], t)
-                    t = _fma32(g_y, p_ncy[p], t)
-                    if p_child[p] < 0:  # a single cell: exact
-                        rch = True
-                        exb = t if t > exb else exb
-                        lob = t if t > lob else lob
-                        cd = t if t > cd else cd
-                        continue
-                    e = _fma32(agx, p_ex[p], agy * p_ey[p])
-                    u = t - e
-                    lob = u if u > lob else lob
-                    t = t + e
-                    hot = t > tlo
-                    b2 = g_x * p_tbx[p]
-                    b2 = b2 - g_y * p_tby[p]
-                    if not first:
-                        b2 = b2 + bt
-                    # written always, kept when hot (the +1 of cap)
-                    w = np.uint64(o + nn)
-                    fk[w] = p_child[p]
-                    fb[w] = base + p_rel[p]
-                    ft[w] = b2
-                    nn += hot
-                    t = t - (big if hot else zero)
-                    cd = t if t > cd else cd
-                if lob > thi:
-                    # unsafe: only whether this level reaches single cells is still
-                    # output (n_exact); the rest of its entries need no map read
-                    for q2 in range(q + 1, nf):
-                        rch = rch or leafy[fk[s + q2]]
+    C = _BNB_CHUNK
+    up1 = np.empty(C, np.float32)   # level 1: the largest block upper bound
+    cdv = np.empty(C, np.float32)   # level 1: the largest cold block upper bound
+    tlov = np.empty(C, np.float32)
+    agxv = np.empty(C, np.float32)
+    agyv = np.empty(C, np.float32)
+    go = np.zeros(C, np.uint8)      # a cell of ic that level 1 leaves undecided
+    hot = np.empty((ntop, C), np.uint8)
+    c0 = 0
+    while c0 < n:
+        k0 = ic[c0]
+        c1 = c0
+        while c1 < n and ic[c1] < k0 + C:
+            if c1 > c0:
+                if ic[c1] <= ic[c1 - 1]:
+                    raise ValueError("the cells must be strictly ascending")
+                if ic[c1] - ic[c1 - 1] > _BNB_GAP:
                     break
-            nf = nn
-            s = o
-            first = False
+            c1 += 1
+        nc = ic[c1 - 1] - k0 + 1
+        ncu = np.uint64(nc)
+        g_xs = gx[k0:k0 + nc]
+        g_ys = gy[k0:k0 + nc]
+        a_s = a[k0:k0 + nc]
+        lo_s = lo0[k0:k0 + nc]
+        for q in range(ncu):
+            tlov[q] = a_s[q] + up_t
+            agxv[q] = abs(g_xs[q])
+            agyv[q] = abs(g_ys[q])
+        for r in range(ntop):
+            src = flat[t_abs[r] + k0:t_abs[r] + k0 + nc]
+            cx = t_cx[r]
+            exr = t_ex[r]
+            cy = t_cy[r]
+            eyr = t_ey[r]
+            hr = hot[r]
+            if r == 0:
+                for q in range(ncu):
+                    t = src[q]
+                    tx = g_xs[q] * cx
+                    tx = tx + agxv[q] * exr
+                    ty = g_ys[q] * cy
+                    ty = ty + agyv[q] * eyr
+                    t = t + tx
+                    t = t + ty
+                    h = t > tlov[q]
+                    up1[q] = t
+                    cdv[q] = -big if h else t
+                    hr[q] = h
+            else:
+                for q in range(ncu):
+                    t = src[q]
+                    tx = g_xs[q] * cx
+                    tx = tx + agxv[q] * exr
+                    ty = g_ys[q] * cy
+                    ty = ty + agyv[q] * eyr
+                    t = t + tx
+                    t = t + ty
+                    h = t > tlov[q]
+                    u = -big if h else t
+                    x = up1[q]
+                    up1[q] = t if t > x else x
+                    x = cdv[q]
+                    cdv[q] = u if u > x else x
+                    hr[q] = h
+        for q in range(ncu):
+            dec = not (up1[q] > tlov[q] and lo_s[q] <= a_s[q] + lo_t)
+            cdv[q] = up1[q] if dec else cdv[q]  # decided at level 1: every block's bound
+            go[q] = not dec
+        for c in range(c0, c1):
+            k = ic[c]
+            q = np.uint64(k - k0)
+            g_x = g_xs[q]
+            g_y = g_ys[q]
+            agx = agxv[q]
+            agy = agyv[q]
+            tlo = tlov[q]
+            thi = a_s[q] + lo_t
+            lob = lo_s[q]
+            cd = cdv[q]
+            i0 = k + omin
+            nf = 0
+            if go[q]:
+                for r in range(ntop):
+                    w = np.uint64(nf)
+                    fk[w] = t_key[r]
+                    fb[w] = i0
+                    ft[w] = zero
+                    nf += hot[r, q]
+            exb = ninf
+            rch = False
+            s = 0
+            first = True  # level-1 entries carry no tilt of their origin
+            while nf > 0:
+                o = cap - s
+                nn = 0
+                for qq in range(nf):
+                    e0 = np.uint64(s + qq)  # (unsigned indices: no negative-index wraparound)
+                    key = fk[e0]
+                    base = fb[e0]
+                    bt = ft[e0]
+                    for p in range(np.uint64(k_p0[key]), np.uint64(k_p1[key])):
+                        t = flat[np.uint64(p_abs[p] + base)]
+                        if not first:
+                            t = t + bt
+                        t = _fma32(g_x, p_ncx[p], t)
+                        t = _fma32(g_y, p_ncy[p], t)
+                        if p_child[p] < 0:  # a single cell: exact
+                            rch = True
+                            exb = t if t > exb else exb
+                            lob = t if t > lob else lob
+                            cd = t if t > cd else cd
+                            continue
+                        e = _fma32(agx, p_ex[p], agy * p_ey[p])
+                        u = t - e
+                        lob = u if u > lob else lob
+                        t = t + e
+                        h = t > tlo
+                        b2 = g_x * p_tbx[p]
+                        b2 = b2 - g_y * p_tby[p]
+                        if not first:
+                            b2 = b2 + bt
+                        # written always, kept when hot (the +1 of cap)
+                        w = np.uint64(o + nn)
+                        fk[w] = p_child[p]
+                        fb[w] = base + p_rel[p]
+                        ft[w] = b2
+                        nn += h
+                        t = t - (big if h else zero)
+                        cd = t if t > cd else cd
+                    if lob > thi:
+                        # unsafe: only whether this level reaches single cells is still
+                        # output (n_exact); the rest of its entries need no map read
+                        for q2 in range(qq + 1, nf):
+                            rch = rch or leafy[fk[s + q2]]
+                        break
+                nf = nn
+                s = o
+                first = False
+                if lob > thi:
+                    break
+            # The tightest upper bound relative to the plane, kept on the side of the limit
+            # the (absolute) comparisons chose whatever the rounding of the subtraction; a
+            # cell found unsafe keeps its level-0 bound, raised above the limit. (Minima and
+            # maxima as numpy's: NaN-propagating, the first operand on ties.)
+            ku = np.uint64(k)
+            ex = exb >= cd
+            val = cd - a_s[q]
             if lob > thi:
-                break
-        # The tightest upper bound relative to the plane, kept on the side of the limit
-        # the (absolute) comparisons chose whatever the rounding of the subtraction; a
-        # cell found unsafe keeps its level-0 bound, raised above the limit. (Minima and
-        # maxima as numpy's: NaN-propagating, the first operand on ties.)
-        k = np.uint64(ic[c])
-        ex = exb >= cd
-        val = cd - a[c]
-        if lob > thi:
-            val = inf
-            ex = False
-        elif cd <= tlo:
-            val = val if (val <= up_t or val != val) else up_t
-        v0 = vflat[k]
-        vi = v0 if (v0 <= val or v0 != v0) else val
-        if val == inf or val == -inf:
-            vi = vi if (vi >= above or vi != vi) else above
-        vflat[k] = vi
-        exact[k] = ex
-        nreach += rch
+                val = inf
+                ex = False
+            elif cd <= tlo:
+                val = val if (val <= up_t or val != val) else up_t
+            v0 = vflat[ku]
+            vi = v0 if (v0 <= val or v0 != v0) else val
+            if val == inf or val == -inf:
+                vi = vi if (vi >= above or vi != vi) else above
+            vflat[ku] = vi
+            exact[ku] = ex
+            nreach += rch
+        c0 = c1
     return nreach
 
 
 def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32], gx: NDArray[np.float32],
             gy: NDArray[np.float32], lo0: NDArray[np.float32], up_t: np.float32, lo_t: np.float32,
             vflat: NDArray[np.float32], exact: NDArray[np.bool_], above: np.float32) -> int:
-    """Branch and bound over the piece tree past level 0 at the cells ``ic`` (plane a,
-    gx, gy; level-0 lower bound lo0) (:func:`_bnb_cells`).
+    """Branch and bound over the piece tree past level 0 at the cells ``ic`` (flat grid
+    indices, strictly ascending) given the plane a, gx, gy and the level-0 lower bound lo0
+    (each flat over the grid, read at ``ic``) (:func:`_bnb_cells`).
     Level 1 is the 3 × 3 blocks (upper bounds only); a piece's bounds are
     D − g·d_c ± (|gx|·ex + |gy|·ey) (its map value, the plane at its box centre and the
     largest change of the plane over its box). A piece whose upper bound is ≤ the limit
@@ -915,6 +986,8 @@ def _refine(blocks: _DiskBlocks, ic: NDArray[np.int64], a: NDArray[np.float32], 
     H, W = blocks.hm.shape
     if ic.size and (ic.min() < -blocks.omin or ic.max() >= H * W + blocks.omin):
         raise ValueError("branch and bound needs cells whose disk lies inside the grid")
+    if not all(x.shape == (H * W,) for x in (a, gx, gy, lo0, vflat, exact)):
+        raise ValueError("the plane, level-0 bounds and outputs are flat over the grid")
     return int(_bnb_cells(tb.maps, ic, a, gx, gy, lo0, up_t, lo_t, blocks.omin, *tb.top, *tb.pieces,
                           vflat, exact, above))
 

@@ -315,7 +315,7 @@ def test_branch_and_bound_refuses_cells_near_the_edge():
     hm = np.zeros((30, 30), np.float32)
     di, dj = disk_offsets(0.5, 0.1)
     blocks = _DiskBlocks(hm, di, dj, 5, 0.1, 4, 0)
-    z = np.zeros(1, np.float32)
+    z = np.zeros(hm.size, np.float32)  # (the plane and level-0 bounds: flat over the grid)
     vflat = np.zeros(hm.size, np.float32)
     exact = np.zeros(hm.size, bool)
     lim = np.float32(0.1)
@@ -323,3 +323,9 @@ def test_branch_and_bound_refuses_cells_near_the_edge():
     for k in (0, 4 * 30 + 15, 15 * 30 + 29 + 30 * 11):
         with pytest.raises(ValueError, match="inside the grid"):
             _refine(blocks, np.array([k]), z, z, z, z, lim, lim, vflat, exact, lim)
+    # the cells go in runs of consecutive grid cells: they must be strictly ascending
+    for cells in ([15 * 30 + 16, 15 * 30 + 15], [15 * 30 + 15, 15 * 30 + 15]):
+        with pytest.raises(ValueError, match="ascending"):
+            _refine(blocks, np.array(cells), z, z, z, z, lim, lim, vflat, exact, lim)
+    with pytest.raises(ValueError, match="flat over the grid"):
+        _refine(blocks, np.array([15 * 30 + 15]), z[:1], z, z, z, lim, lim, vflat, exact, lim)
