@@ -63,6 +63,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from lorna_geo.core import config as _cfg
@@ -419,7 +420,13 @@ class MultiResMap:
             sub = (np.floor(y / h).astype(np.int64) % ns) * ns + np.floor(x / h).astype(np.int64) % ns
             key = c * (ns * ns) + sub
         else:
-            key = c
+            cells, q, w = _cell_quantiles(c, z, sig, float(self.cfg.upper_quantile),
+                                          max(1, self.cfg.upper_min_points), self._U.size)
+            if cells.size:
+                self._U[cells] += w * q
+                self._UW[cells] += w
+                self._cache = None
+            return
         order = np.lexsort((z, key))
         ks, zs = key[order], z[order]
         keys, start, count = np.unique(ks, return_index=True, return_counts=True)
@@ -761,3 +768,41 @@ def _scrolled_out(old: int, new: int, n: int) -> NDArray[np.int64]:
     return np.arange(new + n, old + n) % n
 
 
+@njit(cache=True, nogil=True)
+def _cell_quantiles(c: NDArray[np.int64], z: F64, sig: F64, quantile: float, min_points: int,
+                    n_cells: int) -> tuple[NDArray[np.int64], F64, F64]:
+    """Per finest cell with at least ``min_points`` of this call's points: the cell index
+    (ascending), its height quantile (the point of rank ⌊quantile·(n − 1)⌋ by height) and
+    the sum of its points' 1/σ² (every point of the cell, in input order, as np.bincount
+    adds them). A counting sort by cell and a sort per cell: the same answer as sorting
+    all points by (cell, height), in linear time instead of a lexsort of the whole call."""
+    n = c.size
+    count = np.zeros(n_cells + 1, dtype=np.int64)
+    wsum = np.zeros(n_cells, dtype=np.float64)
+    for k in range(n):
+        count[c[k] + 1] += 1
+        s = sig[k]
+        wsum[c[k]] += 1.0 / (s * s)
+    n_ok = 0
+    for i in range(n_cells):
+        if count[i + 1] >= min_points:
+            n_ok += 1
+        count[i + 1] += count[i]  # count[i] becomes the start of cell i
+    fill = count[:-1].copy()
+    buf = np.empty(n, dtype=np.float64)
+    for k in range(n):
+        buf[fill[c[k]]] = z[k]
+        fill[c[k]] += 1
+    cells = np.empty(n_ok, dtype=np.int64)
+    q = np.empty(n_ok, dtype=np.float64)
+    w = np.empty(n_ok, dtype=np.float64)
+    m = 0
+    for i in range(n_cells):
+        a, b = count[i], count[i + 1]
+        if b - a >= min_points:
+            seg = np.sort(buf[a:b])
+            cells[m] = i
+            q[m] = seg[int(np.floor(quantile * np.float64(b - a - 1)))]
+            w[m] = wsum[i]
+            m += 1
+    return cells, q, w

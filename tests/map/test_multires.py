@@ -461,3 +461,26 @@ def test_upper_centre_reads_the_surface_at_the_cell_centre() -> None:
     sparse.fuse_arrays(np.array([[cx, cy, 1.0]] * 3 + [[cx + 0.45 * r, cy, 0.0]] * 5), 0.01, 0.5 * r)
     d = sparse.upper_dem(-1)
     assert d.height[i, j] == pytest.approx(float(sparse.layer_dem(-1).height[i, j]))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 6), st.sampled_from([0.0, 0.5, 0.75, 0.9, 1.0]))
+def test_cell_quantiles_equal_sorting_the_whole_call(seed, min_points, quantile):
+    """The counting-sort kernel gives the bits of a lexsort by (cell, height) with
+    np.unique and np.bincount (ties and repeated heights included)."""
+    from lorna_geo.map.multires import _cell_quantiles
+
+    rng = np.random.default_rng(seed)
+    n, n_cells = int(rng.integers(1, 400)), int(rng.integers(1, 60))
+    c = rng.integers(0, n_cells, n).astype(np.int64)
+    z = np.round(rng.normal(0.0, 1.0, n), int(rng.integers(0, 4)))
+    sig = rng.uniform(0.01, 0.2, n)
+    cells, q, w = _cell_quantiles(c, z, sig, quantile, min_points, n_cells)
+    order = np.lexsort((z, c))
+    keys, start, count = np.unique(c[order], return_index=True, return_counts=True)
+    ok = count >= min_points
+    ref_q = z[order][start[ok] + np.floor(quantile * (count[ok] - 1)).astype(np.int64)]
+    cc, ci = np.unique(c, return_inverse=True)
+    ref_w = np.bincount(ci, 1.0 / np.square(sig))[np.searchsorted(cc, keys[ok])]
+    assert np.array_equal(cells, keys[ok])
+    assert np.array_equal(q, ref_q) and np.array_equal(w, ref_w)
