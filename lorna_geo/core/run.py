@@ -22,10 +22,31 @@ def prepare_run_dir(out: str | Path, config: Any | None = None) -> Path:
     return out
 
 
+# the libraries whose numbers a result depends on: a new OpenCV or Open3D release changes
+# features, disparities or rendered pixels, and with them a closed-loop flight's path
+_RESULT_PACKAGES = ("numpy", "scipy", "opencv-contrib-python-headless", "open3d", "gtsam",
+                    "pycolmap", "numba", "pymavlink", "py_trees")
+
+
+def package_versions() -> dict[str, str]:
+    """Installed versions of the libraries results depend on ("absent" when missing)."""
+    from importlib import metadata
+
+    out = {}
+    for name in _RESULT_PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
 def write_report(out: str | Path, report: dict[str, Any], markdown: str | None = None) -> None:
-    """``report.json`` (with version/host metadata added) and, if given, ``report.md``."""
+    """``report.json`` (with version/host metadata and the library versions added) and, if
+    given, ``report.md``."""
     out = Path(out)
     meta = {"lorna_geo_version": __version__, "python": platform.python_version(),
+            "packages": package_versions(),
             "written_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     atomic_write_json(out / "report.json", {"meta": meta, **report})
     if markdown is not None:

@@ -27,6 +27,7 @@ import numpy as np
 from lorna_geo.core.errors import LornaError
 from lorna_geo.core.io import atomic_path, atomic_write_json, atomic_write_text
 from lorna_geo.core.progress import ProgressFn, null_progress
+from lorna_geo.core.run import package_versions
 
 log = logging.getLogger(__name__)
 
@@ -117,7 +118,9 @@ def _trial_path(out: Path, spec: TrialSpec) -> Path:
 
 
 def _save_trial(out: Path, spec: TrialSpec, result: dict[str, Any]) -> None:
-    atomic_write_json(_trial_path(out, spec), {"spec": asdict(spec), "result": result})
+    # the worker's library versions: a trial is reproducible with these only
+    atomic_write_json(_trial_path(out, spec), {"spec": asdict(spec), "result": result,
+                                               "packages": package_versions()})
 
 
 def _run_and_save(spec: TrialSpec, options: dict[str, Any], trial_fn: TrialFn, out: str) -> str:
@@ -176,7 +179,7 @@ def run_montecarlo(
     nw = workers or max(1, os.cpu_count() or 1)
     opts.setdefault("threads", 1 if scheduler else max(1, (os.cpu_count() or 1) // nw))
     atomic_write_json(out / "plan.json", {"config": asdict(cfg), "n_trials": n_trials,
-                                          "options": opts})
+                                          "options": opts, "packages": package_versions()})
     log.info("%d trials planned, %d already done, %d to run", len(specs),
              len(specs) - len(todo), len(todo))
     done = len(specs) - len(todo)
@@ -295,12 +298,25 @@ def summarize(out: Path, specs: list[TrialSpec]) -> dict[str, Any]:
         "realtime_factor_cpu": stats("realtime_factor_cpu"),
         "sites_discarded_total": int(sum(r["sites_discarded"] for r in rows)),
         "per_fault": per_fault, "per_scenario": per_scenario,
+        "packages": _package_sets(out, specs),
     }
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "summary.md", _summary_md(summary))
     if rows:
         _plots(out, rows)
     return summary
+
+
+def _package_sets(out: Path, specs: list[TrialSpec]) -> list[dict[str, Any]]:
+    """The distinct library version sets the trials ran with, each with its trial count."""
+    sets: dict[str, dict[str, Any]] = {}
+    for s in specs:
+        p = _trial_path(out, s)
+        if p.is_file():
+            pk = json.loads(p.read_text()).get("packages") or {}
+            d = sets.setdefault(json.dumps(pk, sort_keys=True), {"packages": pk, "trials": 0})
+            d["trials"] += 1
+    return list(sets.values())
 
 
 def _summary_md(s: dict[str, Any]) -> str:
@@ -325,6 +341,10 @@ def _summary_md(s: dict[str, Any]) -> str:
     lines += ["", "| scenario | trials | success |", "|---|---|---|"]
     for sc, d in sorted(s["per_scenario"].items()):
         lines.append(f"| {sc} | {d['trials']} | {d['success']} |")
+    lines.append("")
+    for d in s.get("packages", []):
+        pk = ", ".join(f"{k} {v}" for k, v in d["packages"].items()) or "not recorded"
+        lines.append(f"- libraries of {d['trials']} trial(s): {pk}")
     return "\n".join(lines) + "\n"
 
 

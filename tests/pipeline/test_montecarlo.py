@@ -58,6 +58,10 @@ def test_local_run_writes_table_summary_and_plots(local_run):
     # two local workers share the cores instead of each taking all of them
     plan = json.loads((out / "plan.json").read_text())
     assert plan["options"]["threads"] == max(1, (os.cpu_count() or 1) // 2)
+    # the library versions are kept with the trials and summed up
+    assert s["packages"][0]["trials"] == 2
+    assert s["packages"][0]["packages"]["opencv-contrib-python-headless"] != "absent"
+    assert "libraries of 2 trial(s): numpy" in (out / "summary.md").read_text()
     assert all(float(r["flight_seconds"]) > 0 for r in _rows(out))
 
 
