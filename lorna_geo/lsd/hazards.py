@@ -777,8 +777,11 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
     where two cells of ``ic`` lie more than ``_BNB_GAP`` apart) with the
     cell innermost, so its map reads are contiguous and the loop is vectorised (cells of
     the span not in ``ic`` are computed and ignored); the levels ≥ 2 then go cell by
-    cell from the hot blocks. Every cell sees the same operations in the same order as
-    one cell at a time would, so the results are the same bits."""
+    cell from the hot blocks. A frontier entry below level 2 is a hot piece (its index,
+    the origin and tilt of its parent): its children's origin and tilt are worked out when
+    it is taken up, for hot pieces only, not for every piece evaluated. Every cell sees
+    the same operations in the same order as one cell at a time would, so the results are
+    the same bits."""
     n = ic.size
     inf = np.float32(np.inf)
     nreach = 0
@@ -893,18 +896,29 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
             exb = ninf
             rch = False
             s = 0
-            first = True  # level-1 entries carry no tilt of their origin
+            lev = 2  # level-2 entries are blocks (key, base); deeper ones hot pieces
             while nf > 0:
                 o = cap - s
                 nn = 0
                 for qq in range(nf):
                     e0 = np.uint64(s + qq)  # (unsigned indices: no negative-index wraparound)
-                    key = fk[e0]
-                    base = fb[e0]
-                    bt = ft[e0]
+                    if lev == 2:
+                        key = fk[e0]
+                        base = fb[e0]
+                        bt = zero
+                    else:
+                        # the entry is a hot piece of the level above: its children, the
+                        # origin and tilt of its box (computed here, for hot pieces only)
+                        pp = np.uint64(fk[e0])
+                        key = p_child[pp]
+                        base = fb[e0] + p_rel[pp]
+                        bt = g_x * p_tbx[pp]
+                        bt = bt - g_y * p_tby[pp]
+                        if lev > 3:
+                            bt = bt + ft[e0]
                     for p in range(np.uint64(k_p0[key]), np.uint64(k_p1[key])):
                         t = flat[np.uint64(p_abs[p] + base)]
-                        if not first:
+                        if lev > 2:
                             t = t + bt
                         t = _fma32(g_x, p_ncx[p], t)
                         t = _fma32(g_y, p_ncy[p], t)
@@ -919,15 +933,11 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
                         lob = u if u > lob else lob
                         t = t + e
                         h = t > tlo
-                        b2 = g_x * p_tbx[p]
-                        b2 = b2 - g_y * p_tby[p]
-                        if not first:
-                            b2 = b2 + bt
                         # written always, kept when hot (the +1 of cap)
                         w = np.uint64(o + nn)
-                        fk[w] = p_child[p]
-                        fb[w] = base + p_rel[p]
-                        ft[w] = b2
+                        fk[w] = p
+                        fb[w] = base
+                        ft[w] = bt
                         nn += h
                         t = t - (big if h else zero)
                         cd = t if t > cd else cd
@@ -935,11 +945,12 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
                         # unsafe: only whether this level reaches single cells is still
                         # output (n_exact); the rest of its entries need no map read
                         for q2 in range(qq + 1, nf):
-                            rch = rch or leafy[fk[s + q2]]
+                            kq = fk[s + q2] if lev == 2 else p_child[fk[s + q2]]
+                            rch = rch or leafy[kq]
                         break
                 nf = nn
                 s = o
-                first = False
+                lev += 1
                 if lob > thi:
                     break
             # The tightest upper bound relative to the plane, kept on the side of the limit
