@@ -420,7 +420,10 @@ class MultiResMap:
             sub = (np.floor(y / h).astype(np.int64) % ns) * ns + np.floor(x / h).astype(np.int64) % ns
             key = c * (ns * ns) + sub
         else:
-            cells, q, w = _cell_quantiles(c, z, sig, float(self.cfg.upper_quantile),
+            # one array type whatever the caller passed (numba compiles one kernel per
+            # layout and write flag: a broadcast σ is a read-only view)
+            cells, q, w = _cell_quantiles(*(np.require(a, requirements=("C", "W")) for a in (c, z, sig)),
+                                          float(self.cfg.upper_quantile),
                                           max(1, self.cfg.upper_min_points), self._U.size)
             if cells.size:
                 self._U[cells] += w * q

@@ -113,6 +113,12 @@ def run_trial(spec: TrialSpec, options: dict[str, Any]) -> dict[str, Any]:
                          threads=int(options.get("threads", 0)))
 
 
+def _warm_up() -> float:
+    from lorna_geo.pipeline.warmup import warm_up
+
+    return warm_up()
+
+
 def _trial_path(out: Path, spec: TrialSpec) -> Path:
     return out / "trials" / f"{spec.name}.json"
 
@@ -196,6 +202,11 @@ def run_montecarlo(
         except OSError as e:
             raise LornaError(f"cannot reach the Dask scheduler {scheduler}: {e}") from e
         try:
+            if trial_fn is run_trial:
+                # each worker compiles (or loads) the flight's numba kernels before its first
+                # trial, so that no trial's timing holds the JIT compiler
+                warm = client.run(_warm_up)
+                log.info("workers warmed up: %s CPU s", ", ".join(f"{v:.1f}" for v in warm.values()))
             futures = [client.submit(_run_and_save, s, opts, trial_fn, str(out.resolve()),
                                      key=f"lorna-{s.name}-{s.seed}", pure=False, retries=0)
                        for s in todo]

@@ -1,0 +1,57 @@
+"""Warm a process up for flights: run the numba kernels of a flight once on small inputs.
+
+The kernels (renderer, map clearance statistic, hazard maps, landing-site detection) are
+compiled once per machine into ``__pycache__`` and loaded from there by every new
+process: ≈ 10 s of CPU the first time on a fresh clone, ≈ 2 s per process afterwards. A
+Monte Carlo worker pays that once, before its first trial, instead of inside the first
+trial's timing (which would then measure the JIT compiler, not the flight).
+
+The inputs are the types a flight passes (a rendered 640×480 rig frame, a map with the
+clearance statistic, cropped map layers into the detector), so the specialisations
+compiled here are the ones a flight then finds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from lorna_geo.config import LornaConfig
+from lorna_geo.core.lander import load_lander
+from lorna_geo.core.poses import nadir_wTc
+from lorna_geo.lsd.detect import detect_sites
+from lorna_geo.map.multires import MultiResMap
+from lorna_geo.sim.render import stereo_camera
+from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
+
+
+def warm_up() -> float:
+    """Run every numba kernel of a flight once; returns the CPU seconds it took."""
+    c0 = time.process_time()
+    rng = np.random.default_rng(0)
+    # rocks and open ground: the detector's branch and bound and its sites both run
+    scn = load_scenario("rocky")
+    terrain = build_terrain(scn, 0, size_m=24.0)
+    renderer = make_renderer(scn, terrain, nthreads=1)
+    cfg = LornaConfig()
+    mcfg = dataclasses.replace(cfg.map, size_m=24.0, upper_quantile=cfg.runner.clearance_quantile,
+                               upper_max_sigma_m=cfg.runner.clearance_max_sigma_m)
+    m = MultiResMap(mcfg, center_xy=(0.0, 0.0))
+    for x in (-2.0, 0.0, 2.0):
+        wTc = nadir_wTc([x, 0.0, float(terrain.dem.sample(x, 0.0)) + 2.5], 0.3)
+        frame = renderer.render(stereo_camera(), wTc, rng)
+        ok = np.isfinite(frame.depth)
+        pts = frame.points[ok]
+        m.fuse_arrays(pts, 0.005 + 0.01 * rng.random(len(pts)), 0.005, 0.0)
+    renderer.render(stereo_camera(), wTc)  # the noiseless path
+    dems = m.layer_dems()
+    dems[-1] = m.upper_dem(-1)
+    layers = [d.crop(-4.0, 4.0, -3.0, 3.0) for d in dems]
+    lander = load_lander(scn.lander)
+    detect_sites(layers, lander, cfg.lsd, altitude_m=2.5)
+    detect_sites(layers, lander, dataclasses.replace(cfg.lsd, max_filled_fraction=0.0,
+                                                     exact_band_m=0.05), altitude_m=2.5)
+    detect_sites(terrain.dem, lander, cfg.lsd)
+    return time.process_time() - c0
