@@ -420,6 +420,8 @@ class MultiResMap:
             sub = (np.floor(y / h).astype(np.int64) % ns) * ns + np.floor(x / h).astype(np.int64) % ns
             key = c * (ns * ns) + sub
         else:
+            if c.min() < 0 or c.max() >= self._U.size:  # the kernel does not bounds-check
+                raise LornaError(f"clearance statistic: cell index outside [0, {self._U.size})")
             # one array type whatever the caller passed (numba compiles one kernel per
             # layout and write flag: a broadcast σ is a read-only view)
             cells, q, w = _cell_quantiles(*(np.require(a, requirements=("C", "W")) for a in (c, z, sig)),

@@ -126,9 +126,9 @@ class RunnerConfig:
     terrain_size_m: override of the scenario's terrain size (None = the preset's).
     image_scale: rendered image size × this (1 = the cameras' native 640×480).
     threads: CPU threads a flight may use for ray casting and OpenCV (0 = all cores).
-        Monte Carlo trials run one per worker process and get cores ÷ workers: with every
-        process on all cores, the 2-worker run on 2 cores spent 18 % more CPU per render
-        (thread hand-offs and spinning) than one thread per process.
+        Monte Carlo trials run one per worker process and get cores ÷ workers: on the
+        2-core machine a render on all cores cost 18 % more CPU than on one (172 against
+        146 ms, thread hand-offs), which parallel trials pay without gaining the speed.
     """
 
     cruise_altitude_m: float = 100.0
