@@ -755,6 +755,20 @@ _BNB_CHUNK = 256  # grid cells per level-1 pass at most: its work rows stay in L
 _BNB_GAP = 8  # a run ends at a larger gap between cells (computing the cells between costs more)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _block_bound(t: np.float32, g_x: np.float32, g_y: np.float32, agx: np.float32,
+                 agy: np.float32, cx: np.float32, ex: np.float32, cy: np.float32,
+                 ey: np.float32) -> np.float32:
+    """A level-1 block's upper bound at one cell: its tabled value plus the plane's tilt
+    across the block (g·c + |g|·e per axis), rounded step by step in this order."""
+    tx = g_x * cx
+    tx = tx + agx * ex
+    ty = g_y * cy
+    ty = ty + agy * ey
+    t = t + tx
+    return t + ty
+
+
 @njit(cache=True, nogil=True)
 def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN202
                t_src, t_off, t_cx, t_ex, t_cy, t_ey, t_key,
@@ -840,28 +854,16 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
             cy = t_cy[r]
             eyr = t_ey[r]
             hr = hot[r]
-            if r == 0:
+            if r == 0:  # the first block row initialises the maxima the others update
                 for q in range(ncu):
-                    t = src[q]
-                    tx = g_xs[q] * cx
-                    tx = tx + agxv[q] * exr
-                    ty = g_ys[q] * cy
-                    ty = ty + agyv[q] * eyr
-                    t = t + tx
-                    t = t + ty
+                    t = _block_bound(src[q], g_xs[q], g_ys[q], agxv[q], agyv[q], cx, exr, cy, eyr)
                     h = t > tlov[q]
                     up1[q] = t
                     cdv[q] = -big if h else t
                     hr[q] = h
             else:
                 for q in range(ncu):
-                    t = src[q]
-                    tx = g_xs[q] * cx
-                    tx = tx + agxv[q] * exr
-                    ty = g_ys[q] * cy
-                    ty = ty + agyv[q] * eyr
-                    t = t + tx
-                    t = t + ty
+                    t = _block_bound(src[q], g_xs[q], g_ys[q], agxv[q], agyv[q], cx, exr, cy, eyr)
                     h = t > tlov[q]
                     u = -big if h else t
                     x = up1[q]
