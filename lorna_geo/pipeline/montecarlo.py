@@ -182,8 +182,9 @@ def run_montecarlo(
     opts = dict(options or {})
     # One flight per worker process: each takes its share of the cores, not all of them
     # (a scheduler's workers are one thread each unless told otherwise).
-    nw = workers or max(1, os.cpu_count() or 1)
-    opts.setdefault("threads", 1 if scheduler else max(1, (os.cpu_count() or 1) // nw))
+    cores = os.cpu_count() or 1
+    nw = workers or cores
+    opts.setdefault("threads", 1 if scheduler else max(1, cores // nw))
     atomic_write_json(out / "plan.json", {"config": asdict(cfg), "n_trials": n_trials,
                                           "options": opts, "packages": package_versions()})
     log.info("%d trials planned, %d already done, %d to run", len(specs),
@@ -238,13 +239,22 @@ COLUMNS = ["trial", "seed", "scenario", "fault", "pose_noise_scale", "sun_elevat
            "realtime_factor_cpu", "sites_discarded", "x", "y", "z"]
 
 
-def load_results(out: Path, specs: list[TrialSpec]) -> list[dict[str, Any]]:
-    rows = []
+def _read_trials(out: Path, specs: list[TrialSpec]) -> list[tuple[TrialSpec, dict[str, Any]]]:
+    """The saved trial files of ``specs`` that exist, parsed."""
+    docs = []
     for s in specs:
         p = _trial_path(out, s)
-        if not p.is_file():
-            continue
-        r = json.loads(p.read_text())["result"]
+        if p.is_file():
+            docs.append((s, json.loads(p.read_text())))
+    return docs
+
+
+def load_results(out: Path, specs: list[TrialSpec],
+                 docs: list[tuple[TrialSpec, dict[str, Any]]] | None = None) -> list[dict[str, Any]]:
+    """One table row per finished trial (``docs``: the trial files already read)."""
+    rows = []
+    for s, doc in (docs if docs is not None else _read_trials(out, specs)):
+        r = doc["result"]
         pos = r.get("position") or [math.nan] * 3
         fs, ws = r.get("flight_seconds", math.nan), r.get("wall_seconds", math.nan)
         rows.append({
@@ -268,7 +278,8 @@ def load_results(out: Path, specs: list[TrialSpec]) -> list[dict[str, Any]]:
 
 def summarize(out: Path, specs: list[TrialSpec]) -> dict[str, Any]:
     """Write ``results.csv``, ``summary.json``, ``summary.md`` and plots; return the summary."""
-    rows = load_results(out, specs)
+    docs = _read_trials(out, specs)
+    rows = load_results(out, specs, docs)
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
     w.writeheader()
@@ -309,7 +320,7 @@ def summarize(out: Path, specs: list[TrialSpec]) -> dict[str, Any]:
         "realtime_factor_cpu": stats("realtime_factor_cpu"),
         "sites_discarded_total": int(sum(r["sites_discarded"] for r in rows)),
         "per_fault": per_fault, "per_scenario": per_scenario,
-        "packages": _package_sets(out, specs),
+        "packages": _package_sets(docs),
     }
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "summary.md", _summary_md(summary))
@@ -318,15 +329,13 @@ def summarize(out: Path, specs: list[TrialSpec]) -> dict[str, Any]:
     return summary
 
 
-def _package_sets(out: Path, specs: list[TrialSpec]) -> list[dict[str, Any]]:
+def _package_sets(docs: list[tuple[TrialSpec, dict[str, Any]]]) -> list[dict[str, Any]]:
     """The distinct library version sets the trials ran with, each with its trial count."""
     sets: dict[str, dict[str, Any]] = {}
-    for s in specs:
-        p = _trial_path(out, s)
-        if p.is_file():
-            pk = json.loads(p.read_text()).get("packages") or {}
-            d = sets.setdefault(json.dumps(pk, sort_keys=True), {"packages": pk, "trials": 0})
-            d["trials"] += 1
+    for _, doc in docs:
+        pk = doc.get("packages") or {}
+        d = sets.setdefault(json.dumps(pk, sort_keys=True), {"packages": pk, "trials": 0})
+        d["trials"] += 1
     return list(sets.values())
 
 
