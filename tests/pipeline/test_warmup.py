@@ -19,7 +19,9 @@ def _kernels() -> dict[str, CPUDispatcher]:
     for name in KERNEL_MODULES:
         mod = importlib.import_module(name)
         out.update({f"{name}.{k}": v for k, v in vars(mod).items() if isinstance(v, CPUDispatcher)})
-    return {k: v for k, v in out.items() if k not in INNER}
+    # inline="always" kernels are compiled into their callers only
+    return {k: v for k, v in out.items()
+            if k not in INNER and v.targetoptions.get("inline") != "always"}
 
 
 def test_warm_up_compiles_every_kernel_once_and_a_second_run_adds_none():
