@@ -22,7 +22,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lorna_geo.pipeline.montecarlo import MonteCarloConfig, plan_trials, run_trial  # noqa: E402
-from lorna_geo.pipeline.warmup import warm_up  # noqa: E402
+from lorna_geo.pipeline.warmup import restore_malloc_thresholds, warm_up  # noqa: E402
 
 
 def main() -> int:
@@ -39,6 +39,7 @@ def main() -> int:
     if not idx or min(idx) < 0:
         ap.error("--trials needs at least one index >= 0")
     specs = plan_trials(max(idx) + 1, MonteCarloConfig(seed=a.seed))
+    restore_malloc_thresholds()  # as a Monte Carlo worker does
     warm_up()
     opts: dict[str, object] = {"threads": a.threads}
     if a.out:

@@ -114,8 +114,9 @@ def run_trial(spec: TrialSpec, options: dict[str, Any]) -> dict[str, Any]:
 
 
 def _warm_up() -> float:
-    from lorna_geo.pipeline.warmup import warm_up
+    from lorna_geo.pipeline.warmup import restore_malloc_thresholds, warm_up
 
+    restore_malloc_thresholds()
     return warm_up()
 
 

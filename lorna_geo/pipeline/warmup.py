@@ -13,7 +13,11 @@ compiled here are the ones a flight then finds.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
+import logging
+import os
+import sys
 import time
 
 import numpy as np
@@ -25,6 +29,43 @@ from lorna_geo.lsd.detect import detect_sites
 from lorna_geo.map.multires import MultiResMap
 from lorna_geo.sim.render import stereo_camera
 from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
+
+log = logging.getLogger(__name__)
+
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+# the ceiling glibc's dynamic mmap threshold rises to on 64-bit, and its trim threshold then
+_MMAP_THRESHOLD_B = 32 * 1024 * 1024
+_TRIM_THRESHOLD_B = 2 * _MMAP_THRESHOLD_B
+_MALLOC_ENV = ("MALLOC_TRIM_THRESHOLD_", "MALLOC_MMAP_THRESHOLD_")
+
+
+def restore_malloc_thresholds() -> bool:
+    """Undo fixed glibc malloc thresholds set through the environment; True if it did.
+
+    A Dask nanny starts its workers with ``MALLOC_TRIM_THRESHOLD_=65536``. Any fixed
+    threshold turns off glibc's dynamic mmap threshold, so every array over 128 KiB (a
+    frame, a point cloud, a map layer) is mmapped, page-faulted and unmapped anew each
+    time: a flight took 1.5× the CPU seconds (trial 53: 13.1–15.3 s against 8.6–9.2 s,
+    the same process with and without the variable). This sets both thresholds to where
+    the dynamic ones settle (32 MiB mmap, 64 MiB trim), so a worker runs a flight as a
+    plain process does. Nothing happens without such a variable, off glibc, or off Linux.
+    """
+    if not sys.platform.startswith("linux") or not any(k in os.environ for k in _MALLOC_ENV):
+        return False
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+    ok = bool(mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_B)) and bool(
+        mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_B))
+    if ok:
+        log.info("malloc thresholds set to %d MiB mmap / %d MiB trim (the environment had %s)",
+                 _MMAP_THRESHOLD_B >> 20, _TRIM_THRESHOLD_B >> 20,
+                 ", ".join(f"{k}={os.environ[k]}" for k in _MALLOC_ENV if k in os.environ))
+    return ok
 
 
 def warm_up() -> float:

@@ -32,3 +32,45 @@ def test_warm_up_compiles_every_kernel_once_and_a_second_run_adds_none():
     assert all(n >= 1 for n in compiled.values()), [k for k, n in compiled.items() if n == 0]
     warm_up()
     assert {k: len(d.signatures) for k, d in kernels.items()} == compiled
+
+
+_FAULTS = r"""
+import resource, sys
+import numpy as np
+from lorna_geo.pipeline.warmup import restore_malloc_thresholds
+restored = sys.argv[1] == "restore" and restore_malloc_thresholds()
+for _ in range(3):  # let the heap settle
+    np.ones(1 << 17)
+f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(50):
+    np.ones(1 << 17)  # 1 MiB, written once and freed
+print(restored, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+"""
+
+
+def _faults(env: dict[str, str], restore: bool = True) -> tuple[bool, int]:
+    import os
+    import subprocess
+    import sys
+
+    e = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")} | env
+    argv = [sys.executable, "-c", _FAULTS, "restore" if restore else "keep"]
+    out = subprocess.run(argv, env=e, capture_output=True, text=True, check=True).stdout.split()
+    return out[0] == "True", int(out[1])
+
+
+def test_a_dask_style_malloc_trim_threshold_is_undone_and_arrays_stop_faulting_anew():
+    import sys
+
+    import pytest
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("glibc's mallopt")
+    restored, plain = _faults({})
+    assert not restored  # nothing to undo: glibc's dynamic thresholds stay
+    # a fixed threshold (what a Dask nanny sets) maps each 1 MiB array anew: 256 pages each
+    _, fixed = _faults({"MALLOC_TRIM_THRESHOLD_": "65536"}, restore=False)
+    restored, undone = _faults({"MALLOC_TRIM_THRESHOLD_": "65536"})
+    assert restored
+    assert fixed > 50 * 200, fixed
+    assert undone < 50 * 20 and plain < 50 * 20, (undone, plain)
