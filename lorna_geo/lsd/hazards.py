@@ -1123,6 +1123,21 @@ def usable_cells(dem: Dem) -> NDArray[np.bool_]:
     return ok
 
 
+# ulps of the largest |height − ref| that the float32 plane and roughness may be off by
+# (observed: 1 ulp; the DFT moments and the tilt terms each round a few times)
+_GUARD_ULPS = 16
+
+
+def _rounding_guards(hz: NDArray[np.float32], radius_m: float) -> tuple[float, float]:
+    """How far inside the roughness limit (m) and the slope limit (deg) a float32 value must
+    be for the exact value to be inside too: ``_GUARD_ULPS`` ulps of the largest height
+    above or below the reference (at least 1 m), and that over the envelope radius as a
+    tilt. Micrometres and 1e-4 degrees on the terrains here: no usable cell is lost."""
+    big = float(np.max(np.abs(hz), initial=0.0))  # (unknown cells hold 0 here)
+    e = _GUARD_ULPS * float(np.finfo(np.float32).eps) * max(big, 1.0)
+    return e, math.degrees(e / max(radius_m, 1e-6))
+
+
 def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> Hazards:
     """Hazard maps of ``dem`` for ``lander`` (see the module doc for what is exact)."""
     cfg = cfg or LsdConfig()
@@ -1147,9 +1162,14 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         hz[~valid] = 0.0
         hm = np.where(valid, hz, _NEG).astype(np.float32)
     R = lander.envelope_radius_m
+    rg, sg = _rounding_guards(hz, R)
     di, dj = disk_offsets(R, res)
     m = int(max(np.abs(di).max(), np.abs(dj).max()))
     slim, rlim = lander.detector_max_slope_deg, lander.detector_max_roughness_m
+    # float32 rounding can put a value a few ulps of the heights on the safe side of a
+    # limit that the exact (float64) value exceeds: the tests below keep that far inside
+    # (the branch and bound decides against the same guarded limit)
+    slim_g, rlim_g = slim - sg, rlim - rg
     if 2 * m + 1 > min(H, W) or not valid.any():
         nanmap = np.full((H, W), np.nan, np.float32)
         z = np.zeros((H, W), bool)
@@ -1184,8 +1204,8 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         base_ok = complete & (lander.max_uncertainty_m >= 0.0)
     # (the box maps in work arrays: the blocks live only inside this call)
     blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors, "box_env")
-    consider = base_ok & (slope <= slim)
-    rough, exact, n_exact = _clearance(blocks, a, gx, gy, consider, rlim, cfg.exact_band_m, gn)
+    consider = base_ok & (slope <= slim_g)
+    rough, exact, n_exact = _clearance(blocks, a, gx, gy, consider, rlim_g, cfg.exact_band_m, gn)
     footpads = cfg.plane_model == "footpads" and lander.n_footpads >= 3
     if footpads:
         pdi, pdj = disk_offsets(lander.footprint_radius_m, res)
@@ -1194,8 +1214,8 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         for pa, pgx, pgy in _footpad_planes(hm, lander, res, cfg.footpad_yaws_deg):
             ps = np.degrees(np.arctan(np.hypot(pgx, pgy))).astype(np.float32)
             slope = np.fmax(slope, ps)
-            consider = base_ok & (slope <= slim) & (rough <= rlim)
-            pr, pe, k = _clearance(plate, pa, pgx, pgy, consider, rlim, cfg.exact_band_m)
+            consider = base_ok & (slope <= slim_g) & (rough <= rlim_g)
+            pr, pe, k = _clearance(plate, pa, pgx, pgy, consider, rlim_g, cfg.exact_band_m)
             exact &= pe | (pr <= rough)
             rough = np.fmax(rough, pr)
             n_exact += k
@@ -1203,8 +1223,7 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     slope[incomplete] = np.nan
     rough[incomplete] = np.nan
     with np.errstate(invalid="ignore"):
-        # (the disk model's slope is unchanged on base_ok cells: consider holds its test)
-        safe = (base_ok & (slope <= slim) if footpads else consider) & (rough <= rlim)
+        safe = base_ok & (slope <= slim_g) & (rough <= rlim_g)
     return Hazards(slope, rough.astype(np.float32, copy=False), exact & complete,
                    unc.astype(np.float32, copy=False), a + np.float32(ref), gx, gy, complete, safe, res, R,
                    slim, rlim, n_exact)

@@ -21,6 +21,13 @@ def terrains() -> dict[str, Dem]:
             for name in ("jezero", "rocky", "cratered", "slope")}
 
 
+def _at_a_limit(gt, lander: Lander) -> np.ndarray:
+    """Cells whose exact roughness or slope lies within float32 rounding of its limit."""
+    with np.errstate(invalid="ignore"):
+        return (np.abs(gt.roughness_m - lander.max_roughness_m) < 1e-5) | \
+            (np.abs(gt.slope_deg - lander.max_slope_deg) < 1e-3)
+
+
 @pytest.mark.parametrize("name", ["jezero", "rocky", "cratered", "slope"])
 def test_matches_exact_ground_truth(terrains, name):
     dem = terrains[name]
@@ -28,8 +35,12 @@ def test_matches_exact_ground_truth(terrains, name):
     hz = compute_hazards(dem, lander, LsdConfig(sectors=8 if name == "slope" else 0))
     gt = hazard_maps(dem, lander)
     # The landing map is exactly the ground truth's: coarse-to-fine bounds decide only
-    # where they are sure, the rest is evaluated exactly.
-    assert np.array_equal(hz.safe, gt.safe)
+    # where they are sure, the rest is evaluated exactly; cells within float32 rounding
+    # of a limit are left unsafe (never the other way round).
+    assert not (hz.safe & ~gt.safe).any()
+    near = _at_a_limit(gt, lander)
+    assert np.array_equal(hz.safe & ~near, gt.safe & ~near)
+    assert (gt.safe & ~hz.safe).sum() <= 2
     m = np.isfinite(gt.slope_deg)
     assert np.array_equal(m, hz.complete)
     assert np.nanmax(np.abs(hz.slope_deg[m] - gt.slope_deg[m])) < 1e-3
@@ -169,6 +180,7 @@ def test_fast_path_equals_brute_force(seed, tilt, rock, band):
     near = (np.abs(gt.roughness_m - lander.max_roughness_m) < 1e-5) | \
         (np.abs(gt.slope_deg - lander.max_slope_deg) < 1e-4)
     assert np.array_equal(hz.safe & ~near, gt.safe & ~near)
+    assert not (hz.safe & ~gt.safe).any()  # at the limits too: never safe where truth is not
     assert np.min(hz.roughness_m[m] - gt.roughness_m[m]) > -1e-5
     ex = hz.roughness_exact
     if ex.any():
@@ -329,3 +341,32 @@ def test_branch_and_bound_refuses_cells_near_the_edge():
             _refine(blocks, np.array(cells), z, z, z, z, lim, lim, vflat, exact, lim)
     with pytest.raises(ValueError, match="flat over the grid"):
         _refine(blocks, np.array([15 * 30 + 15]), z[:1], z, z, z, lim, lim, vflat, exact, lim)
+
+
+@pytest.mark.parametrize("name", ["rocky", "slope", "cratered"])
+def test_a_cell_one_ulp_over_the_limit_is_never_safe(terrains, name):
+    """The terrain scaled so that a chosen cell's exact roughness is one float32 ulp over
+    the limit (roughness scales with the heights): float32 rounding must not bring that
+    cell, or any other the scaling puts at the limit, onto the safe side. Without the
+    rounding guard 27 cells of 61 such maps came out safe (one ulp under)."""
+    dem = terrains[name]
+    lander = load_lander("default")
+    h = np.asarray(dem.height, np.float64)
+    gt = hazard_maps(dem, lander)
+    cand = np.argwhere(np.isfinite(gt.roughness_m) & (gt.roughness_m > 0.03) & (gt.slope_deg < 5))
+    rng = np.random.default_rng(0)
+    over = float(np.nextafter(np.float32(lander.max_roughness_m), np.float32(1)))
+    tried = 0
+    for i, j in cand[rng.choice(len(cand), 8, replace=False)]:
+        scaled = Dem((h * (over / float(gt.roughness_m[i, j]))).astype(np.float32), dem.x0, dem.y0,
+                     dem.resolution)
+        g2 = hazard_maps(scaled, lander)
+        if g2.safe[i, j]:
+            continue  # the float32 heights rounded it back under: nothing at the limit
+        tried += 1
+        hz = compute_hazards(scaled, lander)
+        assert not (hz.safe & ~g2.safe).any(), np.argwhere(hz.safe & ~g2.safe)
+        # and no more is lost than the cells within a few micrometres of the limits
+        near = _at_a_limit(g2, lander)
+        assert np.array_equal(hz.safe & ~near, g2.safe & ~near)
+    assert tried >= 4
