@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Landing-site detection benchmark (lorna_geo.bench.lsd): CPU ms per full detection on
-1000×1000 simulator maps beside the brute-force exact reference (and whether their landing
-maps are equal), and on the challenge DEMs; medians of 7 repeats, one thread.
+1000×1000 simulator maps beside the brute-force exact reference (and the cells where their
+landing maps differ), and on the challenge DEMs; medians of 7 repeats, one thread.
 
     .venv/bin/python tools/bench_lsd.py [--quick]
 """

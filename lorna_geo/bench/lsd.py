@@ -135,8 +135,8 @@ def sim_table(scenarios: Iterable[str], seeds: Iterable[int], size_m: float | No
 
 def run(quick: bool = False) -> dict[str, Any]:
     """Figures (wall and CPU ms, medians of 7; 3 in ``quick``): full detection on 1000×1000
-    maps beside the brute-force exact hazard maps of the same map (and whether the landing
-    maps are equal), and the challenge maps (pydem's published 1.6–2.0 s for the same
+    maps beside the brute-force exact hazard maps of the same map (and the cells where the landing
+    maps differ), and the challenge maps (pydem's published 1.6–2.0 s for the same
     500×500 → 1000×1000 job). One OpenCV thread; the caller sets the BLAS/OpenMP threads."""
     from lorna_geo.sim.ground_truth import hazard_maps
     from lorna_geo.sim.scenarios import build_terrain, load_scenario
@@ -158,7 +158,10 @@ def run(quick: bool = False) -> dict[str, Any]:
         out[f"{tag}_hazards_cpu_ms"] = 1e3 * c_hz
         out[f"{tag}_bruteforce_hazards_cpu_ms"] = 1e3 * c_ref
         out[f"{tag}_speedup_cpu_vs_bruteforce"] = c_ref / c_det
-        out[f"{tag}_safe_map_equals_bruteforce"] = bool(np.array_equal(det.safe_map.safe, ref.safe))
+        # the guarded safe test gives up cells within float32 rounding of a limit, never
+        # the other way: the first count must be 0, the second a handful of cells
+        out[f"{tag}_cells_safe_only_here"] = int((det.safe_map.safe & ~ref.safe).sum())
+        out[f"{tag}_cells_safe_only_in_bruteforce"] = int((ref.safe & ~det.safe_map.safe).sum())
         out[f"{tag}_cells_to_single_cells"] = det.hazards.n_exact if det.hazards is not None else 0
     d = _data_dir()
     raws = sorted(d.glob("terrain*/*.raw")) if d.is_dir() else []

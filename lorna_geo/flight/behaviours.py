@@ -618,15 +618,20 @@ class ChooseFallback(_Base):
 
 
 class ConfirmFallback(_Base):
-    """After the second look at a fall-back: SUCCESS when it read the spot there no rougher
-    than the spot found below; otherwise the touchdown goes back to the spot below
-    (``ctx.back_below``) and FAILURE. The fall-back was chosen on its first read, the best
-    of the flight's many looks and so the one the rig most likely under-read; its second
-    read, of that spot alone, is the one to hold against the spot below."""
+    """After the second look at a fall-back: SUCCESS unless it read the spot there more
+    than ``cfg.emergency_fallback_gain_m`` rougher than the spot found below; then the
+    touchdown goes back to the spot below (``ctx.back_below``) and FAILURE. The fall-back
+    was chosen on its first read, the best of the flight's many looks and so the one the
+    rig most likely under-read; its second read, of that spot alone, is the one to hold
+    against the spot below. The same gain both ways (a hysteresis): the two reads differ
+    by the rig's noise (≈ 1σ is the gain) and often by the look's height — the spot below
+    may be read from a final check's 1.7 m, the fall-back from 2.5 m, where the same
+    ground reads rougher. Monte Carlo trial 4 flew back from a fall-back read 0.047 then
+    0.080 m (truly 0.044–0.071 m) to a spot below read 0.070 m, truly 0.110 m."""
 
     def update(self) -> Status:
-        below = self.ctx.emergency_below
-        if below is None or self.ctx.emergency_roughness_m <= below[1]:
+        below, gain = self.ctx.emergency_below, self.ctx.cfg.emergency_fallback_gain_m
+        if below is None or self.ctx.emergency_roughness_m <= below[1] + gain:
             return Status.SUCCESS
         self.ctx.note(f"emergency fall-back read {self.ctx.emergency_roughness_m:.3f} m on the "
                       f"second look, against {below[1]:.3f} m below: back to the spot below")

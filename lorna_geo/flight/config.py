@@ -132,7 +132,9 @@ class AutonomyConfig:
     # reads at least ``emergency_fallback_gain_m`` less rough than the best spot below;
     # 40 m is a hop of ≈ 40 s at the 15 % critical charge's ≈ 100 s of hover. 0: never.
     # The gain is about one σ of the rig's read at the verification altitude: the best of
-    # a flight's many looks is the most under-read one, the spot below is the best of one
+    # a flight's many looks is the most under-read one, the spot below is the best of one.
+    # The way back takes the same gain: the fall-back's second look must read more than
+    # that much rougher than the spot below (ConfirmFallback)
     emergency_fallback_radius_m: float = 40.0
     emergency_fallback_gain_m: float = 0.02
     emergency_retry_limit: int = 5

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import py_trees
+import pytest
 
 from lorna_geo.flight.autonomy import Autonomy, FlightState
 from lorna_geo.flight.behaviours import FlightContext, landing_tree
@@ -274,32 +275,43 @@ def test_next_site_close_by_is_reached_in_a_low_hop(lockstep) -> None:
     assert dt_hop < 0.7 * dt_off
 
 
-def test_fallback_that_reads_rougher_on_its_second_look_sends_the_vehicle_back(lockstep) -> None:
-    """The fall-back (0.03 m when seen) reads 0.12 m on its second look, rougher than the
-    0.09 m spot found below: the vehicle flies back, looks at the spot below again and
-    lands there; the requests of the second and third looks name the fall-back and the
-    spot below (perception may re-find them)."""
+@pytest.mark.parametrize("second_read", [0.12, 0.10])
+def test_fallback_that_reads_rougher_on_its_second_look_sends_the_vehicle_back(lockstep, second_read) -> None:
+    """The fall-back (0.03 m when seen) reads 0.12 m on its second look, more than the
+    0.02 m gain rougher than the 0.09 m spot found below: the vehicle flies back, looks at
+    the spot below again and lands there; the requests of the second and third looks name
+    the fall-back and the spot below (perception may re-find them). Read 0.10 m, within
+    the gain of the spot below, the fall-back stays the touchdown (a hysteresis: the reads
+    differ by the rig's noise and by the looks' heights)."""
     here, there = (A[0] + 1.0, A[1]), (A[0] - 20.0, A[1] + 15.0)
+    spot_there = (there[0] + 0.3, there[1])
 
     def script(v):
         def answer(req: DetectionRequest) -> list:
             if req.purpose != "emergency":
                 return []
             at_there = math.hypot(v.pos[0] - there[0], v.pos[1] - there[1]) < 3.0
-            return [make_site(there[0] + 0.3, there[1], roughness=0.12)] if at_there else \
+            return [make_site(*spot_there, roughness=second_read)] if at_there else \
                 [make_site(*here, roughness=0.09)]
         return answer
 
     cfg = AutonomyConfig(search_legs=0, hover_s=1.0)
+    assert cfg.emergency_fallback_gain_m == pytest.approx(0.02)
     v, auto, perception = fly_to_fallback(lockstep, script, there, cfg)
     looks = [r for r in perception.requests if r.purpose == "emergency"]
-    assert len(looks) == 3 and looks[0].target is None
+    assert looks[0].target is None
     assert looks[1].target is not None and math.hypot(looks[1].target[0] - there[0],
                                                       looks[1].target[1] - there[1]) < 1e-6
-    assert looks[2].target is not None and math.hypot(looks[2].target[0] - here[0],
-                                                      looks[2].target[1] - here[1]) < 1e-6
-    assert any("back to the spot below" in e for _, e in auto.ctx.events)
-    assert math.hypot(v.pos[0] - here[0], v.pos[1] - here[1]) < 2 * cfg.touchdown_tolerance_m
+    back = second_read > 0.09 + cfg.emergency_fallback_gain_m
+    assert any("back to the spot below" in e for _, e in auto.ctx.events) == back
+    if back:
+        assert len(looks) == 3
+        assert looks[2].target is not None and math.hypot(looks[2].target[0] - here[0],
+                                                          looks[2].target[1] - here[1]) < 1e-6
+    else:
+        assert len(looks) == 2
+    landed_at = here if back else spot_there
+    assert math.hypot(v.pos[0] - landed_at[0], v.pos[1] - landed_at[1]) < 2 * cfg.touchdown_tolerance_m
 
 
 def test_another_search_round_when_the_sites_a_search_found_run_out(lockstep) -> None:
