@@ -179,14 +179,17 @@ class WaitUntil(_Base):
 class GoTo(_Base):
     """Fly to ``target_fn(ctx)`` (world ENU) with SET_POSITION_TARGET_LOCAL_NED; climbs
     vertically first when the target is higher (no low lateral flight near hazards).
-    SUCCESS when within ``tolerance_m`` and slower than ``cfg.arrive_speed_mps``."""
+    SUCCESS when within ``tolerance_m`` (of the horizontal position only with
+    ``horizontal``) and slower than ``cfg.arrive_speed_mps``."""
 
     def __init__(self, name: str, ctx: FlightContext, target_fn: Callable[[FlightContext], Vec3 | None],
-                 climb_first: bool = True, tolerance_m: float | None = None) -> None:
+                 climb_first: bool = True, tolerance_m: float | None = None,
+                 horizontal: bool = False) -> None:
         super().__init__(name, ctx)
         self.target_fn = target_fn
         self.climb_first = climb_first
         self.tolerance_m = tolerance_m
+        self.horizontal = horizontal
         self.legs: list[Vec3] = []
         self.sent_at = 0.0
         self.deadline = 0.0
@@ -223,7 +226,9 @@ class GoTo(_Base):
             self.ctx.note(f"{self.name}: vehicle left GUIDED (now {s.mode})")
             return Status.FAILURE
         tol = self.tolerance_m if self.tolerance_m is not None else self.ctx.cfg.arrive_tolerance_m
-        if p is not None and v is not None and math.dist(p, self.legs[0]) <= tol \
+        off = None if p is None else math.dist(p[:2], self.legs[0][:2]) if self.horizontal \
+            else math.dist(p, self.legs[0])
+        if off is not None and v is not None and off <= tol \
                 and math.hypot(*v) <= self.ctx.cfg.arrive_speed_mps:
             self.legs.pop(0)
             if not self.legs:
@@ -833,14 +838,13 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
         t, p = c.touchdown, c.position()
         return None if t is None or p is None else (t[0], t[1], p[2])
 
-    def look_again(what: str) -> list[py_trees.behaviour.Behaviour]:
-        """Fly over the touchdown (a spot seen earlier), look at it again naming it, so
-        perception may re-find it on the image it was seen in; when perception re-finds it
-        yet does not see all its footprint (the drift since put it at the view's edge) it
-        says where it is, unjudged (NaN roughness), and the vehicle looks from over it."""
+    def judge(what: str) -> list[py_trees.behaviour.Behaviour]:
+        """Look at the touchdown (a spot seen earlier) again naming it, so perception may
+        re-find it on the image it was seen in and say where it is now; when perception
+        re-finds it yet does not see all its footprint (the drift since put it at the
+        view's edge) it says where it is, unjudged (NaN roughness), and the vehicle looks
+        from over it."""
         return [
-            GoTo(f"FlyTo{what}", ctx, _over_touchdown, climb_first=True),
-            DescendToLook(f"DescendToLookAt{what}", ctx),
             FindEmergencySpot(f"FindEmergencySpotAt{what}", ctx, at_touchdown=True),
             py_trees.composites.Selector(f"JudgedOrOver{what}", memory=True, children=[
                 Check(f"{what}Judged", ctx, lambda c: not math.isnan(c.emergency_roughness_m)),
@@ -855,6 +859,11 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
             ]),
         ]
 
+    def look_again(what: str) -> list[py_trees.behaviour.Behaviour]:
+        """Fly over the touchdown, down to the look's height, and :func:`judge` it."""
+        return [GoTo(f"FlyTo{what}", ctx, _over_touchdown, climb_first=True),
+                DescendToLook(f"DescendToLookAt{what}", ctx), *judge(what)]
+
     fallback = py_trees.composites.Sequence("EmergencyFallback", memory=True, children=[
         ChooseFallback("ChooseFallback", ctx), *look_again("Fallback"),
         ConfirmFallback("ConfirmFallback", ctx),
@@ -867,8 +876,16 @@ def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Beh
         FindEmergencySpot("FindEmergencySpot", ctx),
         py_trees.composites.Selector("FallbackOrHere", memory=True, children=[
             fallback, back, py_trees.behaviours.Success("SpotBelow")]),
-        # held as closely as a verified touchdown: on rough ground 0.5 m is another spot
-        GoTo("GoToEmergencySpot", ctx, spot, climb_first=False, tolerance_m=ctx.cfg.touchdown_tolerance_m),
+        GoTo("GoToEmergencySpot", ctx, spot, climb_first=False, horizontal=True,
+             tolerance_m=ctx.cfg.emergency_touchdown_tolerance_m),
+        # the spot is where the last look saw it, in the estimate's frame of then; the
+        # estimate keeps drifting (a random walk: dev trial 136 touched down 1.1 m off a
+        # spot looked at 20 s before), so one more look from over it, re-found on that
+        # look's image, says where it is now, and LAND starts over that point as soon as
+        # the vehicle is there: on rough ground 0.5 m is another spot
+        *judge("Touchdown"),
+        GoTo("OntoEmergencySpot", ctx, spot, climb_first=False, horizontal=True,
+             tolerance_m=ctx.cfg.emergency_touchdown_tolerance_m),
         _land_cmd(ctx, "EmergencyLandCommand"),
         ConfirmLanded("ConfirmLandedEmergency", ctx),
     ])

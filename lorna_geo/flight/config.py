@@ -108,6 +108,11 @@ class AutonomyConfig:
     # the final approach point is held this closely before LAND, which descends straight
     # down from wherever the vehicle then is: the whole error goes into the touchdown
     touchdown_tolerance_m: float = 0.05
+    # an emergency touchdown is held this closely (horizontally) over the spot its last look
+    # re-found, then LAND: that spot was judged over runner.emergency_touchdown_radius_m
+    # (0.3 m), and every second spent settling to 5 cm is a second of drift (a random walk
+    # of decimetres: dev trial 136 took 10 s to settle and touched down 0.8 m off)
+    emergency_touchdown_tolerance_m: float = 0.1
     arrive_speed_mps: float = 0.3
     setpoint_resend_s: float = 1.0
     detection_timeout_s: float = 10.0

@@ -81,6 +81,8 @@ def test_no_sites_left_runs_the_search_then_an_emergency_landing(lockstep) -> No
     spot: dict = {}
 
     def nothing_safe(req: DetectionRequest) -> list:
+        if req.purpose == "emergency" and req.target is not None:
+            return [make_site(*req.target[:2], roughness=0.3)]  # the look from over the spot
         if req.purpose == "emergency":
             p = req.vehicle_position
             spot["xy"] = (p[0] + 3.0, p[1] + 2.0)
@@ -88,7 +90,9 @@ def test_no_sites_left_runs_the_search_then_an_emergency_landing(lockstep) -> No
         return []
 
     v, auto, lsm, perception = fly(lockstep, [make_site(*A)], nothing_safe)
-    assert [r.purpose for r in perception.requests] == ["verify"] + ["search"] * 4 + ["emergency"]
+    assert [r.purpose for r in perception.requests] == ["verify"] + ["search"] * 4 + ["emergency"] * 2
+    touchdown_look = perception.requests[-1]
+    assert touchdown_look.target is not None and math.dist(touchdown_look.target[:2], spot["xy"]) < 1e-6
     assert FlightState.EMERGENCY_LAND in states(auto) and auto.outcome == "landed (emergency)"
     assert math.hypot(v.pos[0] - spot["xy"][0], v.pos[1] - spot["xy"][1]) < 0.6
     assert v.on_ground and len(lsm) == 0
@@ -172,9 +176,31 @@ def test_emergency_over_a_discarded_site_takes_the_spot_it_sees(lockstep) -> Non
 
     cfg = AutonomyConfig(search_legs=0, hover_s=1.0)
     v, auto, _, perception = fly(lockstep, [make_site(*A)], fail_then_spot, cfg)
-    assert [r.purpose for r in perception.requests] == ["verify", "emergency"]
+    assert [r.purpose for r in perception.requests] == ["verify", "emergency", "emergency"]
     assert auto.outcome == "landed (emergency)"
-    assert math.hypot(v.pos[0] - spot[0], v.pos[1] - spot[1]) < 2 * cfg.touchdown_tolerance_m
+    assert math.hypot(v.pos[0] - spot[0], v.pos[1] - spot[1]) < cfg.emergency_touchdown_tolerance_m + 0.05
+
+
+def test_emergency_touchdown_is_where_the_last_look_re_finds_the_spot(lockstep) -> None:
+    """The emergency look picks a spot; over it, one more look naming it re-finds it
+    0.6 m away (the navigation estimate drifted since the first look): LAND starts over
+    where that last look sees it, not over the first look's position."""
+    first, moved = (A[0] + 1.0, A[1]), (A[0] + 1.4, A[1] + 0.45)
+
+    def script(req: DetectionRequest) -> list:
+        if req.purpose != "emergency":
+            return []
+        return [make_site(*(first if req.target is None else moved), roughness=0.05)]
+
+    cfg = AutonomyConfig(search_legs=0, hover_s=1.0)
+    v, auto, _, perception = fly(lockstep, [make_site(*A)], script, cfg)
+    looks = [r for r in perception.requests if r.purpose == "emergency"]
+    assert auto.outcome == "landed (emergency)" and len(looks) == 2
+    assert looks[0].target is None and math.dist(looks[1].target[:2], first) < 1e-6
+    # the second look is taken from over the first spot, at the first look's height
+    assert math.dist(looks[1].vehicle_position[:2], first) < cfg.emergency_touchdown_tolerance_m + 0.05
+    assert abs(looks[1].vehicle_position[2] - looks[0].vehicle_position[2]) < 0.3
+    assert math.hypot(v.pos[0] - moved[0], v.pos[1] - moved[1]) < cfg.emergency_touchdown_tolerance_m + 0.05
 
 
 def test_emergency_flies_to_a_less_rough_fallback_seen_earlier(lockstep) -> None:
@@ -198,8 +224,8 @@ def test_emergency_flies_to_a_less_rough_fallback_seen_earlier(lockstep) -> None
         cfg = AutonomyConfig(search_legs=0, hover_s=1.0, emergency_fallback_radius_m=radius)
         v, auto, perception = fly_to_fallback(lockstep, script, there, cfg)
         n_looks = sum(r.purpose == "emergency" for r in perception.requests)
-        assert n_looks == (2 if expect is spot_there else 1)
-        assert math.hypot(v.pos[0] - expect[0], v.pos[1] - expect[1]) < 2 * cfg.touchdown_tolerance_m
+        assert n_looks == (2 if expect is spot_there else 1) + 1  # + the look from over the touchdown
+        assert math.dist(v.pos[:2], expect) < cfg.emergency_touchdown_tolerance_m + 0.05
 
 
 def test_fallback_store_ranks_by_roughness_within_reach() -> None:
@@ -231,7 +257,7 @@ def test_emergency_look_is_taken_at_the_verification_altitude(lockstep) -> None:
         - (0.3 if v.pos[2] > cfg.verification_altitude_m + 2.0 else 0.0)
     auto.run(lambda: v.advance(0.05), timeout_s=900)
     looks = [r for r in perception.requests if r.purpose == "emergency"]
-    assert auto.outcome == "landed (emergency)" and len(looks) == 1
+    assert auto.outcome == "landed (emergency)" and len(looks) == 2  # the spot, then over it
     assert abs(looks[0].altitude_m - cfg.verification_altitude_m) <= cfg.final_height_tolerance_m + 0.02
 
 
@@ -305,13 +331,13 @@ def test_fallback_that_reads_rougher_on_its_second_look_sends_the_vehicle_back(l
     back = second_read > 0.09 + cfg.emergency_fallback_gain_m
     assert any("back to the spot below" in e for _, e in auto.ctx.events) == back
     if back:
-        assert len(looks) == 3
+        assert len(looks) == 4  # + the look from over the touchdown
         assert looks[2].target is not None and math.hypot(looks[2].target[0] - here[0],
                                                           looks[2].target[1] - here[1]) < 1e-6
     else:
-        assert len(looks) == 2
+        assert len(looks) == 3
     landed_at = here if back else spot_there
-    assert math.hypot(v.pos[0] - landed_at[0], v.pos[1] - landed_at[1]) < 2 * cfg.touchdown_tolerance_m
+    assert math.dist(v.pos[:2], landed_at) < cfg.emergency_touchdown_tolerance_m + 0.05
 
 
 def test_another_search_round_when_the_sites_a_search_found_run_out(lockstep) -> None:
@@ -365,9 +391,10 @@ def test_fallback_re_found_out_of_view_is_looked_at_from_over_it(lockstep) -> No
     cfg = AutonomyConfig(search_legs=0, hover_s=1.0)
     v, auto, perception = fly_to_fallback(lockstep, script, there, cfg)
     looks = [r for r in perception.requests if r.purpose == "emergency"]
-    assert len(looks) == 3
+    assert len(looks) == 4  # the last one from over the touchdown
     assert math.hypot(looks[2].vehicle_position[0] - moved[0], looks[2].vehicle_position[1] - moved[1]) < 0.1
-    assert math.hypot(v.pos[0] - moved[0], v.pos[1] - moved[1]) < 2 * cfg.touchdown_tolerance_m
+    assert looks[3].target is not None and math.dist(looks[3].target[:2], moved) < 1e-6
+    assert math.hypot(v.pos[0] - moved[0], v.pos[1] - moved[1]) < cfg.emergency_touchdown_tolerance_m + 0.05
 
 
 def test_final_check_near_its_limit_looks_again_lower_and_must_pass_twice(lockstep) -> None:
