@@ -21,6 +21,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -37,8 +38,7 @@ from pydem.HazardDetection.dhd import dhd
 jobs = json.loads(sys.argv[2])
 out = {}
 for tag, (path, rmpp, dl, dp, scrit_deg, rcrit) in jobs.items():
-    dem = (np.fromfile(path, dtype=">f4").reshape(500, 500) if path.endswith(".raw")
-           else np.load(path)).astype(np.float64)
+    dem = np.load(path).astype(np.float64)
     run = lambda: dhd(dem, rmpp=rmpp, negative_rghns_unsafe=False, lander_type="square",
                       dl=dl, dp=dp, scrit=np.deg2rad(scrit_deg), rcrit=rcrit)
     run()
@@ -61,8 +61,6 @@ def main() -> int:
     if not dhd_py.is_file():
         p.error(f"--pydem-root: no {dhd_py} (expected pydem's repository layout)")
 
-    import tempfile
-
     import cv2
     import numpy as np
 
@@ -76,23 +74,22 @@ def main() -> int:
     cv2.setNumThreads(1)
     cfg = LsdConfig()
     default, jpl = load_lander("default"), load_lander("jpl2015")
+    sim = build_terrain(load_scenario("jezero"), seed=0, size_m=100.0).dem
+    maps = {f"jezero_{sim.shape[0]}x{sim.shape[1]}_{default.name}_lander": (sim, default)}
+    for raw in sorted(_data_dir().glob("terrain*/*.raw")):
+        maps[f"challenge_{raw.parent.name}"] = (load_challenge_dem(raw), jpl)
     ours: dict[str, tuple[float, float]] = {}
     jobs: dict[str, list] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        dem = build_terrain(load_scenario("jezero"), seed=0, size_m=100.0).dem
-        npy = Path(tmp) / "jezero.npy"
-        np.save(npy, dem.height.astype(np.float32))
-        tag = f"jezero_{dem.shape[0]}x{dem.shape[1]}_default_lander"
-        # pydem has no disc footprint: its square four-pad lander of the same 2 m diameter
-        jobs[tag] = [str(npy), dem.resolution, 2 * default.footprint_radius_m,
-                     2 * dem.resolution, default.max_slope_deg, default.max_roughness_m]
-        t, c, _ = _median_times(lambda: detect_sites(dem, default, cfg), 5)
-        ours[tag] = (t, c)
-        for raw in sorted(_data_dir().glob("terrain*/*.raw")):
-            cdem = load_challenge_dem(raw)
-            tag = f"challenge_{raw.parent.name}"
-            jobs[tag] = [str(raw), 0.2, 3.4, 0.5, 10.0, 0.39]
-            t, c, _ = _median_times(lambda d=cdem: detect_sites(d, jpl, cfg), 5)
+        for tag, (dem, lander) in maps.items():
+            npy = Path(tmp) / f"{tag}.npy"
+            np.save(npy, dem.height)
+            # pydem knows only square four-pad landers: the same diameter, and for a lander
+            # without footpads (ours is a disc) pads of two cells
+            pad_d = 2 * lander.footpad_radius_m if lander.n_footpads else 2 * dem.resolution
+            jobs[tag] = [str(npy), dem.resolution, 2 * lander.footprint_radius_m, pad_d,
+                         lander.max_slope_deg, lander.max_roughness_m]
+            t, c, _ = _median_times(lambda d=dem, ld=lander: detect_sites(d, ld, cfg), 5)
             ours[tag] = (t, c)
         env = {**os.environ, "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
         res = subprocess.run([a.python, "-c", _DRIVER, str(a.pydem_root), json.dumps(jobs)],
