@@ -5,7 +5,14 @@
       images/         PNG or JPEG; [images_right/ for stereo]
       frames.csv      image,timestamp,tx,ty,tz,qx,qy,qz,qw   (wTc, quaternion x y z w)
       depth/          optional <image stem>.npy float32 metres along the optical axis
+      rangefinder.csv optional image,range_m,sigma_m: a laser range finder boresighted
+                      with the (left) camera — range (m) from the camera centre along
+                      its optical axis to the terrain, 1-σ (m); empty range = no return
       ground_truth/   optional dem.npz, depth/, frames.csv
+
+``rangefinder.csv`` extends DESIGN §4 (LORNA's xVIO takes a laser range finder, thesis
+§2): the one metric length a monocular camera cannot give itself, used by the sfm stage
+to fix the scale its pose priors leave uncertain.
 
 Every malformed input raises :class:`DatasetError` naming the file and the field.
 """
@@ -34,6 +41,7 @@ from lorna_geo.core.progress import ProgressFn, null_progress
 log = logging.getLogger(__name__)
 
 FRAMES_HEADER = ["image", "timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
+RANGE_HEADER = ["image", "range_m", "sigma_m"]
 QUAT_NORM_TOL = 1e-3
 
 
@@ -61,6 +69,8 @@ class Dataset:
     has_depth: bool = False
     has_true_depth: bool = False
     has_true_dem: bool = False
+    #: rangefinder.csv: image name → (range m, 1-σ m); frames without a return are absent
+    ranges: dict[str, tuple[float, float]] = field(default_factory=dict)
     extra: dict[str, object] = field(default_factory=dict)
 
     @property
@@ -80,6 +90,10 @@ class Dataset:
 
     def true_dem(self) -> Dem:
         return Dem.load_npz(self.root / "ground_truth" / "dem.npz")
+
+    def range_of(self, i: int) -> tuple[float, float] | None:
+        """(range m, 1-σ m) of frame i's range-finder return, or None."""
+        return self.ranges.get(self.frames[i].image)
 
 
 def _imread(path: Path, grayscale: bool = False) -> NDArray[np.uint8]:
@@ -189,6 +203,66 @@ def write_frames_csv(path: str | Path, frames: Iterable[Frame]) -> None:
     atomic_write_text(path, buf.getvalue())
 
 
+def read_rangefinder_csv(path: str | Path, images: Iterable[str]) -> dict[str, tuple[float, float]]:
+    """Parse and validate ``rangefinder.csv`` (header image,range_m,sigma_m): every image
+    listed in ``images`` (frames.csv) at most once, range > 0 and finite or empty (no
+    return), sigma > 0 and finite. Returns image → (range_m, sigma_m) of the returns."""
+    path = Path(path)
+    rows = list(csv.reader(io.StringIO(path.read_text())))
+    if not rows:
+        raise DatasetError(path, f"empty file; expected header {','.join(RANGE_HEADER)}",
+                           field="header")
+    header = [h.strip() for h in rows[0]]
+    if header != RANGE_HEADER:
+        raise DatasetError(path, f"bad header {','.join(header)!r}; expected "
+                           f"{','.join(RANGE_HEADER)!r}", field="header")
+    known = set(images)
+    out: dict[str, tuple[float, float]] = {}
+    seen: set[str] = set()
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(RANGE_HEADER):
+            raise DatasetError(path, f"line {lineno}: {len(row)} columns, expected "
+                               f"{len(RANGE_HEADER)}", field=f"line {lineno}")
+        name, r_txt, s_txt = (c.strip() for c in row)
+        if name not in known:
+            raise DatasetError(path, f"line {lineno}: image {name!r} is not in frames.csv",
+                               field="image")
+        if name in seen:
+            raise DatasetError(path, f"line {lineno}: image {name!r} listed twice", field="image")
+        seen.add(name)
+        if r_txt == "" or r_txt.lower() == "nan":
+            continue  # no return (out of range, or the beam missed)
+        try:
+            r, sg = float(r_txt), float(s_txt)
+        except ValueError:
+            raise DatasetError(path, f"line {lineno} ({name}): range_m={r_txt!r}, "
+                               f"sigma_m={s_txt!r} must be numbers", field="range_m,sigma_m") from None
+        if not (np.isfinite(r) and r > 0):
+            raise DatasetError(path, f"line {lineno} ({name}): range_m={r_txt} must be a "
+                               "positive distance (empty for no return)", field="range_m")
+        if not (np.isfinite(sg) and sg > 0):
+            raise DatasetError(path, f"line {lineno} ({name}): sigma_m={s_txt} must be a "
+                               "positive 1-sigma in metres", field="sigma_m")
+        out[name] = (r, sg)
+    return out
+
+
+def write_rangefinder_csv(path: str | Path, ranges: Mapping[str, tuple[float, float] | None]
+                          ) -> None:
+    """Write ``rangefinder.csv``; a None (or non-finite) range is written empty (no return)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(RANGE_HEADER)
+    for name, v in ranges.items():
+        if v is None or not np.isfinite(v[0]):
+            w.writerow([name, "", ""])
+        else:
+            w.writerow([name, repr(float(v[0])), repr(float(v[1]))])
+    atomic_write_text(path, buf.getvalue())
+
+
 def read_dataset(root: str | Path, check_images: bool = True,
                  progress: ProgressFn = null_progress) -> Dataset:
     """Open and validate a dataset. With ``check_images`` every image is decoded once and
@@ -224,11 +298,14 @@ def read_dataset(root: str | Path, check_images: bool = True,
     has_true_dem = (gt / "dem.npz").is_file()
     if has_true_dem:
         Dem.load_npz(gt / "dem.npz")  # validates
+    ranges = (read_rangefinder_csv(root / "rangefinder.csv", [f.image for f in frames])
+              if (root / "rangefinder.csv").is_file() else {})
     return Dataset(
         root=root, camera=camera, frames=frames, true_frames=true_frames,
         has_depth=(root / "depth").is_dir(),
         has_true_depth=(gt / "depth").is_dir(),
         has_true_dem=has_true_dem,
+        ranges=ranges,
     )
 
 
@@ -242,9 +319,11 @@ def write_dataset(
     true_frames: list[Frame] | None = None,
     true_depth: Mapping[str, NDArray[np.floating]] | None = None,
     true_dem: Dem | None = None,
+    ranges: Mapping[str, tuple[float, float] | None] | None = None,
 ) -> Path:
     """Write a dataset. ``images`` maps file name → array (encoded by its extension) or the
-    already-encoded file bytes (copied bit for bit). Depth maps are keyed by image name."""
+    already-encoded file bytes (copied bit for bit). Depth maps are keyed by image name;
+    ``ranges``: image name → (range m, 1-σ m) or None, written as rangefinder.csv."""
     root = Path(root)
     (root / "images").mkdir(parents=True, exist_ok=True)
     write_camera_yaml(root / "camera.yaml", camera)
@@ -265,6 +344,8 @@ def write_dataset(
                             np.asarray(d, np.float32))
     if true_dem is not None:
         true_dem.save_npz(root / "ground_truth" / "dem.npz")
+    if ranges is not None:
+        write_rangefinder_csv(root / "rangefinder.csv", ranges)
     # frames.csv last: a dataset is only complete once its index exists.
     write_frames_csv(root / "frames.csv", frames)
     return root

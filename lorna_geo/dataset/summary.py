@@ -21,12 +21,14 @@ class DatasetSummary:
     ground_truth: tuple[str, ...]
     stereo: bool
     depth: bool
+    n_ranges: int = 0
 
     def lines(self) -> list[str]:
         x0, x1, y0, y1 = self.extent_xy
         return [
             f"frames: {self.n_frames} over {self.duration_s:.2f} s"
-            + (" (stereo pairs)" if self.stereo else "") + (", with depth/" if self.depth else ""),
+            + (" (stereo pairs)" if self.stereo else "") + (", with depth/" if self.depth else "")
+            + (f", {self.n_ranges} range-finder returns" if self.n_ranges else ""),
             f"camera: {self.camera}",
             f"altitude above ground (z={self.ground_z:.2f} m): "
             f"{self.altitude_range_m[0]:.1f}–{self.altitude_range_m[1]:.1f} m",
@@ -77,4 +79,5 @@ def summarize(ds: Dataset) -> DatasetSummary:
                    float(P[:, 1].max())),
         altitude_range_m=(float(min(alts)), float(max(alts))),
         ground_truth=tuple(gt), stereo=ds.is_stereo, depth=ds.has_depth,
+        n_ranges=len(ds.ranges),
     )

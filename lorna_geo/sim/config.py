@@ -12,9 +12,12 @@ class SimConfig:
     scenario: preset name (``lorna_geo/data/scenarios``) or a scenario YAML/TOML path.
     n_frames / altitude_m: override the scenario's trajectory when set.
     write_depth: write the true depth maps into ``ground_truth/depth/``.
+    rangefinder: fly the scenario's laser range finder (``rangefinder.csv``) even where
+    the scenario leaves it off.
     """
 
     scenario: str = "jezero"
     n_frames: int | None = None
     altitude_m: float | None = None
     write_depth: bool = True
+    rangefinder: bool = False

@@ -13,12 +13,14 @@ import dataclasses
 import logging
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
 from lorna_geo.core import config as cfgmod
 from lorna_geo.core.camera import Camera
@@ -76,6 +78,54 @@ class DriftConfig:
 
 
 @dataclass(frozen=True)
+class RangefinderConfig:
+    """A laser range finder boresighted with the (left) camera, as LORNA's xVIO uses one
+    (thesis §2): each frame's range from the camera centre along its optical axis to the
+    terrain, the true depth at the principal point plus Gaussian noise of 1-σ
+    ``sigma_m + sigma_rel·range``; no return beyond ``max_range_m``. Written to
+    ``rangefinder.csv`` when ``enabled``. The defaults are a long-range unit for 100 m
+    cruise (2 cm + 0.1 %, 130 m)."""
+
+    enabled: bool = False
+    sigma_m: float = 0.02
+    sigma_rel: float = 0.001
+    max_range_m: float = 130.0
+
+    def __post_init__(self) -> None:
+        if not (self.sigma_m > 0 and self.sigma_rel >= 0 and self.max_range_m > 0):
+            raise ValueError("rangefinder: need sigma_m > 0, sigma_rel >= 0, max_range_m > 0, "
+                             f"got {self.sigma_m}, {self.sigma_rel}, {self.max_range_m}")
+
+
+def boresight_range(depth: NDArray[np.floating], cx: float, cy: float) -> float:
+    """Depth (m) at the principal point (cx, cy) of a depth image along the optical axis —
+    bilinear over the four pixel centres around it; NaN if any of them is unknown."""
+    h, w = depth.shape
+    u0, v0 = int(np.floor(cx)), int(np.floor(cy))
+    if not (0 <= u0 < w - 1 and 0 <= v0 < h - 1):
+        return float("nan")
+    a, b = cx - u0, cy - v0
+    q = np.asarray(depth[v0:v0 + 2, u0:u0 + 2], dtype=float)
+    return float((1 - b) * ((1 - a) * q[0, 0] + a * q[0, 1]) + b * ((1 - a) * q[1, 0] + a * q[1, 1]))
+
+
+def rangefinder_returns(true_depth: Mapping[str, NDArray[np.floating]], camera: Camera,
+                        rf: RangefinderConfig, seed: int) -> dict[str, tuple[float, float] | None]:
+    """The range finder's return per image (name → (range m, 1-σ m), None: no return) from
+    the true depth images, in their order. Its noise has its own random stream of
+    ``seed``, so a dataset's images and priors are the same with or without it (and a
+    range finder can be added to a simulated dataset afterwards from its true depth)."""
+    rng = np.random.default_rng([seed, 0x4C5246])
+    out: dict[str, tuple[float, float] | None] = {}
+    for name, d in true_depth.items():
+        r = boresight_range(d, camera.cx, camera.cy)
+        sg = rf.sigma_m + rf.sigma_rel * r
+        noise = float(rng.normal(0.0, 1.0))  # drawn for every frame: returns don't shift it
+        out[name] = (r + noise * sg, sg) if np.isfinite(r) and 0 < r <= rf.max_range_m else None
+    return out
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
     """A simulation scenario: where the terrain comes from, the light, the camera, the
     flight and the lander whose ground truth is written.
@@ -101,6 +151,7 @@ class ScenarioConfig:
     stereo: bool = False
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     drift: DriftConfig = field(default_factory=DriftConfig)
+    rangefinder: RangefinderConfig = field(default_factory=RangefinderConfig)
     lander: str = "default"
     image_ext: Literal["png", "jpg"] = "png"
 
@@ -226,8 +277,9 @@ def simulate(name_or_cfg: str | ScenarioConfig, out_dir: str | Path, seed: int =
     images/ (+ images_right/ for stereo), frames.csv (pose priors with drift),
     ground_truth/{dem.npz (true heights + safe mask for the scenario's lander),
     depth/*.npy, frames.csv (true poses), hazards.npz (true slope_deg, roughness_m, safe),
-    rocks.csv (x, y, diameter_m, height_m of every placed rock)}, plus ``scenario.json``
-    (resolved scenario, seed, terrain meta, hazard statistics). Returns ``out_dir``."""
+    rocks.csv (x, y, diameter_m, height_m of every placed rock)}, rangefinder.csv when
+    the scenario's range finder is enabled, plus ``scenario.json`` (resolved scenario,
+    seed, terrain meta, hazard statistics). Returns ``out_dir``."""
     scn = load_scenario(name_or_cfg) if isinstance(name_or_cfg, str) else name_or_cfg
     over: dict = {}
     if n_frames is not None:
@@ -274,9 +326,11 @@ def simulate(name_or_cfg: str | ScenarioConfig, out_dir: str | Path, seed: int =
         progress(k + 1, n, name)
     if not frames:
         raise DatasetError(out, "the scenario's trajectory has no frames")
+    ranges = (rangefinder_returns(depth, camera, scn.rangefinder, seed)
+              if scn.rangefinder.enabled else None)
     write_dataset(out, camera, frames, images, images_right=images_r,
                   true_frames=true_frames, true_depth=depth if write_depth else None,
-                  true_dem=true_dem)
+                  true_dem=true_dem, ranges=ranges)
     save_hazards_npz(out / "ground_truth" / "hazards.npz", d, hz, lander)
     rows = ["x,y,diameter_m,height_m"] + [f"{r.x:.4f},{r.y:.4f},{r.diameter:.4f},{r.height:.4f}"
                                           for r in terrain.rocks]

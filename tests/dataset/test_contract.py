@@ -152,3 +152,43 @@ def test_check_prints_summary(small_dataset, capsys):
 def test_check_on_missing_folder(tmp_path, capsys):
     assert "not found" in _check_exit(tmp_path / "nothing", capsys)
     shutil.rmtree(tmp_path, ignore_errors=True)
+
+
+def test_rangefinder_round_trip_and_no_return(tmp_path, rng):
+    frames = make_frames(rng, 3)
+    images = {f.image: rng.integers(0, 256, (48, 64), dtype=np.uint8) for f in frames}
+    ranges = {frames[0].image: (31.25, 0.05), frames[1].image: None, frames[2].image: (29.5, 0.04)}
+    ds = read_dataset(write_dataset(tmp_path / "ds", CAM, frames, images, ranges=ranges))
+    assert ds.range_of(0) == (31.25, 0.05) and ds.range_of(1) is None
+    assert ds.range_of(2) == (29.5, 0.04) and len(ds.ranges) == 2
+    # a dataset without the file has no returns
+    assert read_dataset(write_dataset(tmp_path / "plain", CAM, frames, images)).ranges == {}
+
+
+@pytest.mark.parametrize(("row", "field", "words"), [
+    ("ghost.png,30.0,0.05", "image", "not in frames.csv"),
+    ("{img},-3.0,0.05", "range_m", "positive distance"),
+    ("{img},inf,0.05", "range_m", "positive distance"),
+    ("{img},30.0,0", "sigma_m", "positive 1-sigma"),
+    ("{img},30.0,nan", "sigma_m", "positive 1-sigma"),
+    ("{img},thirty,0.05", "range_m,sigma_m", "must be numbers"),
+    ("{img},30.0", "line 2", "2 columns"),
+])
+def test_rangefinder_bad_rows_are_named(small_dataset, row, field, words):
+    img = read_dataset(small_dataset).frames[0].image
+    (small_dataset / "rangefinder.csv").write_text("image,range_m,sigma_m\n" + row.format(img=img) + "\n")
+    with pytest.raises(DatasetError) as e:
+        read_dataset(small_dataset)
+    assert e.value.field == field and words in str(e.value) and "rangefinder.csv" in str(e.value)
+
+
+def test_rangefinder_bad_header_and_duplicates(small_dataset):
+    img = read_dataset(small_dataset).frames[0].image
+    p = small_dataset / "rangefinder.csv"
+    p.write_text(f"image,range\n{img},30\n")
+    with pytest.raises(DatasetError, match="bad header") as e:
+        read_dataset(small_dataset)
+    assert e.value.field == "header"
+    p.write_text(f"image,range_m,sigma_m\n{img},30,0.1\n{img},31,0.1\n")
+    with pytest.raises(DatasetError, match="listed twice"):
+        read_dataset(small_dataset)

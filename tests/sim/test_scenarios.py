@@ -12,6 +12,7 @@ from lorna_geo.core.errors import ConfigError
 from lorna_geo.core.poses import transform_points
 from lorna_geo.dataset.contract import read_dataset
 from lorna_geo.sim.scenarios import (
+    RangefinderConfig,
     ScenarioConfig,
     TrajectoryConfig,
     build_terrain,
@@ -112,6 +113,11 @@ def test_cli_simulate(tmp_path, capsys):
     assert ds.true_frames[0].wTc[2, 3] == pytest.approx(9.0, abs=0.05)
     assert (tmp_path / "o" / "config.yaml").is_file() and (tmp_path / "o" / "scenario.json").is_file()
     assert "tiny" in capsys.readouterr().out
+    assert ds.ranges == {}
+    assert main(["simulate", "--scenario", str(scn), "--out", str(tmp_path / "r"), "--seed", "5",
+                 "--frames", "3", "--rangefinder"]) == 0
+    assert len(read_dataset(tmp_path / "r").ranges) == 3
+    assert "with range finder" in capsys.readouterr().out
 
 
 @pytest.mark.realdata
@@ -143,3 +149,33 @@ def test_cli_simulate_list_and_missing_out(capsys):
     assert all(n in out for n in REQUIRED)
     assert main(["simulate", "--scenario", "flat"]) == 2
     assert main(["simulate", "--scenario", "nowhere", "--out", "/tmp/x_never"]) == 2
+
+
+def test_rangefinder_returns_are_the_boresight_depth_with_noise(tmp_path):
+    """The range finder reads the true depth at the principal point within its σ; its
+    noise has its own random stream, so the images and priors do not change with it."""
+    rf = RangefinderConfig(enabled=True, sigma_m=0.03, sigma_rel=0.001)
+    scn = dataclasses.replace(small(), rangefinder=rf,
+                              trajectory=dataclasses.replace(small().trajectory, n_frames=6))
+    ds = read_dataset(simulate(scn, tmp_path / "rf", seed=5))
+    plain = read_dataset(simulate(dataclasses.replace(scn, rangefinder=RangefinderConfig()),
+                                  tmp_path / "plain", seed=5))
+    assert plain.ranges == {} and len(ds.ranges) == 6
+    z = []
+    for k in range(6):
+        d = ds.load_depth(k, true=True)
+        cx, cy = ds.camera.cx, ds.camera.cy
+        true = float(d[int(round(cy)), int(round(cx))])
+        r, sg = ds.range_of(k)
+        assert sg == pytest.approx(0.03 + 0.001 * r, rel=1e-3)
+        # within 4σ plus the step to the nearest pixel centre on this relief
+        assert abs(r - true) < 4 * sg + 0.02
+        z.append((r - true) / sg)
+        assert np.array_equal(ds.load_image(k), plain.load_image(k))
+        np.testing.assert_array_equal(ds.frames[k].wTc, plain.frames[k].wTc)
+    assert np.std(z) > 0.1  # noisy, not the truth
+    # out of range: no return
+    far = dataclasses.replace(scn, rangefinder=dataclasses.replace(rf, max_range_m=5.0))
+    assert read_dataset(simulate(far, tmp_path / "far", seed=5)).ranges == {}
+    with pytest.raises(ConfigError, match="rangefinder"):
+        load_scenario("jezero", {"rangefinder": {"sigma_m": -1.0}})

@@ -4,6 +4,7 @@ dataset in the contract (DESIGN §4) with ``ground_truth/``."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 from lorna_geo.cli.progress import TerminalProgress
@@ -28,6 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="flight altitude above the terrain, m (overrides)")
     p.add_argument("--config", default=None, help="lorna_geo config .yaml/.toml")
     p.add_argument("--no-depth", action="store_true", help="do not write true depth maps")
+    p.add_argument("--rangefinder", action="store_true",
+                   help="also fly the scenario's laser range finder (writes rangefinder.csv: "
+                        "the metric scale reconstruct's bundle adjustment uses)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,15 +50,20 @@ def run(args: argparse.Namespace) -> int:
         over["sim"]["altitude_m"] = args.altitude
     if args.no_depth:
         over["sim"]["write_depth"] = False
+    if args.rangefinder:
+        over["sim"]["rangefinder"] = True
     if args.seed is not None:
         over["seed"] = args.seed
     config = load_config(args.config, over)
     scn = load_scenario(config.sim.scenario)
+    if config.sim.rangefinder:
+        scn = dataclasses.replace(scn, rangefinder=dataclasses.replace(scn.rangefinder, enabled=True))
     out = prepare_run_dir(args.out, config)
     t0 = time.perf_counter()
     simulate(scn, out, seed=config.seed, progress=TerminalProgress(f"simulating {scn.name}"),
              n_frames=config.sim.n_frames, altitude_m=config.sim.altitude_m,
              write_depth=config.sim.write_depth)
     print(f"{out}: scenario {scn.name}, seed {config.seed}, "
-          f"{time.perf_counter() - t0:.1f} s")
+          + ("with range finder, " if scn.rangefinder.enabled else "")
+          + f"{time.perf_counter() - t0:.1f} s")
     return 0
