@@ -174,7 +174,8 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
         with timer("load"):
             img = ds.load_image(k, grayscale=True)
         with timer("sfm_tracking"):
-            r = sfm.add_frame(img, fr.wTc, fr.timestamp)
+            rg = ds.range_of(k)
+            r = sfm.add_frame(img, fr.wTc, fr.timestamp, *(rg or (None, None)))
         frames_out.append({"image": fr.image, "keyframe": r.is_keyframe, "skipped": r.skipped,
                            "reason": r.reason, "tracked": r.n_tracked,
                            "reproj_rmse_px": None if r.ba is None else r.ba.reproj_rmse_px})
@@ -185,6 +186,8 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
     report["sfm"] = {
         "frames": st.n_frames, "skipped": st.n_skipped, "keyframes": st.n_keyframes,
         "restarts": st.n_restarts, "clouds": len(g.clouds),
+        "rangefinder": {"returns": len(ds.ranges), "used": cfg.sfm.keyframes.use_rangefinder,
+                        "range_factors_global_ba": st.n_ranges},
         "points": int(sum(len(d.cloud) for _, d in g.clouds)),
         "reasons": dict(st.reasons), "finalize_reasons": g.reasons,
         "global_ba": None if g.ba is None else {

@@ -9,7 +9,10 @@ correlated from frame to frame; their motion between two frames is far better kn
 either pose. :class:`MotionPrior` adds that knowledge: a factor on the world-frame
 displacement of the two camera centres (a ``gtsam.CustomFactor``) and a
 ``BetweenFactorPose3`` on their relative rotation, with the covariance of the walk's
-increment. Solved with Levenberg–Marquardt; marginal pose covariances from ``gtsam.Marginals``.
+increment. A :class:`RangeObservation` (a laser range finder's return on a tracked point)
+adds a ``RangeFactor3D`` (Pose3, Point3) between the pose and the point: the metric length that fixes the
+scale the images leave free. Solved with Levenberg–Marquardt; marginal pose covariances
+from ``gtsam.Marginals``.
 
 Works for any camera orientation and per-frame intrinsics. Lens distortion is removed from
 the measurements before they enter the graph (Cal3_S2 is an ideal pinhole), so the
@@ -119,6 +122,23 @@ class MotionPrior:
         object.__setattr__(self, "rot_cov_world", 0.5 * (c + c.T))
 
 
+@dataclass(frozen=True)
+class RangeObservation:
+    """The distance from frame ``i``'s camera centre to track ``j``'s point, measured (a
+    range finder whose beam hits the point): ``range_m`` with 1-σ ``sigma_m`` (m)."""
+
+    i: int
+    j: int
+    range_m: float
+    sigma_m: float
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.range_m) and self.range_m > 0):
+            raise ValueError(f"RangeObservation.range_m must be > 0, got {self.range_m}")
+        if not (np.isfinite(self.sigma_m) and self.sigma_m > 0):
+            raise ValueError(f"RangeObservation.sigma_m must be > 0, got {self.sigma_m}")
+
+
 def _displacement_factor(m: MotionPrior) -> gtsam.CustomFactor:
     """e = (c_j − c_i) − (c_j − c_i)_prior in the world frame; GTSAM's Pose3 retraction
     moves the centre by R·δv, so ∂c/∂ξ = [0 | R]."""
@@ -177,6 +197,7 @@ class BAResult:
     iterations: int = 0
     n_observations: int = 0
     n_points_in_graph: int = 0
+    n_ranges: int = 0
     seconds: float = 0.0
     stats: dict[str, float] = field(default_factory=dict)
     joint_cov: dict[tuple[int, int], F64] = field(default_factory=dict)
@@ -387,6 +408,7 @@ def bundle_adjust(
     wTc_init: list[F64] | None = None,
     joint_pairs: list[tuple[int, int]] | None = None,
     motion: list[MotionPrior] | None = None,
+    ranges: list[RangeObservation] | None = None,
 ) -> BAResult:
     """Refine poses and points by a GTSAM bundle adjustment with pose priors.
 
@@ -402,6 +424,8 @@ def bundle_adjust(
     X(j)) is wanted in ``BAResult.joint_cov``.
     motion: optional :class:`MotionPrior` per pair of frames (indices into ``priors``) —
     the priors' relative motion with the covariance of a drifting estimator's increment.
+    ranges: optional :class:`RangeObservation` per measured (frame, track) distance; a
+    ranged point triangulation could not start is placed on frame i's ray at that range.
     Returns a :class:`BAResult`. Frames without observations keep their prior (with the
     prior covariance as marginal).
     """
@@ -434,6 +458,18 @@ def bundle_adjust(
         tri, ok = triangulate_tracks(cams, wTc0, tracks, cfg.min_track_length,
                                      cfg.min_triangulation_angle_deg, J)
         pts[need & ok] = tri[need & ok]
+    ranges = list(ranges or [])
+    for ro in ranges:
+        if not (0 <= ro.i < n and 0 <= ro.j < J):
+            raise ValueError(f"bundle_adjust: range from frame {ro.i} to track {ro.j}, only "
+                             f"{n} frames and {J} tracks")
+        if not np.isfinite(pts[ro.j]).all():
+            rows = np.flatnonzero((tracks.track_idx == ro.j) & (tracks.frame_idx == ro.i))
+            if rows.size:
+                T, c = wTc0[ro.i], cams[ro.i]
+                u, v = uv[rows[0]]  # already on the ideal pinhole
+                ray = np.array([(u - c.cx) / c.fx, (v - c.cy) / c.fy, 1.0])
+                pts[ro.j] = T[:3, 3] + T[:3, :3] @ (ray / np.linalg.norm(ray)) * ro.range_m
     in_graph = np.isfinite(pts).all(axis=1) & (lengths >= cfg.min_track_length)
     obs = np.flatnonzero(in_graph[tracks.track_idx]) if len(tracks) else np.zeros(0, np.int64)
 
@@ -458,6 +494,13 @@ def bundle_adjust(
         graph.add(gtsam.GenericProjectionFactorCal3_S2(uv[r], noise, X(i), L(j), gcal[i]))
     for j in np.flatnonzero(in_graph):
         values.insert(L(int(j)), pts[j])
+    n_ranges = 0
+    for ro in ranges:
+        if in_graph[ro.j]:
+            rn = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(
+                cfg.range_huber_k), gtsam.noiseModel.Isotropic.Sigma(1, ro.sigma_m))
+            graph.add(gtsam.RangeFactor3D(X(ro.i), L(ro.j), float(ro.range_m), rn))
+            n_ranges += 1
 
     err0, _ = _reproj_residuals(cams, wTc0, pts, tracks.select(obs), uv[obs])
     initial_error = float(graph.error(values))
@@ -489,7 +532,7 @@ def bundle_adjust(
         wTc=wTc, pose_cov=pose_cov, points=out_pts, point_valid=valid,
         reproj_rmse_px=_rmse(err[keep]), initial_error=initial_error, final_error=final_error,
         reproj_rmse_initial_px=_rmse(err0[keep]), iterations=int(optimizer.iterations()),
-        n_observations=int(obs.size), n_points_in_graph=int(in_graph.sum()),
+        n_observations=int(obs.size), n_points_in_graph=int(in_graph.sum()), n_ranges=n_ranges,
         _graph=graph, _values=result,
     )
     if cfg.compute_covariance:

@@ -16,6 +16,7 @@ class BAConfig:
     for it to be triangulated. max_reproj_px: after the solve, a point whose RMS
     reprojection error exceeds this is marked invalid. compute_covariance: marginal pose
     covariances (gtsam.Marginals) — turn off for speed when they are not needed.
+    range_huber_k: Huber threshold of a range-finder factor, in units of its σ.
     """
 
     pixel_sigma_px: float = 1.0
@@ -27,8 +28,11 @@ class BAConfig:
     min_triangulation_angle_deg: float = 0.5
     max_reproj_px: float = 4.0
     compute_covariance: bool = True
+    range_huber_k: float = 3.0
 
     def __post_init__(self) -> None:
+        if not self.range_huber_k > 0:
+            raise ValueError(f"ba.range_huber_k must be > 0, got {self.range_huber_k}")
         if not self.pixel_sigma_px > 0:
             raise ValueError(f"ba.pixel_sigma_px must be > 0, got {self.pixel_sigma_px}")
         if not self.huber_k_px > 0:
@@ -125,6 +129,9 @@ class KeyframeConfig:
     and marginal covariance as its prior (what the keyframes leaving knew). Independent
     absolute priors on such input wrongly treat the drift as independent per frame and
     leave the scale between keyframes to the (scale-free) images.
+    use_rangefinder: a keyframe with a range-finder return (boresighted: range along the
+    optical axis) starts a track at its principal point — the laser spot — whose range
+    from that keyframe enters the bundle adjustment: the metric scale the images lack.
     """
 
     buffer_size: int = 6
@@ -145,6 +152,7 @@ class KeyframeConfig:
     drift_sigma_pos_m: float = 0.02
     drift_sigma_tilt_deg: float = 0.01
     drift_sigma_yaw_deg: float = 0.05
+    use_rangefinder: bool = True
 
     def __post_init__(self) -> None:
         for k in ("drift_sigma_pos_m", "drift_sigma_tilt_deg", "drift_sigma_yaw_deg"):

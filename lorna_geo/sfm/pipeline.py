@@ -10,6 +10,13 @@ in the band (closest to ``keyframes.pair_target_ratio``), and the pair gives a d
 (rectification from the refined relative pose, SGBM) with σ_z from eq. 5.3 plus the BA
 uncertainty of the relative pose.
 
+A frame may carry a range-finder return (boresighted with the camera: the range along the
+optical axis). When it becomes a keyframe a track starts at its principal point — the
+laser spot — and the range from that keyframe to the spot's point enters every bundle
+adjustment the keyframe is in: monocular images fix the shape of the flight, the pose
+priors its scale only as well as their drift allows, the range finder to a few
+centimetres.
+
 Degenerate input never stops the pipeline: a frame with too few features is skipped and
 counted; without lateral motion (hover) no pair qualifies and the result says why.
 """
@@ -34,6 +41,7 @@ from lorna_geo.sfm.ba import (
     BAResult,
     MotionPrior,
     PosePrior,
+    RangeObservation,
     bundle_adjust,
     project_points,
     relative_pose_sigmas,
@@ -91,6 +99,8 @@ class _Keyframe:
     # prior "drift": the estimate and marginal covariance this keyframe had when the
     # keyframe before it left the buffer; replaces its input prior as the window's oldest
     anchor: PosePrior | None = None
+    # range-finder return at this keyframe: (track id of the laser spot, range m, 1-σ m)
+    laser: tuple[int, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -128,6 +138,7 @@ class SfmStats:
     n_clouds: int = 0
     n_points: int = 0
     n_restarts: int = 0
+    n_ranges: int = 0
     reasons: collections.Counter = field(default_factory=collections.Counter)
     seconds: dict[str, float] = field(default_factory=lambda: collections.defaultdict(float))
 
@@ -174,16 +185,28 @@ class KeyframeSfM:
         self._last_wTc: F64 | None = None
         self._last_prior: F64 | None = None
         self._index = -1
+        self._range: tuple[float, float] | None = None  # the current frame's return
 
     # ------------------------------------------------------------------------------------
-    def add_frame(self, image: ArrayLike, wTc_prior: ArrayLike, timestamp: float = 0.0) -> FrameResult:
-        """Process one frame: image (H, W) grey or RGB of ``camera``; wTc_prior (4, 4)."""
+    def add_frame(self, image: ArrayLike, wTc_prior: ArrayLike, timestamp: float = 0.0,
+                  range_m: float | None = None, range_sigma_m: float | None = None) -> FrameResult:
+        """Process one frame: image (H, W) grey or RGB of ``camera``; wTc_prior (4, 4);
+        optionally the range finder's return (m, from the camera centre along the optical
+        axis) with its 1-σ (m)."""
         t0 = time.perf_counter()
         self._index += 1
         self.stats.n_frames += 1
         prior = np.asarray(wTc_prior, dtype=float)
         if prior.shape != (4, 4) or not np.isfinite(prior).all():
             raise ValueError(f"frame {self._index}: wTc_prior must be a finite (4, 4) pose")
+        self._range = None
+        if range_m is not None:
+            r, sg = float(range_m), float("nan") if range_sigma_m is None else float(range_sigma_m)
+            if not (np.isfinite(r) and r > 0 and np.isfinite(sg) and sg > 0):
+                raise ValueError(f"frame {self._index}: range_m must be a positive distance with "
+                                 f"a positive range_sigma_m, got {range_m}, {range_sigma_m}")
+            if self.cfg.keyframes.use_rangefinder:
+                self._range = (r, sg)
         img = features.to_grey(image)
         if img.shape != (self.camera.height, self.camera.width):
             raise ValueError(f"frame {self._index}: image is {img.shape[1]}x{img.shape[0]}, the "
@@ -295,10 +318,35 @@ class KeyframeSfM:
         ids = np.arange(self._next_id, self._next_id + len(pts), dtype=np.int64)
         self._next_id += len(pts)
         kf = _Keyframe(res.index, res.timestamp, img, prior, prior, ids, pts)
+        self._seed_laser(kf)
         self._add_keyframe(kf)
-        self._prev, self._prev_uv, self._prev_ids = img, pts, ids
+        self._prev, self._prev_uv, self._prev_ids = img, kf.uv, kf.ids
         self._last_wTc, self._last_prior = prior, prior
         res.is_keyframe, res.reason, res.n_tracked = True, why, len(pts)
+
+    def _seed_laser(self, kf: _Keyframe) -> None:
+        """A new keyframe with a range-finder return starts a track at the principal point
+        (the boresight: where the beam hits), tracked from here like any other feature."""
+        if self._range is None:
+            return
+        tid = self._next_id
+        self._next_id += 1
+        kf.ids = np.concatenate([kf.ids, [tid]]).astype(np.int64)
+        kf.uv = np.concatenate([kf.uv, [[self.camera.cx, self.camera.cy]]]).astype(np.float32)
+        kf.laser = (tid, *self._range)
+
+    @staticmethod
+    def _ranges(kfs: list[_Keyframe], kept_ids: NDArray[np.int64]) -> list[RangeObservation]:
+        """Range observations of the keyframes ``kfs`` (graph order) whose laser track is
+        among ``kept_ids`` (sorted: the graph's track ids)."""
+        out = []
+        for i, k in enumerate(kfs):
+            if k.laser is None:
+                continue
+            j = int(np.searchsorted(kept_ids, k.laser[0]))
+            if j < kept_ids.size and kept_ids[j] == k.laser[0]:
+                out.append(RangeObservation(i, j, k.laser[1], k.laser[2]))
+        return out
 
     def _add_keyframe(self, kf: _Keyframe) -> None:
         self.keyframes.append(kf)
@@ -384,8 +432,10 @@ class KeyframeSfM:
         usable = counts >= 2
         if usable.sum() > kc.max_ba_tracks:
             # the longest tracks, those seen by the new frame first: they tie the most
-            # frames together and fix the new pose; the rest adds time, not accuracy
-            score = counts + 1000 * np.isin(uniq, ids)
+            # frames together and fix the new pose; the rest adds time, not accuracy. The
+            # laser spots before all: they carry the scale
+            lasers = [k.laser[0] for k in kfs if k.laser is not None]
+            score = counts + 1000 * np.isin(uniq, ids) + 100000 * np.isin(uniq, lasers)
             order = np.argsort(-score, kind="stable")
             usable = np.zeros_like(usable)
             usable[order[: kc.max_ba_tracks]] = True
@@ -399,7 +449,8 @@ class KeyframeSfM:
         motion = self._motion([(k.index, k.prior) for k in kfs] + [(res.index, prior)])
         ba = bundle_adjust(self.camera, [self._window_prior(k, i == 0) for i, k in enumerate(kfs)]
                            + [self._prior(prior, res.index, first=False)],
-                           tracks, pts0, self._ba_cfg, wTc_init=init, motion=motion)
+                           tracks, pts0, self._ba_cfg, wTc_init=init, motion=motion,
+                           ranges=self._ranges(kfs, uniq_kept))
         res.seconds["ba"] = time.perf_counter() - ts
         res.ba = ba
         for k, T in zip(kfs, ba.wTc[:nk], strict=True):
@@ -486,6 +537,8 @@ class KeyframeSfM:
             res.seconds["dense"] = time.perf_counter() - ts
         if res.is_keyframe:
             res.pose_cov = ba.marginal(nk)
+            self._seed_laser(new_kf)
+            self._prev_uv, self._prev_ids = new_kf.uv, new_kf.ids
             self._replenish(new_kf)
             self._anchor_next(ba, kfs)
             self._add_keyframe(new_kf)
@@ -538,14 +591,16 @@ class KeyframeSfM:
         obs_uv = np.concatenate([k.uv for k in kfs]).astype(float)
         _, tidx, counts = np.unique(obs_id, return_inverse=True, return_counts=True)
         keep = counts[tidx] >= 2
-        _, tidx = np.unique(obs_id[keep], return_inverse=True)
+        kept_ids, tidx = np.unique(obs_id[keep], return_inverse=True)
         tracks = Tracks(obs_f[keep], tidx, obs_uv[keep])
         plans = [p for p in self.pair_plans if p.index in pos and p.pair_index in pos]
         pairs = [(pos[p.index], pos[p.pair_index]) for p in plans] if dense else []
         ba = bundle_adjust(self.camera, [self._prior(k.prior, k.index, i == 0) for i, k in enumerate(kfs)],
                            tracks, None,
                            self._ba_cfg, wTc_init=[k.wTc for k in kfs],
-                           motion=self._motion([(k.index, k.prior) for k in kfs]))
+                           motion=self._motion([(k.index, k.prior) for k in kfs]),
+                           ranges=self._ranges(kfs, kept_ids))
+        self.stats.n_ranges = ba.n_ranges
         out.ba = ba
         out.wTc = {k.index: T for k, T in zip(kfs, ba.wTc, strict=True)}
         out.seconds["ba"] = time.perf_counter() - t0

@@ -15,7 +15,7 @@ from lorna_geo.core.poses import nadir_wTc
 from lorna_geo.dataset.contract import Frame, write_dataset
 from lorna_geo.pipeline.reconstruct import pose_errors, reconstruct
 from lorna_geo.sim.render import default_camera, right_wTc
-from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
+from lorna_geo.sim.scenarios import boresight_range, build_terrain, load_scenario, make_renderer
 from lorna_geo.sim.trajectory import cruise, drift_priors
 
 CAM = default_camera().scaled(0.5)
@@ -29,7 +29,7 @@ def scene() -> tuple:
 
 
 def _dataset(root: Path, scene: tuple, poses: list[np.ndarray], stereo: bool = False,
-             seed: int = 0) -> Path:
+             seed: int = 0, range_sigma_m: float | None = None) -> Path:
     ter, ren = scene
     rng = np.random.default_rng(seed)
     cam = CAM if not stereo else type(CAM)(CAM.width, CAM.height, CAM.fx, CAM.fy, CAM.cx,
@@ -44,11 +44,15 @@ def _dataset(root: Path, scene: tuple, poses: list[np.ndarray], stereo: bool = F
             right[name] = ren.render(cam, right_wTc(cam, T), rng).image
         frames.append(Frame(name, 0.5 * k, P))
         true.append(Frame(name, 0.5 * k, T))
+    ranges = None
+    if range_sigma_m is not None:
+        ranges = {n: (boresight_range(z, cam.cx, cam.cy) + rng.normal(0, range_sigma_m),
+                      range_sigma_m) for n, z in depth.items()}
     d = ter.dem
     # a coarse truth is enough for the report's DEM error; no safe mask (no site precision)
     truth = Dem(np.asarray(d.height)[::2, ::2], d.x0, d.y0, 2 * d.resolution)
     return write_dataset(root, cam, frames, imgs, images_right=right if stereo else None,
-                         true_frames=true, true_depth=depth, true_dem=truth)
+                         true_frames=true, true_depth=depth, true_dem=truth, ranges=ranges)
 
 
 def test_reconstruct_mono(tmp_path: Path, scene: tuple) -> None:
@@ -72,6 +76,27 @@ def test_reconstruct_mono(tmp_path: Path, scene: tuple) -> None:
     for stage in ("sfm_tracking", "sfm_global_ba_and_dense", "map", "detect", "total"):
         assert stage in rep["timings_s"]
     assert json.loads((run / "report.json").read_text())["command"] == "reconstruct"
+
+
+def test_reconstruct_mono_with_rangefinder(tmp_path: Path, scene: tuple) -> None:
+    """rangefinder.csv enters the bundle adjustment (every keyframe's return but the
+    newest's): the pairs' scale error drops ≥ 3× and the depth error comes within eq.
+    5.3's σ_z; the same dataset with ``use_rangefinder`` off is outside it."""
+    z0 = float(np.nanmedian(scene[0].dem.height))
+    poses = [T for _, T in cruise((-8.0, 0.0), 0.0, z0 + 15.0, 3.0, 10, 2.0)]
+    ds = _dataset(tmp_path / "ds", scene, poses, range_sigma_m=0.02)
+    reps = [reconstruct(ds, tmp_path / f"run{use}", load_config(None, {
+        "map": {"size_m": 40.0}, "sfm": {"keyframes": {"use_rangefinder": use}}}))
+        for use in (False, True)]
+    off, on = reps
+    rf = on["sfm"]["rangefinder"]
+    assert rf["returns"] == 10 and rf["used"]
+    assert on["sfm"]["keyframes"] - 1 >= rf["range_factors_global_ba"] >= on["sfm"]["keyframes"] - 2
+    assert off["sfm"]["rangefinder"]["range_factors_global_ba"] == 0
+    scale = [r["depth_error"]["pair_scale_error_median_abs"] for r in reps]
+    ratio = [r["depth_error"]["ratio_median_error_to_sigma_disparity"] for r in reps]
+    assert scale[1] < scale[0] / 3
+    assert ratio[1] <= 1.5 < ratio[0]
 
 
 def test_reconstruct_stereo(tmp_path: Path, scene: tuple) -> None:

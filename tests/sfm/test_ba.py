@@ -9,7 +9,13 @@ from hypothesis import strategies as st
 
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import nadir_wTc, rotation_angle_deg
-from lorna_geo.sfm.ba import MotionPrior, PosePrior, bundle_adjust, triangulate_tracks
+from lorna_geo.sfm.ba import (
+    MotionPrior,
+    PosePrior,
+    RangeObservation,
+    bundle_adjust,
+    triangulate_tracks,
+)
 from lorna_geo.sfm.config import BAConfig
 from lorna_geo.sfm.tracks import Tracks
 from tests.sfm.synth import (
@@ -112,6 +118,50 @@ def test_motion_priors_of_a_random_walk_cut_the_relative_error_further() -> None
         MotionPrior(0, 1, pri_T[0], pri_T[1], 0.0, np.eye(3))
     with pytest.raises(ValueError, match="rot_cov_world"):
         MotionPrior(0, 1, pri_T[0], pri_T[1], 0.1, -np.eye(3))
+
+
+def test_range_factors_fix_the_scale_the_priors_get_wrong() -> None:
+    """Priors 3 % too long along the strip (a scale the images cannot see): the BA keeps
+    their scale; one range (2 cm noise) per frame to the point nearest its boresight cuts
+    the scale error ≥ 5× (what is left is the narrow view's baseline–rotation ambiguity
+    under 0.3° rotation priors, not the ranges: those fit to their noise)."""
+    rng = np.random.default_rng(21)
+    cam = Camera(320, 240, 250, 250, 160, 120)
+    pts = np.c_[rng.uniform(-30, 70, (600, 2)), rng.normal(0, 1.0, 600)]
+    wTcs = [nadir_wTc([5.0 * i, 0.0, 40.0]) for i in range(7)]
+    tr = observe(pts, wTcs, [cam] * 7, rng, noise_px=0.3)
+    pri = []
+    for T in wTcs:
+        P = T.copy()
+        P[:3, 3] = wTcs[0][:3, 3] + 1.03 * (T[:3, 3] - wTcs[0][:3, 3])
+        pri.append(PosePrior(P, np.radians(0.3), 0.5))
+    ranges = []
+    for i, T in enumerate(wTcs):
+        rows = np.flatnonzero(tr.frame_idx == i)
+        j = int(tr.track_idx[rows[np.argmin(np.linalg.norm(tr.uv[rows] - [cam.cx, cam.cy], axis=1))]])
+        ranges.append(RangeObservation(i, j, float(np.linalg.norm(pts[j] - T[:3, 3]))
+                                       + float(rng.normal(0, 0.02)), 0.02))
+
+    def scale_err(r) -> float:
+        est = np.linalg.norm(r.wTc[-1][:3, 3] - r.wTc[0][:3, 3])
+        return abs(est / np.linalg.norm(wTcs[-1][:3, 3] - wTcs[0][:3, 3]) - 1.0)
+
+    plain = bundle_adjust(cam, pri, tr, None)
+    ranged = bundle_adjust(cam, pri, tr, None, ranges=ranges)
+    assert ranged.n_ranges == 7 and plain.n_ranges == 0
+    assert scale_err(plain) > 0.025
+    assert scale_err(ranged) < min(0.006, scale_err(plain) / 5)
+    # a range to a point that triangulation cannot start is placed on the ray
+    one = Tracks.from_arrays([0, 1], [0, 0], [[cam.cx, cam.cy], [cam.cx, cam.cy]])
+    r1 = bundle_adjust(cam, [PosePrior(wTcs[0], 0.01, 0.1), PosePrior(wTcs[0], 0.01, 0.1)], one,
+                       None, ranges=[RangeObservation(0, 0, 40.0, 0.02)])
+    np.testing.assert_allclose(r1.points[0], [0.0, 0.0, 0.0], atol=1e-3)
+    with pytest.raises(ValueError, match="range from frame 3"):
+        bundle_adjust(cam, pri[:2], one, None, ranges=[RangeObservation(3, 0, 40.0, 0.02)])
+    with pytest.raises(ValueError, match="range_m"):
+        RangeObservation(0, 0, -1.0, 0.02)
+    with pytest.raises(ValueError, match="sigma_m"):
+        RangeObservation(0, 0, 10.0, float("nan"))
 
 
 def test_triangulation_from_exact_poses() -> None:

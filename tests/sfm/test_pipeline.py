@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lorna_geo.core.poses import nadir_wTc
-from lorna_geo.sfm.dense import depth_errors
+from lorna_geo.sfm.dense import depth_errors, true_depth_at
 from lorna_geo.sfm.pipeline import KeyframeSfM
 from lorna_geo.sim.render import Renderer, default_camera
 from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
@@ -97,6 +97,49 @@ def test_drift_prior_model_window_and_global(flight: dict) -> None:
     assert any(k.anchor is not None for k in sfm.history)
 
 
+def test_rangefinder_pins_the_scale_of_pairs_and_depth(flight: dict) -> None:
+    """The fixture's drifting priors leave the scale between keyframes off by about 0.5 %,
+    which puts the dense depth error far beyond eq. 5.3's σ_z; a range-finder return per
+    frame (3 cm noise, the true depth at the principal point) pins that scale to under
+    0.1 % and the depth error within 1.5 × σ_z of eq. 5.3 alone."""
+    import dataclasses
+
+    from lorna_geo.sfm.config import SfmConfig
+    from lorna_geo.sim.scenarios import boresight_range
+
+    base = SfmConfig()
+    kc = dataclasses.replace(base.keyframes, prior_model="drift", prior_sigma_pos_m=0.1,
+                             prior_sigma_yaw_deg=0.1,
+                             drift_sigma_pos_m=float(0.5 / np.sqrt(N - 1)),
+                             drift_sigma_yaw_deg=float(1.0 / np.sqrt(N - 1)))
+    true = flight["true"]
+    out = {}
+    for use in (False, True):
+        sfm = KeyframeSfM(CAM, dataclasses.replace(base, keyframes=kc), dense_online=False)
+        rng = np.random.default_rng(5)
+        for r, P, t in zip(flight["renders"], flight["priors"], flight["t"], strict=True):
+            z = boresight_range(r.depth, CAM.cx, CAM.cy) + rng.normal(0, 0.03)
+            sfm.add_frame(r.image, P, t, *((z, 0.03) if use else (None, None)))
+        g = sfm.finalize()
+        ks = sorted(g.wTc)
+        scale = np.median([abs(np.linalg.norm(g.wTc[j][:3, 3] - g.wTc[i][:3, 3])
+                               / np.linalg.norm(true[j][:3, 3] - true[i][:3, 3]) - 1.0)
+                           for i, j in zip(ks[:-2], ks[2:], strict=True)])
+        e, s_d = [], []
+        for idx, d in g.clouds:
+            plan = next(p for p in sfm.pair_plans if p.index == idx)
+            ref = idx if d.ref == 0 else plan.pair_index
+            tz, ok = true_depth_at(d, CAM, flight["renders"][ref].depth)
+            e.append(d.points_cam[ok, 2] - tz[ok])
+            s_d.append(d.sigma_z_disparity[ok])
+        ratio = np.median(np.abs(np.concatenate(e))) / np.median(np.concatenate(s_d))
+        out[use] = (scale, ratio, sfm.stats.n_ranges, len(ks))
+    (sc0, r0, n0, _), (sc1, r1, n1, nk) = out[False], out[True]
+    assert n0 == 0 and n1 >= nk - 2  # the newest keyframe's spot may be seen by no other
+    assert sc1 < 0.001 and sc1 < sc0 / 5
+    assert r1 <= 1.5 < r0
+
+
 def test_online_dense_clouds_and_refined_poses(flight: dict) -> None:
     sfm = KeyframeSfM(CAM)
     clouds = []
@@ -146,6 +189,9 @@ def test_bad_input(flight: dict) -> None:
         sfm.add_frame(np.zeros((10, 10), np.uint8), np.eye(4), 0.0)
     with pytest.raises(ValueError, match="wTc_prior"):
         sfm.add_frame(flight["renders"][0].image, np.full((4, 4), np.nan), 0.0)
+    for r, sg in ((-3.0, 0.03), (np.nan, 0.03), (20.0, None), (20.0, 0.0)):
+        with pytest.raises(ValueError, match="range_m must be a positive distance"):
+            sfm.add_frame(flight["renders"][0].image, flight["priors"][0], 0.0, r, sg)
 
 
 def test_big_steps_are_bridged_by_prediction_or_matching(flight: dict) -> None:
