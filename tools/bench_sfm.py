@@ -20,6 +20,8 @@ def main() -> int:
     p.add_argument("--accept", metavar="DIR", help="run the acceptance flights into DIR")
     p.add_argument("--seeds", type=int, nargs="+", default=[1])
     p.add_argument("--altitudes", type=float, nargs="+", default=[30.0, 100.0])
+    p.add_argument("--no-rangefinder", action="store_true",
+                   help="--accept without the range finder's returns (camera and priors only)")
     p.add_argument("--retention", metavar="DATASET", nargs="+",
                    help="dense-step rock-height retention (true poses, acceptance dense "
                         "settings) of these simulated 30 m datasets")
@@ -37,7 +39,8 @@ def main() -> int:
                                            size_bins_px=tuple(a.retention_bins))
                for d in a.retention}
     else:
-        res = (sfm.acceptance(a.accept, tuple(a.altitudes), tuple(a.seeds)) if a.accept
+        res = (sfm.acceptance(a.accept, tuple(a.altitudes), tuple(a.seeds),
+                              rangefinder=not a.no_rangefinder) if a.accept
                else sfm.run(quick=a.quick))
     text = json.dumps(res, indent=2, default=float)
     print(text)

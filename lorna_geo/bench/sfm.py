@@ -25,8 +25,18 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-def _flight(n: int, alt: float, seed: int, size_m: float | None = None) -> tuple[Any, list, list, list]:
-    from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer, scenario_camera
+def _flight(n: int, alt: float, seed: int, size_m: float | None = None
+            ) -> tuple[Any, list, list, list, list]:
+    """camera, images, drifting priors, timestamps and range-finder returns (range, σ) of
+    a jezero cruise."""
+    from lorna_geo.sim.scenarios import (
+        RangefinderConfig,
+        build_terrain,
+        load_scenario,
+        make_renderer,
+        rangefinder_returns,
+        scenario_camera,
+    )
     from lorna_geo.sim.trajectory import cruise, drift_priors
 
     scn = load_scenario("jezero")
@@ -39,21 +49,25 @@ def _flight(n: int, alt: float, seed: int, size_m: float | None = None) -> tuple
     true = [T for _, T in traj]
     rng = np.random.default_rng(seed)
     pri = drift_priors(true, rng, 0.5 / np.sqrt(n - 1), 1.0 / np.sqrt(n - 1))
-    imgs = [ren.render(cam, T, rng).image for T in true]
-    return cam, imgs, pri, [t for t, _ in traj]
+    renders = [ren.render(cam, T, rng) for T in true]
+    rf = rangefinder_returns({str(k): r.depth for k, r in enumerate(renders)}, cam,
+                             RangefinderConfig(enabled=True), seed)
+    return cam, [r.image for r in renders], pri, [t for t, _ in traj], list(rf.values())
 
 
 def _timed_pass(cam: Any, cfg: Any, imgs: list, pri: list, ts: list,
-                on_frame: Any = None) -> tuple[float, float]:
-    """One KeyframeSfM pass over the frames (``on_frame(result)`` after each): CPU and
-    wall seconds per frame (wall: the frames' own ``seconds["total"]``)."""
+                on_frame: Any = None, ranges: list | None = None) -> tuple[float, float]:
+    """One KeyframeSfM pass over the frames (``on_frame(result)`` after each), with the
+    range finder's returns when given: CPU and wall seconds per frame (wall: the frames'
+    own ``seconds["total"]``)."""
     from lorna_geo.sfm.pipeline import KeyframeSfM
 
     sfm = KeyframeSfM(cam, cfg)
     c0 = time.process_time()
     tot = []
-    for img, P, t in zip(imgs, pri, ts, strict=True):
-        r = sfm.add_frame(img, P, t)
+    for k, (img, P, t) in enumerate(zip(imgs, pri, ts, strict=True)):
+        rg = ranges[k] if ranges is not None else None
+        r = sfm.add_frame(img, P, t, *(rg or (None, None)))
         tot.append(r.seconds.get("total", 0.0))
         if on_frame is not None:
             on_frame(r)
@@ -68,7 +82,7 @@ def run(quick: bool = False) -> dict[str, Any]:
 
     n = 8 if quick else 16
     repeats = 2 if quick else 3
-    cam, imgs, pri, ts = _flight(n, 30.0, seed=1)
+    cam, imgs, pri, ts, ranges = _flight(n, 30.0, seed=1)
     per_frame: dict[str, list[float]] = {"track": [], "ba": [], "marginals": [], "dense": [],
                                          "total": []}
     cpu_total, points, dense_s = [], 0, 0.0
@@ -131,6 +145,18 @@ def run(quick: bool = False) -> dict[str, Any]:
         cpu, wall = _timed_pass(cam, acc_cfg, imgs, pri, ts, record_acc)
         acc["cpu"].append(cpu)
         acc["total"].append(wall)
+    # the same with the range finder's returns (a range factor per keyframe in the BA)
+    acc_rf: dict[str, list[float]] = {"ba": [], "dense": [], "total": [], "cpu": []}
+
+    def record_rf(r: Any) -> None:
+        for k in ("ba", "dense"):
+            if k in r.seconds:
+                acc_rf[k].append(r.seconds[k])
+
+    for _ in range(repeats):
+        cpu, wall = _timed_pass(cam, acc_cfg, imgs, pri, ts, record_rf, ranges=ranges)
+        acc_rf["cpu"].append(cpu)
+        acc_rf["total"].append(wall)
     kfs = max(1, len(per_frame["dense"]))
     return {
         "frames": n, "repeats": repeats, "image": f"{cam.width}x{cam.height}",
@@ -149,6 +175,9 @@ def run(quick: bool = False) -> dict[str, Any]:
         "acceptance_config_dense_s_per_pair": med(acc["dense"]),
         "acceptance_config_end_to_end_s_per_frame_wall": med(acc["total"]),
         "acceptance_config_end_to_end_s_per_frame_cpu": med(acc["cpu"]),
+        "acceptance_config_rangefinder_ba_s_per_frame": med(acc_rf["ba"]),
+        "acceptance_config_rangefinder_end_to_end_s_per_frame_cpu": med(acc_rf["cpu"]),
+        "rangefinder_ba_time_ratio": med(acc_rf["ba"]) / med(acc["ba"]) if acc["ba"] else float("nan"),
         "target_s_per_frame": 0.3,
     }
 
@@ -384,14 +413,24 @@ def site_failures(run_dir: str | Path, dataset_dir: str | Path) -> list[dict[str
 
 def acceptance(out_dir: str | Path, altitudes: tuple[float, ...] = (30.0, 100.0),
                seeds: tuple[int, ...] = (1,), frames: dict[float, int] | None = None,
-               stereo_alt: float = 5.0) -> dict[str, Any]:
+               stereo_alt: float = 5.0, rangefinder: bool = True) -> dict[str, Any]:
     """The issue's accuracy runs: jezero flights with priors drifting 0.5 m / 1° over the
-    sequence (random walk), through ``reconstruct`` with :func:`acceptance_config`; the
-    stereo rig at ``stereo_alt``. Each run folder keeps its config.yaml (and the lander
-    as lander.yaml) for ``lorna-geo reconstruct DATASET --config … --lander …``."""
+    sequence (random walk) and LORNA's laser range finder (the scenario's
+    :class:`~lorna_geo.sim.scenarios.RangefinderConfig` defaults, enabled), through
+    ``reconstruct`` with :func:`acceptance_config`; the stereo rig at ``stereo_alt``.
+    ``rangefinder=False`` reconstructs the same datasets without the range finder's
+    returns (camera and priors only; run folders ``run_norf_*``). Each run folder keeps
+    its config.yaml (and the lander as lander.yaml) for ``lorna-geo reconstruct DATASET
+    --config … --lander …``."""
     from lorna_geo.core import config as cfgmod
     from lorna_geo.pipeline.reconstruct import reconstruct
-    from lorna_geo.sim.scenarios import DriftConfig, load_scenario, scenario_camera, simulate
+    from lorna_geo.sim.scenarios import (
+        DriftConfig,
+        RangefinderConfig,
+        load_scenario,
+        scenario_camera,
+        simulate,
+    )
 
     out = Path(out_dir)
     frames = frames or {30.0: 40, 100.0: 60}
@@ -405,17 +444,21 @@ def acceptance(out_dir: str | Path, altitudes: tuple[float, ...] = (30.0, 100.0)
             scn = dataclasses.replace(
                 scn, terrain=dataclasses.replace(scn.terrain, size_m=size),
                 trajectory=dataclasses.replace(scn.trajectory, n_frames=n, altitude_m=alt),
-                drift=DriftConfig(pos_walk_m=0.5 / np.sqrt(n - 1), yaw_walk_deg=1.0 / np.sqrt(n - 1)))
+                drift=DriftConfig(pos_walk_m=0.5 / np.sqrt(n - 1), yaw_walk_deg=1.0 / np.sqrt(n - 1)),
+                rangefinder=RangefinderConfig(enabled=True))
             ds = out / f"jezero_{alt:.0f}m_s{seed}"
             t0 = time.perf_counter()
             if not (ds / "frames.csv").is_file():
                 simulate(scn, ds, seed=seed)
             t_sim = time.perf_counter() - t0
             cfg, lander = acceptance_config(n, alt, scenario_camera(scn).focal_px)
-            run_dir = out / f"run_{alt:.0f}m_s{seed}"
+            if not rangefinder:
+                cfg = dataclasses.replace(cfg, sfm=dataclasses.replace(
+                    cfg.sfm, keyframes=dataclasses.replace(cfg.sfm.keyframes, use_rangefinder=False)))
+            run_dir = out / f"run_{'' if rangefinder else 'norf_'}{alt:.0f}m_s{seed}"
             rep = reconstruct(ds, run_dir, cfg, lander=lander)
             cfgmod.save(lander, run_dir / "lander.yaml")
-            key = f"{alt:.0f}m_seed{seed}"
+            key = f"{alt:.0f}m_seed{seed}" + ("" if rangefinder else "_no_rangefinder")
             results[key] = {"simulate_s": t_sim, **_summary(rep),
                             "rock_height_retention": rock_height_retention(run_dir, ds),
                             "site_failures": site_failures(run_dir, ds)}
@@ -460,6 +503,8 @@ def _summary(rep: dict[str, Any]) -> dict[str, Any]:
         s["depth_ratio_eq53_pair_scale_removed_diagnostic"] = rep["depth_error"].get(
             "diagnostic_ratio_to_sigma_disparity_pair_scale_removed")
         s["pair_scale_error_median_abs"] = rep["depth_error"].get("pair_scale_error_median_abs")
+    if "sfm" in rep:
+        s["rangefinder"] = rep["sfm"].get("rangefinder")
     if "dem_error" in rep:
         k = f"layer{rep['map']['n_layers'] - 1}"
         s["dem_rmse_finest_m"] = rep["dem_error"][k].get("rmse_m")
