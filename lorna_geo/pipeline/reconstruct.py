@@ -397,6 +397,11 @@ def _markdown(r: dict[str, Any]) -> str:
                      f"{s['clouds']} dense clouds, {s['points']} points")
         if s.get("no_cloud_reason"):
             lines.append(f"- no SfM cloud: {s['no_cloud_reason']}")
+        rf = s.get("rangefinder") or {}
+        if rf.get("returns"):
+            lines.append(f"- range finder: {rf['returns']} returns, "
+                         + (f"{rf['range_factors_global_ba']} range factors in the global BA"
+                            if rf["used"] else "not used (sfm.keyframes.use_rangefinder off)"))
     if "stereo" in r:
         s = r["stereo"]
         lines.append(f"- stereo rig: {s['clouds']} clouds, {s['points']} points, "
@@ -410,6 +415,18 @@ def _markdown(r: dict[str, Any]) -> str:
             lines.append(f"| {k} | {_fmt(p['before_ba'].get(k))} | {_fmt(p['after_ba'].get(k))} |")
         lines.append(f"\nrelative displacement error ratio (prior / BA): "
                      f"{_fmt(p['relative_displacement_ratio'])}; RPE ratio {_fmt(p['rpe_ratio'])}")
+    if "depth_error" in r:
+        d = r["depth_error"]
+        lines += ["", "## Dense depth error (vs true depth)", "",
+                  f"- {d.get('n_points')} points: median |error| {_fmt(d.get('median_abs_error_m'))} m, "
+                  f"median σ_z {_fmt(d.get('median_sigma_z_disparity_m'))} m (eq. 5.3), ratio "
+                  f"{_fmt(d.get('ratio_median_error_to_sigma_disparity'))}, "
+                  f"{_fmt(100 * d.get('share_within_sigma_disparity', float('nan')))} % of the "
+                  f"points within it; with the pair's pose "
+                  f"uncertainty σ_z {_fmt(d.get('median_sigma_z_m'))} m, ratio "
+                  f"{_fmt(d.get('ratio_median_error_to_sigma'))}"]
+        if d.get("pair_scale_error_median_abs") is not None:
+            lines.append(f"- pairs' scale error (median |·|): {_fmt(d['pair_scale_error_median_abs'])}")
     if "dem_error" in r:
         lines += ["", "## DEM error (observed cells)", "", "| layer | cells | RMSE m | p95 m |",
                   "|---|---|---|---|"]
