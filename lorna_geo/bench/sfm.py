@@ -134,29 +134,24 @@ def run(quick: bool = False) -> dict[str, Any]:
     # the acceptance configuration (drift prior model: motion-prior factors and window
     # anchoring; twice the keyframes, wide pairs, 1×1 SGBM on ×2 images) on the same frames
     acc_cfg = acceptance_config(n, 30.0, cam.focal_px)[0].sfm
-    acc: dict[str, list[float]] = {"ba": [], "dense": [], "total": [], "cpu": []}
 
-    def record_acc(r: Any) -> None:
-        for k in ("ba", "dense"):
-            if k in r.seconds:
-                acc[k].append(r.seconds[k])
+    def acc_passes(rf: list | None) -> dict[str, list[float]]:
+        out: dict[str, list[float]] = {"ba": [], "dense": [], "total": [], "cpu": []}
 
-    for _ in range(repeats):
-        cpu, wall = _timed_pass(cam, acc_cfg, imgs, pri, ts, record_acc)
-        acc["cpu"].append(cpu)
-        acc["total"].append(wall)
+        def record(r: Any) -> None:
+            for k in ("ba", "dense"):
+                if k in r.seconds:
+                    out[k].append(r.seconds[k])
+
+        for _ in range(repeats):
+            cpu, wall = _timed_pass(cam, acc_cfg, imgs, pri, ts, record, ranges=rf)
+            out["cpu"].append(cpu)
+            out["total"].append(wall)
+        return out
+
+    acc = acc_passes(None)
     # the same with the range finder's returns (a range factor per keyframe in the BA)
-    acc_rf: dict[str, list[float]] = {"ba": [], "dense": [], "total": [], "cpu": []}
-
-    def record_rf(r: Any) -> None:
-        for k in ("ba", "dense"):
-            if k in r.seconds:
-                acc_rf[k].append(r.seconds[k])
-
-    for _ in range(repeats):
-        cpu, wall = _timed_pass(cam, acc_cfg, imgs, pri, ts, record_rf, ranges=ranges)
-        acc_rf["cpu"].append(cpu)
-        acc_rf["total"].append(wall)
+    acc_rf = acc_passes(ranges)
     kfs = max(1, len(per_frame["dense"]))
     return {
         "frames": n, "repeats": repeats, "image": f"{cam.width}x{cam.height}",

@@ -145,28 +145,37 @@ def write_camera_yaml(path: str | Path, camera: Camera) -> None:
     atomic_write_text(path, yaml.safe_dump(camera.to_dict(), sort_keys=False))
 
 
+def _csv_rows(path: Path, header_expected: list[str]) -> list[tuple[int, list[str]]]:
+    """(line number, cells) of a CSV's non-blank rows after its exact header, each with the
+    header's number of columns."""
+    rows = list(csv.reader(io.StringIO(path.read_text())))
+    if not rows:
+        raise DatasetError(path, f"empty file; expected header {','.join(header_expected)}",
+                           field="header")
+    header = [h.strip() for h in rows[0]]
+    if header != header_expected:
+        raise DatasetError(path, f"bad header {','.join(header)!r}; expected "
+                           f"{','.join(header_expected)!r}", field="header")
+    out = []
+    for lineno, row in enumerate(rows[1:], start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(header_expected):
+            raise DatasetError(path, f"line {lineno}: {len(row)} columns, expected "
+                               f"{len(header_expected)}", field=f"line {lineno}")
+        out.append((lineno, row))
+    return out
+
+
 def read_frames_csv(path: str | Path) -> list[Frame]:
     """Parse and validate ``frames.csv``: exact header, finite numbers, unit quaternions
     (|‖q‖ − 1| ≤ 1e-3), unique timestamps."""
     path = Path(path)
     if not path.is_file():
         raise DatasetError(path, "frames.csv is missing")
-    rows = list(csv.reader(io.StringIO(path.read_text())))
-    if not rows:
-        raise DatasetError(path, f"empty file; expected header {','.join(FRAMES_HEADER)}",
-                           field="header")
-    header = [h.strip() for h in rows[0]]
-    if header != FRAMES_HEADER:
-        raise DatasetError(path, f"bad header {','.join(header)!r}; expected "
-                           f"{','.join(FRAMES_HEADER)!r}", field="header")
     frames: list[Frame] = []
     seen: dict[float, int] = {}
-    for lineno, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != len(FRAMES_HEADER):
-            raise DatasetError(path, f"line {lineno}: {len(row)} columns, expected "
-                               f"{len(FRAMES_HEADER)}", field=f"line {lineno}")
+    for lineno, row in _csv_rows(path, FRAMES_HEADER):
         name = row[0].strip()
         vals = []
         for col, text in zip(FRAMES_HEADER[1:], row[1:], strict=True):
@@ -208,23 +217,10 @@ def read_rangefinder_csv(path: str | Path, images: Iterable[str]) -> dict[str, t
     listed in ``images`` (frames.csv) at most once, range > 0 and finite or empty (no
     return), sigma > 0 and finite. Returns image → (range_m, sigma_m) of the returns."""
     path = Path(path)
-    rows = list(csv.reader(io.StringIO(path.read_text())))
-    if not rows:
-        raise DatasetError(path, f"empty file; expected header {','.join(RANGE_HEADER)}",
-                           field="header")
-    header = [h.strip() for h in rows[0]]
-    if header != RANGE_HEADER:
-        raise DatasetError(path, f"bad header {','.join(header)!r}; expected "
-                           f"{','.join(RANGE_HEADER)!r}", field="header")
     known = set(images)
     out: dict[str, tuple[float, float]] = {}
     seen: set[str] = set()
-    for lineno, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) != len(RANGE_HEADER):
-            raise DatasetError(path, f"line {lineno}: {len(row)} columns, expected "
-                               f"{len(RANGE_HEADER)}", field=f"line {lineno}")
+    for lineno, row in _csv_rows(path, RANGE_HEADER):
         name, r_txt, s_txt = (c.strip() for c in row)
         if name not in known:
             raise DatasetError(path, f"line {lineno}: image {name!r} is not in frames.csv",
