@@ -123,6 +123,10 @@ class RunnerConfig:
     pose_walk_m / pose_walk_yaw_deg / pose_walk_time_s: random walk of the pose estimate
         (position m and yaw deg 1-σ reached after pose_walk_time_s) the perception sees.
     camera_drop_prob: share of camera frames lost (fault injection).
+    mono_rangefinder: the mono camera's frames carry the laser range finder's return
+        (boresighted: the true range along the optical axis with the noise of
+        lorna_geo.sim.scenarios.RangefinderConfig), which the keyframe SfM's bundle
+        adjustment takes as the metric scale the drifting estimate leaves uncertain.
     terrain_size_m: override of the scenario's terrain size (None = the preset's).
     image_scale: rendered image size × this (1 = the cameras' native 640×480).
     threads: CPU threads a flight may use for ray casting and OpenCV (0 = all cores).
@@ -176,6 +180,7 @@ class RunnerConfig:
     pose_walk_yaw_deg: float = 1.0
     pose_walk_time_s: float = 60.0
     camera_drop_prob: float = 0.0
+    mono_rangefinder: bool = True
     terrain_size_m: float | None = None
     image_scale: float = 1.0
     threads: int = 0

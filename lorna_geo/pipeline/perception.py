@@ -46,6 +46,8 @@ F64 = NDArray[np.float64]
 Reference = tuple[NDArray[np.uint8], F64, float, F64]
 # (camera, wTc) → (image (H, W) uint8, None) for mono; for a stereo camera (left, right)
 MonoRender = Callable[[Camera, F64], NDArray[np.uint8]]
+#: the range finder's return (range m, 1-σ m) for a true camera pose, or None (no return)
+RangeFinder = Callable[[F64], "tuple[float, float] | None"]
 StereoRender = Callable[[Camera, F64], tuple[NDArray[np.uint8], NDArray[np.uint8]]]
 
 
@@ -144,10 +146,12 @@ class LivePerception:
                  render_stereo: StereoRender, lander: Lander, sites: LandingSiteManager,
                  map_cfg: MapConfig, sfm_cfg: SfmConfig, lsd_cfg: LsdConfig, cfg: RunnerConfig,
                  rng: np.random.Generator, start_xy: tuple[float, float],
-                 area: tuple[float, float, float, float] | None = None) -> None:
+                 area: tuple[float, float, float, float] | None = None,
+                 range_finder: RangeFinder | None = None) -> None:
         self.mono_camera = mono_camera
         self.stereo_camera = stereo_camera
         self.render_mono = render_mono
+        self.range_finder = range_finder
         self.render_stereo = render_stereo
         self.lander = lander
         # verification trusts only cells the rig measured itself, with a margin for what
@@ -236,8 +240,9 @@ class LivePerception:
             return
         t0 = time.perf_counter()
         img = self.render_mono(self.mono_camera, wTc_true)
+        rg = self.range_finder(wTc_true) if self.range_finder is not None else None
         t1 = time.perf_counter()
-        res = self.sfm.add_frame(img, wTc_est, t)
+        res = self.sfm.add_frame(img, wTc_est, t, *(rg or (None, None)))
         t2 = time.perf_counter()
         self.log.seconds["render"] += t1 - t0
         self.log.seconds["sfm"] += t2 - t1

@@ -45,7 +45,7 @@ from lorna_geo.flight.vehicle import Fault, SimVehicle
 from lorna_geo.pipeline.perception import LivePerception
 from lorna_geo.sim.ground_truth import hazard_maps
 from lorna_geo.sim.render import default_camera, stereo_camera
-from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
+from lorna_geo.sim.scenarios import RangefinderConfig, build_terrain, load_scenario, make_renderer
 from lorna_geo.sim.terrain import Terrain
 
 log = logging.getLogger(__name__)
@@ -258,6 +258,13 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
             left, right = renderer.render_stereo(cam, wTc, render_rng)
             return left.image, right.image
 
+        range_finder = None
+        if rc.mono_rangefinder:
+            lrf, lrf_rng = RangefinderConfig(enabled=True), np.random.default_rng([seed, 5])
+
+            def range_finder(wTc: F64) -> tuple[float, float] | None:
+                return lrf.reading(renderer.boresight_range(wTc), float(lrf_rng.normal()))
+
         start = tuple(rc.start_xy) if vehicle is not None else tuple(link.state.position[:2])  # type: ignore[index]
         sites = LandingSiteManager(dataclasses.replace(cfg.flight.sites,
                                                        cruise_altitude_m=rc.cruise_altitude_m))
@@ -268,7 +275,8 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
             area = (xmin + m_area, xmax - m_area, ymin + m_area, ymax - m_area)
         perception = LivePerception(mono, stereo, render_mono, render_stereo, lander, sites,
                                     cfg.map, cfg.sfm, cfg.lsd, rc, np.random.default_rng([seed, 2]),
-                                    (float(start[0]), float(start[1])), area=area)
+                                    (float(start[0]), float(start[1])), area=area,
+                                    range_finder=range_finder)
         ground_z = float(terrain.dem.sample(start[0], start[1]))
         if not math.isfinite(ground_z):
             raise LornaError(f"start point {start} is outside the scenario's terrain")

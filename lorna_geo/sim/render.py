@@ -215,6 +215,14 @@ class Renderer:
         depth, pts = _hit_points(ans["t_hit"].numpy(), d_w, o)
         return depth, pts, d_w
 
+    def boresight_range(self, wTc: F64) -> float:
+        """Distance (m) from the camera centre of ``wTc`` along its optical axis to the
+        terrain (what a boresighted laser range finder measures); NaN without a hit."""
+        T = np.asarray(wTc, dtype=float)
+        ray = np.concatenate([T[:3, 3], T[:3, 2]]).astype(np.float32).reshape(1, 6)
+        t = float(self.scene.cast_rays(o3d.core.Tensor.from_numpy(ray))["t_hit"].numpy()[0])
+        return t if math.isfinite(t) else float("nan")
+
     def render(self, camera: Camera, wTc: F64, rng: np.random.Generator | None = None) -> Rendered:
         """Render one frame from pose ``wTc`` (camera→world). Noise only when ``rng`` is given."""
         depth, pts, d_w = self.cast(camera, wTc)

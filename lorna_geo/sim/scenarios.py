@@ -96,6 +96,14 @@ class RangefinderConfig:
             raise ValueError("rangefinder: need sigma_m > 0, sigma_rel >= 0, max_range_m > 0, "
                              f"got {self.sigma_m}, {self.sigma_rel}, {self.max_range_m}")
 
+    def reading(self, range_true_m: float, z: float) -> tuple[float, float] | None:
+        """The return (range m, 1-σ m) for a true range and a standard-normal draw ``z``;
+        None without a hit or beyond max_range_m."""
+        if not (math.isfinite(range_true_m) and 0 < range_true_m <= self.max_range_m):
+            return None
+        sg = self.sigma_m + self.sigma_rel * range_true_m
+        return range_true_m + z * sg, sg
+
 
 def boresight_range(depth: NDArray[np.floating], cx: float, cy: float) -> float:
     """Depth (m) at the principal point (cx, cy) of a depth image along the optical axis —
@@ -118,10 +126,8 @@ def rangefinder_returns(true_depth: Mapping[str, NDArray[np.floating]], camera: 
     rng = np.random.default_rng([seed, 0x4C5246])
     out: dict[str, tuple[float, float] | None] = {}
     for name, d in true_depth.items():
-        r = boresight_range(d, camera.cx, camera.cy)
-        sg = rf.sigma_m + rf.sigma_rel * r
-        noise = float(rng.normal(0.0, 1.0))  # drawn for every frame: returns don't shift it
-        out[name] = (r + noise * sg, sg) if np.isfinite(r) and 0 < r <= rf.max_range_m else None
+        # drawn for every frame: a frame without a return does not shift the others
+        out[name] = rf.reading(boresight_range(d, camera.cx, camera.cy), float(rng.normal()))
     return out
 
 

@@ -59,6 +59,17 @@ def test_tilted_camera_depth_is_along_optical_axis(flat):
     assert np.max(np.abs(p_c[ok, 2] - r.depth.ravel()[ok])) < 1e-3
 
 
+def test_boresight_range_is_the_distance_along_the_optical_axis(flat):
+    """A boresighted range finder: 10 m straight down onto the plane; tilted 20°, the
+    slant 10/cos 20° (the depth at the principal point); off the terrain, no hit."""
+    assert flat.boresight_range(nadir_wTc([0.3, -0.4, 11.25], 0.7)) == pytest.approx(10.0, abs=1e-4)
+    th = np.radians(20.0)
+    Rx = np.array([[1, 0, 0], [0, np.cos(th), -np.sin(th)], [0, np.sin(th), np.cos(th)]])
+    wTc = nadir_wTc([0, 0, 11.25]) @ make_pose(Rx, [0, 0, 0])
+    assert flat.boresight_range(wTc) == pytest.approx(10.0 / np.cos(th), abs=1e-4)
+    assert np.isnan(flat.boresight_range(nadir_wTc([500.0, 0.0, 11.25])))
+
+
 def test_stereo_right_camera_offset_and_disparity(flat):
     cam = stereo_camera()
     wTc = nadir_wTc([0, 0, 6.25], 0.3)
