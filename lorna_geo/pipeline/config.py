@@ -126,7 +126,11 @@ class RunnerConfig:
     mono_rangefinder: the mono camera's frames carry the laser range finder's return
         (boresighted: the true range along the optical axis with the noise of
         lorna_geo.sim.scenarios.RangefinderConfig), which the keyframe SfM's bundle
-        adjustment takes as the metric scale the drifting estimate leaves uncertain.
+        adjustment takes as the metric scale the drifting estimate leaves uncertain. Off
+        by default: the 100-trial Monte Carlo with it (commit 83892b5, plan seed 2026) had
+        as many discarded sites as without (562 against 568) and 98/100 safe landings
+        against 100/100 — both misses emergency landings on rocky after ~30 discards — so
+        the cruise map's scale is not what limits the closed loop.
     terrain_size_m: override of the scenario's terrain size (None = the preset's).
     image_scale: rendered image size × this (1 = the cameras' native 640×480).
     threads: CPU threads a flight may use for ray casting and OpenCV (0 = all cores).
@@ -180,7 +184,7 @@ class RunnerConfig:
     pose_walk_yaw_deg: float = 1.0
     pose_walk_time_s: float = 60.0
     camera_drop_prob: float = 0.0
-    mono_rangefinder: bool = True
+    mono_rangefinder: bool = False
     terrain_size_m: float | None = None
     image_scale: float = 1.0
     threads: int = 0

@@ -522,6 +522,8 @@ def _report(result: dict[str, Any], perception: LivePerception, autonomy: Autono
                        "dropped_frames": lg.dropped_frames, "idle_frames": lg.idle_frames,
                        "sfm_clouds": lg.sfm_clouds, "detections": lg.detections,
                        "points_fused": lg.points_fused, "stereo_z_max_m": perception.z_max,
+                       "sfm_keyframes": perception.sfm.stats.n_keyframes,
+                       "sfm_laser_keyframes": perception.sfm.stats.n_laser_keyframes,
                        "seconds": lg.seconds},
         "states": [{"t": t, "state": s.value, "reason": r} for t, s, r in autonomy.history],
         "events": [{"t": t, "text": x} for t, x in autonomy.ctx.events],

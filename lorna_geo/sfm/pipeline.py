@@ -138,7 +138,8 @@ class SfmStats:
     n_clouds: int = 0
     n_points: int = 0
     n_restarts: int = 0
-    n_ranges: int = 0
+    n_ranges: int = 0  # range factors in the last global BA (finalize)
+    n_laser_keyframes: int = 0  # keyframes that started a laser-spot track
     reasons: collections.Counter = field(default_factory=collections.Counter)
     seconds: dict[str, float] = field(default_factory=lambda: collections.defaultdict(float))
 
@@ -334,6 +335,7 @@ class KeyframeSfM:
         kf.ids = np.concatenate([kf.ids, [tid]]).astype(np.int64)
         kf.uv = np.concatenate([kf.uv, [[self.camera.cx, self.camera.cy]]]).astype(np.float32)
         kf.laser = (tid, *self._range)
+        self.stats.n_laser_keyframes += 1
 
     @staticmethod
     def _ranges(kfs: list[_Keyframe], kept_ids: NDArray[np.int64]) -> list[RangeObservation]:

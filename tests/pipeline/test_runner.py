@@ -3,6 +3,7 @@ the ground truth, and leave a complete run folder (tlog readable by pymavlink's 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -51,6 +52,20 @@ def test_lands_safely_in_ground_truth(flight):
     # lock-step never waits on the wall clock: the flight costs less CPU than it simulates
     # (CPU, not wall, time: the machine is shared)
     assert r["flight_seconds"] > r["cpu_seconds"]
+
+
+def test_mono_rangefinder_feeds_the_cruise_sfm(flight, tmp_path):
+    """runner.mono_rangefinder: every cruise keyframe starts a laser-spot track (its range
+    enters the window BA), and the demo's flight still lands safe; off (the default), none."""
+    out, _ = flight
+    off = json.loads((out / "report.json").read_text())["perception"]
+    assert off["sfm_laser_keyframes"] == 0 < off["sfm_keyframes"]
+    cfg = LornaConfig()
+    cfg = dataclasses.replace(cfg, runner=dataclasses.replace(cfg.runner, mono_rangefinder=True))
+    r = fly("jezero", tmp_path / "rf", cfg, seed=0)
+    assert r["landed"] and r["safe_in_ground_truth"]
+    on = json.loads((tmp_path / "rf" / "report.json").read_text())["perception"]
+    assert on["sfm_laser_keyframes"] == on["sfm_keyframes"] > 0
 
 
 def test_run_folder_is_complete(flight):
