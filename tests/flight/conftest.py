@@ -23,16 +23,20 @@ def _inet_sockets() -> set[int]:
 
 @pytest.fixture(autouse=True)
 def no_leaks() -> Iterator[None]:
-    """Every flight test must leave no child process, socket or vehicle thread behind."""
+    """Every flight test must leave no child process, socket or vehicle thread behind.
+    Children alive before the test are not its own (e.g. the multiprocessing resource
+    tracker a Dask LocalCluster of an earlier test starts for the interpreter's lifetime)."""
+    me = psutil.Process()
     before = _inet_sockets()
+    had = {c.pid for c in me.children(recursive=True)}
     yield
     gc.collect()
-    me = psutil.Process()
-    children = me.children(recursive=True)
+    children = [c for c in me.children(recursive=True) if c.pid not in had]
     leaked = _inet_sockets() - before
     threads = [t.name for t in threading.enumerate() if t.name == "SimVehicle"]
     for c in children:  # clean up before failing so one leak does not cascade
         c.kill()
+    psutil.wait_procs(children, timeout=5)  # reap them: a zombie would fail the next test
     assert not children, f"test left child processes behind: {children}"
     assert not leaked, f"test left {len(leaked)} socket(s) open"
     assert not threads, f"test left vehicle threads running: {threads}"
