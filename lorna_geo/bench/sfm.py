@@ -49,10 +49,10 @@ def _flight(n: int, alt: float, seed: int, size_m: float | None = None
     true = [T for _, T in traj]
     rng = np.random.default_rng(seed)
     pri = drift_priors(true, rng, 0.5 / np.sqrt(n - 1), 1.0 / np.sqrt(n - 1))
-    renders = [ren.render(cam, T, rng) for T in true]
-    rf = rangefinder_returns({str(k): r.depth for k, r in enumerate(renders)}, cam,
+    imgs = [ren.render(cam, T, rng).image for T in true]
+    rf = rangefinder_returns(ren, {str(k): T for k, T in enumerate(true)},
                              RangefinderConfig(enabled=True), seed)
-    return cam, [r.image for r in renders], pri, [t for t, _ in traj], list(rf.values())
+    return cam, imgs, pri, [t for t, _ in traj], list(rf.values())
 
 
 def _timed_pass(cam: Any, cfg: Any, imgs: list, pri: list, ts: list,
@@ -66,8 +66,7 @@ def _timed_pass(cam: Any, cfg: Any, imgs: list, pri: list, ts: list,
     c0 = time.process_time()
     tot = []
     for k, (img, P, t) in enumerate(zip(imgs, pri, ts, strict=True)):
-        rg = ranges[k] if ranges is not None else None
-        r = sfm.add_frame(img, P, t, *(rg or (None, None)))
+        r = sfm.add_frame(img, P, t, ranges[k] if ranges is not None else None)
         tot.append(r.seconds.get("total", 0.0))
         if on_frame is not None:
             on_frame(r)

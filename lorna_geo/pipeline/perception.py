@@ -242,7 +242,7 @@ class LivePerception:
         img = self.render_mono(self.mono_camera, wTc_true)
         rg = self.range_finder(wTc_true) if self.range_finder is not None else None
         t1 = time.perf_counter()
-        res = self.sfm.add_frame(img, wTc_est, t, *(rg or (None, None)))
+        res = self.sfm.add_frame(img, wTc_est, t, rg)
         t2 = time.perf_counter()
         self.log.seconds["render"] += t1 - t0
         self.log.seconds["sfm"] += t2 - t1

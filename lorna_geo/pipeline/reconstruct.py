@@ -174,8 +174,7 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
         with timer("load"):
             img = ds.load_image(k, grayscale=True)
         with timer("sfm_tracking"):
-            rg = ds.range_of(k)
-            r = sfm.add_frame(img, fr.wTc, fr.timestamp, *(rg or (None, None)))
+            r = sfm.add_frame(img, fr.wTc, fr.timestamp, ds.range_of(k))
         frames_out.append({"image": fr.image, "keyframe": r.is_keyframe, "skipped": r.skipped,
                            "reason": r.reason, "tracked": r.n_tracked,
                            "reproj_rmse_px": None if r.ba is None else r.ba.reproj_rmse_px})

@@ -190,10 +190,10 @@ class KeyframeSfM:
 
     # ------------------------------------------------------------------------------------
     def add_frame(self, image: ArrayLike, wTc_prior: ArrayLike, timestamp: float = 0.0,
-                  range_m: float | None = None, range_sigma_m: float | None = None) -> FrameResult:
+                  rangefinder: tuple[float, float] | None = None) -> FrameResult:
         """Process one frame: image (H, W) grey or RGB of ``camera``; wTc_prior (4, 4);
-        optionally the range finder's return (m, from the camera centre along the optical
-        axis) with its 1-σ (m)."""
+        optionally the range finder's return (range m from the camera centre along the
+        optical axis, its 1-σ m)."""
         t0 = time.perf_counter()
         self._index += 1
         self.stats.n_frames += 1
@@ -201,11 +201,11 @@ class KeyframeSfM:
         if prior.shape != (4, 4) or not np.isfinite(prior).all():
             raise ValueError(f"frame {self._index}: wTc_prior must be a finite (4, 4) pose")
         self._range = None
-        if range_m is not None:
-            r, sg = float(range_m), float("nan") if range_sigma_m is None else float(range_sigma_m)
+        if rangefinder is not None:
+            r, sg = (float("nan") if v is None else float(v) for v in rangefinder)
             if not (np.isfinite(r) and r > 0 and np.isfinite(sg) and sg > 0):
-                raise ValueError(f"frame {self._index}: range_m must be a positive distance with "
-                                 f"a positive range_sigma_m, got {range_m}, {range_sigma_m}")
+                raise ValueError(f"frame {self._index}: rangefinder range_m must be a positive "
+                                 f"distance with a positive sigma_m, got {rangefinder}")
             if self.cfg.keyframes.use_rangefinder:
                 self._range = (r, sg)
         img = features.to_grey(image)

@@ -105,29 +105,17 @@ class RangefinderConfig:
         return range_true_m + z * sg, sg
 
 
-def boresight_range(depth: NDArray[np.floating], cx: float, cy: float) -> float:
-    """Depth (m) at the principal point (cx, cy) of a depth image along the optical axis —
-    bilinear over the four pixel centres around it; NaN if any of them is unknown."""
-    h, w = depth.shape
-    u0, v0 = int(np.floor(cx)), int(np.floor(cy))
-    if not (0 <= u0 < w - 1 and 0 <= v0 < h - 1):
-        return float("nan")
-    a, b = cx - u0, cy - v0
-    q = np.asarray(depth[v0:v0 + 2, u0:u0 + 2], dtype=float)
-    return float((1 - b) * ((1 - a) * q[0, 0] + a * q[0, 1]) + b * ((1 - a) * q[1, 0] + a * q[1, 1]))
-
-
-def rangefinder_returns(true_depth: Mapping[str, NDArray[np.floating]], camera: Camera,
+def rangefinder_returns(renderer: Renderer, true_wTc: Mapping[str, NDArray[np.float64]],
                         rf: RangefinderConfig, seed: int) -> dict[str, tuple[float, float] | None]:
-    """The range finder's return per image (name → (range m, 1-σ m), None: no return) from
-    the true depth images, in their order. Its noise has its own random stream of
-    ``seed``, so a dataset's images and priors are the same with or without it (and a
-    range finder can be added to a simulated dataset afterwards from its true depth)."""
+    """The range finder's return per image (name → (range m, 1-σ m), None: no return) at
+    the true camera poses, in their order (:meth:`Renderer.boresight_range`). Its noise has
+    its own random stream of ``seed``, so a dataset's images and priors are the same with
+    or without it."""
     rng = np.random.default_rng([seed, 0x4C5246])
     out: dict[str, tuple[float, float] | None] = {}
-    for name, d in true_depth.items():
+    for name, T in true_wTc.items():
         # drawn for every frame: a frame without a return does not shift the others
-        out[name] = rf.reading(boresight_range(d, camera.cx, camera.cy), float(rng.normal()))
+        out[name] = rf.reading(renderer.boresight_range(T), float(rng.normal()))
     return out
 
 
@@ -332,8 +320,8 @@ def simulate(name_or_cfg: str | ScenarioConfig, out_dir: str | Path, seed: int =
         progress(k + 1, n, name)
     if not frames:
         raise DatasetError(out, "the scenario's trajectory has no frames")
-    ranges = (rangefinder_returns(depth, camera, scn.rangefinder, seed)
-              if scn.rangefinder.enabled else None)
+    ranges = (rangefinder_returns(renderer, {f.image: f.wTc for f in true_frames},
+                                  scn.rangefinder, seed) if scn.rangefinder.enabled else None)
     write_dataset(out, camera, frames, images, images_right=images_r,
                   true_frames=true_frames, true_depth=depth if write_depth else None,
                   true_dem=true_dem, ranges=ranges)

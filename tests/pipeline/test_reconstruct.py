@@ -15,7 +15,7 @@ from lorna_geo.core.poses import nadir_wTc
 from lorna_geo.dataset.contract import Frame, write_dataset
 from lorna_geo.pipeline.reconstruct import pose_errors, reconstruct
 from lorna_geo.sim.render import default_camera, right_wTc
-from lorna_geo.sim.scenarios import boresight_range, build_terrain, load_scenario, make_renderer
+from lorna_geo.sim.scenarios import build_terrain, load_scenario, make_renderer
 from lorna_geo.sim.trajectory import cruise, drift_priors
 
 CAM = default_camera().scaled(0.5)
@@ -46,8 +46,8 @@ def _dataset(root: Path, scene: tuple, poses: list[np.ndarray], stereo: bool = F
         true.append(Frame(name, 0.5 * k, T))
     ranges = None
     if range_sigma_m is not None:
-        ranges = {n: (boresight_range(z, cam.cx, cam.cy) + rng.normal(0, range_sigma_m),
-                      range_sigma_m) for n, z in depth.items()}
+        ranges = {f.image: (ren.boresight_range(f.wTc) + rng.normal(0, range_sigma_m),
+                            range_sigma_m) for f in true}
     d = ter.dem
     # a coarse truth is enough for the report's DEM error; no safe mask (no site precision)
     truth = Dem(np.asarray(d.height)[::2, ::2], d.x0, d.y0, 2 * d.resolution)

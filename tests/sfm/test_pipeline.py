@@ -97,7 +97,7 @@ def test_drift_prior_model_window_and_global(flight: dict) -> None:
     assert any(k.anchor is not None for k in sfm.history)
 
 
-def test_rangefinder_pins_the_scale_of_pairs_and_depth(flight: dict) -> None:
+def test_rangefinder_pins_the_scale_of_pairs_and_depth(flight: dict, renderer: Renderer) -> None:
     """The fixture's drifting priors leave the scale between keyframes off by about 0.5 %,
     which puts the dense depth error far beyond eq. 5.3's σ_z; a range-finder return per
     frame (3 cm noise, the true depth at the principal point) pins that scale to under
@@ -105,8 +105,6 @@ def test_rangefinder_pins_the_scale_of_pairs_and_depth(flight: dict) -> None:
     import dataclasses
 
     from lorna_geo.sfm.config import SfmConfig
-    from lorna_geo.sim.scenarios import boresight_range
-
     base = SfmConfig()
     kc = dataclasses.replace(base.keyframes, prior_model="drift", prior_sigma_pos_m=0.1,
                              prior_sigma_yaw_deg=0.1,
@@ -117,9 +115,9 @@ def test_rangefinder_pins_the_scale_of_pairs_and_depth(flight: dict) -> None:
     for use in (False, True):
         sfm = KeyframeSfM(CAM, dataclasses.replace(base, keyframes=kc), dense_online=False)
         rng = np.random.default_rng(5)
-        for r, P, t in zip(flight["renders"], flight["priors"], flight["t"], strict=True):
-            z = boresight_range(r.depth, CAM.cx, CAM.cy) + rng.normal(0, 0.03)
-            sfm.add_frame(r.image, P, t, *((z, 0.03) if use else (None, None)))
+        for r, P, t, T in zip(flight["renders"], flight["priors"], flight["t"], true, strict=True):
+            z = renderer.boresight_range(T) + rng.normal(0, 0.03)
+            sfm.add_frame(r.image, P, t, (z, 0.03) if use else None)
         g = sfm.finalize()
         ks = sorted(g.wTc)
         scale = np.median([abs(np.linalg.norm(g.wTc[j][:3, 3] - g.wTc[i][:3, 3])
@@ -191,7 +189,7 @@ def test_bad_input(flight: dict) -> None:
         sfm.add_frame(flight["renders"][0].image, np.full((4, 4), np.nan), 0.0)
     for r, sg in ((-3.0, 0.03), (np.nan, 0.03), (20.0, None), (20.0, 0.0)):
         with pytest.raises(ValueError, match="range_m must be a positive distance"):
-            sfm.add_frame(flight["renders"][0].image, flight["priors"][0], 0.0, r, sg)
+            sfm.add_frame(flight["renders"][0].image, flight["priors"][0], 0.0, (r, sg))
 
 
 def test_big_steps_are_bridged_by_prediction_or_matching(flight: dict) -> None:
