@@ -13,7 +13,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -41,6 +41,7 @@ class Detection:
     layer: index of the chosen layer (0 = coarsest), -1 when none could be used.
     reason: why there are no sites ("" when there are).
     rejected_ransac: candidates the RANSAC re-check discarded.
+    rejected_verify: candidates the caller's ``verify`` check discarded.
     timings_s: wall seconds per step.
     """
 
@@ -53,6 +54,7 @@ class Detection:
     layer: int
     reason: str = ""
     rejected_ransac: int = 0
+    rejected_verify: int = 0
     hazards: Hazards | None = None
     timings_s: dict[str, float] = field(default_factory=dict)
 
@@ -386,7 +388,8 @@ def _no_safe_reason(hz: Hazards, lander: Lander) -> str:
 
 def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None = None,
                  altitude_m: float | None = None, timestamp: float = 0.0,
-                 points: NDArray[np.floating] | None = None) -> Detection:
+                 points: NDArray[np.floating] | None = None,
+                 verify: Callable[[LandingSite, Dem], bool] | None = None) -> Detection:
     """Landing sites on a DEM or on map layers (k = 0 coarsest).
 
     altitude_m: vehicle altitude (world z, ENU m) at detection time, or None; it steers the
@@ -394,6 +397,9 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
         when unknown).
     points: optional (N, 3) world points (e.g. the latest cloud) for the RANSAC re-check;
         without them the chosen layer's cell centres are used.
+    verify: optional last check of a candidate (the site, the layer it was found on), after
+        the RANSAC re-check, in rank order until ``max_sites`` pass: False drops it (e.g.
+        :class:`~lorna_geo.sfm.multiview.MultiViewSiteCheck`).
     """
     cfg = cfg or LsdConfig()
     t: dict[str, float] = {}
@@ -486,12 +492,15 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
                 log.debug("RANSAC re-check rejects site at (%.2f, %.2f): slope %.1f deg, "
                           "roughness %.3f m", site.position[0], site.position[1], rs, rr)
                 continue
+        if verify is not None and not verify(site, d):
+            det.rejected_verify += 1
+            continue
         out.append(site)
     t["ransac"] = time.perf_counter() - t3
     det.sites = out
     det.rejected_ransac = rejected
     if not out:
-        det.reason = ("every candidate failed the RANSAC re-check" if rejected
+        det.reason = ("every candidate failed the RANSAC re-check" if rejected and not det.rejected_verify
                       else "no candidate site passed the checks")
     t["total"] = time.perf_counter() - t0
     return det

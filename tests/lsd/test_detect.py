@@ -137,6 +137,30 @@ def test_ransac_recheck_rejects_a_site_the_points_contradict(cases):
     assert len(det.sites) == len(first.sites)
 
 
+def test_verify_hook_drops_candidates_and_the_next_take_their_place(cases):
+    """A caller's check (e.g. the multi-view one) sees candidates in rank order with the
+    layer they were found on; a rejected one is replaced by the next, counted, and the
+    check is not asked again once max_sites have passed."""
+    lander = load_lander("default")
+    _, _, dem, _ = cases[0]
+    cfg = LsdConfig(max_sites=4)
+    first = detect_sites(dem, lander, cfg)
+    seen = []
+
+    def verify(site, layer):
+        assert layer is dem
+        seen.append(site.position)
+        return len(seen) != 2  # reject the second candidate
+
+    det = detect_sites(dem, lander, cfg, verify=verify)
+    assert det.rejected_verify == 1 and len(seen) == len(det.sites) + 1 == 5
+    assert det.sites[0].position == first.sites[0].position
+    assert all(s.position != seen[1] for s in det.sites)
+    assert [s.position for s in det.sites[1:]] == seen[2:]
+    none = detect_sites(dem, lander, cfg, verify=lambda s, d: False)
+    assert not none.sites and none.reason == "no candidate site passed the checks"
+
+
 def test_detection_is_reproducible_bit_for_bit(cases):
     # OpenCV's precise distance transform rounds its last bit by the output's address;
     # detect_sites pins that, so a map gives the same distances and sites every time
