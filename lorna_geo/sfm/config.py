@@ -173,6 +173,70 @@ class StereoRigConfig:
 
 
 @dataclass(frozen=True)
+class MultiViewConfig:
+    """Multi-view check of candidate landing sites (after detection, before reporting).
+
+    enabled: run the check in ``reconstruct`` (monocular flights; see
+        :mod:`lorna_geo.sfm.multiview`).
+    cell_gsd: height-field cell as a share of the ground pixel (altitude / f).
+    window_cells: side of the box the per-cell cost is averaged over (odd, ≥ 1).
+    min_offset_m / max_offset_m: the height sweep, relative to the fused map's surface.
+    step_px: sweep step as the parallax it causes in the widest view (px).
+    min_views: fewest views that must see the whole patch for the check to decide; with
+        fewer the site is kept as the map found it (and counted).
+    max_views: the views used, spread evenly over those that see the patch.
+    margin_m: ground added around the lander's envelope (the plane fit reads only the
+        envelope; the margin keeps the box average at its edge inside the patch).
+    min_contrast: a cell's least cost must be below this share of its mean cost over the
+        sweep, else the cell keeps the base height.
+    median_cells: side of the median filter over the heights (1 = none; 3 or 5).
+    align_iterations: rounds of registering each view's footprint to the mean of all
+        (phase correlation on the base surface) before the sweep; 0 = trust the poses.
+    retention: share of a rock's height the height field keeps (10th percentile over the
+        calibration rocks); the site limit is max_roughness_m × retention. Measured on
+        the calibration flights (jezero 30 m, seeds 7 and 8, rocks 0.08–0.15 m tall):
+        ``tools/bench_sfm.py --accept DIR --seeds 7 8 --altitudes 30`` then
+        ``tools/bench_sfm.py --mv-retention DIR --seeds 7 8``.
+    """
+
+    enabled: bool = False
+    cell_gsd: float = 0.5
+    window_cells: int = 3
+    min_offset_m: float = -0.15
+    max_offset_m: float = 0.30
+    step_px: float = 0.05
+    min_views: int = 5
+    max_views: int = 24
+    margin_m: float = 0.3
+    min_contrast: float = 0.8
+    retention: float = 0.5
+    align_iterations: int = 2
+    median_cells: int = 5
+
+    def __post_init__(self) -> None:
+        if not self.cell_gsd > 0:
+            raise ValueError(f"multiview.cell_gsd must be > 0, got {self.cell_gsd}")
+        if self.window_cells < 1 or self.window_cells % 2 == 0:
+            raise ValueError(f"multiview.window_cells must be odd and >= 1, got {self.window_cells}")
+        if not self.min_offset_m < 0 < self.max_offset_m:
+            raise ValueError("multiview: need min_offset_m < 0 < max_offset_m, got "
+                             f"{self.min_offset_m}, {self.max_offset_m}")
+        if not self.step_px > 0:
+            raise ValueError(f"multiview.step_px must be > 0, got {self.step_px}")
+        if self.min_views < 2 or self.max_views < self.min_views:
+            raise ValueError("multiview: need 2 <= min_views <= max_views, got "
+                             f"{self.min_views}, {self.max_views}")
+        if not 0 < self.min_contrast <= 1:
+            raise ValueError(f"multiview.min_contrast must be in (0, 1], got {self.min_contrast}")
+        if not 0 < self.retention <= 1:
+            raise ValueError(f"multiview.retention must be in (0, 1], got {self.retention}")
+        if self.median_cells < 1 or self.median_cells % 2 == 0 or self.median_cells > 5:
+            raise ValueError(f"multiview.median_cells must be 1, 3 or 5, got {self.median_cells}")
+        if self.align_iterations < 0:
+            raise ValueError(f"multiview.align_iterations must be >= 0, got {self.align_iterations}")
+
+
+@dataclass(frozen=True)
 class SfmConfig:
     """Settings of the sfm stage. Units SI, angles in degrees (DESIGN §3)."""
 
@@ -181,3 +245,4 @@ class SfmConfig:
     dense: DenseConfig = field(default_factory=DenseConfig)
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     stereo: StereoRigConfig = field(default_factory=StereoRigConfig)
+    multiview: MultiViewConfig = field(default_factory=MultiViewConfig)
