@@ -4,9 +4,12 @@ A monocular dataset goes through keyframe SfM (:class:`lorna_geo.sfm.pipeline.Ke
 tracking with a sliding-window bundle adjustment, then one bundle adjustment over every
 keyframe and the dense pairs from those poses); a stereo dataset (``camera.stereo``) through
 the stereo rig node, frame by frame, with the input poses. The clouds are fused into the
-multi-resolution map, landing sites are detected on its layers, and the run folder gets
-the outputs of DESIGN §4 plus a report: pose error against ground truth before and after
-the bundle adjustment, DEM error, site precision, the time of every stage.
+multi-resolution map, landing sites are detected on its layers (with
+``sfm.multiview.enabled``, each candidate of a monocular flight must also pass the
+multi-view check of :mod:`lorna_geo.sfm.multiview` on the keyframes), and the run folder
+gets the outputs of DESIGN §4, the keyframes' refined poses (``frames_refined.csv``,
+frames.csv columns) and a report: pose error against ground truth before and after the
+bundle adjustment, DEM error, site precision, the time of every stage.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from lorna_geo.core.pointcloud import PointCloud
 from lorna_geo.core.poses import inverse, relative_rotation_error_deg
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.core.run import StageTimer, prepare_run_dir, write_report
-from lorna_geo.dataset.contract import Dataset, read_dataset
+from lorna_geo.dataset.contract import Dataset, Frame, read_dataset, write_frames_csv
 
 log = logging.getLogger(__name__)
 
@@ -310,12 +313,17 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
 
     # sparse, large-motion photo sets (import-photos) take the descriptor-matching path
     photo = photo_set_path(ds)  # None for stereo sets and video-rate flights
+    refined: dict[int, F64] = {}
     if ds.is_stereo:
         clouds = _stereo_clouds(ds, cfg, timer, progress, report)
     else:
         clouds, refined, priors = (photo.clouds(ds, cfg, timer, progress, report)
                                    if photo is not None else
                                    _mono_clouds(ds, cfg, timer, progress, report))
+        if refined:  # the keyframes' bundle-adjusted poses, for stages rerun on this folder
+            write_frames_csv(run / "frames_refined.csv",
+                             [Frame(ds.frames[k].image, ds.frames[k].timestamp, refined[k])
+                              for k in sorted(refined)])
         if truth is not None and refined:
             before, after = pose_errors(priors, truth), pose_errors(refined, truth)
             report["pose_error_keyframes"] = {
@@ -349,13 +357,33 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
 
     # --- landing sites -------------------------------------------------------------------
     alt = float(np.median(cams[:, 2]))
+    mv_check = None
+    if cfg.sfm.multiview.enabled and not ds.is_stereo and photo is None and refined:
+        from lorna_geo.sfm.multiview import MultiViewSiteCheck
+
+        ks = sorted(refined)
+        with timer("load"):
+            kf_imgs = [ds.load_image(k, grayscale=True) for k in ks]
+        mv_check = MultiViewSiteCheck(kf_imgs, [refined[k] for k in ks], ds.camera, lander_obj,
+                                      cfg.sfm.multiview)
     with timer("detect"):
         det = detect_sites(layers, lander_obj, cfg.lsd, altitude_m=alt,
-                           timestamp=float(ds.frames[-1].timestamp))
+                           timestamp=float(ds.frames[-1].timestamp), verify=mv_check)
     with timer("write_sites"):
         write_detection(run, det, layers[det.layer] if det.layer >= 0 else layers[-1])
     report["sites"] = {"n": len(det.sites), "layer": det.layer, "reason": det.reason,
                        "best": [s.to_dict() for s in det.sites[:5]]}
+    if mv_check is not None:
+        decided = [c for _, c in mv_check.checks if c.roughness_m is not None]
+        report["sites"]["multiview_check"] = {
+            "checked": len(mv_check.checks), "rejected": det.rejected_verify,
+            "undecided_few_views": len(mv_check.checks) - len(decided),
+            "limit_m": mv_check.limit_m, "retention": cfg.sfm.multiview.retention,
+            "median_views": float(np.median([c.n_views for c in decided])) if decided else None,
+            "seconds_per_check": mv_check.seconds / max(1, len(mv_check.checks)),
+            "rejected_sites": [{"position": list(s.position[:2]), "roughness_map_m": s.roughness_m,
+                                "roughness_multiview_m": c.roughness_m}
+                               for s, c in mv_check.checks if not c.ok]}
 
     # --- against ground truth -------------------------------------------------------------
     if ds.has_true_dem:
@@ -438,5 +466,10 @@ def _markdown(r: dict[str, Any]) -> str:
     for k in ("precision_all_hazards", "precision_resolvable_hazards"):
         if k in s:
             lines.append(f"- {k}: {_fmt(s[k])}")
+    if "multiview_check" in s:
+        mc = s["multiview_check"]
+        lines.append(f"- multi-view check: {mc['checked']} candidates checked, {mc['rejected']} "
+                     f"rejected (roughness > {_fmt(mc['limit_m'])} m), "
+                     f"{mc['undecided_few_views']} kept for want of views")
     lines += ["", "## Time per stage (s)", ""] + [f"- {k}: {v:.3f}" for k, v in r["timings_s"].items()]
     return "\n".join(lines) + "\n"

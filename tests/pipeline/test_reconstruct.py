@@ -145,3 +145,26 @@ def test_depth_stats_pair_scale_diagnostic() -> None:
     assert 0.5 < st["diagnostic_ratio_to_sigma_disparity_pair_scale_removed"] < 0.9  # |N(0,1)| median 0.67
     assert abs(st["pair_scale_error_median_abs"] - 0.015) < 1e-3
     assert "diagnostic_ratio_to_sigma_disparity_pair_scale_removed" not in _depth_stats(errs, sd, sd)
+
+
+def test_reconstruct_mono_multiview_check_and_refined_poses(tmp_path: Path, scene: tuple) -> None:
+    """With ``sfm.multiview.enabled`` every reported site passed the multi-view check on the
+    keyframes, and the run folder keeps the keyframes' refined poses."""
+    from lorna_geo.dataset.contract import read_frames_csv
+
+    z0 = float(np.nanmedian(scene[0].dem.height))
+    poses = [T for _, T in cruise((-8.0, 0.0), 0.0, z0 + 15.0, 3.0, 10, 2.0)]
+    ds = _dataset(tmp_path / "ds", scene, poses)
+    cfg = load_config(None, {"map": {"size_m": 40.0}, "sfm": {"multiview": {"enabled": True}}})
+    rep = reconstruct(ds, tmp_path / "run", cfg)
+    kf = read_frames_csv(tmp_path / "run" / "frames_refined.csv")
+    assert len(kf) == rep["sfm"]["keyframes"]
+    true = {f"{k:04d}.png": T for k, T in enumerate(poses)}
+    err = [np.linalg.norm(f.wTc[:3, 3] - true[f.image][:3, 3]) for f in kf]
+    assert np.median(err) < 0.1
+    mc = rep["sites"]["multiview_check"]
+    assert rep["sites"]["n"] > 0
+    assert mc["checked"] == rep["sites"]["n"] + mc["rejected"]
+    assert mc["checked"] - mc["undecided_few_views"] >= 1 and mc["median_views"] >= 5
+    assert mc["limit_m"] == pytest.approx(0.10 * cfg.sfm.multiview.retention)
+    assert "multi-view check" in (tmp_path / "run" / "report.md").read_text()
