@@ -11,6 +11,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import numpy as np  # noqa: E402
+
 from lorna_geo.bench import sfm  # noqa: E402
 
 
@@ -29,10 +31,34 @@ def main() -> int:
                    metavar=("LO", "HI"), help="rock heights (m) of --retention")
     p.add_argument("--retention-bins", type=float, nargs="*", default=[],
                    help="--retention also per rock diameter bin (edges in ground pixels)")
+    p.add_argument("--mv-retention", metavar="DIR",
+                   help="multi-view rock-height retention on the 30 m runs of an --accept DIR "
+                        "(run_30m_sN with frames_refined.csv, jezero_30m_sN) for --seeds")
+    p.add_argument("--mv-speed", metavar="DIR",
+                   help="time the site detection with and without the multi-view check on "
+                        "the 30 m runs of an --accept DIR for --seeds")
     p.add_argument("--json", help="also write the figures to this file")
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
-    if a.retention:
+    if a.mv_retention:
+        mvc = sfm.acceptance_config(40, 30.0, 500.0)[0].sfm.multiview
+        per = {s: sfm.multiview_retention(Path(a.mv_retention) / f"run_30m_s{s}",
+                                          Path(a.mv_retention) / f"jezero_30m_s{s}", mvc)
+               for s in a.seeds}
+        mv = np.concatenate([r["ratios"] for r in per.values() if r])
+        mp = np.concatenate([r["map_ratios"] for r in per.values() if r])
+        res = {"pooled": {"n_rocks": len(mv), "multiview_p10": float(np.percentile(mv, 10)),
+                          "multiview_median": float(np.median(mv)),
+                          "map_p10": float(np.percentile(mp, 10)), "map_median": float(np.median(mp))},
+               "per_seed": {s: {k: v for k, v in r.items() if not k.endswith("ratios")}
+                            for s, r in per.items()}}
+    elif a.mv_speed:
+        cfg, lander = sfm.acceptance_config(40, 30.0, 500.0)
+        res = {s: sfm.multiview_check_speed(Path(a.mv_speed) / f"run_30m_s{s}",
+                                            Path(a.mv_speed) / f"jezero_30m_s{s}",
+                                            cfg.sfm.multiview, lander, cfg.lsd)
+               for s in a.seeds}
+    elif a.retention:
         acc = sfm.acceptance_config(40, 30.0, 500.0)[0].sfm  # its dense settings and pairs
         res = {d: sfm.dense_rock_retention(d, acc.dense, acc.keyframes.pair_target_ratio,
                                            n_pairs=6, heights_m=tuple(a.retention_heights),

@@ -213,7 +213,9 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
     sub-pixel fit keep more of it) with a 1×1 block and light smoothing, σ_d the same in
     original pixels; the stereo rig keeps the default dense settings (3×3 block).
     Detection on the finest layer the camera resolves (cell ≥ altitude/f) and the lander
-    with :func:`roughness_margin_m`.
+    with :func:`roughness_margin_m`; where that margin applies (ground pixel ≤ the
+    roughness limit) the candidates must also pass the multi-view check
+    (:mod:`lorna_geo.sfm.multiview`, its calibrated retention).
     Nothing depends on the seed."""
     from lorna_geo.config import LornaConfig
     from lorna_geo.core.lander import load_lander
@@ -235,10 +237,127 @@ def acceptance_config(n_frames: int, altitude_m: float, focal_px: float, stereo:
         cfg.map, size_m=float(np.ceil(length + 1.4 * altitude_m + 10)),
         finest_resolution_m=0.1 if altitude_m < 50 else 0.2))
     lsd = dataclasses.replace(cfg.lsd, altitude_cell_ratio=float(1.0 / focal_px))
-    cfg = dataclasses.replace(cfg, sfm=sfm, map=mp, lsd=lsd)
     base = load_lander("default")
     margin = roughness_margin_m(base.max_roughness_m, altitude_m / focal_px)
+    if margin > 0 and not stereo:
+        sfm = dataclasses.replace(sfm, multiview=dataclasses.replace(sfm.multiview, enabled=True))
+    cfg = dataclasses.replace(cfg, sfm=sfm, map=mp, lsd=lsd)
     return cfg, dataclasses.replace(base, roughness_margin_m=margin)
+
+
+def _relief(h: np.ndarray, x0: float, y0: float, r: float, x: float, y: float, d: float,
+            slack_m: float = 0.0) -> float:
+    """A rock's relief on the grid h (cell centres x0 + (j + .5) r, …): the highest cell
+    within its radius (+ ``slack_m``) of (x, y) above the median of a ring 0.3–1.2 m beyond
+    it; NaN off the grid or without heights."""
+    i, j = int((y - y0) / r), int((x - x0) / r)
+    n = int(np.ceil((1.2 + d / 2) / r))
+    if i - n < 0 or j - n < 0 or i + n >= h.shape[0] or j + n >= h.shape[1]:
+        return float("nan")
+    sub = h[i - n:i + n + 1, j - n:j + n + 1]
+    yy = y0 + (np.arange(i - n, i + n + 1) + 0.5) * r - y
+    xx = x0 + (np.arange(j - n, j + n + 1) + 0.5) * r - x
+    rr = np.hypot(yy[:, None], xx[None, :])
+    inner = sub[rr <= max(d / 2, r) + slack_m]
+    ring = sub[(rr >= d / 2 + 0.3) & (rr <= d / 2 + 1.2)]
+    if not inner.size or not np.isfinite(inner).all() or np.isfinite(ring).sum() < 5:
+        return float("nan")
+    return float(np.max(inner) - np.nanmedian(ring))
+
+
+def multiview_retention(run_dir: str | Path, dataset_dir: str | Path, cfg: Any = None,
+                        heights_m: tuple[float, float] = (0.08, 0.15),
+                        slack_m: float = 0.06) -> dict[str, Any]:
+    """How much of the rocks' height the multi-view height field keeps, read as the site
+    check reads it: round the finest map layer's surface, at that layer's cell centres,
+    with the keyframes' refined poses (``frames_refined.csv`` of a ``reconstruct`` run).
+    Per true rock (height in ``heights_m``, observed) the relief of :func:`_relief` on the
+    field against the same on the true DEM; the fused map's own share of the same rocks
+    alongside. ``slack_m`` widens the rock's disk for the estimates (the run's frame is
+    the drifting priors', a few cm off the truth). ``cfg``: a MultiViewConfig."""
+    from lorna_geo.core.dem import Dem
+    from lorna_geo.core.lander import Lander
+    from lorna_geo.dataset.contract import read_dataset, read_frames_csv
+    from lorna_geo.sfm.multiview import MultiViewSiteCheck
+
+    run, dsd = Path(run_dir), Path(dataset_dir)
+    ds = read_dataset(dsd)
+    kf = read_frames_csv(run / "frames_refined.csv")
+    idx = {f.image: k for k, f in enumerate(ds.frames)}
+    imgs = [ds.load_image(idx[f.image], grayscale=True) for f in kf]
+    chk = MultiViewSiteCheck(imgs, [f.wTc for f in kf], ds.camera, Lander(), cfg)
+    L = Dem.load_npz(sorted(run.glob("dem_layer*.npz"))[-1])
+    hL = np.where(np.asarray(L.observed, bool), np.asarray(L.height, np.float64), np.nan)
+    t = np.load(dsd / "ground_truth" / "dem.npz")
+    th, tr, tx0, ty0 = np.asarray(t["height"]), float(t["resolution"]), float(t["x0"]), float(t["y0"])
+    rocks = np.loadtxt(dsd / "ground_truth" / "rocks.csv", delimiter=",", skiprows=1, ndmin=2)
+    mv, mp, diam = [], [], []
+    t0 = time.perf_counter()
+    for x, y, d, hh in rocks:
+        if not heights_m[0] <= hh <= heights_m[1]:
+            continue
+        i, j = L.world_to_cell(np.array([x]), np.array([y]))
+        if not (0 <= i[0] < hL.shape[0] and 0 <= j[0] < hL.shape[1] and np.isfinite(hL[i[0], j[0]])):
+            continue
+        g = _relief(th, tx0, ty0, tr, x, y, d)
+        m = _relief(hL, L.x0, L.y0, L.resolution, x, y, d, slack_m)
+        if not (np.isfinite(g) and g > 0.05 and np.isfinite(m)):
+            continue
+        hf, zc, xc, yc = chk.on_layer(L, (x, y), d / 2 + 1.3, float(hL[i[0], j[0]]))
+        if hf.n_views < chk.cfg.min_views:
+            continue
+        r = L.resolution
+        e = _relief(zc, xc[0] - 0.5 * r, yc[0] - 0.5 * r, r, x, y, d, slack_m)
+        if np.isfinite(e):
+            mv.append(e / g)
+            mp.append(m / g)
+            diam.append(d)
+    if not mv:
+        return {}
+    a, b = np.array(mv), np.array(mp)
+    return {"n_rocks": len(a), "heights_m": list(heights_m),
+            "median_diameter_px": float(np.median(diam) * ds.camera.focal_px
+                                        / np.median([abs(f.wTc[2, 3]) for f in kf])),
+            "multiview": {"median": float(np.median(a)), "p10": float(np.percentile(a, 10))},
+            "map": {"median": float(np.median(b)), "p10": float(np.percentile(b, 10))},
+            "seconds_per_rock": (time.perf_counter() - t0) / len(a), "ratios": a.tolist(),
+            "map_ratios": b.tolist()}
+
+
+def multiview_check_speed(run_dir: str | Path, dataset_dir: str | Path, cfg: Any = None,
+                          lander: Any = None, lsd: Any = None, repeats: int = 3) -> dict[str, Any]:
+    """Wall seconds of the site detection on a ``reconstruct`` run's layers without and with
+    the multi-view check (``cfg``: a MultiViewConfig; the keyframes of
+    ``frames_refined.csv``), median of ``repeats``, one after the other in this process;
+    seconds per checked candidate and the ratio of the two."""
+    from lorna_geo.core.dem import Dem
+    from lorna_geo.dataset.contract import read_dataset, read_frames_csv
+    from lorna_geo.lsd.detect import detect_sites
+    from lorna_geo.sfm.multiview import MultiViewSiteCheck
+
+    run = Path(run_dir)
+    ds = read_dataset(dataset_dir)
+    kf = read_frames_csv(run / "frames_refined.csv")
+    idx = {f.image: k for k, f in enumerate(ds.frames)}
+    imgs = [ds.load_image(idx[f.image], grayscale=True) for f in kf]
+    layers = [Dem.load_npz(f) for f in sorted(run.glob("dem_layer*.npz"))]
+    alt = float(np.median([f.wTc[2, 3] for f in ds.frames]))
+    plain, checked, per = [], [], []
+    n_checked = 0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        detect_sites(layers, lander, lsd, altitude_m=alt)
+        plain.append(time.perf_counter() - t0)
+        chk = MultiViewSiteCheck(imgs, [f.wTc for f in kf], ds.camera, lander, cfg)
+        t0 = time.perf_counter()
+        detect_sites(layers, lander, lsd, altitude_m=alt, verify=chk)
+        checked.append(time.perf_counter() - t0)
+        n_checked = len(chk.checks)
+        per.append(chk.seconds / max(1, n_checked))
+    return {"repeats": repeats, "detect_s": float(np.median(plain)),
+            "detect_with_check_s": float(np.median(checked)), "candidates_checked": n_checked,
+            "check_s_per_candidate": float(np.median(per)),
+            "ratio": float(np.median(checked) / np.median(plain))}
 
 
 def rock_height_retention(run_dir: str | Path, dataset_dir: str | Path,
@@ -256,20 +375,6 @@ def rock_height_retention(run_dir: str | Path, dataset_dir: str | Path,
     t = np.load(ds / "ground_truth" / "dem.npz")
     L = np.load(layers[-1])
 
-    def relief(h: np.ndarray, x0: float, y0: float, r: float, x: float, y: float, d: float) -> float:
-        i, j = int((y - y0) / r), int((x - x0) / r)
-        n = int(np.ceil((1.2 + d / 2) / r))
-        if i - n < 0 or j - n < 0 or i + n >= h.shape[0] or j + n >= h.shape[1]:
-            return float("nan")
-        sub = h[i - n:i + n + 1, j - n:j + n + 1]
-        yy, xx = np.mgrid[-n:n + 1, -n:n + 1] * r
-        rr = np.hypot(yy, xx)
-        inner = sub[rr <= max(d / 2, r)]
-        ring = sub[(rr >= d / 2 + 0.3) & (rr <= d / 2 + 1.2)]
-        if not np.isfinite(inner).all() or np.isfinite(ring).sum() < 5:
-            return float("nan")
-        return float(np.max(inner) - np.nanmedian(ring))
-
     h = np.where(L["observed"], L["height"], np.nan)
     lx0, ly0, lr = float(L["x0"]), float(L["y0"]), float(L["resolution"])
     tx0, ty0, tr = float(t["x0"]), float(t["y0"]), float(t["resolution"])
@@ -278,8 +383,8 @@ def rock_height_retention(run_dir: str | Path, dataset_dir: str | Path,
     for x, y, d, hh in rocks:
         if not heights_m[0] <= hh <= heights_m[1]:
             continue
-        e = relief(h, lx0, ly0, lr, x, y, d)
-        g = relief(th, tx0, ty0, tr, x, y, d)
+        e = _relief(h, lx0, ly0, lr, x, y, d)
+        g = _relief(th, tx0, ty0, tr, x, y, d)
         if np.isfinite(e) and np.isfinite(g) and g > 0.05:
             ratios.append(e / g)
             diam.append(d)
@@ -405,6 +510,21 @@ def site_failures(run_dir: str | Path, dataset_dir: str | Path) -> list[dict[str
     return out
 
 
+def rejected_sites_truth(rejected: list[dict[str, Any]], dataset_dir: str | Path) -> dict[str, Any]:
+    """How many of the candidates a check rejected (``position`` [x, y]) are unsafe in
+    ground truth, and their true roughness."""
+    f = Path(dataset_dir) / "ground_truth" / "hazards.npz"
+    if not f.is_file():
+        return {}
+    hz = np.load(f)
+    safe, rough = np.asarray(hz["safe"]), np.asarray(hz["roughness_m"])
+    r, x0, y0 = float(hz["resolution"]), float(hz["x0"]), float(hz["y0"])
+    ij = [(int((p["position"][1] - y0) / r), int((p["position"][0] - x0) / r)) for p in rejected]
+    ij = [(i, j) for i, j in ij if 0 <= i < safe.shape[0] and 0 <= j < safe.shape[1]]
+    return {"rejected": len(ij), "truly_unsafe": int(sum(not safe[i, j] for i, j in ij)),
+            "true_roughness_m": [float(rough[i, j]) for i, j in ij]}
+
+
 def acceptance(out_dir: str | Path, altitudes: tuple[float, ...] = (30.0, 100.0),
                seeds: tuple[int, ...] = (1,), frames: dict[float, int] | None = None,
                stereo_alt: float = 5.0, rangefinder: bool = True) -> dict[str, Any]:
@@ -456,6 +576,9 @@ def acceptance(out_dir: str | Path, altitudes: tuple[float, ...] = (30.0, 100.0)
             results[key] = {"simulate_s": t_sim, **_summary(rep),
                             "rock_height_retention": rock_height_retention(run_dir, ds),
                             "site_failures": site_failures(run_dir, ds)}
+            if "multiview_check" in rep["sites"]:
+                results[key]["multiview_rejected_truth"] = rejected_sites_truth(
+                    rep["sites"]["multiview_check"]["rejected_sites"], ds)
             log.info("%s: %s", key, results[key])
     # stereo rig
     scn = load_scenario("jezero")
@@ -510,6 +633,10 @@ def _summary(rep: dict[str, Any]) -> dict[str, Any]:
     s["site_precision_all"] = st.get("precision_all_hazards")
     s["site_precision_resolvable"] = st.get("precision_resolvable_hazards")
     s["sites_reason"] = st["reason"]
+    if "multiview_check" in st:
+        mc = st["multiview_check"]
+        s["multiview_check"] = {k: mc[k] for k in ("checked", "rejected", "undecided_few_views",
+                                                    "limit_m", "median_views", "seconds_per_check")}
     if "stereo" in rep:
         s["z_max_m"] = rep["stereo"]["max_useful_altitude_m"]
     if "sfm" in rep:

@@ -194,7 +194,8 @@ class MultiViewConfig:
         (phase correlation on the base surface) before the sweep; 0 = trust the poses.
     retention: share of a rock's height the height field keeps (10th percentile over the
         calibration rocks); the site limit is max_roughness_m × retention. Measured on
-        the calibration flights (jezero 30 m, seeds 7 and 8, rocks 0.08–0.15 m tall):
+        the calibration flights (jezero 30 m, seeds 7 and 8: 0.32 and 0.36, 0.34 pooled
+        over 1004 rocks 0.08–0.15 m tall, 3.5 px wide; the fused map keeps 0.29 of them):
         ``tools/bench_sfm.py --accept DIR --seeds 7 8 --altitudes 30`` then
         ``tools/bench_sfm.py --mv-retention DIR --seeds 7 8``.
     """
@@ -209,7 +210,7 @@ class MultiViewConfig:
     max_views: int = 24
     margin_m: float = 0.3
     min_contrast: float = 0.8
-    retention: float = 0.5
+    retention: float = 0.34
     align_iterations: int = 2
     median_cells: int = 5
 
