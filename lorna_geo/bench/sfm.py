@@ -265,6 +265,16 @@ def _relief(h: np.ndarray, x0: float, y0: float, r: float, x: float, y: float, d
     return float(np.max(inner) - np.nanmedian(ring))
 
 
+def _run_keyframes(run: Path, dataset_dir: Path) -> tuple[Any, list[Any], list[np.ndarray]]:
+    """(dataset, keyframes of the run's frames_refined.csv, their grey images)."""
+    from lorna_geo.dataset.contract import read_dataset, read_frames_csv
+
+    ds = read_dataset(dataset_dir)
+    kf = read_frames_csv(run / "frames_refined.csv")
+    idx = {f.image: k for k, f in enumerate(ds.frames)}
+    return ds, kf, [ds.load_image(idx[f.image], grayscale=True) for f in kf]
+
+
 def multiview_retention(run_dir: str | Path, dataset_dir: str | Path, cfg: Any = None,
                         heights_m: tuple[float, float] = (0.08, 0.15),
                         slack_m: float = 0.06) -> dict[str, Any]:
@@ -277,14 +287,10 @@ def multiview_retention(run_dir: str | Path, dataset_dir: str | Path, cfg: Any =
     the drifting priors', a few cm off the truth). ``cfg``: a MultiViewConfig."""
     from lorna_geo.core.dem import Dem
     from lorna_geo.core.lander import Lander
-    from lorna_geo.dataset.contract import read_dataset, read_frames_csv
     from lorna_geo.sfm.multiview import MultiViewSiteCheck
 
     run, dsd = Path(run_dir), Path(dataset_dir)
-    ds = read_dataset(dsd)
-    kf = read_frames_csv(run / "frames_refined.csv")
-    idx = {f.image: k for k, f in enumerate(ds.frames)}
-    imgs = [ds.load_image(idx[f.image], grayscale=True) for f in kf]
+    ds, kf, imgs = _run_keyframes(run, dsd)
     chk = MultiViewSiteCheck(imgs, [f.wTc for f in kf], ds.camera, Lander(), cfg)
     L = Dem.load_npz(sorted(run.glob("dem_layer*.npz"))[-1])
     hL = np.where(np.asarray(L.observed, bool), np.asarray(L.height, np.float64), np.nan)
@@ -331,15 +337,11 @@ def multiview_check_speed(run_dir: str | Path, dataset_dir: str | Path, cfg: Any
     ``frames_refined.csv``), median of ``repeats``, one after the other in this process;
     seconds per checked candidate and the ratio of the two."""
     from lorna_geo.core.dem import Dem
-    from lorna_geo.dataset.contract import read_dataset, read_frames_csv
     from lorna_geo.lsd.detect import detect_sites
     from lorna_geo.sfm.multiview import MultiViewSiteCheck
 
     run = Path(run_dir)
-    ds = read_dataset(dataset_dir)
-    kf = read_frames_csv(run / "frames_refined.csv")
-    idx = {f.image: k for k, f in enumerate(ds.frames)}
-    imgs = [ds.load_image(idx[f.image], grayscale=True) for f in kf]
+    ds, kf, imgs = _run_keyframes(run, Path(dataset_dir))
     layers = [Dem.load_npz(f) for f in sorted(run.glob("dem_layer*.npz"))]
     alt = float(np.median([f.wTc[2, 3] for f in ds.frames]))
     plain, checked, per = [], [], []

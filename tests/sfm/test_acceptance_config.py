@@ -27,5 +27,9 @@ def test_acceptance_config_is_opt_in() -> None:
     # the defaults themselves are untouched
     assert LornaConfig().sfm == base.sfm and base.sfm.dense.downscale == 1.0
     assert base.sfm.keyframes.pair_target_ratio == 0.25
-    _, far = acceptance_config(60, 100.0, 500.0)
+    far_cfg, far = acceptance_config(60, 100.0, 500.0)
     assert far.roughness_margin_m == 0.0
+    # the multi-view site check goes with the margin: on at 30 m, off at 100 m and on the rig
+    assert cfg.sfm.multiview.enabled and not base.sfm.multiview.enabled
+    assert not far_cfg.sfm.multiview.enabled and not rig.sfm.multiview.enabled
+    assert cfg.sfm.multiview.retention == base.sfm.multiview.retention
