@@ -477,7 +477,7 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
     for rank, (_, i, j, site) in enumerate(uniq):
         if len(out) >= cfg.max_sites:
             break
-        if rank < cfg.ransac_top_k + rejected:
+        if rank < cfg.ransac_top_k + rejected + det.rejected_verify:  # the top k reported
             R = lander.envelope_radius_m
             if pts is not None:
                 sel = (pts[:, 0] - site.position[0]) ** 2 + (pts[:, 1] - site.position[1]) ** 2 <= R * R
