@@ -378,11 +378,12 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
         report["sites"]["multiview_check"] = {
             "checked": len(mv_check.checks), "rejected": det.rejected_verify,
             "undecided_few_views": len(mv_check.checks) - len(decided),
+            "keep_undecided": cfg.sfm.multiview.keep_undecided,
             "limit_m": mv_check.limit_m, "retention": cfg.sfm.multiview.retention,
             "median_views": float(np.median([c.n_views for c in decided])) if decided else None,
             "seconds_per_check": mv_check.seconds / max(1, len(mv_check.checks)),
             "rejected_sites": [{"position": list(s.position[:2]), "roughness_map_m": s.roughness_m,
-                                "roughness_multiview_m": c.roughness_m}
+                                "roughness_multiview_m": c.roughness_m, "views": c.n_views}
                                for s, c in mv_check.checks if not c.ok]}
 
     # --- against ground truth -------------------------------------------------------------
@@ -470,6 +471,7 @@ def _markdown(r: dict[str, Any]) -> str:
         mc = s["multiview_check"]
         lines.append(f"- multi-view check: {mc['checked']} candidates checked, {mc['rejected']} "
                      f"rejected (roughness > {_fmt(mc['limit_m'])} m), "
-                     f"{mc['undecided_few_views']} kept for want of views")
+                     f"{mc['undecided_few_views']} seen by too few views "
+                     f"({'kept' if mc['keep_undecided'] else 'dropped'})")
     lines += ["", "## Time per stage (s)", ""] + [f"- {k}: {v:.3f}" for k, v in r["timings_s"].items()]
     return "\n".join(lines) + "\n"

@@ -182,8 +182,10 @@ class MultiViewConfig:
     window_cells: side of the box the per-cell cost is averaged over (odd, ≥ 1).
     min_offset_m / max_offset_m: the height sweep, relative to the fused map's surface.
     step_px: sweep step as the parallax it causes in the widest view (px).
-    min_views: fewest views that must see the whole patch for the check to decide; with
-        fewer the site is kept as the map found it (and counted).
+    min_views: fewest views that must see the whole patch for the check to decide.
+    keep_undecided: keep a site fewer than ``min_views`` views see, as the map found it
+        (else, the default, it is dropped: every reported site passed the check); counted
+        either way.
     max_views: the views used, spread evenly over those that see the patch.
     margin_m: ground added around the lander's envelope (the plane fit reads only the
         envelope; the margin keeps the box average at its edge inside the patch).
@@ -207,6 +209,7 @@ class MultiViewConfig:
     max_offset_m: float = 0.30
     step_px: float = 0.05
     min_views: int = 5
+    keep_undecided: bool = False
     max_views: int = 24
     margin_m: float = 0.3
     min_contrast: float = 0.8

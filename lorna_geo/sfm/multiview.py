@@ -283,8 +283,10 @@ class MultiViewSiteCheck:
         R = self.lander.envelope_radius_m
         hf, zc, xc, yc = self.on_layer(dem, (sx, sy), R, sz)
         if hf.n_views < self.cfg.min_views:
-            chk = SiteCheck(True, None, hf.n_views,
-                            f"{hf.n_views} views see the site (< {self.cfg.min_views}): kept as mapped")
+            keep = self.cfg.keep_undecided
+            chk = SiteCheck(keep, None, hf.n_views,
+                            f"{hf.n_views} views see the site (< {self.cfg.min_views}): "
+                            + ("kept as mapped" if keep else "dropped unchecked"))
         else:
             rough, _ = envelope_roughness(zc, xc, yc, (sx, sy), R)
             ok = rough <= self.limit_m

@@ -155,7 +155,10 @@ def test_reconstruct_mono_multiview_check_and_refined_poses(tmp_path: Path, scen
     z0 = float(np.nanmedian(scene[0].dem.height))
     poses = [T for _, T in cruise((-8.0, 0.0), 0.0, z0 + 15.0, 3.0, 10, 2.0)]
     ds = _dataset(tmp_path / "ds", scene, poses)
-    cfg = load_config(None, {"map": {"size_m": 40.0}, "sfm": {"multiview": {"enabled": True}}})
+    # the default lander has no roughness margin: a check limit of 0.05 m (retention 0.5)
+    # on this rough ground, rather than the acceptance's 0.034 m that goes with a margin
+    cfg = load_config(None, {"map": {"size_m": 40.0},
+                             "sfm": {"multiview": {"enabled": True, "retention": 0.5}}})
     rep = reconstruct(ds, tmp_path / "run", cfg)
     kf = read_frames_csv(tmp_path / "run" / "frames_refined.csv")
     assert len(kf) == rep["sfm"]["keyframes"]
@@ -164,7 +167,8 @@ def test_reconstruct_mono_multiview_check_and_refined_poses(tmp_path: Path, scen
     assert np.median(err) < 0.1
     mc = rep["sites"]["multiview_check"]
     assert rep["sites"]["n"] > 0
-    assert mc["checked"] == rep["sites"]["n"] + mc["rejected"]
+    assert mc["checked"] == rep["sites"]["n"] + mc["rejected"] and mc["rejected"] >= 1
+    assert all(r["roughness_multiview_m"] > mc["limit_m"] for r in mc["rejected_sites"])
     assert mc["checked"] - mc["undecided_few_views"] >= 1 and mc["median_views"] >= 5
     assert mc["limit_m"] == pytest.approx(0.10 * cfg.sfm.multiview.retention)
     assert "multi-view check" in (tmp_path / "run" / "report.md").read_text()

@@ -103,11 +103,15 @@ def test_site_check_rejects_the_rock_and_keeps_flat_ground(scene: dict) -> None:
     assert c_far.roughness_m is not None and c_far.roughness_m < 0.03
 
 
-def test_site_seen_by_too_few_views_is_kept_with_a_reason(scene: dict) -> None:
+def test_site_seen_by_too_few_views_is_dropped_or_kept_with_a_reason(scene: dict) -> None:
     chk = MultiViewSiteCheck(scene["imgs"][:2], scene["wTcs"][:2], scene["cam"], Lander())
-    assert chk(_site(0.55, 0.25), _flat_dem())
+    assert not chk(_site(0.55, 0.25), _flat_dem())
     assert chk.checks[0][1].roughness_m is None
-    assert "views see the site" in chk.checks[0][1].reason
+    assert chk.checks[0][1].reason == "2 views see the site (< 5): dropped unchecked"
+    keep = MultiViewSiteCheck(scene["imgs"][:2], scene["wTcs"][:2], scene["cam"], Lander(),
+                              MultiViewConfig(keep_undecided=True))
+    assert keep(_site(0.55, 0.25), _flat_dem())
+    assert keep.checks[0][1].reason.endswith("kept as mapped")
 
 
 def test_envelope_roughness_of_a_tilted_plane_with_a_spike() -> None:
