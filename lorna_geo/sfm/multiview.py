@@ -126,14 +126,28 @@ def height_field(images: Sequence[NDArray], wTcs: Sequence[F64], camera: Camera,
     cTws = [np.linalg.inv(wTcs[k]) for k in seen]
     imgs = [np.asarray(images[k], np.float32) for k in seen]
     win = (cfg.window_cells, cfg.window_cells)
+    fx, fy = np.float32(camera.fx), np.float32(camera.fy)
+    cx, cy = np.float32(camera.cx), np.float32(camera.cy)
     cell = float(abs(x[1] - x[0])) if len(x) > 1 else 1.0
 
-    def sample(k: int, z: F64, shift: F64) -> F64:
+    def cam_points(k: int, z: F64, shift: F64) -> F64:
+        """(H·W, 3) camera-frame coordinates of the cells at heights z in view k."""
         P = np.column_stack([X.ravel() + shift[0], Y.ravel() + shift[1], z.ravel()])
-        u, v, _ = _project(camera, cTws[k], P)
-        s = cv2.remap(imgs[k], u.reshape(H, W).astype(np.float32), v.reshape(H, W).astype(np.float32),
-                      cv2.INTER_LINEAR).astype(np.float64)
-        return (s - s.mean()) / max(float(s.std()), 1e-6)
+        return P @ cTws[k][:3, :3].T + cTws[k][:3, 3]
+
+    def sample(k: int, pc: NDArray[np.floating]) -> F32:
+        """View k's image at the camera-frame points pc (N, 3), normalised over the patch."""
+        if camera.has_distortion:
+            uv = camera.project(pc).astype(np.float32)
+            mu, mv = uv[:, 0], uv[:, 1]
+        else:  # the ideal pinhole in float32: the sweep's inner loop
+            pc = pc.astype(np.float32, copy=False)
+            iz = np.float32(1.0) / pc[:, 2]
+            mu = (pc[:, 0] * iz) * fx + cx
+            mv = (pc[:, 1] * iz) * fy + cy
+        s = cv2.remap(imgs[k], mu.reshape(H, W), mv.reshape(H, W), cv2.INTER_LINEAR)
+        m, sd = cv2.meanStdDev(s)
+        return (s - np.float32(m[0, 0])) * np.float32(1.0 / max(float(sd[0, 0]), 1e-6))
 
     shifts = np.zeros((nv, 2))
     if cfg.align_iterations:
@@ -144,23 +158,26 @@ def height_field(images: Sequence[NDArray], wTcs: Sequence[F64], camera: Camera,
         # roughness (relative to a plane) does not see.
         hann = cv2.createHanningWindow((W, H), cv2.CV_64F)
         for _ in range(cfg.align_iterations):
-            warps = [sample(k, base, shifts[k]) for k in range(nv)]
+            warps = [sample(k, cam_points(k, base, shifts[k])).astype(np.float64) for k in range(nv)]
             ref = np.mean(warps, axis=0)
             for k in range(nv):
                 (dx, dy), _ = cv2.phaseCorrelate(ref, warps[k], hann)
                 # the view's content sits (dx, dy) cells off the mean: sample it there
                 shifts[k] += np.array([dx, dy]) * cell
             shifts -= shifts.mean(axis=0)
+    # a height offset h moves a cell's camera-frame point along the world z axis seen from
+    # the camera: pc(h) = pc(0) + h·R[:, 2], so each view projects its base points once
+    pc0 = [cam_points(k, base, shifts[k]).astype(np.float32) for k in range(nv)]
+    rz = [cTws[k][:3, 2].astype(np.float32) for k in range(nv)]
     for d, h in enumerate(offsets):
-        z_h = base + h
-        s1 = np.zeros((H, W), np.float64)
-        s2 = np.zeros((H, W), np.float64)
+        s1 = np.zeros((H, W), np.float32)
+        s2 = np.zeros((H, W), np.float32)
         for k in range(nv):
-            s = sample(k, z_h, shifts[k])
-            s1 += s
-            s2 += s * s
+            sk = sample(k, pc0[k] + np.float32(h) * rz[k])
+            s1 += sk
+            s2 += sk * sk
         var = (s2 - s1 * s1 / nv) / nv
-        cost[d] = cv2.boxFilter(var.astype(np.float32), -1, win, borderType=cv2.BORDER_REFLECT)
+        cost[d] = cv2.boxFilter(var, -1, win, borderType=cv2.BORDER_REFLECT)
     best = np.argmin(cost, axis=0)
     ii, jj = np.indices((H, W))
     cmin = cost[best, ii, jj]
