@@ -4,20 +4,23 @@ Why: a dense pair keeps only part of a rock a few pixels wide (SGBM's cost aggre
 smoothness spread its parallax over the ground around it), and the fused map averages the
 pairs, so a rock at the lander's roughness limit can read well under it. Every keyframe
 that sees a candidate site, with its bundle-adjusted pose, adds parallax: at 30 m the
-keyframes over a site span a baseline of up to ~0.6 × altitude, twice that of one dense
-pair. The height of each ground cell is the one that makes all those views agree
-(photo-consistency, a plane sweep over a height field: Collins 1996; Furukawa & Hernández,
-*Multi-View Stereo: A Tutorial*, 2015, §2–3).
+17–23 keyframes over a site span a baseline of about the altitude, 2.5 × that of one
+acceptance dense pair (0.4), and their noise averages. The height of each ground cell is
+the one that makes all those views agree (photo-consistency, a plane sweep over a height
+field: Collins 1996; Furukawa & Hernández, *Multi-View Stereo: A Tutorial*, 2015, §2–3).
 
 Height field (:func:`height_field`): a grid of ground cells (world x, y; ENU, metres) with
-a base surface z₀(x, y) (the fused map). For every height offset h of a sweep the 3-D
-points (x, y, z₀ + h) are projected into every view that sees the whole patch (pinhole with
-the camera's distortion), the images sampled bilinearly and each view's samples normalised
+a base surface z₀(x, y) (the fused map). First each view's footprint is registered to the
+mean of all on the base surface (phase correlation): the poses agree to a fraction of a
+pixel, and over a patch this small their error is a shift. For every height offset h of
+a sweep the 3-D points (x, y, z₀ + h) are projected into every view that sees the whole
+patch (pinhole with the camera's distortion), the images sampled bilinearly and each view's samples normalised
 to zero mean and unit variance over the patch (gain and exposure differ between frames);
 the cost of a cell is the variance of its samples across views, box-averaged over
 ``window_cells`` × ``window_cells`` cells. Each cell takes the offset of least cost, refined
 to a fraction of a step by a parabola through its neighbours. Cells whose least cost is not
-clearly below their mean cost over the sweep (textureless ground) keep the base height.
+clearly below their mean cost over the sweep (textureless ground) keep the base height; a
+median filter then removes the one- or two-cell spikes of a wrong minimum.
 
 Site check (:class:`MultiViewSiteCheck`): the roughness of the lander's envelope (highest
 terrain above the least-squares plane over the envelope disk, DESIGN §7), read from the
