@@ -493,36 +493,47 @@ def site_failures(run_dir: str | Path, dataset_dir: str | Path) -> list[dict[str
 
     from scipy import ndimage
 
-    run, ds = Path(run_dir), Path(dataset_dir)
-    f = ds / "ground_truth" / "hazards.npz"
-    if not f.is_file() or not (run / "sites.json").is_file():
+    run = Path(run_dir)
+    if not (run / "sites.json").is_file():
         return []
-    hz = np.load(f)
+    sites = json.loads((run / "sites.json").read_text())["sites"]
+    t = _truth_cells(dataset_dir, [s["position"] for s in sites])
+    if t is None:
+        return []
+    hz, cells = t
     safe, rough = np.asarray(hz["safe"]), np.asarray(hz["roughness_m"])
+    to_safe = ndimage.distance_transform_edt(~safe) * float(hz["resolution"])
+    return [{"roughness_est_m": s["roughness_m"], "p_safe": s["p_safe"],
+             "roughness_true_m": float(rough[c]), "distance_to_true_safe_m": float(to_safe[c])}
+            for s, c in zip(sites, cells, strict=True) if c is not None and not safe[c]]
+
+
+def _truth_cells(dataset_dir: str | Path, xy: list[Any]
+                 ) -> tuple[Any, list[tuple[int, int] | None]] | None:
+    """The dataset's ground-truth hazard maps (hazards.npz) and, per world point of ``xy``,
+    its cell (i, j) on them (None off the grid); None without hazards.npz."""
+    f = Path(dataset_dir) / "ground_truth" / "hazards.npz"
+    if not f.is_file():
+        return None
+    hz = np.load(f)
     r, x0, y0 = float(hz["resolution"]), float(hz["x0"]), float(hz["y0"])
-    to_safe = ndimage.distance_transform_edt(~safe) * r
-    out = []
-    for s in json.loads((run / "sites.json").read_text())["sites"]:
-        x, y = s["position"][:2]
-        i, j = int((y - y0) / r), int((x - x0) / r)
-        if 0 <= i < safe.shape[0] and 0 <= j < safe.shape[1] and not safe[i, j]:
-            out.append({"roughness_est_m": s["roughness_m"], "p_safe": s["p_safe"],
-                        "roughness_true_m": float(rough[i, j]),
-                        "distance_to_true_safe_m": float(to_safe[i, j])})
-    return out
+    H, W = hz["safe"].shape
+    cells: list[tuple[int, int] | None] = []
+    for p in xy:
+        i, j = int((p[1] - y0) / r), int((p[0] - x0) / r)
+        cells.append((i, j) if 0 <= i < H and 0 <= j < W else None)
+    return hz, cells
 
 
 def rejected_sites_truth(rejected: list[dict[str, Any]], dataset_dir: str | Path) -> dict[str, Any]:
     """How many of the candidates a check rejected (``position`` [x, y]) are unsafe in
     ground truth, and their true roughness."""
-    f = Path(dataset_dir) / "ground_truth" / "hazards.npz"
-    if not f.is_file():
+    t = _truth_cells(dataset_dir, [p["position"] for p in rejected])
+    if t is None:
         return {}
-    hz = np.load(f)
+    hz, cells = t
+    ij = [c for c in cells if c is not None]
     safe, rough = np.asarray(hz["safe"]), np.asarray(hz["roughness_m"])
-    r, x0, y0 = float(hz["resolution"]), float(hz["x0"]), float(hz["y0"])
-    ij = [(int((p["position"][1] - y0) / r), int((p["position"][0] - x0) / r)) for p in rejected]
-    ij = [(i, j) for i, j in ij if 0 <= i < safe.shape[0] and 0 <= j < safe.shape[1]]
     return {"rejected": len(ij), "truly_unsafe": int(sum(not safe[i, j] for i, j in ij)),
             "true_roughness_m": [float(rough[i, j]) for i, j in ij]}
 

@@ -167,7 +167,10 @@ def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64],
 
 # --- the run -----------------------------------------------------------------------------
 def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
-                 report: dict[str, Any]) -> tuple[list[PointCloud], dict[int, F64], dict[int, F64]]:
+                 report: dict[str, Any]
+                 ) -> tuple[list[PointCloud], dict[int, F64], dict[int, F64], dict[int, NDArray[np.uint8]]]:
+    """Clouds, refined keyframe poses, their priors and the keyframes' grey images (all by
+    frame index) of a monocular flight."""
     from lorna_geo.sfm.pipeline import KeyframeSfM
 
     sfm = KeyframeSfM(ds.camera, cfg.sfm, dense_online=False, keep_history=True)
@@ -240,7 +243,8 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
                 "prior_relative_displacement_median_m": float(np.median(disp0)),
                 "relative_displacement_ratio": float(np.median(disp0) / np.median(disp))}
     priors = {k: ds.frames[k].wTc for k in g.wTc}
-    return [d.cloud for _, d in g.clouds], g.wTc, priors
+    images = {kf.index: kf.image for kf in sfm.history}
+    return [d.cloud for _, d in g.clouds], g.wTc, priors, images
 
 
 def _stereo_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
@@ -314,12 +318,14 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     # sparse, large-motion photo sets (import-photos) take the descriptor-matching path
     photo = photo_set_path(ds)  # None for stereo sets and video-rate flights
     refined: dict[int, F64] = {}
+    kf_images: dict[int, NDArray[np.uint8]] = {}  # the SfM's keyframes (video-rate flights)
     if ds.is_stereo:
         clouds = _stereo_clouds(ds, cfg, timer, progress, report)
     else:
-        clouds, refined, priors = (photo.clouds(ds, cfg, timer, progress, report)
-                                   if photo is not None else
-                                   _mono_clouds(ds, cfg, timer, progress, report))
+        if photo is not None:
+            clouds, refined, priors = photo.clouds(ds, cfg, timer, progress, report)
+        else:
+            clouds, refined, priors, kf_images = _mono_clouds(ds, cfg, timer, progress, report)
         if refined:  # the keyframes' bundle-adjusted poses, for stages rerun on this folder
             write_frames_csv(run / "frames_refined.csv",
                              [Frame(ds.frames[k].image, ds.frames[k].timestamp, refined[k])
@@ -358,14 +364,12 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     # --- landing sites -------------------------------------------------------------------
     alt = float(np.median(cams[:, 2]))
     mv_check = None
-    if cfg.sfm.multiview.enabled and not ds.is_stereo and photo is None and refined:
+    if cfg.sfm.multiview.enabled and kf_images and refined:
         from lorna_geo.sfm.multiview import MultiViewSiteCheck
 
         ks = sorted(refined)
-        with timer("load"):
-            kf_imgs = [ds.load_image(k, grayscale=True) for k in ks]
-        mv_check = MultiViewSiteCheck(kf_imgs, [refined[k] for k in ks], ds.camera, lander_obj,
-                                      cfg.sfm.multiview)
+        mv_check = MultiViewSiteCheck([kf_images[k] for k in ks], [refined[k] for k in ks],
+                                      ds.camera, lander_obj, cfg.sfm.multiview)
     with timer("detect"):
         det = detect_sites(layers, lander_obj, cfg.lsd, altitude_m=alt,
                            timestamp=float(ds.frames[-1].timestamp), verify=mv_check)

@@ -23,8 +23,9 @@ clearly below their mean cost over the sweep (textureless ground) keep the base 
 median filter then removes the one- or two-cell spikes of a wrong minimum.
 
 Site check (:class:`MultiViewSiteCheck`): the roughness of the lander's envelope (highest
-terrain above the least-squares plane over the envelope disk, DESIGN §7), read from the
-height field sampled at the map's cell centres; a site is rejected when it exceeds
+terrain above the least-squares plane over the envelope disk, DESIGN §7; the detector's
+:func:`~lorna_geo.lsd.hazards.exact_roughness_at`), read from the height field sampled at
+the map's cell centres; a site is rejected when it exceeds
 ``max_roughness_m × retention``: the share of a rock's height the height field keeps
 (measured on calibration flights, see :func:`lorna_geo.bench.sfm.multiview_retention`).
 """
@@ -45,6 +46,7 @@ from lorna_geo.core.camera import Camera
 from lorna_geo.core.dem import Dem
 from lorna_geo.core.lander import Lander
 from lorna_geo.core.landing_site import LandingSite
+from lorna_geo.lsd.hazards import exact_roughness_at
 from lorna_geo.sfm.config import MultiViewConfig
 
 log = logging.getLogger(__name__)
@@ -57,15 +59,12 @@ F32 = NDArray[np.float32]
 class HeightField:
     """Result of :func:`height_field` on a (H, W) grid.
 
-    z: (H, W) heights (world z, m); base: (H, W) the base surface; resolved: (H, W) cells
-    that took a swept height (the rest keep the base); n_views: views used; offsets: (D,)
-    the sweep (m)."""
+    z: (H, W) heights (world z, m); resolved: (H, W) cells that took a swept height (the
+    rest keep the base); n_views: views used."""
 
     z: F64
-    base: F64
     resolved: NDArray[np.bool_]
     n_views: int
-    offsets: F64
 
 
 def _project(camera: Camera, cTw: F64, P: F64) -> tuple[F64, F64, F64]:
@@ -96,7 +95,7 @@ def height_field(images: Sequence[NDArray], wTcs: Sequence[F64], camera: Camera,
     (4, 4, camera → world); camera: the pinhole camera of all views; x: (W,) and y: (H,)
     cell centres (world, m); base: (H, W) base heights (world z, m; finite). Views that do
     not see the whole patch are left out; ``n_views`` says how many remain (the heights are
-    the base when fewer than two do).
+    the base, unswept, when fewer than ``cfg.min_views`` do).
     """
     cfg = cfg or MultiViewConfig()
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
@@ -114,8 +113,8 @@ def height_field(images: Sequence[NDArray], wTcs: Sequence[F64], camera: Camera,
     if len(seen) > cfg.max_views:
         seen = [seen[int(round(t))] for t in np.linspace(0, len(seen) - 1, cfg.max_views)]
     nv = len(seen)
-    if nv < 2:
-        return HeightField(base.copy(), base, np.zeros(base.shape, bool), nv, np.zeros(0))
+    if nv < cfg.min_views:
+        return HeightField(base.copy(), np.zeros(base.shape, bool), nv)
     # step: the parallax of a height change in the widest pair of views
     centre = np.array([x.mean(), y.mean(), float(np.median(base))])
     cams = np.array([wTcs[k][:3, 3] for k in seen])
@@ -197,42 +196,7 @@ def height_field(images: Sequence[NDArray], wTcs: Sequence[F64], camera: Camera,
         # a wrong minimum (repeated texture) is a spike a cell or two wide; a rock the
         # check must keep is several cells wide
         z = base + cv2.medianBlur((z - base).astype(np.float32), cfg.median_cells).astype(np.float64)
-    return HeightField(z, base, resolved, nv, offsets)
-
-
-def _bilinear(dem: Dem, xq: F64, yq: F64, fallback: float) -> F64:
-    """Heights of ``dem`` at world (xq, yq), bilinear over finite cells (``fallback``
-    where none is)."""
-    h = np.asarray(dem.height, np.float64)
-    fy = (yq - dem.y0) / dem.resolution - 0.5
-    fx = (xq - dem.x0) / dem.resolution - 0.5
-    i0, j0 = np.floor(fy).astype(int), np.floor(fx).astype(int)
-    wy, wx = fy - i0, fx - j0
-    num = np.zeros(np.shape(xq))
-    den = np.zeros(np.shape(xq))
-    for di, dj, w in ((0, 0, (1 - wy) * (1 - wx)), (0, 1, (1 - wy) * wx),
-                      (1, 0, wy * (1 - wx)), (1, 1, wy * wx)):
-        i, j = np.clip(i0 + di, 0, h.shape[0] - 1), np.clip(j0 + dj, 0, h.shape[1] - 1)
-        v = h[i, j]
-        ok = np.isfinite(v)
-        num += np.where(ok, w * np.where(ok, v, 0.0), 0.0)
-        den += np.where(ok, w, 0.0)
-    return np.where(den > 1e-9, num / np.maximum(den, 1e-9), fallback)
-
-
-def envelope_roughness(z: F64, x: F64, y: F64, centre_xy: tuple[float, float], radius_m: float
-                       ) -> tuple[float, float]:
-    """(roughness m, slope deg) of the heights z[i, j] at (x[j], y[i]) over the disk of
-    ``radius_m`` round ``centre_xy``: the least-squares plane over the disk and the highest
-    height above it (DESIGN §7)."""
-    X, Y = np.meshgrid(np.asarray(x) - centre_xy[0], np.asarray(y) - centre_xy[1])
-    m = radius_m ** 2 + 1e-12 >= X ** 2 + Y ** 2
-    if m.sum() < 3:
-        raise ValueError("the envelope holds fewer than 3 cells")
-    A = np.column_stack([np.ones(m.sum()), X[m], Y[m]])
-    coef, *_ = np.linalg.lstsq(A, z[m], rcond=None)
-    rough = float(np.max(z[m] - A @ coef))
-    return rough, float(np.degrees(np.arctan(math.hypot(coef[1], coef[2]))))
+    return HeightField(z, resolved, nv)
 
 
 @dataclass
@@ -276,7 +240,8 @@ class MultiViewSiteCheck:
         x = xy[0] + np.arange(-n, n + 1) * cell
         y = xy[1] + np.arange(-n, n + 1) * cell
         X, Y = np.meshgrid(x, y)
-        base = _bilinear(dem, X, Y, fallback_z)
+        base = dem.sample(X, Y)
+        base[~np.isfinite(base)] = fallback_z
         return height_field(self.images, self.wTcs, self.camera, x, y, base, self.cfg), x, y
 
     def on_layer(self, dem: Dem, xy: tuple[float, float], half_m: float, fallback_z: float
@@ -308,7 +273,11 @@ class MultiViewSiteCheck:
                             f"{hf.n_views} views see the site (< {self.cfg.min_views}): "
                             + ("kept as mapped" if keep else "dropped unchecked"))
         else:
-            rough, _ = envelope_roughness(zc, xc, yc, (sx, sy), R)
+            # the detector's own envelope roughness, on the field read at its cell centres
+            res = dem.resolution
+            local = Dem(zc.astype(np.float32), float(xc[0] - 0.5 * res), float(yc[0] - 0.5 * res), res)
+            i, j = local.world_to_cell(sx, sy)
+            rough = exact_roughness_at(local, self.lander, int(i), int(j))[0]
             ok = rough <= self.limit_m
             chk = SiteCheck(ok, rough, hf.n_views, "" if ok else
                             f"multi-view roughness {rough:.3f} m > {self.limit_m:.3f} m")

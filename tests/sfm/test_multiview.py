@@ -10,8 +10,9 @@ from lorna_geo.core.dem import Dem
 from lorna_geo.core.lander import Lander
 from lorna_geo.core.landing_site import LandingSite
 from lorna_geo.core.poses import nadir_wTc
+from lorna_geo.lsd.hazards import exact_roughness_at
 from lorna_geo.sfm.config import MultiViewConfig
-from lorna_geo.sfm.multiview import MultiViewSiteCheck, envelope_roughness, height_field
+from lorna_geo.sfm.multiview import MultiViewSiteCheck, height_field
 from lorna_geo.sim.render import Renderer, default_camera
 from lorna_geo.sim.terrain import Terrain, spectral_noise
 
@@ -115,14 +116,16 @@ def test_site_seen_by_too_few_views_is_dropped_or_kept_with_a_reason(scene: dict
 
 
 def test_envelope_roughness_of_a_tilted_plane_with_a_spike() -> None:
+    # the check reads roughness with the detector's exact_roughness_at on a local Dem
     x = np.arange(-1.0, 1.01, 0.1)
     X, Y = np.meshgrid(x, x)
     z = 0.05 * X - 0.02 * Y
-    rough, slope = envelope_roughness(z, x, x, (0.0, 0.0), 1.0)
+    dem = Dem(z.astype(np.float64), -1.05, -1.05, 0.1)
+    rough, slope, _ = exact_roughness_at(dem, Lander(), 10, 10)
     assert abs(rough) < 1e-9
     assert slope == pytest.approx(np.degrees(np.arctan(np.hypot(0.05, 0.02))), abs=1e-6)
     z[10, 12] += 0.2
-    rough, _ = envelope_roughness(z, x, x, (0.0, 0.0), 1.0)
+    rough, _, _ = exact_roughness_at(Dem(z, -1.05, -1.05, 0.1), Lander(), 10, 10)
     assert 0.18 < rough < 0.2
 
 
