@@ -1,0 +1,198 @@
+"""Grey dilations of the hazard maps: centred disk kernels as chains of rectangle
+dilations (:func:`_disk_dilate`), the top-left box maxima of the piece tree
+(:func:`_box_maxima`) and the dilation that also tells where the maximum is
+(:func:`_argmax_dilate`). Maxima are exact, so every formulation gives the same bits."""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import cv2
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from lorna_geo.lsd._work import _NEG, _fma32, _scratch
+
+
+def _kernel(di: NDArray[np.int64], dj: NDArray[np.int64], m: int,
+            weights: NDArray[np.floating] | None = None, dtype: type = np.float32) -> NDArray:
+    k = np.zeros((2 * m + 1, 2 * m + 1), dtype=dtype)
+    k[di + m, dj + m] = 1 if weights is None else weights
+    return k
+
+
+def _disk_dilate(img: NDArray, kernel: NDArray[np.uint8], border: float) -> NDArray:
+    """Grey dilation of ``img`` with a centred kernel (cv2.dilate, constant border), as
+    the maximum of centred rectangle dilations when the kernel is a union of them (a
+    lattice disk is: row half-widths fall off from the centre) — the same maximum over
+    the same cells, for a fraction of the cost of a non-rectangular kernel.
+
+    The rectangles (a_k, b_k) (half height, half width; a up as b goes down) are done as
+    one chain of row dilations h_b (each the last one widened) and one nest of column
+    dilations, since dilation distributes over the maximum:
+    max_k V_{a_k}(h_{b_k}) = V_{a_1}(h_{b_1} ∨ V_{a_2 − a_1}(h_{b_2} ∨ …)). Max is exact,
+    so this equals the direct union. The intermediate maps live in this thread's work
+    arrays (:func:`_scratch`); the result is a new C-ordered array."""
+    rects = _centred_rects(kernel.tobytes(), kernel.shape[0], kernel.shape[1])
+    bc = dict(borderType=cv2.BORDER_CONSTANT, borderValue=border)
+    if rects is None:
+        return cv2.dilate(img, kernel, **bc)
+    by_a = sorted(rects)               # a ascending, so b descending
+    rows: dict[int, NDArray] = {}
+    cur, wid = img, 0
+    for b in sorted({b for _, b in rects}):
+        if b > wid:
+            cur = cv2.dilate(cur, np.ones((1, 2 * (b - wid) + 1), np.uint8),
+                             dst=_scratch(f"dd_row{len(rows)}", img.shape, img.dtype), **bc)
+            wid = b
+        rows[b] = cur
+    a_in, b_in = by_a[-1]
+    out = rows[b_in]
+    steps = list(reversed(by_a[:-1]))
+    final: NDArray | None = None
+    for s, (a, b) in enumerate(steps):
+        last = s == len(steps) - 1 and a == 0
+        dst = np.empty(img.shape, img.dtype) if last else _scratch(f"dd_col{s % 2}", img.shape, img.dtype)
+        out = cv2.dilate(out, np.ones((2 * (a_in - a) + 1, 1), np.uint8), dst=dst, **bc)
+        np.maximum(out, rows[b], out=out)
+        a_in = a
+        if last:
+            final = out
+    if a_in > 0:
+        final = cv2.dilate(out, np.ones((2 * a_in + 1, 1), np.uint8),
+                           dst=np.empty(img.shape, img.dtype), **bc)
+    return final if final is not None else out.copy()
+
+
+@functools.lru_cache(maxsize=16)
+def _centred_rects(kb: bytes, kh: int, kw: int) -> tuple[tuple[int, int], ...] | None:
+    """Half sizes (a, b) of centred rectangles whose union is the kernel, or None when it
+    is not such a union (or is even-sized)."""
+    k = np.frombuffer(kb, dtype=np.uint8).reshape(kh, kw) != 0
+    if kh % 2 == 0 or kw % 2 == 0 or not k.any():
+        return None
+    m, n = kh // 2, kw // 2
+    half = np.full(kh, -1)
+    for i in range(kh):
+        js = np.flatnonzero(k[i])
+        if js.size:
+            if js.size != js[-1] - js[0] + 1 or js[0] - n != -(js[-1] - n):
+                return None  # not a symmetric run about the centre column
+            half[i] = js[-1] - n
+    ii = np.abs(np.arange(kh) - m)
+    for i in range(kh):  # half-widths must not grow away from the centre row, symmetrically
+        if half[i] != half[kh - 1 - i] or (ii[i] > 0 and half[i] > half[i + (1 if i < m else -1)]):
+            return None
+    rects = []
+    for b in sorted({int(v) for v in half if v >= 0}, reverse=True):
+        rects.append((int(ii[half >= b].max()), b))
+    return tuple(rects)
+
+
+_Shape = tuple[int, int]
+
+
+def _box_maxima(hm: NDArray[np.float32], shapes: set[_Shape], scratch: str | None = None
+                ) -> tuple[dict[_Shape, NDArray[np.float32]], NDArray[np.float32], dict[_Shape, int]]:
+    """For each (h, w) of ``shapes`` the map of the maximum of ``hm`` over the box
+    [i, i + h) × [j, j + w) inside the grid (``cv2.dilate`` with a top-left anchor and a
+    −inf border, bit for bit: a maximum is exact). A box is the maximum of two overlapping
+    boxes of an already made map (h0, w0), h0 ≤ h ≤ 2·h0 and w0 ≤ w ≤ 2·w0 (one shifted
+    ``np.maximum`` per axis), the largest such map first; the rest come from the halves.
+
+    Returns (maps by shape, the stack (K, H, W) holding every map — slot 0 a copy of
+    ``hm`` —, the slot of each shape). ``scratch``: the stack lives in this thread's work
+    array of that name (:func:`_scratch`: valid until the next call with the same name),
+    else in a new array."""
+    plan: dict[tuple[int, int], None] = {(1, 1): None}
+
+    def make(h: int, w: int, grow: Any) -> None:
+        if (h, w) in plan:
+            return
+        base = [k for k in plan if k[0] <= h <= 2 * k[0] and k[1] <= w <= 2 * k[1] and k != (h, w)]
+        h0, w0 = max(base, key=lambda k: k[0] * k[1]) if base else ((h + 1) // 2, (w + 1) // 2)
+        make(h0, w0, grow)
+        src = (h0, w0)
+        if w > w0:
+            if (h0, w) not in plan:
+                grow(src, w - w0, 1, (h0, w))
+                plan[(h0, w)] = None
+            src = (h0, w)
+        if h > h0:
+            grow(src, h - h0, 0, (h, w))
+        plan[(h, w)] = None
+
+    order: list[tuple[int, int]] = [(1, 1)]
+    for kk in sorted(shapes, key=lambda k: k[0] * k[1]):
+        make(*kk, lambda src, s, axis, shape: order.append(shape))
+    slot = {k: n for n, k in enumerate(order)}
+    stack = (np.empty((len(order), *hm.shape), np.float32) if scratch is None
+             else _scratch(scratch, (len(order), *hm.shape), np.float32))
+    stack[0] = hm
+    maps: dict[tuple[int, int], NDArray[np.float32]] = {(1, 1): hm}
+
+    def grow(src_k: tuple[int, int], s: int, axis: int, shape: tuple[int, int]) -> None:
+        # max of src at 0 and at +s along axis; near the far edge the window of src
+        # already reaches the grid's end (2·size ≥ size + s), so src itself is the answer
+        src, out = maps[src_k], stack[slot[shape]]
+        if axis == 0:
+            np.maximum(src[:-s], src[s:], out=out[:-s])
+            out[-s:] = src[-s:]
+        else:
+            np.maximum(src[:, :-s], src[:, s:], out=out[:, :-s])
+            out[:, -s:] = src[:, -s:]
+        maps[shape] = out
+
+    plan = {(1, 1): None}
+    for kk in sorted(shapes, key=lambda k: k[0] * k[1]):
+        make(*kk, grow)
+    return maps, stack, slot
+
+
+def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
+                   ) -> tuple[NDArray[np.float32], NDArray[np.int32], int, float] | None:
+    """Grey dilation with the disk that also tells where the maximum is: heights are
+    quantised (q = range / 2^k) and packed with the cell's flat index modulo 2^b into a
+    positive float32 bit pattern (ordered like the integer), so one ``cv2.dilate`` gives
+    the quantised maximum and a cell holding it (unique in the window as 2^b exceeds the
+    span of the window's flat offsets). Returns (an upper bound of the true maximum, < 4.5q
+    above it; the packed maxima; b), or None when the window is too large to encode.
+    Unknown cells (``_NEG``) never beat a known one."""
+    H, W = hm.shape
+    b = int(2 * (m * W + m)).bit_length()
+    kbits = 30 - b
+    if kbits < 10:
+        return None
+    hi = float(hm.max())
+    lo = float(hm.min())
+    if hi <= _NEG / 2:
+        return None
+    unknown = lo <= _NEG / 2
+    if unknown:
+        lo = float(hm[hm > np.float32(_NEG / 2)].min())
+    top = max(abs(lo), abs(hi))
+    # ≥ 8 float32 ulps, so that rounding in the packing stays inside the 2-quanta margin
+    q = max((hi - lo) / float(1 << kbits) * (1 + 1e-6), 8 * float(np.spacing(np.float32(top))), 1e-30)
+    key = _scratch("am_key", hm.shape, np.int32)
+    _pack_keys(hm.ravel(), np.float32(1.0 / q), np.float32(-lo / q), unknown, b, key.ravel())
+    Mk = _disk_dilate(key.view(np.float32), disk, 0.0).view(np.int32)
+    hq = np.right_shift(Mk, b, out=_scratch("am_hq", hm.shape, np.int32))
+    Mup = cv2.addWeighted(hq, q, hq, 0.0, lo + q * (2.5 - (1 << (23 - b))), dtype=cv2.CV_32F)
+    return Mup, Mk, b, q
+
+
+@njit(cache=True, nogil=True)
+def _pack_keys(hm, alpha, gamma, unknown, b, key):  # noqa: ANN001, ANN201
+    """The argmax keys of :func:`_argmax_dilate`: the height quantised (x = hm·α + γ rounded
+    once, :func:`_fma32`; unknown cells 0, the lowest key; truncated)
+    shifted by b bits, plus the flat index modulo 2^b, plus 2^23 (the packed keys stay
+    normal floats)."""
+    low = np.int64((1 << b) - 1)
+    zero = np.float32(0.0)
+    for k in range(hm.size):
+        x = _fma32(hm[k], alpha, gamma)
+        if unknown and not (x >= zero):
+            x = zero
+        key[k] = np.int32((np.int32(x) << b) + ((k & low) + (1 << 23)))
