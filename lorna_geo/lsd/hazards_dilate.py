@@ -39,6 +39,11 @@ def _disk_dilate(img: NDArray, kernel: NDArray[np.uint8], border: float) -> NDAr
     bc = dict(borderType=cv2.BORDER_CONSTANT, borderValue=border)
     if rects is None:
         return cv2.dilate(img, kernel, **bc)
+    if img.ndim == 2 and img.dtype in _RING_TYPES:
+        widths, steps, slot = _ring_plan(kernel.tobytes(), kernel.shape[0], kernel.shape[1])
+        out = np.empty(img.shape, img.dtype)
+        _disk_max(np.ascontiguousarray(img), img.dtype.type(border), widths, steps, slot, out)
+        return out
     by_a = sorted(rects)               # a ascending, so b descending
     rows: dict[int, NDArray] = {}
     cur, wid = img, 0
@@ -64,6 +69,134 @@ def _disk_dilate(img: NDArray, kernel: NDArray[np.uint8], border: float) -> NDAr
         final = cv2.dilate(out, np.ones((2 * a_in + 1, 1), np.uint8),
                            dst=np.empty(img.shape, img.dtype), **bc)
     return final if final is not None else out.copy()
+
+
+def _width_plan(half: tuple[int, ...]) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """Row-maximum widths for :func:`_disk_max`: (widths, steps, width slot per kernel row).
+    Width slot 0 is half-width 0 (the row itself); a step (dst, src, shift) makes the
+    half-width w_dst = w_src + shift map as max(R_src[x − shift], R_src[x + shift]), which
+    covers [x − w_dst, x + w_dst] when shift ≤ w_src (half-width 1 is three-wide from the
+    row). Helper widths double until the needed ones are reachable."""
+    need = sorted({h for h in half if h >= 0})
+    widths = [0]
+    steps: list[tuple[int, int, int]] = []
+    for b in need:
+        while b not in widths:
+            p = max(widths)
+            nb = 1 if p == 0 else min(b, 2 * p)
+            steps.append((len(widths), widths.index(p), nb - p))
+            widths.append(nb)
+    slot = [widths.index(h) if h >= 0 else -1 for h in half]
+    return (np.array(widths, np.int64), np.array(steps, np.int64).reshape(-1, 3), np.array(slot, np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _disk_max(img, border, widths, steps, slot, out):  # noqa: ANN001, ANN201
+    """Grey dilation of ``img`` (H, W) with a centred kernel whose row dy (= −m … m) is
+    the run of half-width ``widths[slot[dy + m]]`` about the centre column (none where the
+    slot is −1), cells outside the grid holding ``border``; into ``out`` (H, W). Per input
+    row the row maxima of every width (``steps``, :func:`_width_plan`) go to a ring of the
+    last 2m + 1 rows, then each output row is the maximum of its kernel rows' maxima: the
+    maximum over the same cells as the direct dilation, so the same bits (no NaN in
+    ``img``), in cache instead of one full-grid pass per rectangle."""
+    H, W = img.shape
+    K = slot.size
+    m = K // 2
+    nw = widths.size
+    P = int(widths.max())
+    L = W + 2 * P
+    ring = np.empty((K, nw, L), img.dtype)
+    Wu = np.uint64(W)
+    for r in range(H + m):
+        if r < H:
+            s = r % K
+            row = ring[s, 0]
+            _fill(row[:P], border)
+            _fill(row[P + W:], border)
+            _copy(row[P:P + W], img[r], Wu)
+            for k in range(steps.shape[0]):
+                d, q, sh = steps[k, 0], steps[k, 1], steps[k, 2]
+                wd = widths[d]
+                a = ring[s, q]
+                # R_w is defined where its window lies in the padded row: x ∈ [w, L − w)
+                n = np.uint64(L - 2 * wd)
+                dst = ring[s, d, wd:L - wd]
+                if widths[q] == 0:
+                    _max3(dst, a[wd - 1:], a[wd:], a[wd + 1:], n)
+                else:
+                    _max2(dst, a[wd - sh:], a[wd + sh:], n)
+        y = r - m
+        if y < 0:
+            continue
+        o = out[y]
+        first = True
+        for dy in range(-m, m + 1):
+            w_slot = slot[dy + m]
+            if w_slot < 0:
+                continue
+            yy = y + dy
+            if yy < 0 or yy >= H:
+                if first:
+                    _fill(o, border)
+                else:
+                    _max_scalar(o, border, Wu)
+            elif first:
+                _copy(o, ring[yy % K, w_slot, P:P + W], Wu)
+            else:
+                _max2(o, o, ring[yy % K, w_slot, P:P + W], Wu)
+            first = False
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fill(dst, v):  # noqa: ANN001, ANN202
+    for x in range(np.uint64(dst.size)):
+        dst[x] = v
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _copy(dst, a, n):  # noqa: ANN001, ANN202
+    for x in range(n):  # (n unsigned: no negative-index checks, so the loop vectorises)
+        dst[x] = a[x]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _max2(dst, a, b, n):  # noqa: ANN001, ANN202
+    for x in range(n):
+        u = a[x]
+        v = b[x]
+        dst[x] = u if u > v else v
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _max3(dst, a, b, c, n):  # noqa: ANN001, ANN202
+    for x in range(n):
+        u = a[x]
+        v = b[x]
+        u = u if u > v else v
+        v = c[x]
+        dst[x] = u if u > v else v
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _max_scalar(dst, v, n):  # noqa: ANN001, ANN202
+    for x in range(n):
+        u = dst[x]
+        dst[x] = u if u > v else v
+
+
+_RING_TYPES = (np.dtype(np.float32), np.dtype(np.int32), np.dtype(np.uint8))
+
+
+@functools.lru_cache(maxsize=16)
+def _ring_plan(kb: bytes, kh: int, kw: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """:func:`_width_plan` of a kernel of centred rows (read-only arrays)."""
+    k = np.frombuffer(kb, dtype=np.uint8).reshape(kh, kw) != 0
+    n = kw // 2
+    half = tuple(int(np.flatnonzero(r)[-1]) - n if r.any() else -1 for r in k)
+    plan = _width_plan(half)
+    for x in plan:
+        x.setflags(write=False)
+    return plan
 
 
 @functools.lru_cache(maxsize=16)
