@@ -32,6 +32,7 @@ import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -214,6 +215,7 @@ def rescore(out: Path, resolved_px: float | None, resolved_px_mv: float | None) 
     from lorna_geo.lsd.detect import site_stats_at
     from lorna_geo.lsd.hazards import compute_hazards
     from lorna_geo.lsd.psafe import p_no_unresolved_rock
+    from lorna_geo.pipeline.reconstruct import _scenario_rock_abundance
 
     with open(out / "sites.csv") as f:
         rows = list(csv.DictReader(f))
@@ -235,6 +237,10 @@ def rescore(out: Path, resolved_px: float | None, resolved_px_mv: float | None) 
         px = resolved_px_mv if mv else resolved_px
         if px is not None:
             lsd = dataclasses.replace(lsd, resolved_px=px)
+        # the rock abundance the current reconstruct takes from the dataset's scenario
+        k_now = _scenario_rock_abundance(SimpleNamespace(root=out / f"ds_{fl}"))
+        if k_now is not None:
+            lsd = dataclasses.replace(lsd, rock_abundance_k=k_now)
         gsd = rep["sites"]["ground_pixel_m"]
         p_sub = p_no_unresolved_rock(lander, lsd, gsd, dem.resolution)
         hz = compute_hazards(dem, lander, lsd)

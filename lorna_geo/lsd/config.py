@@ -52,6 +52,9 @@ class LsdConfig:
         rock_height_ratio: rock height / diameter (Golombek: about 0.5).
         resolved_px: a rock this many ground pixels wide is resolved by the map (its
             relief reaches the roughness test); narrower ones enter the prior.
+        rock_retention: share of a small rock's height the map keeps (10th percentile):
+            only a rock of height ≥ the detector's roughness limit / this is sure to
+            trip it; lower ones enter the prior too.
     Challenge:
         challenge_border_px: border of the 0.1 m challenge grid that is always hazard.
     """
@@ -81,6 +84,7 @@ class LsdConfig:
     rock_abundance_k: float = 0.15
     rock_height_ratio: float = 0.5
     resolved_px: float = 4.0
+    rock_retention: float = 0.35
     challenge_border_px: int = 21
 
     def __post_init__(self) -> None:
@@ -90,5 +94,7 @@ class LsdConfig:
             raise ValueError(f"lsd.rock_abundance_k must be in [0, 0.5), got {self.rock_abundance_k}")
         if not self.rock_height_ratio > 0:
             raise ValueError(f"lsd.rock_height_ratio must be > 0, got {self.rock_height_ratio}")
+        if not 0 < self.rock_retention <= 1:
+            raise ValueError(f"lsd.rock_retention must be in (0, 1], got {self.rock_retention}")
         if not self.resolved_px > 0:
             raise ValueError(f"lsd.resolved_px must be > 0, got {self.resolved_px}")

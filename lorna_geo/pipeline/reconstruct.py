@@ -329,13 +329,19 @@ def flight_altitude_agl(ds: Dataset, cfg: LornaConfig) -> tuple[float, str]:
 
 
 def _scenario_rock_abundance(ds: Dataset) -> float | None:
-    """Golombek k of a simulated dataset's terrain (scenario.json), or None."""
+    """Golombek k of a simulated dataset's terrain (scenario.json), or None. A procedural
+    terrain's k is the one its rocks were drawn with; a HiRISE DTM is rendered as loaded
+    (resampled from its ~1 m posting, no rocks placed on it), so the rendered ground holds
+    no rock under a metre: k 0. A challenge DEM's rocks are its own (unknown k): None."""
     p = ds.root / "scenario.json"
     if not p.is_file():
         return None
     try:
         scn = json.loads(p.read_text())["scenario"]
-        if scn.get("source", "procedural") != "procedural":
+        source = scn.get("source", "procedural")
+        if source == "hirise":
+            return 0.0
+        if source != "procedural":
             return None
         return float(scn.get("terrain", {}).get("rock_abundance_k", 0.0))
     except (ValueError, KeyError, TypeError, AttributeError) as e:

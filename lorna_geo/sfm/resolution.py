@@ -159,7 +159,7 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
     ``pinned`` (e.g. :func:`flatten_keys` of the config file), is kept as given; so is a
     lander with a roughness margin of its own."""
     from lorna_geo.config import LornaConfig
-    from lorna_geo.lsd.psafe import hazard_rock_diameter_m
+    from lorna_geo.lsd.psafe import resolved_width_m
 
     if profile not in PROFILES:
         from lorna_geo.core.errors import ConfigError
@@ -207,6 +207,7 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
                 dense += ", SGBM 1×1 on ×2 images"
         multiview = bool(_get(out, "sfm.multiview.enabled")) and not stereo
         put("lsd.resolved_px", RESOLVED_PX_MULTIVIEW if multiview else RESOLVED_PX)
+        put("lsd.rock_retention", ROCK_RETENTION_P10)
         if lander.roughness_margin_m > 0:
             kept.append(f"lander.roughness_margin_m={lander.roughness_margin_m:g}")
             margin = lander.roughness_margin_m
@@ -216,13 +217,14 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
         margin = lander.roughness_margin_m
         multiview = bool(cfg.sfm.multiview.enabled) and not stereo
     lsd = out.lsd
-    res_w = max(lsd.resolved_px * gsd, 2.0 * out.map.finest_resolution_m)
-    # a rock of the resolved width is read at ≥ the retention of its height: with the
-    # margin the detector catches it from lim × retention / retention = lim up; without,
-    # from (lim − margin) / retention
-    det_lim = lim - margin
-    res_h = max(det_lim / ROCK_RETENTION_P10, hazard_rock_diameter_m(lander, lsd) * lsd.rock_height_ratio) \
-        if profile == "auto" else det_lim
+    # what the prior counts as resolved (lorna_geo.lsd.psafe): the narrowest rock whose
+    # relief the detector catches on the layer it will read (the finest not under the
+    # ground pixel), with its margin-reduced limit
+    finest = float(out.map.finest_resolution_m)
+    cell_min = max(altitude_agl_m * out.lsd.altitude_cell_ratio, 1e-9)
+    cell = finest * 2 ** max(0, math.ceil(math.log2(cell_min / finest) - 1e-9))
+    res_w = resolved_width_m(lsd, gsd, cell, lim - margin)
+    res_h = max(lim, lsd.rock_height_ratio * res_w)
     r = Resolution(profile=profile, altitude_agl_m=float(altitude_agl_m),
                    altitude_source=altitude_source, focal_px=float(camera.focal_px),
                    image_px=(int(camera.width), int(camera.height)), ground_pixel_m=gsd,

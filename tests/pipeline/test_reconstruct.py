@@ -199,3 +199,26 @@ def test_reconstruct_auto_profile_reports_resolution_and_keeps_config(tmp_path: 
     fast = reconstruct(ds, tmp_path / "fast", cfg, profile="fast")
     assert fast["resolution"]["roughness_margin_m"] == 0 and not fast["resolution"]["multiview"]
     assert load_config(tmp_path / "fast" / "config.yaml") == cfg
+
+
+def test_scenario_rock_abundance_is_the_rendered_grounds(tmp_path: Path) -> None:
+    """A procedural terrain's k is the one its rocks were drawn with; a HiRISE DTM is
+    rendered without rocks (k 0); a challenge DEM's own rocks leave k unknown (None, the
+    config's conservative default); unreadable or missing files also give None."""
+    import json
+    from types import SimpleNamespace
+
+    from lorna_geo.pipeline.reconstruct import _scenario_rock_abundance
+
+    def k_of(scn: object) -> float | None:
+        d = tmp_path / str(len(list(tmp_path.iterdir())))
+        d.mkdir()
+        if scn is not None:
+            (d / "scenario.json").write_text(scn if isinstance(scn, str) else json.dumps({"scenario": scn}))
+        return _scenario_rock_abundance(SimpleNamespace(root=d))  # type: ignore[arg-type]
+
+    assert k_of({"source": "procedural", "terrain": {"rock_abundance_k": 0.15}}) == 0.15
+    assert k_of({"source": "hirise", "terrain": {"rock_abundance_k": 0.3}}) == 0.0
+    assert k_of({"source": "challenge", "terrain": {}}) is None
+    assert k_of(None) is None
+    assert k_of("not json") is None

@@ -56,7 +56,14 @@ def test_resolve_config_profiles_and_pins() -> None:
     auto, al, r = resolve_config(cam, 30.0, Lander(), base, "auto", pinned={"sfm.dense.downscale"})
     assert auto.sfm.dense.downscale == 1.0 and "sfm.dense.downscale=1.0" in r.kept
     assert auto.sfm.multiview.enabled and al.roughness_margin_m == pytest.approx(0.065)
-    assert r.resolved_width_m == pytest.approx(2.75 * 0.075) and r.resolved_height_m == pytest.approx(0.10)
+    assert r.resolved_width_m == pytest.approx(2.75 * 0.075)
+    assert r.resolved_height_m == pytest.approx(0.5 * 2.75 * 0.075)
+    # from 45 m no margin: a rock read at 35 % of its height trips the 0.1 m limit only
+    # from 0.286 m tall (0.571 m wide): that, not 3 px, is what the prior counts up to
+    _, far, r45 = resolve_config(cam, 45.0, Lander(), base)
+    assert far.roughness_margin_m == 0.0
+    assert r45.resolved_height_m == pytest.approx(0.1 / 0.35)
+    assert r45.resolved_width_m == pytest.approx(0.2 / 0.35)
     # a lander that carries its own margin keeps it
     _, own, r = resolve_config(cam, 30.0, Lander(roughness_margin_m=0.02), base)
     assert own.roughness_margin_m == 0.02 and any("roughness_margin" in k for k in r.kept)
