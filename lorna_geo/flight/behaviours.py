@@ -54,6 +54,9 @@ class FlightContext:
     cfg: AutonomyConfig
     target: ManagedSite | None = None
     touchdown: Vec3 | None = None  # where to land: the verified (re-detected) position
+    # how far (m) from the touchdown the look that placed it found the ground still safe
+    # (the verified site's size_m); 0 when nothing is known beyond the point itself
+    touchdown_slack_m: float = 0.0
     redetection: list[LandingSite] | None = None
     no_sites: bool = False
     search_found: bool = False  # the last search pattern found a site
@@ -203,16 +206,24 @@ class GoTo(_Base):
     next): a transit leg (``climb_first``) that comes within :func:`transit_floor_m` of the
     ground climbs to the hop altitude above it as it goes on, and stays at least that
     high; any other leg is held :func:`descent_floor_m` above the ground (no descent into
-    a slope)."""
+    a slope).
+
+    ``settle``: the hold before LAND. A vehicle that has hovered within
+    ``cfg.arrive_tolerance_m`` of the point for ``cfg.touchdown_settle_s`` without holding
+    ``tolerance_m`` is judged by its wander instead (see :meth:`_settled_tolerance`)."""
 
     def __init__(self, name: str, ctx: FlightContext, target_fn: Callable[[FlightContext], Vec3 | None],
                  climb_first: bool = True, tolerance_m: float | None = None,
-                 horizontal: bool = False) -> None:
+                 horizontal: bool = False, settle: bool = False) -> None:
         super().__init__(name, ctx)
         self.target_fn = target_fn
         self.climb_first = climb_first
         self.tolerance_m = tolerance_m
         self.horizontal = horizontal
+        self.settle = settle
+        self._hold: list[tuple[float, float, float]] = []  # (t, x, y) hovering near the point
+        self._hold_since = 0.0
+        self._widened = False
         self.legs: list[Vec3] = []
         self.sent_at = 0.0
         self.deadline = 0.0
@@ -223,6 +234,7 @@ class GoTo(_Base):
         p = self.ctx.position()
         self.legs = []
         self._agl_seen = None
+        self._hold, self._widened = [], False
         if tgt is None or p is None:
             return
         if self.climb_first and p[2] < tgt[2] - 1.0:
@@ -239,6 +251,7 @@ class GoTo(_Base):
     def _redirect(self, target: Vec3) -> None:
         """Fly to ``target`` instead (one leg), with the deadline extended for it."""
         self.legs = [target]
+        self._hold, self._widened = [], False
         self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
         self._send()
 
@@ -253,6 +266,10 @@ class GoTo(_Base):
         tol = self.tolerance_m if self.tolerance_m is not None else self.ctx.cfg.arrive_tolerance_m
         off = None if p is None else math.dist(p[:2], self.legs[0][:2]) if self.horizontal \
             else math.dist(p, self.legs[0])
+        if self.settle and p is not None and len(self.legs) == 1:
+            wide = self._settled_tolerance(p, tol)
+            if wide > tol and abs(p[2] - self.legs[0][2]) <= self.ctx.cfg.arrive_tolerance_m:
+                tol, off = wide, math.dist(p[:2], self.legs[0][:2])
         if off is not None and v is not None and off <= tol \
                 and math.hypot(*v) <= self.ctx.cfg.arrive_speed_mps:
             self.legs.pop(0)
@@ -269,6 +286,44 @@ class GoTo(_Base):
             self._send()  # setpoints are not acknowledged: repeat them
         return Status.RUNNING
 
+
+    def _settled_tolerance(self, p: Vec3, tol: float) -> float:
+        """The horizontal tolerance the hold may use now (m): ``tol`` until the vehicle
+        has hovered within ``cfg.arrive_tolerance_m`` of the point for
+        ``cfg.touchdown_settle_s``; then the touchdown's safe radius
+        (``ctx.touchdown_slack_m``) less two σ of the hover's wander over that time, when
+        that is more. LAND descends from wherever the vehicle is, and wanders on the way
+        down as it did in the hover: the touchdown then stays inside the ground the last
+        look judged safe at about 2σ."""
+        c = self.ctx.cfg
+        now, leg = self.ctx.clock(), self.legs[0]
+        if not self._hold:
+            if math.dist(p[:2], leg[:2]) > c.arrive_tolerance_m:
+                return tol  # still on the way (the hover starts at the first arrival)
+            self._hold_since = now
+        self._hold.append((now, p[0], p[1]))
+        while self._hold and self._hold[0][0] < now - c.touchdown_settle_s:
+            self._hold.pop(0)
+        if now - self._hold_since < c.touchdown_settle_s or len(self._hold) < 3:
+            return tol
+        xs = [h[1] for h in self._hold]
+        ys = [h[2] for h in self._hold]
+        mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+        sigma = math.sqrt(sum((x - mx) ** 2 + (y - my) ** 2 for x, y in zip(xs, ys, strict=True))
+                          / (2 * len(xs)))  # per axis
+        wide = min(self.ctx.touchdown_slack_m - 2.0 * sigma, self._widen_cap())
+        if wide <= tol:
+            return tol
+        if not self._widened:
+            self._widened = True
+            self.ctx.note(f"{self.name}: the hover wanders σ {sigma:.3f} m, {tol:.2f} m not held "
+                          f"in {c.touchdown_settle_s:.0f} s: LAND within {wide:.2f} m (safe radius "
+                          f"{self.ctx.touchdown_slack_m:.2f} m)")
+        return wide
+
+    def _widen_cap(self) -> float:
+        """How far (m) :meth:`_settled_tolerance` may ever widen the hold."""
+        return math.inf
 
     def _keep_clear(self, p: Vec3) -> None:
         """Keep the leg clear of the ground below (see the class docstring)."""
@@ -316,6 +371,7 @@ class SelectBestSite(_Base):
             return Status.FAILURE
         self.ctx.no_sites = False
         self.ctx.touchdown = best.site.position
+        self.ctx.touchdown_slack_m = 0.0  # a cruise detection: the slack comes with verification
         x, y, _ = best.site.position
         self.ctx.note(f"selected site {best.id} at ({x:.1f}, {y:.1f})")
         return Status.SUCCESS
@@ -397,6 +453,7 @@ class VerifySite(_Base):
             return Status.FAILURE
         self.ctx.sites.confirm(m.id, found)
         self.ctx.touchdown = found.position
+        self.ctx.touchdown_slack_m = found.size_m
         self.ctx.note(f"site {m.id} verified at {found.detection_altitude_m:.1f} m")
         return Status.SUCCESS
 
@@ -407,7 +464,7 @@ class DescendWatchingHazards(GoTo):
 
     def __init__(self, name: str, ctx: FlightContext) -> None:
         super().__init__(name, ctx, self._target, climb_first=False,
-                         tolerance_m=ctx.cfg.touchdown_tolerance_m)
+                         tolerance_m=ctx.cfg.touchdown_tolerance_m, settle=True)
         self.watching = False
 
     @staticmethod
@@ -462,6 +519,13 @@ class DescendWatchingHazards(GoTo):
             return self._final_check()
         return st
 
+    def _widen_cap(self) -> float:
+        # before the final check the rig's view must hold the lander's footprint: the
+        # check altitude allows the vehicle final_check_centring_m off the point
+        if self.watching and self.ctx.cfg.final_check and self.final_requested_at is None:
+            return self.ctx.cfg.final_check_centring_m
+        return math.inf
+
     def _follow(self, found: LandingSite) -> bool:
         """Touchdown onto ``found`` (the re-detected site, in the current frame of the
         navigation estimate); True if that moved it by more than the touchdown tolerance,
@@ -471,6 +535,7 @@ class DescendWatchingHazards(GoTo):
         x, y = found.position[0], found.position[1]
         if math.hypot(x - t[0], y - t[1]) <= self.ctx.cfg.touchdown_tolerance_m:
             return False
+        self.ctx.touchdown_slack_m = found.size_m
         self._retarget((x, y, t[2]))
         return True
 
@@ -498,6 +563,7 @@ class DescendWatchingHazards(GoTo):
         self.final_requested_at = None
         self.arrived = False
         self.height_fixes = 3  # the height is the one just measured, less the drop
+        self.ctx.touchdown_slack_m = found.size_m
         self._retarget((found.position[0], found.position[1], t[2]))
         return True
 
@@ -648,12 +714,12 @@ class FindEmergencySpot(_Base):
         cands = [s for s in found if not self.ctx.sites.is_discarded_near(*s.position[:2])] or found
         if cands:
             best = self.ctx.sites.rank_sites(cands, (p[0], p[1]))[0]
-            self.ctx.touchdown = best.position
+            self.ctx.touchdown, self.ctx.touchdown_slack_m = best.position, 0.0
             self.ctx.emergency_roughness_m = best.roughness_m
             self.ctx.note(f"emergency spot at ({best.position[0]:.1f}, {best.position[1]:.1f}), "
                           f"roughness {best.roughness_m:.3f} m")
         else:
-            self.ctx.touchdown = (p[0], p[1], p[2])
+            self.ctx.touchdown, self.ctx.touchdown_slack_m = (p[0], p[1], p[2]), 0.0
             self.ctx.emergency_roughness_m = math.inf
             self.ctx.note("no emergency spot found: landing straight below")
         return Status.SUCCESS
@@ -680,7 +746,7 @@ class ChooseFallback(_Base):
         self.ctx.note(f"emergency fall-back at ({x:.1f}, {y:.1f}), {d:.1f} m away: roughness "
                       f"{fb.roughness_m:.3f} m against {self.ctx.emergency_roughness_m:.3f} m here")
         self.ctx.emergency_below = (self.ctx.touchdown, self.ctx.emergency_roughness_m)
-        self.ctx.touchdown = fb.position
+        self.ctx.touchdown, self.ctx.touchdown_slack_m = fb.position, 0.0
         self.ctx.emergency_roughness_m = fb.roughness_m
         return Status.SUCCESS
 
@@ -829,6 +895,10 @@ def takeoff_tree(ctx: FlightContext) -> py_trees.behaviour.Behaviour:
     return py_trees.composites.Sequence("Takeoff", memory=True, children=[
         SendCommand("SetGuided", ctx, lambda link: link.set_mode("GUIDED"),
                     retries=ctx.cfg.arm_retries, retry_delay_s=ctx.cfg.arm_retry_delay_s),
+        # the mode the vehicle reports (its next HEARTBEAT), not the ACK: PX4 acknowledges
+        # OFFBOARD before its heartbeat says so, and a takeoff sent in between is flown as
+        # AUTO.TAKEOFF, which ends in AUTO.LOITER, out of the mode the flight needs
+        WaitUntil("InGuided", ctx, lambda c: c.link.state.mode in ("GUIDED", "OFFBOARD"), 10.0),
         SendCommand("Arm", ctx, lambda link: link.arm(),
                     retries=ctx.cfg.arm_retries, retry_delay_s=ctx.cfg.arm_retry_delay_s),
         SendCommand("TakeoffCommand", ctx, lambda link: link.takeoff(alt)),

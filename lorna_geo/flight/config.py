@@ -103,6 +103,13 @@ class VehicleConfig:
     # GCS's (gcs_system_id = MAV_GCS_SYSID). Off by default, as in ArduPilot
     sysid_enforce: bool = False
     gcs_system_id: int = 255
+    # wind: a horizontal gust velocity (m/s, 1-σ per axis; a first-order Gauss-Markov process
+    # of time constant gust_tau_s, seeded by gust_seed) the position loop must reject. A real
+    # autopilot hovers this way: PX4's SIH quadrotor wanders ±0.3 m about a held setpoint
+    # (docs/flight.md). 0: still air
+    gust_sigma_mps: float = 0.0
+    gust_tau_s: float = 5.0
+    gust_seed: int = 0
 
     def __post_init__(self) -> None:
         _check(self, "flight.vehicle", {
@@ -112,7 +119,8 @@ class VehicleConfig:
             "land_speed_mps": (0.3, 2), "land_alt_low_m": (1, 100), "max_accel_mps2": (0.5, 5),
             "physics_dt_s": (1e-4, 0.1), "battery_capacity_mah": (1, 1e6), "battery_cells": (1, 14),
             "hover_current_a": (0, 1e3), "idle_current_a": (0, 1e3), "gcs_failsafe_timeout_s": (2, 120),
-            "disarm_delay_s": (0, 127), "default_stream_rate_hz": (0.1, 400), "ekf_ready_delay_s": (0, 3600)})
+            "disarm_delay_s": (0, 127), "default_stream_rate_hz": (0.1, 400), "ekf_ready_delay_s": (0, 3600),
+            "gust_sigma_mps": (0, 10), "gust_tau_s": (0.1, 600)})
         if len(self.start_xy) != 2 or not all(math.isfinite(float(v)) and abs(float(v)) <= 1e5
                                                for v in self.start_xy):
             raise ConfigError("flight.vehicle.start_xy", f"expected two finite metres (|x| <= 1e5), "
@@ -163,6 +171,15 @@ class AutonomyConfig:
     # the final approach point is held this closely before LAND, which descends straight
     # down from wherever the vehicle then is: the whole error goes into the touchdown
     touchdown_tolerance_m: float = 0.05
+    # a vehicle that cannot hold that (PX4's hover wanders ±0.3 m in SIH, any vehicle in
+    # wind) is judged by its own wander once it has hovered near the point this long: LAND
+    # then starts within the verified site's safe radius less two σ of the wander measured
+    # over that time (the descent wanders as the hover did), never beyond it (docs/flight.md)
+    touchdown_settle_s: float = 8.0
+    # the final check's view holds the lander's envelope with the vehicle this far off the
+    # point (the check altitude is chosen for it: runner.final_centring_m); the hold before
+    # the final check never widens beyond it
+    final_check_centring_m: float = 0.15
     # an emergency touchdown is held this closely (horizontally) over the spot its last look
     # re-found, then LAND: that spot was judged over runner.emergency_touchdown_radius_m
     # (0.3 m), and every second spent settling to 5 cm is a second of drift (a random walk

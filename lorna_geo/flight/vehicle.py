@@ -125,6 +125,8 @@ class SimVehicle(VehiclePhysics, VehicleTelemetry):
         self.pos = self.home.copy()
         self.vel = np.zeros(3)
         self.acc = np.zeros(3)
+        self.gust = np.zeros(2)  # the wind's horizontal velocity (m/s), see VehicleConfig
+        self._gust_rng = np.random.default_rng(self.cfg.gust_seed)
         self.yaw = 0.0  # ENU rad
         self.yaw_target: float | None = None
         self.speedup = float(speedup)

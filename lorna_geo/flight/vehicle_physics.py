@@ -29,6 +29,8 @@ class VehiclePhysics:
     pos: np.ndarray
     vel: np.ndarray
     acc: np.ndarray
+    gust: np.ndarray
+    _gust_rng: np.random.Generator
     yaw: float
     yaw_target: float | None
     home: np.ndarray
@@ -96,6 +98,7 @@ class VehiclePhysics:
         self.acc = dv / dt
         self.vel += dv
         self.pos += self.vel * dt
+        self._wind(dt)
         if self.yaw_target is not None:
             dyaw = math.remainder(self.yaw_target - self.yaw, 2 * math.pi)
             self.yaw += float(np.clip(dyaw, -math.radians(90) * dt, math.radians(90) * dt))
@@ -112,6 +115,16 @@ class VehiclePhysics:
             if self.mode == ARDUCOPTER_MODES["LAND"]:
                 self._disarm("landed")  # ArduCopter disarms on land complete in LAND mode
                 self._text(mav2.MAV_SEVERITY_INFO, "Landed")
+
+    def _wind(self, dt: float) -> None:
+        """Carry the airborne vehicle with the gust (a first-order Gauss-Markov velocity:
+        the position loop sees it only as the position error it leaves)."""
+        sigma, tau = self.cfg.gust_sigma_mps, self.cfg.gust_tau_s
+        if sigma <= 0:
+            return
+        a = math.exp(-dt / tau)
+        self.gust = a * self.gust + sigma * math.sqrt(1 - a * a) * self._gust_rng.standard_normal(2)
+        self.pos[:2] += self.gust * dt
 
     @staticmethod
     def _approach(err: np.ndarray, vmax: float, amax: float, kp: float = 1.0) -> np.ndarray:

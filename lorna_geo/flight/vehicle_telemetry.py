@@ -43,6 +43,7 @@ class VehicleTelemetry:
     t: float
     pos: np.ndarray
     vel: np.ndarray
+    gust: np.ndarray
     acc: np.ndarray
     yaw: float
     home: np.ndarray
@@ -70,7 +71,8 @@ class VehicleTelemetry:
     def _send(self, name: str) -> None:  # noqa: C901 - one branch per message
         m = self.conn.mav
         tb = int(self.t * 1000) & 0xFFFFFFFF
-        vn, ve, vd = enu_to_ned(*self.vel)
+        vel = self.vel if self.on_ground else self.vel + np.append(self.gust, 0.0)  # over the ground
+        vn, ve, vd = enu_to_ned(*vel)
         lat, lon, alt = self.origin.to_geodetic(*self.pos)
         ready = self.ekf_origin is not None
         if name == "HEARTBEAT":
@@ -101,7 +103,7 @@ class VehicleTelemetry:
                 lat = lon = alt = 0.0  # no fix: no position (ArduPilot sends zeros before the first)
             m.gps_raw_int_send(int(self.t * 1e6), fix, int(round(lat * 1e7)), int(round(lon * 1e7)),
                                int(round(alt * 1000)), 80 if fix == 3 else 9999, 120,
-                               int(np.hypot(self.vel[0], self.vel[1]) * 100), 0, 14 if fix == 3 else 3)
+                               int(np.hypot(vel[0], vel[1]) * 100), 0, 14 if fix == 3 else 3)
         elif name == "GLOBAL_POSITION_INT":
             if not ready:  # ArduPilot sends its (zero) location all the same
                 lat = lon = alt = 0.0
