@@ -499,6 +499,7 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
             hop_radius_m=rc.hop_radius_m,
             hop_altitude_m=rc.hop_altitude_m,
             final_check=perception.final_altitude_m < perception.verify_altitude_m - 0.5,
+            final_check_centring_m=rc.final_centring_m,
             final_recheck_above_m=(lander.max_roughness_m - rc.final_roughness_margin_m
                                    - rc.final_recheck_band_m) if rc.final_recheck_band_m > 0 else math.inf,
             battery_critical_at_spot=True,
@@ -705,9 +706,16 @@ def _connect(url: str, cfg: LornaConfig, out: Path) -> MavLink:
     link = MavLink.from_config(cfg.flight.link, clock=clock, url=url,
                                tlog_path=out / "flight.tlog")
     clock.link = link
-    if not link.wait_heartbeat(timeout_s=cfg.flight.link.link_timeout_s * 3):
-        link.close()
-        raise LornaError(f"no MAVLink heartbeat from {url} (is the autopilot running?)")
+    # an autopilot started together with the flight may take a while to boot (PX4 SITL on a
+    # loaded machine: tens of seconds): the first heartbeat shares the ready budget
+    budget, waited = cfg.flight.link.ready_timeout_s, 0.0
+    while not link.wait_heartbeat(timeout_s=min(10.0, budget - waited)):
+        waited += 10.0
+        if waited >= budget:
+            link.close()
+            raise LornaError(f"no MAVLink heartbeat from {url} in {budget:.0f} s "
+                             "(flight.link.ready_timeout_s; is the autopilot running?)")
+        log.info("waiting for a heartbeat from %s (%.0f s of %.0f s)", url, waited, budget)
     link.set_telemetry_rates(cfg.flight.link.telemetry_rate_hz)
     return link
 
@@ -737,9 +745,16 @@ def set_flight_speeds(link: MavLink, vcfg: Any, timeout_s: float = 5.0) -> dict[
     mono camera's frame spacing at cruise, the rig's frames on the way down), as ArduCopter
     parameters (cm/s), as a ground station sets them; returns what the autopilot echoed.
     ArduCopter's defaults (WPNAV_SPEED 10 m/s) would space the cruise frames twice as far
-    apart. A parameter the autopilot does not confirm within ``timeout_s`` (wall) is logged."""
-    want = {"WPNAV_SPEED": vcfg.max_speed_xy_mps * 100, "WPNAV_SPEED_UP": vcfg.max_speed_up_mps * 100,
-            "WPNAV_SPEED_DN": vcfg.max_speed_down_mps * 100, "LAND_SPEED": vcfg.land_speed_mps * 100}
+    apart. PX4 takes the same speeds as its multicopter position controller's limits (m/s;
+    MPC_XY_VEL_MAX bounds offboard position setpoints, default 12 m/s). A parameter the
+    autopilot does not confirm within ``timeout_s`` (wall) is logged."""
+    if link.is_px4:
+        want = {"MPC_XY_VEL_MAX": vcfg.max_speed_xy_mps, "MPC_XY_CRUISE": vcfg.max_speed_xy_mps,
+                "MPC_Z_VEL_MAX_UP": vcfg.max_speed_up_mps, "MPC_Z_VEL_MAX_DN": vcfg.max_speed_down_mps,
+                "MPC_LAND_SPEED": vcfg.land_speed_mps}
+    else:
+        want = {"WPNAV_SPEED": vcfg.max_speed_xy_mps * 100, "WPNAV_SPEED_UP": vcfg.max_speed_up_mps * 100,
+                "WPNAV_SPEED_DN": vcfg.max_speed_down_mps * 100, "LAND_SPEED": vcfg.land_speed_mps * 100}
     for name, value in want.items():
         link.param_set(name, value)
     t0 = time.monotonic()
@@ -747,7 +762,7 @@ def set_flight_speeds(link: MavLink, vcfg: Any, timeout_s: float = 5.0) -> dict[
     while time.monotonic() - t0 < timeout_s and len(got) < len(want):
         link.poll()
         got = {k: v for k, v in link.state.params.items()
-               if k in want and abs(v - want[k]) < 0.5}
+               if k in want and abs(v - want[k]) <= 0.01 * max(1.0, abs(want[k]))}
         time.sleep(0.02)
     missing = sorted(set(want) - set(got))
     if missing:

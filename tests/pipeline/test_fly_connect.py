@@ -90,6 +90,26 @@ def test_never_took_off_reports_no_touchdown(tmp_path):
     assert not (tmp_path / "run" / "cloud.ply").exists()
 
 
+def test_no_autopilot_is_waited_for_within_the_ready_budget(tmp_path):
+    """Nothing sends on the port: the run waits for a first heartbeat up to
+    flight.link.ready_timeout_s (an autopilot started with the flight may still be booting),
+    then exits 2 naming the key; nothing is judged, no cloud written."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    (tmp_path / "cfg.yaml").write_text(QUICK + "flight:\n  link:\n    ready_timeout_s: 12.0\n")
+    r = subprocess.run([sys.executable, "-m", "lorna_geo.cli.main", "fly", "--scenario", "jezero",
+                        "--config", str(tmp_path / "cfg.yaml"), "--connect", f"udpin:127.0.0.1:{port}",
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=200)
+    assert r.returncode == 2
+    assert "no MAVLink heartbeat" in r.stderr and "in 12 s" in r.stderr, r.stderr[-1500:]
+    assert "flight.link.ready_timeout_s" in r.stderr
+    assert "waiting for a heartbeat" in r.stderr  # progress while it waited
+    assert not (tmp_path / "run" / "cloud.ply").exists()
+
+
 def test_autopilot_clock_follows_time_boot_and_runs_on_when_telemetry_stops():
     import dataclasses
 
