@@ -287,5 +287,8 @@ class Autonomy:
         s = self.link.state
         if s.armed and self._disarm is None:
             self._disarm = self.link.disarm()
-        if not s.armed or (self._disarm is not None and self._disarm.done) or self._elapsed() > 10.0:
+        # done when the vehicle reports itself disarmed (its next HEARTBEAT: PX4 sends one a
+        # second, after the ACK), not when it acknowledged: ArduCopter has disarmed itself
+        # by then, PX4 auto-disarms after COM_DISARM_LAND; 10 s bound a vehicle that won't
+        if not s.armed or self._elapsed() > 10.0:
             self._terminate(self.outcome or "landed")
