@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from lorna_geo.core.dem import Dem
-from lorna_geo.pipeline.runner import AutopilotClock, KeepUp, attitude_wTc
+from lorna_geo.pipeline.live import AutopilotClock, KeepUp, attitude_wTc
 from tests.quick_mission import quick_mission_yaml
 
 QUICK = quick_mission_yaml()

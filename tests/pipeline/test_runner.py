@@ -16,7 +16,9 @@ import pytest
 from lorna_geo.config import LornaConfig
 from lorna_geo.core.dem import Dem
 from lorna_geo.core.landing_site import load_sites
-from lorna_geo.pipeline.runner import PoseDrift, faults_for, fly, place_under_home, summary_text
+from lorna_geo.pipeline.flight_report import summary_text
+from lorna_geo.pipeline.live import place_under_home
+from lorna_geo.pipeline.runner import PoseDrift, faults_for, fly
 from lorna_geo.sim.terrain import TerrainConfig, generate_terrain
 
 LANDING_KEYS = {"landed", "position", "safe_in_ground_truth", "flight_seconds", "wall_seconds",
@@ -118,7 +120,7 @@ def test_unknown_fault_is_a_user_error():
 
 def test_demo_and_fly_commands_parse_and_write_summary(flight, tmp_path):
     from lorna_geo.cli.main import build_parser
-    from lorna_geo.pipeline.runner import write_summary
+    from lorna_geo.pipeline.flight_report import write_summary
 
     _, r = flight
     write_summary(str(tmp_path), r)  # a str path, as the CLI passes it
@@ -172,15 +174,15 @@ def test_fit_mission_moves_a_leg_into_a_small_terrain() -> None:
     """hirise is 71 m wide: the default mission (start (-40, 0), 80 m east) is moved and
     shortened to lie inside it less the margin; a mission that fits is left alone."""
     from lorna_geo.pipeline.config import RunnerConfig
-    from lorna_geo.pipeline.runner import _fit_mission
+    from lorna_geo.pipeline.live import fit_mission
 
     rc = RunnerConfig()
-    small = _fit_mission(rc, (-35.35, 35.35, -60.5, 60.5), 8.0)
+    small = fit_mission(rc, (-35.35, 35.35, -60.5, 60.5), 8.0)
     (sx, sy), L = small.start_xy, small.cruise_length_m
     assert sx >= -35.35 + 8.0 - 1e-9 and sx + L <= 35.35 - 8.0 + 1e-9
     assert pytest.approx(70.7 - 16.0) == L
     assert sy == 0.0
-    assert _fit_mission(rc, (-75.0, 75.0, -75.0, 75.0), 8.0) is rc
-    north = _fit_mission(dataclasses.replace(rc, cruise_heading_deg=90.0, start_xy=(0.0, 50.0)),
+    assert fit_mission(rc, (-75.0, 75.0, -75.0, 75.0), 8.0) is rc
+    north = fit_mission(dataclasses.replace(rc, cruise_heading_deg=90.0, start_xy=(0.0, 50.0)),
                          (-35.35, 35.35, -60.5, 60.5), 8.0)
     assert north.start_xy[1] + north.cruise_length_m <= 60.5 - 8.0 + 1e-9

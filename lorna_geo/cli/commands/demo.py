@@ -21,7 +21,8 @@ def run(args: argparse.Namespace) -> int:
     from lorna_geo.cli.progress import TerminalProgress
     from lorna_geo.config import load_config
     from lorna_geo.flight.vehicle import parse_fault
-    from lorna_geo.pipeline.runner import fly, summary_text, write_summary
+    from lorna_geo.pipeline.flight_report import summary_text, write_summary
+    from lorna_geo.pipeline.runner import fly
 
     cfg = dataclasses.replace(load_config(args.config), seed=args.seed)
     faults = [parse_fault(f) for f in args.fault]
