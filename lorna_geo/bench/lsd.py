@@ -3,7 +3,11 @@
 ``run``: milliseconds for a full detection (hazards + landing map + sites) on a 1000×1000
 map — the true DEM of the jezero, rocky, cratered and slope scenarios, 100 m at 0.1 m,
 default lander — beside the brute-force exact hazard maps of ``sim.ground_truth``
-(offset-by-offset, the naive reference) measured in the same run, and on the 500×500
+(offset-by-offset, the naive reference) measured in the same run. Two figures per map:
+``first_call`` is what a caller's first detection on a map of that size pays (work arrays
+and per-size caches dropped before each repeat: page faults, kernel spectra, piece
+tree; the compiled kernels loaded once per process, ≈ 0.4 s, are not in it) and
+``detect`` the steady state of a closed loop calling detection on same-size maps. On the 500×500
 challenge DEMs (jpl2015 lander, 1000×1000 output) where pydem's published time is
 1.6–2.0 s. Medians over repeats, one OpenCV thread (the machine is shared). Roofline: the
 bytes a detection must move (heights in, hazard and distance maps out) against this
@@ -137,11 +141,34 @@ def sim_table(scenarios: Iterable[str], seeds: Iterable[int], size_m: float | No
     return rows
 
 
+def cold_start() -> None:
+    """Forget everything detection keeps between calls for a map size: this thread's work
+    arrays and the per-size caches (kernel spectra, piece trees, offset tables, the
+    distance transform's buffers), as before a caller's first call on a new size."""
+    from lorna_geo.lsd import detect as det_mod
+    from lorna_geo.lsd.hazards import release_work_arrays
+
+    release_work_arrays(caches=True)
+    det_mod.release_buffers()
+
+
+def _first_call_cpu(fn: Any, repeats: int) -> float:
+    """Median CPU s of ``fn`` right after :func:`cold_start` (not timed itself)."""
+    cs = []
+    for _ in range(max(1, repeats)):
+        cold_start()
+        c0 = time.process_time()
+        fn()
+        cs.append(time.process_time() - c0)
+    return float(np.median(cs))
+
+
 def run(quick: bool = False) -> dict[str, Any]:
     """Figures (wall and CPU ms, medians of 7; 3 in ``quick``): full detection on 1000×1000
-    maps beside the brute-force exact hazard maps of the same map (and the cells where the landing
-    maps differ), and the challenge maps (pydem's published 1.6–2.0 s for the same
-    500×500 → 1000×1000 job). One OpenCV thread; the caller sets the BLAS/OpenMP threads."""
+    maps, steady state and first call (:func:`cold_start` before each), beside the brute-force
+    exact hazard maps of the same map (and the cells where the landing maps differ), and the
+    challenge maps (pydem's published 1.6–2.0 s for the same 500×500 → 1000×1000 job). One
+    OpenCV thread; the caller sets the BLAS/OpenMP threads."""
     from lorna_geo.sim.ground_truth import hazard_maps
     from lorna_geo.sim.scenarios import build_terrain, load_scenario
 
@@ -155,16 +182,20 @@ def run(quick: bool = False) -> dict[str, Any]:
     for name in ("jezero", "rocky", "cratered", "slope"):
         dem = build_terrain(load_scenario(name), seed=0, size_m=size).dem
         tag = f"{name}_{dem.shape[0]}x{dem.shape[1]}"
+        detect_sites(dem, lander, cfg)  # (this size's work arrays and caches in place)
         t_det, c_det, det = _median_times(lambda d=dem: detect_sites(d, lander, cfg), repeats)
+        c_first = _first_call_cpu(lambda d=dem: detect_sites(d, lander, cfg), max(3, repeats // 2))
         _, c_hz, _ = _median_times(lambda d=dem: compute_hazards(d, lander, cfg), repeats)
         t_ref, c_ref, ref = _median_times(lambda d=dem: hazard_maps(d, lander), max(3, repeats // 2))
         out[f"{tag}_detect_wall_ms"] = 1e3 * t_det
         out[f"{tag}_detect_cpu_ms"] = 1e3 * c_det
+        out[f"{tag}_detect_first_call_cpu_ms"] = 1e3 * c_first
         out[f"{tag}_hazards_cpu_ms"] = 1e3 * c_hz
         # the rest of a detection: distance transform, NMS, mean shift, site properties, RANSAC
         out[f"{tag}_detect_after_hazards_cpu_ms"] = 1e3 * (c_det - c_hz)
         out[f"{tag}_bruteforce_hazards_cpu_ms"] = 1e3 * c_ref
         out[f"{tag}_speedup_cpu_vs_bruteforce"] = c_ref / c_det
+        out[f"{tag}_speedup_first_call_cpu_vs_bruteforce"] = c_ref / c_first
         # the guarded safe test gives up cells within float32 rounding of a limit, never
         # the other way: the first count must be 0, the second a handful of cells
         out[f"{tag}_cells_safe_only_here"] = int((det.safe_map.safe & ~ref.safe).sum())

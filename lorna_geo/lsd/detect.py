@@ -156,6 +156,14 @@ def _dt_buffers(shape: tuple[int, int]) -> tuple[NDArray[np.uint8], NDArray[np.f
     return got
 
 
+def release_buffers() -> None:
+    """Drop this thread's distance-transform buffers and the per-size disk and circle
+    caches (see :func:`lorna_geo.lsd.hazards.release_work_arrays` for the hazard ones)."""
+    _dt_local.bufs = None
+    _disk.cache_clear()
+    _circle.cache_clear()
+
+
 def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: float,
          n_keep: int) -> list[tuple[int, int]]:
     """Local maxima of the distance map, greedily at least ``radius_m`` apart, largest first."""

@@ -64,9 +64,17 @@ from numpy.typing import NDArray
 
 from lorna_geo.core.dem import Dem
 from lorna_geo.core.lander import Lander
-from lorna_geo.lsd._work import _NEG, _fma32, _scratch, release_work_arrays
+from lorna_geo.lsd import _work
+from lorna_geo.lsd._work import _NEG, _fma32, _scratch
 from lorna_geo.lsd.config import LsdConfig
-from lorna_geo.lsd.hazards_bnb import _bnb_cells, _clearance, _level0_cells, _refine, _sector_level
+from lorna_geo.lsd.hazards_bnb import (
+    _bnb_cells,
+    _clearance,
+    _level0_cells,
+    _offset_lut,
+    _refine,
+    _sector_level,
+)
 from lorna_geo.lsd.hazards_dilate import (
     _argmax_dilate,
     _box_maxima,
@@ -74,6 +82,7 @@ from lorna_geo.lsd.hazards_dilate import (
     _disk_dilate,
     _kernel,
     _pack_keys,
+    _ring_plan,
 )
 from lorna_geo.lsd.hazards_plane import _disk_moments, _footpad_planes, _kernel_spectrum, _plane, disk_offsets
 from lorna_geo.lsd.hazards_tree import _DiskBlocks, _piece_tree, _sector_maps
@@ -83,6 +92,18 @@ __all__ = ["Hazards", "compute_hazards", "disk_offsets", "exact_roughness_at", "
 # (the private names above stay importable from here: tests and tools use them)
 _REEXPORTED = (_NEG, _fma32, _scratch, _bnb_cells, _level0_cells, _refine, _sector_level, _argmax_dilate,
                _box_maxima, _centred_rects, _kernel, _pack_keys, _kernel_spectrum, _piece_tree, _sector_maps)
+
+
+def release_work_arrays(caches: bool = False) -> int:
+    """Drop this thread's work arrays (≈ 100 MiB after a 1000 × 1000 map, kept for the
+    next call); returns the bytes released. ``caches``: also the per-size caches (kernel
+    spectra, piece trees, offset tables, disk plans), as before a first call on a new map
+    size. The next call allocates them again."""
+    n = _work.release_work_arrays()
+    if caches:
+        for f in (_kernel_spectrum, _piece_tree, _offset_lut, _centred_rects, _ring_plan):
+            f.cache_clear()
+    return n
 
 
 @dataclass(eq=False)

@@ -88,16 +88,36 @@ def _halves(n: int) -> list[tuple[int, int]]:
 
 def _greedy_rects(cells: NDArray[np.bool_], sides: tuple[int, ...]) -> list[tuple[int, int, int, int]]:
     """Rectangles (i0, j0, h, w), sides from ``sides``, inside ``cells`` that together
-    cover it: greedily the one covering most uncovered cells (then the smaller)."""
+    cover it: greedily the one covering most uncovered cells (then the smaller; on a tie
+    the first in the order h, w, i0, j0). Window sums of integral images, all candidates
+    at once (the Python scan of every window took ≈ 45 ms per disk)."""
     H, W = cells.shape
-    cands = [(i0, j0, h, w) for h in sides for w in sides
-             for i0 in range(H - h + 1) for j0 in range(W - w + 1)
-             if cells[i0:i0 + h, j0:j0 + w].all()]
+
+    def window_sums(x: NDArray[np.bool_], h: int, w: int) -> NDArray[np.int64]:
+        S = np.zeros((H + 1, W + 1), np.int64)
+        S[1:, 1:] = x.cumsum(0).cumsum(1)
+        return S[h:, w:] - S[:-h, w:] - S[h:, :-w] + S[:-h, :-w]  # (H-h+1, W-w+1)
+
+    ci, cj, ch, cw = [], [], [], []
+    for h in sides:
+        for w in sides:
+            if h > H or w > W:
+                continue
+            ii, jj = np.nonzero(window_sums(cells, h, w) == h * w)  # (row-major: i0, then j0)
+            ci.append(ii)
+            cj.append(jj)
+            ch.append(np.full(ii.size, h))
+            cw.append(np.full(ii.size, w))
+    ci_a, cj_a, ch_a, cw_a = (np.concatenate(v) for v in (ci, cj, ch, cw))
     cov = ~cells
     out = []
+    tie = 2 * max(sides) + 1  # gain first, then the smaller h + w
     while not cov.all():
-        best = max(cands, key=lambda c: (int((~cov[c[0]:c[0] + c[2], c[1]:c[1] + c[3]]).sum()),
-                                         -(c[2] + c[3])))
+        S = np.zeros((H + 1, W + 1), np.int64)
+        S[1:, 1:] = (~cov).cumsum(0).cumsum(1)
+        gain = S[ci_a + ch_a, cj_a + cw_a] - S[ci_a, cj_a + cw_a] - S[ci_a + ch_a, cj_a] + S[ci_a, cj_a]
+        k = int(np.argmax(gain * tie - (ch_a + cw_a)))
+        best = (int(ci_a[k]), int(cj_a[k]), int(ch_a[k]), int(cw_a[k]))
         out.append(best)
         cov[best[0]:best[0] + best[2], best[1]:best[1] + best[3]] = True
     return out
