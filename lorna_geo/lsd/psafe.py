@@ -36,7 +36,7 @@ from lorna_geo.lsd.config import LsdConfig
 #: 10th percentile over rock positions within a cell of the largest cell mean of a rock
 #: dome z = h·(1 − ρ²)^0.6 (the simulator's and a typical boulder profile) as a share of
 #: its height h, against the rock's diameter in cells (144 sub-cell positions, 64² samples
-#: per cell; /tmp script in the commit message). A plain mean of the points in a cell.
+#: per cell; tests/lsd/test_psafe.py rasterises it again). A cell is the mean of its points.
 _CELL_X = np.array([0.0, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 4.0, 6.0, 8.0])
 _CELL_P10 = np.array([0.0, 0.061, 0.129, 0.209, 0.303, 0.412, 0.527, 0.638, 0.791, 0.862,
                       0.925, 0.968, 0.982])

@@ -86,6 +86,30 @@ def _finite_or_none(v: float) -> float | None:
     return v if math.isfinite(v) else None
 
 
+#: knobs the closed loop keeps as configured whatever the cruise altitude: the map's finest
+#: layer (the map also holds the rig's close-range frames, which need it)
+CLOSED_LOOP_PINNED = ("map.finest_resolution_m",)
+
+
+def cruise_config(camera: Camera, cruise_altitude_m: float, lander: Lander, map_cfg: MapConfig,
+                  sfm_cfg: SfmConfig, lsd_cfg: LsdConfig
+                  ) -> tuple[MapConfig, SfmConfig, LsdConfig, Lander, Any]:
+    """The cruise map's, SfM's and detector's settings and the candidate lander for
+    ``camera`` at ``cruise_altitude_m`` above the ground: the product's resolution-aware
+    choice (:func:`lorna_geo.sfm.resolution.resolve_config`, profile auto), keeping every
+    knob the given configs set and :data:`CLOSED_LOOP_PINNED`; with the
+    :class:`~lorna_geo.sfm.resolution.Resolution` it derived."""
+    from lorna_geo.config import LornaConfig
+    from lorna_geo.sfm.resolution import resolve_config
+
+    base = dataclasses.replace(LornaConfig(), map=map_cfg, sfm=sfm_cfg, lsd=lsd_cfg)
+    out, cruise_lander, res = resolve_config(camera, cruise_altitude_m, lander, base, "auto",
+                                             pinned=CLOSED_LOOP_PINNED,
+                                             altitude_source="the mission's cruise altitude")
+    log.info("cruise map: %s", "; ".join(res.markdown()))
+    return out.map, out.sfm, out.lsd, cruise_lander, res
+
+
 class LivePerception:
     """Implements :class:`lorna_geo.flight.perception.Perception` over real perception."""
 
@@ -95,6 +119,14 @@ class LivePerception:
                  rng: np.random.Generator, start_xy: tuple[float, float],
                  area: tuple[float, float, float, float] | None = None,
                  range_finder: RangeFinder | None = None) -> None:
+        # the cruise map, SfM and candidate detection take the product's resolution-aware
+        # choice for the mono camera at the cruise altitude (the one ``reconstruct``
+        # makes), keeping what the config sets; the rig keeps its own dense settings
+        # (made for 1 cm pixels) and the map its finest layer: the same map takes the
+        # rig's close-range frames
+        rig_sfm_cfg = sfm_cfg
+        map_cfg, sfm_cfg, lsd_cfg, cruise_lander, self.resolution = cruise_config(
+            mono_camera, cfg.cruise_altitude_m, lander, map_cfg, sfm_cfg, lsd_cfg)
         self.mono_camera = mono_camera
         self.stereo_camera = stereo_camera
         self.render_mono = render_mono
@@ -113,7 +145,8 @@ class LivePerception:
         self.verify_lsd_cfg = dataclasses.replace(lsd_cfg, max_filled_fraction=0.0,
                                                   exact_band_m=max(lsd_cfg.exact_band_m, band))
         self.candidate_lander = dataclasses.replace(
-            lander, max_uncertainty_m=max(lander.max_uncertainty_m, cfg.candidate_max_uncertainty_m))
+            cruise_lander,
+            max_uncertainty_m=max(lander.max_uncertainty_m, cfg.candidate_max_uncertainty_m))
         self.sites = sites
         self.lsd_cfg = lsd_cfg
         self.cfg = cfg
@@ -127,9 +160,9 @@ class LivePerception:
         self.sfm = KeyframeSfM(mono_camera, sfm_cfg, keep_history=False)
         # the rig works from ~1.5 m to z_max: a disparity band of rig_num_disparities
         # (depths down to f·b / band) covers it at a fraction of SGBM's full-band cost
-        rig_dense = dataclasses.replace(sfm_cfg.dense, num_disparities=cfg.rig_num_disparities) \
-            if cfg.rig_num_disparities > 0 else sfm_cfg.dense
-        self.rig = StereoRigNode(stereo_camera, rig_dense, sfm_cfg.stereo)
+        rig_dense = dataclasses.replace(rig_sfm_cfg.dense, num_disparities=cfg.rig_num_disparities) \
+            if cfg.rig_num_disparities > 0 else rig_sfm_cfg.dense
+        self.rig = StereoRigNode(stereo_camera, rig_dense, rig_sfm_cfg.stereo)
         self.z_max = self.rig.max_useful_altitude_m()
         self.verify_altitude_m, self.final_altitude_m = check_altitudes(
             stereo_camera, rig_dense, lander, cfg, self.z_max)

@@ -108,3 +108,44 @@ def test_least_rough_cell_over_a_wider_touchdown_radius_keeps_clear_of_rock(rock
     assert least_rough_cell(spiked, LANDER, touchdown_radius_m=RES) == (i, j)
     k = least_rough_cell(spiked, LANDER, touchdown_radius_m=3 * RES)
     assert k is not None and math.hypot(k[0] - i, k[1] - (j + 3)) > 3.0
+
+
+@pytest.mark.parametrize("cruise_m", [30.0, 100.0])
+def test_cruise_map_takes_the_products_resolution_choice_and_the_rig_keeps_its_own(cruise_m) -> None:
+    """LivePerception's cruise SfM, map and candidate lander are what ``reconstruct``
+    would choose for its mono camera at the cruise altitude (resolve_config, profile
+    auto); the stereo rig keeps the configured dense settings, the map its finest layer
+    (the rig's close-range frames need it), and a knob the config sets stays."""
+    from lorna_geo.config import LornaConfig
+    from lorna_geo.flight.site_manager import LandingSiteManager
+    from lorna_geo.pipeline.perception import LivePerception
+    from lorna_geo.sfm.resolution import resolve_config
+    from lorna_geo.sim.render import default_camera, stereo_camera
+
+    cfg = LornaConfig()
+    rc = dataclasses.replace(cfg.runner, cruise_altitude_m=cruise_m)
+    # a config that sets the pair ratio keeps it
+    sfm = dataclasses.replace(cfg.sfm, keyframes=dataclasses.replace(cfg.sfm.keyframes,
+                                                                      pair_target_ratio=0.3))
+    cam = default_camera()
+
+    def no_render(*_a: object) -> None:
+        raise AssertionError("nothing is rendered at construction")
+
+    p = LivePerception(cam, stereo_camera(), no_render, no_render, LANDER, LandingSiteManager(),
+                       cfg.map, sfm, cfg.lsd, rc, np.random.default_rng(0), (0.0, 0.0))
+    want, want_lander, res = resolve_config(cam, cruise_m, LANDER,
+                                            dataclasses.replace(cfg, sfm=sfm), "auto",
+                                            pinned=("map.finest_resolution_m",))
+    assert p.resolution == dataclasses.replace(res, altitude_source=p.resolution.altitude_source)
+    assert p.resolution.ground_pixel_m == pytest.approx(cruise_m / cam.focal_px)
+    assert p.sfm.cfg.keyframes == want.sfm.keyframes and p.sfm.cfg.dense == want.sfm.dense
+    assert p.sfm.cfg.keyframes.keyframe_ratio == 0.05  # the product's choice, not the default
+    assert p.sfm.cfg.keyframes.pair_target_ratio == 0.3  # the config's
+    assert p.lsd_cfg == want.lsd and p.lsd_cfg.altitude_cell_ratio == pytest.approx(1 / cam.focal_px)
+    assert p.candidate_lander.roughness_margin_m == want_lander.roughness_margin_m
+    assert p.map.cfg.finest_resolution_m == cfg.map.finest_resolution_m
+    assert p.rig.dense.downscale == cfg.sfm.dense.downscale
+    assert p.rig.dense.block_size == cfg.sfm.dense.block_size
+    if cruise_m == 30.0:  # the ×2, 1×1 SGBM is for the cruise camera only
+        assert p.sfm.cfg.dense.downscale == 2.0 and p.candidate_lander.roughness_margin_m > 0
