@@ -182,6 +182,8 @@ class BAResult:
     RMS reprojection error ≤ cfg.max_reproj_px after the solve.
     reproj_rmse_px: RMS reprojection error (px) over the observations of valid points,
     after the solve; reproj_rmse_initial_px the same before it (initial poses and points).
+    outliers: (M,) bool per observation of the input tracks — removed with its outlying
+    track (``outlier_rounds``); such tracks have no point.
     initial_error / final_error: the factor graph's total error (½ Σ robust whitened
     squared residuals, priors included) at the initial values and at the solution.
     """
@@ -201,6 +203,7 @@ class BAResult:
     seconds: float = 0.0
     stats: dict[str, float] = field(default_factory=dict)
     joint_cov: dict[tuple[int, int], F64] = field(default_factory=dict)
+    outliers: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
     _graph: object | None = field(default=None, repr=False)
     _values: object | None = field(default=None, repr=False)
     _marg: object | None = field(default=None, repr=False)
@@ -399,6 +402,40 @@ def _rmse(err: F64) -> float:
     return float(np.sqrt(np.mean(e * e))) if e.size else float("nan")
 
 
+def _graph(priors: list[PosePrior], poses: list[F64], pts: F64, in_graph: NDArray[np.bool_],
+           tracks: Tracks, uv: F64, obs: NDArray[np.int64], gcal: list[gtsam.Cal3_S2],
+           motion: list[MotionPrior], ranges: list[RangeObservation], cfg: BAConfig
+           ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
+    """The factor graph of :func:`bundle_adjust` over observations ``obs`` (rows of
+    ``tracks``) and the points ``in_graph``, initial values ``poses`` and ``pts``; and the
+    number of range factors in it."""
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for i, pr in enumerate(priors):
+        cov = gtsam.noiseModel.Gaussian.Covariance(pr.covariance())
+        graph.add(gtsam.PriorFactorPose3(X(i), gtsam.Pose3(pr.wTc), cov))
+        values.insert(X(i), gtsam.Pose3(poses[i]))
+    for m in motion:
+        graph.add(_displacement_factor(m))
+        graph.add(_rotation_factor(m))
+    base = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma_px)
+    noise = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k_px / cfg.pixel_sigma_px), base)
+    for r in obs:
+        i, j = int(tracks.frame_idx[r]), int(tracks.track_idx[r])
+        graph.add(gtsam.GenericProjectionFactorCal3_S2(uv[r], noise, X(i), L(j), gcal[i]))
+    for j in np.flatnonzero(in_graph):
+        values.insert(L(int(j)), pts[j])
+    n_ranges = 0
+    for ro in ranges:
+        if in_graph[ro.j]:
+            rn = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(
+                cfg.range_huber_k), gtsam.noiseModel.Isotropic.Sigma(1, ro.sigma_m))
+            graph.add(gtsam.RangeFactor3D(X(ro.i), L(ro.j), float(ro.range_m), rn))
+            n_ranges += 1
+    return graph, values, n_ranges
+
+
 def bundle_adjust(
     cameras: Camera | list[Camera],
     priors: list[PosePrior],
@@ -409,6 +446,7 @@ def bundle_adjust(
     joint_pairs: list[tuple[int, int]] | None = None,
     motion: list[MotionPrior] | None = None,
     ranges: list[RangeObservation] | None = None,
+    outlier_rounds: int = 0,
 ) -> BAResult:
     """Refine poses and points by a GTSAM bundle adjustment with pose priors.
 
@@ -426,6 +464,9 @@ def bundle_adjust(
     the priors' relative motion with the covariance of a drifting estimator's increment.
     ranges: optional :class:`RangeObservation` per measured (frame, track) distance; a
     ranged point triangulation could not start is placed on frame i's ray at that range.
+    outlier_rounds: up to this many times, the tracks with an observation whose
+    reprojection error exceeds cfg.max_reproj_px after the solve are removed and the graph
+    solved again from the solution (``BAResult.outliers`` marks their observations).
     Returns a :class:`BAResult`. Frames without observations keep their prior (with the
     prior covariance as marginal).
     """
@@ -472,50 +513,57 @@ def bundle_adjust(
                 pts[ro.j] = T[:3, 3] + T[:3, :3] @ (ray / np.linalg.norm(ray)) * ro.range_m
     in_graph = np.isfinite(pts).all(axis=1) & (lengths >= cfg.min_track_length)
     obs = np.flatnonzero(in_graph[tracks.track_idx]) if len(tracks) else np.zeros(0, np.int64)
+    obs0 = obs
 
-    graph = gtsam.NonlinearFactorGraph()
-    values = gtsam.Values()
-    for i, pr in enumerate(priors):
-        cov = gtsam.noiseModel.Gaussian.Covariance(pr.covariance())
-        graph.add(gtsam.PriorFactorPose3(X(i), gtsam.Pose3(pr.wTc), cov))
-        values.insert(X(i), gtsam.Pose3(wTc0[i]))
     for m in motion or []:
         if not (0 <= m.i < n and 0 <= m.j < n):
             raise ValueError(f"bundle_adjust: motion prior between frames {m.i} and {m.j}, "
                              f"only {n} frames")
-        graph.add(_displacement_factor(m))
-        graph.add(_rotation_factor(m))
-    base = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma_px)
-    noise = gtsam.noiseModel.Robust.Create(
-        gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k_px / cfg.pixel_sigma_px), base)
+    if outlier_rounds < 0:
+        raise ValueError(f"bundle_adjust: outlier_rounds must be >= 0, got {outlier_rounds}")
     gcal = [_cal(c) for c in cams]
-    for r in obs:
-        i, j = int(tracks.frame_idx[r]), int(tracks.track_idx[r])
-        graph.add(gtsam.GenericProjectionFactorCal3_S2(uv[r], noise, X(i), L(j), gcal[i]))
-    for j in np.flatnonzero(in_graph):
-        values.insert(L(int(j)), pts[j])
-    n_ranges = 0
-    for ro in ranges:
-        if in_graph[ro.j]:
-            rn = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(
-                cfg.range_huber_k), gtsam.noiseModel.Isotropic.Sigma(1, ro.sigma_m))
-            graph.add(gtsam.RangeFactor3D(X(ro.i), L(ro.j), float(ro.range_m), rn))
-            n_ranges += 1
-
     err0, _ = _reproj_residuals(cams, wTc0, pts, tracks.select(obs), uv[obs])
-    initial_error = float(graph.error(values))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(cfg.max_iterations)
-    params.setRelativeErrorTol(cfg.relative_error_tol)
-    params.setAbsoluteErrorTol(cfg.absolute_error_tol)
-    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = optimizer.optimize()
+    outlier = np.zeros(len(tracks), dtype=bool)
+    poses, iterations = wTc0, 0
+    initial_error = float("nan")
+    for rnd in range(outlier_rounds + 1):
+        graph, values, n_ranges = _graph(priors, poses, pts, in_graph, tracks, uv, obs, gcal,
+                                         motion or [], ranges, cfg)
+        if rnd == 0:
+            initial_error = float(graph.error(values))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(cfg.max_iterations)
+        params.setRelativeErrorTol(cfg.relative_error_tol)
+        params.setAbsoluteErrorTol(cfg.absolute_error_tol)
+        optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+        result = optimizer.optimize()
+        iterations += int(optimizer.iterations())
+        poses = [np.asarray(result.atPose3(X(i)).matrix(), dtype=float) for i in range(n)]
+        for j in np.flatnonzero(in_graph):
+            pts[j] = np.asarray(result.atPoint3(L(int(j))), dtype=float).reshape(3)
+        if rnd == outlier_rounds:
+            break
+        # A wrong track (LK locked onto a look-alike, typical when the attitude changes
+        # between frames and the image moves far) keeps pulling with Huber's constant
+        # force however far it is; the near-planar ground leaves the relative rotation
+        # loosely held, so a handful of them tilt the pair by tenths of a degree. They
+        # are removed and the graph solved again from the solution.
+        # The whole track goes: the observations before the one that jumped are as
+        # suspect (LK drifted onto the look-alike over several frames).
+        e, _ = _reproj_residuals(cams, poses, pts, tracks.select(obs), uv[obs])
+        bad_tr = np.unique(tracks.track_idx[obs[~(e <= cfg.max_reproj_px)]])
+        if not bad_tr.size:
+            break
+        bad = np.isin(tracks.track_idx[obs], bad_tr)
+        outlier[obs[bad]] = True
+        obs = obs[~bad]
+        in_graph[bad_tr] = False
     final_error = float(graph.error(result))
+    log.debug("BA: %d outlying observations removed", int(outlier.sum()))
 
-    wTc = [np.asarray(result.atPose3(X(i)).matrix(), dtype=float) for i in range(n)]
+    wTc = poses
     out_pts = np.full((J, 3), np.nan)
-    for j in np.flatnonzero(in_graph):
-        out_pts[j] = np.asarray(result.atPoint3(L(int(j))), dtype=float).reshape(3)
+    out_pts[in_graph] = pts[in_graph]
 
     sub = tracks.select(obs)
     err, front = _reproj_residuals(cams, wTc, out_pts, sub, uv[obs])
@@ -531,9 +579,10 @@ def bundle_adjust(
     res = BAResult(
         wTc=wTc, pose_cov=pose_cov, points=out_pts, point_valid=valid,
         reproj_rmse_px=_rmse(err[keep]), initial_error=initial_error, final_error=final_error,
-        reproj_rmse_initial_px=_rmse(err0[keep]), iterations=int(optimizer.iterations()),
+        reproj_rmse_initial_px=_rmse(err0[np.isin(obs0, obs) & valid[tracks.track_idx[obs0]]]),
+        iterations=iterations,
         n_observations=int(obs.size), n_points_in_graph=int(in_graph.sum()), n_ranges=n_ranges,
-        _graph=graph, _values=result,
+        outliers=outlier, _graph=graph, _values=result,
     )
     if cfg.compute_covariance:
         for i in range(n):

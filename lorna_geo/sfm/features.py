@@ -1,6 +1,7 @@
 """OpenCV features for the keyframe buffer: Shi–Tomasi corners (cv2.goodFeaturesToTrack)
 tracked frame to frame by pyramidal Lucas–Kanade (cv2.calcOpticalFlowPyrLK) with a
-forward–backward consistency check."""
+forward–backward consistency check, optionally on the previous image turned by the
+camera's rotation between the frames (gyro-aided tracking)."""
 
 from __future__ import annotations
 
@@ -45,16 +46,38 @@ def detect(img: NDArray[np.uint8], cfg: FeatureConfig, n_max: int | None = None,
     return pts.reshape(-1, 2).astype(np.float32)
 
 
+def rotation_homography(K_prev: ArrayLike, K_cur: ArrayLike, cRp: ArrayLike) -> NDArray[np.float64]:
+    """The infinite homography H = K_cur·R·K_prev⁻¹ (3, 3): where a pixel of the previous
+    view lies in the current one when the camera only turned by ``cRp`` (previous camera
+    frame → current camera frame). Exact for distant points, close for the ground seen
+    from a height much larger than the step."""
+    H = np.asarray(K_cur, float) @ np.asarray(cRp, float) @ np.linalg.inv(np.asarray(K_prev, float))
+    return H / H[2, 2]
+
+
 def track(prev: NDArray[np.uint8], cur: NDArray[np.uint8], pts: ArrayLike,
-          cfg: FeatureConfig, predicted: ArrayLike | None = None) -> tuple[F32, NDArray[np.bool_]]:
+          cfg: FeatureConfig, predicted: ArrayLike | None = None,
+          homography: ArrayLike | None = None) -> tuple[F32, NDArray[np.bool_]]:
     """Track ``pts`` (N, 2) from ``prev`` to ``cur``. ``predicted`` (N, 2): where the
     points are expected in ``cur`` (e.g. from the pose priors) — the search starts there,
-    so motions far beyond the pyramid's reach are tracked. Returns new positions (N, 2)
-    and a (N,) mask of tracks that converged both ways within cfg.fb_max_px and stay
-    inside the image."""
+    so motions far beyond the pyramid's reach are tracked. ``homography`` (3, 3): the
+    camera's turn between the frames (:func:`rotation_homography`); ``prev`` is warped by
+    it before tracking, so that Lucas–Kanade, which models a pure shift of each window,
+    compares windows that look alike — a turned or tilted window gives shifted matches
+    (pixels off with a 20° yaw step) and look-alike lock-ons. Returns new positions (N, 2)
+    in ``cur`` and a (N,) mask of tracks that converged both ways within cfg.fb_max_px
+    and stay inside the image."""
     p0 = np.asarray(pts, dtype=np.float32).reshape(-1, 1, 2)
     if p0.shape[0] == 0:
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    if homography is not None:
+        H = np.asarray(homography, dtype=np.float64)
+        if H.shape != (3, 3) or not np.isfinite(H).all():
+            raise ValueError(f"track: homography must be a finite (3, 3) matrix, got {H.shape}")
+        h, w = cur.shape[:2]
+        prev = cv2.warpPerspective(prev, H, (w, h), flags=cv2.INTER_LINEAR,
+                                   borderMode=cv2.BORDER_REPLICATE)
+        p0 = cv2.perspectiveTransform(p0.astype(np.float64), H).astype(np.float32)
     lk = dict(winSize=(cfg.lk_window_px, cfg.lk_window_px), maxLevel=cfg.lk_levels,
               criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
     guess = None if predicted is None else \

@@ -58,6 +58,12 @@ F64 = NDArray[np.float64]
 # absolute pose only the motion priors tie down — no information, numerically safe
 _FREE_POS_VAR = 1.0e4
 _FREE_ROT_VAR = 1.0e2
+# bundle adjustment: rounds of removing observations beyond ba.max_reproj_px and solving
+# again (a few wrong tracks tilt the pair; see ba.bundle_adjust)
+_OUTLIER_ROUNDS = 2
+# frame-to-frame tracking turns the previous image by the priors' rotation when the
+# camera turned at least this much (deg): LK's windows only shift, they do not turn
+_DEROTATE_MIN_DEG = 1.0
 
 
 @dataclass(eq=False)
@@ -219,14 +225,15 @@ class KeyframeSfM:
                 self._start(img, prior, res)
                 return res
             ts = time.perf_counter()
-            uv, ok = features.track(self._prev, img, self._prev_uv, fc)
+            H = self._turn(prior)
+            uv, ok = features.track(self._prev, img, self._prev_uv, fc, homography=H)
             pred = None
             if ok.sum() < max(fc.min_features, 0.5 * ok.size):
                 # a big step (photos, dropped frames): start the search where the pose
                 # priors put the points, on the scene depth seen so far
                 pred = self._predict(prior)
                 if pred is not None:
-                    uv2, ok2 = features.track(self._prev, img, self._prev_uv, fc, pred)
+                    uv2, ok2 = features.track(self._prev, img, self._prev_uv, fc, pred, H)
                     if ok2.sum() > ok.sum():
                         uv, ok = uv2, ok2
             res.seconds["track"] = time.perf_counter() - ts
@@ -259,6 +266,22 @@ class KeyframeSfM:
                 self.stats.reasons[res.reason.split(" (")[0].split(":")[0]] += 1
 
     # ------------------------------------------------------------------------------------
+    def _turn(self, prior: F64) -> F64 | None:
+        """The rotation homography from the previous frame to this one by the priors'
+        relative rotation (features.rotation_homography), or None when the camera turned
+        less than _DEROTATE_MIN_DEG (tracking on the unwarped images then: nothing to gain
+        from resampling them)."""
+        if self._last_wTc is None or self._last_prior is None:
+            return None
+        R_prev = self._last_wTc[:3, :3]
+        R_cur = (self._last_wTc @ inverse(self._last_prior) @ prior)[:3, :3]
+        cRp = R_cur.T @ R_prev
+        angle = np.degrees(np.arccos(np.clip((np.trace(cRp) - 1.0) / 2.0, -1.0, 1.0)))
+        if angle < _DEROTATE_MIN_DEG:
+            return None
+        K = self.camera.K
+        return features.rotation_homography(K, K, cRp)
+
     def _predict(self, prior: F64) -> NDArray[np.float32] | None:
         """Pixels in the new frame of the previous frame's features, from the refined last
         pose moved by the priors' motion, at each feature's triangulated depth (else the
@@ -452,8 +475,18 @@ class KeyframeSfM:
         ba = bundle_adjust(self.camera, [self._window_prior(k, i == 0) for i, k in enumerate(kfs)]
                            + [self._prior(prior, res.index, first=False)],
                            tracks, pts0, self._ba_cfg, wTc_init=init, motion=motion,
-                           ranges=self._ranges(kfs, uniq_kept))
+                           ranges=self._ranges(kfs, uniq_kept), outlier_rounds=_OUTLIER_ROUNDS)
         res.seconds["ba"] = time.perf_counter() - ts
+        if ba.outliers.any():
+            # wrong tracks leave the buffer for good: else every later solve meets them
+            rows = np.flatnonzero(keep)[ba.outliers]
+            fr, bad_id = np.concatenate(obs_f)[rows], obs_id[rows]
+            for i, k in enumerate(kfs):
+                drop = np.isin(k.ids, bad_id[fr == i])
+                if drop.any():
+                    k.ids, k.uv = k.ids[~drop], k.uv[~drop]
+            drop = np.isin(ids, bad_id[fr == nk])
+            uv, ids = uv[~drop], ids[~drop]
         res.ba = ba
         for k, T in zip(kfs, ba.wTc[:nk], strict=True):
             k.wTc = T
@@ -601,7 +634,7 @@ class KeyframeSfM:
                            tracks, None,
                            self._ba_cfg, wTc_init=[k.wTc for k in kfs],
                            motion=self._motion([(k.index, k.prior) for k in kfs]),
-                           ranges=self._ranges(kfs, kept_ids))
+                           ranges=self._ranges(kfs, kept_ids), outlier_rounds=_OUTLIER_ROUNDS)
         self.stats.n_ranges = ba.n_ranges
         out.ba = ba
         out.wTc = {k.index: T for k, T in zip(kfs, ba.wTc, strict=True)}

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lorna_geo.core.camera import Camera
-from lorna_geo.core.poses import nadir_wTc, rotation_angle_deg
+from lorna_geo.core.poses import make_pose, nadir_wTc, rotation_angle_deg
 from lorna_geo.sfm.ba import (
     MotionPrior,
     PosePrior,
@@ -256,3 +256,59 @@ def test_tracks_by_track_partitions_rows() -> None:
     for j, r in enumerate(rows):
         assert (tr.track_idx[r] == j).all()
         assert np.all(np.diff(tr.frame_idx[r]) >= 0)
+
+
+def _tilted(position: list[float], pitch_deg: float) -> np.ndarray:
+    """A downward camera pitched about the body's y axis (image x along the nose)."""
+    p = np.radians(pitch_deg)
+    Ry = np.array([[np.cos(p), 0.0, np.sin(p)], [0.0, 1.0, 0.0], [-np.sin(p), 0.0, np.cos(p)]])
+    return make_pose(Ry @ nadir_wTc([0.0, 0.0, 0.0])[:3, :3], position)
+
+
+def test_outlying_tracks_are_removed_not_left_to_tilt_the_pair() -> None:
+    # Ground 100 m below two frames 10 m apart: the relative rotation trades against the
+    # translation and only the relief (±2 m) tells them apart, so Huber's constant pull of
+    # a few wrong tracks (LK on a look-alike after a 12° tilt step) turns the pair by
+    # tenths of a degree. Removing them and solving again restores it.
+    rng = np.random.default_rng(4)
+    cam = Camera(640, 480, 500, 500, 319.5, 239.5)
+    pts = np.column_stack([rng.uniform(-45, 55, 600), rng.uniform(-35, 35, 600),
+                           rng.uniform(-2, 2, 600)])
+    true = [_tilted([0.0, 0.0, 100.0], 2.0), _tilted([10.0, 0.0, 100.0], 14.0)]
+    tr = observe(pts, true, [cam, cam], rng, noise_px=0.1)
+    uv = tr.uv.copy()
+    bad_tracks = np.unique(tr.track_idx[tr.frame_idx == 1])[:6]
+    wrong = np.isin(tr.track_idx, bad_tracks) & (tr.frame_idx == 1)
+    uv[wrong] += [-35.0, -30.0]  # locked on a look-alike: the same wrong jump
+    tr = Tracks(tr.frame_idx, tr.track_idx, uv)
+    t, y = np.radians(0.3), np.radians(1.0)
+    pri = []
+    for T in true:
+        R = T[:3, :3]
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = R.T @ np.diag([t * t, t * t, y * y]) @ R
+        cov[3:, 3:] = np.eye(3) * 0.25
+        pri.append(PosePrior(T, np.full(3, t), np.full(3, 0.5), cov=cov))
+
+    def rel_err(r: object) -> float:
+        Rt = true[0][:3, :3].T @ true[1][:3, :3]
+        Re = r.wTc[0][:3, :3].T @ r.wTc[1][:3, :3]  # type: ignore[attr-defined]
+        return rotation_angle_deg(Rt.T @ Re)
+
+    kept = bundle_adjust(cam, pri, tr, None)
+    cleaned = bundle_adjust(cam, pri, tr, None, outlier_rounds=2)
+    assert not kept.outliers.any()
+    assert rel_err(kept) > 0.5  # what the wrong tracks do when left in (2°)
+    assert rel_err(cleaned) < 0.02
+    assert set(np.unique(tr.track_idx[cleaned.outliers])) == set(bad_tracks.tolist())
+    assert not cleaned.point_valid[bad_tracks].any()
+    assert cleaned.point_valid.sum() >= kept.point_valid.sum() - len(bad_tracks)
+
+
+def test_outlier_rounds_must_not_be_negative() -> None:
+    rng = np.random.default_rng(1)
+    pts, wTcs, cams = orbit_scene(rng, n=3)
+    tr = observe(pts, wTcs, cams, rng)
+    pri = [PosePrior(T, np.full(3, 0.01), np.full(3, 0.1)) for T in wTcs]
+    with pytest.raises(ValueError, match="outlier_rounds"):
+        bundle_adjust(cams, pri, tr, None, outlier_rounds=-1)
