@@ -244,3 +244,18 @@ def test_p_safe_tests_the_physical_limits_not_the_margins(cases):
     assert all(s.roughness_m <= 0.04 + 1e-6 for s in margin.sites)
     # σ 0.02 m: a site at 0.04 m against 0.10 m is ~3σ inside the physical limit
     assert min(s.p_safe for s in margin.sites) > 0.9
+
+
+def test_first_call_on_a_size_gives_the_steady_state_sites(cases):
+    # bench lsd times a first call after cold_start (work arrays, per-size caches and the
+    # distance transform's buffers dropped): it must compute the same detection.
+    from lorna_geo.bench.lsd import cold_start
+
+    lander = load_lander("default")
+    _, _, dem, _ = cases[2]
+    steady = detect_sites(dem, lander, LsdConfig())
+    cold_start()
+    first = detect_sites(dem, lander, LsdConfig())
+    assert np.array_equal(first.distance_m.view(np.uint32), steady.distance_m.view(np.uint32))
+    assert np.array_equal(first.safe_map.safe, steady.safe_map.safe)
+    assert [s.to_dict() for s in first.sites] == [s.to_dict() for s in steady.sites]

@@ -422,3 +422,57 @@ def test_a_cell_one_ulp_over_the_limit_is_never_safe(terrains, name):
         near = _at_a_limit(g2, lander)
         assert np.array_equal(hz.safe & ~near, g2.safe & ~near)
     assert tried >= 4
+
+
+def _greedy_rects_by_scan(cells: np.ndarray, sides: tuple[int, ...]) -> list[tuple[int, int, int, int]]:
+    # the definition, window by window: the candidate covering most uncovered cells, then
+    # the smaller h + w, then the first in the order h, w, i0, j0
+    H, W = cells.shape
+    cands = [(i0, j0, h, w) for h in sides for w in sides
+             for i0 in range(H - h + 1) for j0 in range(W - w + 1) if cells[i0:i0 + h, j0:j0 + w].all()]
+    cov = ~cells
+    out = []
+    while not cov.all():
+        best = max(cands, key=lambda c: (int((~cov[c[0]:c[0] + c[2], c[1]:c[1] + c[3]]).sum()),
+                                         -(c[2] + c[3])))
+        out.append(best)
+        cov[best[0]:best[0] + best[2], best[1]:best[1] + best[3]] = True
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), h=st.integers(1, 12), w=st.integers(1, 12), fill=st.floats(0.2, 1.0),
+       smax=st.sampled_from([1, 2, 4, 8]))
+def test_greedy_rectangles_are_the_scan_definition(seed, h, w, fill, smax):
+    # The piece tree's rectangles from window sums of integral images: the same rectangles
+    # in the same order as scanning every window, and they cover exactly the cells.
+    from lorna_geo.lsd.hazards_tree import _greedy_rects
+
+    cells = np.random.default_rng(seed).random((h, w)) < fill
+    sides = tuple(1 << k for k in range(int(smax).bit_length() - 1, -1, -1))
+    got = _greedy_rects(cells, sides)
+    assert got == _greedy_rects_by_scan(cells, sides)
+    cover = np.zeros_like(cells)
+    for i0, j0, hh, ww in got:
+        assert cells[i0:i0 + hh, j0:j0 + ww].all()
+        cover[i0:i0 + hh, j0:j0 + ww] = True
+    assert np.array_equal(cover, cells)
+
+
+@pytest.mark.parametrize("plane_model", ["disk", "footpads"])
+def test_first_call_after_dropping_the_caches_gives_the_same_maps(terrains, plane_model):
+    # release_work_arrays(caches=True) is a caller's first call on a new map size (kernel
+    # spectra, piece trees, offset tables rebuilt): the same bits as the steady state.
+    from lorna_geo.lsd.hazards import release_work_arrays
+
+    cfg = LsdConfig(plane_model=plane_model)
+    lander = load_lander("default")
+    dem = terrains["rocky"]
+    steady = compute_hazards(dem, lander, cfg)
+    steady = compute_hazards(dem, lander, cfg)
+    assert release_work_arrays(caches=True) > 0
+    first = compute_hazards(dem, lander, cfg)
+    for f in ("slope_deg", "roughness_m", "roughness_exact", "uncertainty_m", "plane_z", "safe"):
+        a, b = getattr(steady, f), getattr(first, f)
+        assert np.array_equal(a.view(np.uint8), b.view(np.uint8)), f
+    assert first.n_exact == steady.n_exact
