@@ -1,11 +1,12 @@
 #!/usr/bin/env python3
-"""Build, start and stop ArduCopter SITL (software in the loop) for flying lorna_geo against a
-real autopilot. Standard library only, so lorna_geo and its tests can import it as is.
+"""Build ArduCopter SITL (software in the loop), and start and stop it by PID, for flying
+lorna_geo against a real autopilot.
 
     python tools/ardupilot_sitl.py build --src /work/ardupilot
     python tools/ardupilot_sitl.py start --binary BIN --instance 0 --speedup 1 \\
         --home=-35.363261,149.165230,584,353
     lorna-geo fly --scenario jezero --connect tcp:127.0.0.1:5760
+    python tools/ardupilot_sitl.py status
     python tools/ardupilot_sitl.py stop --instance 0
 
 ``build`` needs an ArduPilot checkout whose submodules are already there (this script never
@@ -14,9 +15,13 @@ applies ``tools/ardupilot_sitl_loopback.patch`` (SITL listens on 127.0.0.1 only)
 ``waf configure --board sitl`` and ``waf copter``; run it with a Python that has ArduPilot's
 build modules (empy 3.3.4, pexpect, future, lxml, pyserial, numpy, dronecan, pymavlink).
 
-SITL exits when its parent process goes away (it polls ``kill(parent_pid, 0)``), so ``start``
-leaves a small supervisor process as that parent; ``stop`` signals the supervisor, which
-stops SITL. In Python use :class:`SitlInstance` (the calling process is the parent)::
+Starting SITL is :mod:`lorna_geo.flight.sitl`'s job (the project's one launcher: fresh
+working directory, port checks, the wait until it listens, the loopback check, process
+group stop); this script only adds the supervised, PID-file form. SITL exits when its
+parent process goes away (it polls ``kill(parent_pid, 0)``), so ``start`` leaves a small
+supervisor process as that parent; ``stop`` signals the supervisor, which stops SITL. In
+Python use :class:`lorna_geo.flight.sitl.ArduCopterSitl` (the calling process is the
+parent); :func:`SitlInstance` here is its keyword-argument shorthand::
 
     with SitlInstance(binary, instance=5, speedup=5, defaults=copter_defaults(src)) as sitl:
         link = MavLink(sitl.url)
@@ -28,13 +33,10 @@ so the EKF's wait for GPS (about 41 s at speed-up 1, 8 s at 5) starts at that co
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
 import os
-import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -42,14 +44,31 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
-from typing import IO
+
+# the launcher lives in the package; this script also runs from a checkout with a Python
+# that does not have lorna_geo installed (ArduPilot's build venv, which has numpy)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from lorna_geo.flight.sitl import DEFAULT_HOME as _HOME  # noqa: E402
+from lorna_geo.flight.sitl import (  # noqa: E402
+    ArduCopterSitl,
+    SitlConfig,
+    SitlError,
+    copter_defaults,
+    defaults_beside,
+    listening_addresses,
+    mavlink_port,
+    mavlink_url,
+    parse_home,
+    port_free,
+    signal_group,
+)
+
+__all__ = ["SitlError", "SitlInstance", "build", "copter_defaults", "defaults_beside",
+           "listening_addresses", "main", "mavlink_port", "mavlink_url", "parse_home", "port_free"]
 
 log = logging.getLogger("ardupilot_sitl")
 
-BASE_PORT = 5760  # SERIAL0 (MAVLink) of instance 0; SERIAL1/2 are +2/+3
-PORT_STRIDE = 10  # every port of instance N is offset by 10·N
-RC_IN_PORT = 5501
-DEFAULT_HOME = "-35.363261,149.165230,584,353"  # ArduPilot's own test field (CMAC)
+DEFAULT_HOME = ",".join(str(v) for v in _HOME)  # --home text: ArduPilot's own test field (CMAC)
 PATCH = Path(__file__).resolve().with_name("ardupilot_sitl_loopback.patch")
 RUN_DIR = Path(tempfile.gettempdir()) / "ardupilot-sitl"
 # a file of each submodule `waf copter` needs: checked before building, to fail clearly
@@ -64,49 +83,19 @@ SUBMODULE_FILES = (
     "modules/DroneCAN/dronecan_dsdlc/dronecan_dsdlc.py",
     "modules/DroneCAN/pydronecan/setup.py",
 )
-_TCP_LISTEN = "0A"  # state column of /proc/net/tcp
 
 
-class SitlError(RuntimeError):
-    """SITL cannot be built, started or stopped; the message says what is wrong."""
-
-
-def mavlink_port(instance: int) -> int:
-    return BASE_PORT + PORT_STRIDE * instance
-
-
-def mavlink_url(instance: int) -> str:
-    return f"tcp:127.0.0.1:{mavlink_port(instance)}"
-
-
-def parse_home(text: str) -> tuple[float, float, float, float]:
-    """``LAT,LON,ALT,HDG`` (deg, deg, m AMSL, deg) as SITL's ``--home`` takes it."""
-    parts = text.split(",")
-    try:
-        lat, lon, alt, hdg = (float(p) for p in parts)
-    except ValueError as e:
-        raise SitlError(f"home {text!r}: expected LAT,LON,ALT,HDG (four numbers)") from e
-    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and 0.0 <= hdg <= 360.0):
-        raise SitlError(f"home {text!r}: latitude in [-90, 90], longitude in [-180, 180], "
-                        "heading in [0, 360] expected")
-    return lat, lon, alt, hdg
-
-
-def copter_defaults(src: str | Path) -> Path:
-    """The parameter defaults ArduPilot's own autotest flies SITL copters with."""
-    p = Path(src) / "Tools/autotest/default_params/copter.parm"
-    if not p.is_file():
-        raise SitlError(f"{p}: no copter defaults; expected an ArduPilot source tree at {src}")
-    return p
-
-
-def defaults_beside(binary: str | Path) -> Path | None:
-    """copter.parm of the source tree a ``<src>/build/sitl/bin/arducopter`` was built in."""
-    parents = Path(binary).resolve().parents
-    if len(parents) < 4:
-        return None
-    p = parents[3] / "Tools/autotest/default_params/copter.parm"
-    return p if p.is_file() else None
+def SitlInstance(binary: str | Path, *, instance: int = 0, speedup: float = 1.0,
+                 home: str = DEFAULT_HOME, defaults: str | Path | None = None,
+                 workdir: str | Path | None = None, model: str = "+",
+                 extra_args: Sequence[str] = (), listen_timeout_s: float = 30.0) -> ArduCopterSitl:
+    """An :class:`ArduCopterSitl` from keyword arguments and a ``--home`` text (the form this
+    script's command line and tools/record_sitl_tlog.py use). ``defaults`` None: copter.parm
+    of the tree the binary was built in."""
+    cfg = SitlConfig(Path(binary), defaults=(Path(defaults),) if defaults is not None else (),
+                     instance=instance, speedup=speedup, model=model, home=parse_home(home),
+                     start_timeout_s=listen_timeout_s, extra_args=tuple(extra_args))
+    return ArduCopterSitl(cfg, workdir=workdir)
 
 
 # ---------------------------------------------------------------- build
@@ -158,188 +147,6 @@ def build(src: str | Path, python: str = sys.executable, jobs: int | None = None
     if not binary.is_file():
         raise SitlError(f"build finished but {binary} is missing")
     return binary
-
-
-# ---------------------------------------------------------------- sockets
-
-def listening_addresses(port: int, proc_net: str = "/proc/net/tcp") -> set[str]:
-    """IPv4 addresses with a TCP socket listening on ``port`` (read from /proc: asking by
-    connecting would be SITL's first client and start its boot)."""
-    found: set[str] = set()
-    try:
-        lines = Path(proc_net).read_text().splitlines()[1:]
-    except OSError:
-        return found
-    for line in lines:
-        cols = line.split()
-        if len(cols) < 4 or cols[3] != _TCP_LISTEN:
-            continue
-        addr_hex, port_hex = cols[1].split(":")
-        if int(port_hex, 16) == port:
-            found.add(socket.inet_ntoa(int(addr_hex, 16).to_bytes(4, "little")))
-    return found
-
-
-def port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-# ---------------------------------------------------------------- one SITL process
-
-class SitlInstance:
-    """One ArduCopter SITL process, a child of the calling process, in a fresh working
-    directory (a temporary one removed on stop unless ``workdir`` is given).
-
-    ``start()`` returns once SITL listens on its MAVLink port; it boots when the first client
-    connects to :attr:`url`. ``stop()`` ends its process group only (SITL runs in a session
-    of its own) and is safe to call twice."""
-
-    def __init__(self, binary: str | Path, *, instance: int = 0, speedup: float = 1.0,
-                 home: str = DEFAULT_HOME, defaults: str | Path | None = None,
-                 workdir: str | Path | None = None, model: str = "+",
-                 extra_args: Sequence[str] = (), listen_timeout_s: float = 30.0) -> None:
-        if not 0 <= instance <= 99:
-            raise SitlError(f"instance {instance}: expected 0..99")
-        if speedup <= 0:
-            raise SitlError(f"speed-up {speedup}: expected > 0")
-        parse_home(home)
-        self.binary = Path(binary)
-        self.instance = instance
-        self.speedup = speedup
-        self.home = home
-        self.defaults = Path(defaults) if defaults is not None else None
-        self.model = model
-        self.extra_args = list(extra_args)
-        self.listen_timeout_s = listen_timeout_s
-        self._workdir_arg = Path(workdir) if workdir is not None else None
-        self.workdir: Path | None = None
-        self.proc: subprocess.Popen[bytes] | None = None
-        self._log: IO[bytes] | None = None
-        self._own_workdir = False
-
-    @property
-    def port(self) -> int:
-        return mavlink_port(self.instance)
-
-    @property
-    def url(self) -> str:
-        return mavlink_url(self.instance)
-
-    @property
-    def pid(self) -> int | None:
-        return self.proc.pid if self.proc is not None else None
-
-    @property
-    def log_path(self) -> Path | None:
-        return self.workdir / "arducopter.log" if self.workdir is not None else None
-
-    def command(self) -> list[str]:
-        cmd = [str(self.binary.resolve()), "--model", self.model, "--speedup", f"{self.speedup:g}",
-               "-I", str(self.instance), "--home", self.home]
-        if self.defaults is not None:
-            cmd += ["--defaults", str(self.defaults.resolve())]
-        return cmd + self.extra_args
-
-    def running(self) -> bool:
-        return self.proc is not None and self.proc.poll() is None
-
-    def log_tail(self, n: int = 15) -> str:
-        p = self.log_path
-        if p is None or not p.is_file():
-            return ""
-        return "\n".join(p.read_text(errors="replace").splitlines()[-n:])
-
-    def start(self) -> SitlInstance:
-        if self.proc is not None:
-            raise SitlError(f"SITL instance {self.instance} already started (pid {self.proc.pid})")
-        if not (self.binary.is_file() and os.access(self.binary, os.X_OK)):
-            raise SitlError(f"{self.binary}: not an executable ArduCopter SITL binary "
-                            "(build it with `tools/ardupilot_sitl.py build`)")
-        if self.defaults is not None and not self.defaults.is_file():
-            raise SitlError(f"defaults {self.defaults}: no such parameter file")
-        if not port_free(self.port):
-            raise SitlError(f"TCP port {self.port} (instance {self.instance}) is in use: "
-                            "another SITL? pick another --instance")
-        self._make_workdir()
-        assert self.workdir is not None and self.log_path is not None
-        self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed by stop()
-        log.info("starting SITL %d: %s", self.instance, " ".join(self.command()))
-        # own session: stop() signals exactly this process group; stdin is closed so SITL
-        # cannot wait on a terminal
-        self.proc = subprocess.Popen(self.command(), cwd=self.workdir, stdin=subprocess.DEVNULL,
-                                     stdout=self._log, stderr=subprocess.STDOUT,
-                                     start_new_session=True)
-        try:
-            self._wait_listening()
-        except BaseException:
-            self.stop()
-            raise
-        return self
-
-    def _make_workdir(self) -> None:
-        if self._workdir_arg is None:
-            self.workdir = Path(tempfile.mkdtemp(prefix=f"ardupilot-sitl-{self.instance}-"))
-            self._own_workdir = True
-            return
-        d = self._workdir_arg
-        # fresh: an eeprom.bin or logs of an earlier run would change parameters and state
-        if d.exists() and any(d.iterdir()):
-            raise SitlError(f"workdir {d}: not empty; SITL needs a fresh working directory")
-        d.mkdir(parents=True, exist_ok=True)
-        self.workdir = d
-
-    def _wait_listening(self) -> None:
-        assert self.proc is not None
-        end = time.monotonic() + self.listen_timeout_s
-        while time.monotonic() < end:
-            if self.proc.poll() is not None:
-                raise SitlError(f"SITL exited with code {self.proc.returncode} before listening on "
-                                f"port {self.port}:\n{self.log_tail()}")
-            addrs = listening_addresses(self.port)
-            if addrs:
-                if addrs != {"127.0.0.1"}:
-                    log.warning("SITL listens on %s, not loopback only: build without the "
-                                "loopback patch?", sorted(addrs))
-                return
-            time.sleep(0.05)
-        raise SitlError(f"SITL did not listen on port {self.port} within {self.listen_timeout_s:g} s:"
-                        f"\n{self.log_tail()}")
-
-    def stop(self, timeout_s: float = 10.0) -> int | None:
-        """SIGTERM the SITL process group, SIGKILL it after ``timeout_s``; its exit code."""
-        code = None
-        if self.proc is not None:
-            if self.proc.poll() is None:
-                _signal_group(self.proc.pid, signal.SIGTERM)
-                try:
-                    self.proc.wait(timeout_s)
-                except subprocess.TimeoutExpired:
-                    _signal_group(self.proc.pid, signal.SIGKILL)
-                    self.proc.wait(timeout_s)
-            code = self.proc.returncode
-        if self._log is not None:
-            self._log.close()
-            self._log = None
-        if self._own_workdir and self.workdir is not None:
-            shutil.rmtree(self.workdir, ignore_errors=True)
-            self._own_workdir = False
-        return code
-
-    def __enter__(self) -> SitlInstance:
-        return self.start()
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
-
-def _signal_group(pid: int, sig: int) -> None:
-    with contextlib.suppress(ProcessLookupError):
-        os.killpg(pid, sig)  # SITL leads its own session: pgid == pid
 
 
 # ---------------------------------------------------------------- CLI: supervised instances
@@ -453,7 +260,7 @@ def cmd_start(args: argparse.Namespace) -> int:
                 sup_log.read_text(errors="replace")[-2000:]
             raise SitlError(f"SITL instance {args.instance} did not start: {why}")
         time.sleep(0.1)
-    _signal_group(sup.pid, signal.SIGTERM)
+    signal_group(sup.pid, signal.SIGTERM)
     raise SitlError(f"SITL instance {args.instance} did not start within 40 s (workdir {workdir})")
 
 
@@ -477,10 +284,10 @@ def cmd_stop(args: argparse.Namespace) -> int:
             time.sleep(0.1)
     if _alive(sitl, "arducopter"):  # supervisor killed hard: end SITL's own group
         assert isinstance(sitl, int)
-        _signal_group(sitl, signal.SIGTERM)
+        signal_group(sitl, signal.SIGTERM)
         time.sleep(1.0)
         if _alive(sitl, "arducopter"):
-            _signal_group(sitl, signal.SIGKILL)
+            signal_group(sitl, signal.SIGKILL)
     pid_file(args.instance, run_dir).unlink(missing_ok=True)
     print(f"stopped SITL instance {args.instance}")
     return 0

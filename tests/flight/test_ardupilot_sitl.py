@@ -1,10 +1,12 @@
-"""tools/ardupilot_sitl.py, and flights against a real ArduCopter SITL.
+"""tools/ardupilot_sitl.py (the build checks and the supervised start / status / stop by
+PID), and flights against a real ArduCopter SITL. The launcher itself,
+lorna_geo.flight.sitl, is tested on a stand-in in tests/flight/test_sitl.py.
 
-The process handling is tested on a stand-in binary that listens like SITL does. The real
-SITL tests run when LORNA_ARDUPILOT_SITL names the arducopter binary (build it with
-``tools/ardupilot_sitl.py build``) and LORNA_ARDUPILOT_SRC the ArduPilot source tree (or
-LORNA_ARDUPILOT_DEFAULTS a parameter file); each starts a fresh SITL on a free instance
-5..9 (TCP 5810..5850) and always stops it.
+The real SITL tests run when LORNA_ARDUPILOT_SITL names the arducopter binary (build it with
+``tools/ardupilot_sitl.py build``); copter.parm comes from the tree the binary was built in,
+or from LORNA_ARDUPILOT_SRC (the ArduPilot tree) or LORNA_ARDUPILOT_DEFAULTS (a parameter
+file). Each starts a fresh SITL on an instance claimed among 5..9 (TCP 5810..5850) and
+always stops it.
 """
 
 from __future__ import annotations
@@ -21,6 +23,10 @@ from types import ModuleType
 
 import pytest
 
+from lorna_geo.flight import sitl as sitlmod
+from lorna_geo.flight.sitl import ArduCopterSitl, SitlConfig, SitlError
+from tests.flight.test_sitl import stand_in
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -34,117 +40,56 @@ def _load_tool() -> ModuleType:
 
 
 sitl_tool = _load_tool()
-SitlError, SitlInstance = sitl_tool.SitlError, sitl_tool.SitlInstance
 
 
-def free_instance() -> int:
-    for n in range(5, 10):  # 0..4 are left to interactive runs
-        if sitl_tool.port_free(sitl_tool.mavlink_port(n)):
-            return n
-    pytest.skip("no free SITL instance among 5..9 (TCP 5810..5850 all in use)")
+@pytest.fixture()
+def instance() -> Iterator[int]:
+    with sitlmod.claim_instance(first=5, count=5) as n:  # 0..4 are left to interactive runs
+        yield n
 
 
-# ---------------------------------------------------------------- without SITL
+# ---------------------------------------------------------------- the tool, without SITL
 
-FAKE_SITL = """\
-#!{python}
-# Stand-in for arducopter: listens on 127.0.0.1:5760+10*I like the patched SITL, then waits.
-import socket, sys, time
-args = sys.argv[1:]
-inst = int(args[args.index("-I") + 1])
-{extra}
-s = socket.socket()
-s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-s.bind(("127.0.0.1", 5760 + 10 * inst))
-s.listen(1)
-print("bind port", 5760 + 10 * inst, "args", args, flush=True)
-while True:
-    time.sleep(0.1)
-"""
-
-
-def fake_binary(tmp_path: Path, extra: str = "") -> Path:
-    d = tmp_path / "bin"
-    d.mkdir(exist_ok=True)
-    p = d / "arducopter"  # `stop` recognises SITL by this name on its command line
-    p.write_text(FAKE_SITL.format(python=sys.executable, extra=extra))
-    p.chmod(0o755)
-    return p
+def test_tool_uses_the_package_launcher(tmp_path: Path) -> None:
+    # one launcher: the tool's names are the package's, not copies
+    for name in ("SitlError", "copter_defaults", "defaults_beside", "parse_home",
+                 "listening_addresses", "mavlink_url", "port_free"):
+        assert getattr(sitl_tool, name) is getattr(sitlmod, name), name
+    assert sitl_tool.parse_home(sitl_tool.DEFAULT_HOME) == sitlmod.DEFAULT_HOME
+    binary = stand_in(tmp_path / "src")
+    inst = sitl_tool.SitlInstance(binary, instance=7, speedup=5, home="1,2,3,4",
+                                  extra_args=["--wipe"], listen_timeout_s=3)
+    assert isinstance(inst, ArduCopterSitl)
+    assert inst.cfg == SitlConfig(binary, instance=7, speedup=5.0, home=(1.0, 2.0, 3.0, 4.0),
+                                  start_timeout_s=3.0, extra_args=("--wipe",))
+    with pytest.raises(SitlError, match="home"):
+        sitl_tool.SitlInstance(binary, home="1,2,3")
 
 
-def test_parse_home_and_urls() -> None:
-    assert sitl_tool.parse_home("-35.36,149.16,584,353") == (-35.36, 149.16, 584.0, 353.0)
-    assert sitl_tool.mavlink_url(5) == "tcp:127.0.0.1:5810"
-    for bad in ("1,2,3", "a,b,c,d", "95,0,0,0", "0,200,0,0", "0,0,0,400"):
-        with pytest.raises(SitlError, match="home"):
-            sitl_tool.parse_home(bad)
+def test_build_checks_the_source_tree(tmp_path: Path) -> None:
+    with pytest.raises(SitlError, match="not an ArduPilot source tree"):
+        sitl_tool.build(tmp_path)
+    (tmp_path / "wscript").write_text("")
+    (tmp_path / "ArduCopter").mkdir()
+    with pytest.raises(SitlError, match="submodule sources missing: modules/waf/waf-light"):
+        sitl_tool.check_sources(tmp_path)
+    assert sitl_tool.PATCH.is_file(), "the loopback patch must sit beside the tool"
 
 
-def test_bad_binary_defaults_and_workdir(tmp_path: Path) -> None:
-    with pytest.raises(SitlError, match="not an executable"):
-        SitlInstance(tmp_path / "nope", instance=5).start()
-    with pytest.raises(SitlError, match="instance"):
-        SitlInstance(tmp_path / "nope", instance=-1)
-    with pytest.raises(SitlError, match="speed-up"):
-        SitlInstance(tmp_path / "nope", speedup=0)
-    binary = fake_binary(tmp_path)
-    with pytest.raises(SitlError, match="defaults"):
-        SitlInstance(binary, instance=free_instance(), defaults=tmp_path / "none.parm").start()
-    used = tmp_path / "used"
-    used.mkdir()
-    (used / "eeprom.bin").write_bytes(b"x")
-    with pytest.raises(SitlError, match="not empty"):
-        SitlInstance(binary, instance=free_instance(), workdir=used).start()
-    with pytest.raises(SitlError, match="copter defaults"):
-        sitl_tool.copter_defaults(tmp_path)
-
-
-def test_defaults_found_beside_the_binary(tmp_path: Path) -> None:
-    binary = tmp_path / "build/sitl/bin/arducopter"
-    binary.parent.mkdir(parents=True)
-    binary.write_text("")
-    assert sitl_tool.defaults_beside(binary) is None
-    parm = tmp_path / "Tools/autotest/default_params/copter.parm"
-    parm.parent.mkdir(parents=True)
-    parm.write_text("FRAME_CLASS 1\n")
-    assert sitl_tool.defaults_beside(binary) == parm.resolve()
-    assert sitl_tool.copter_defaults(tmp_path) == parm
-
-
-def test_binary_that_exits_reports_its_log(tmp_path: Path) -> None:
-    binary = fake_binary(tmp_path, extra='print("bad model"); sys.exit(3)')
-    with pytest.raises(SitlError, match=r"exited with code 3[\s\S]*bad model"):
-        SitlInstance(binary, instance=free_instance()).start()
-
-
-def test_instance_start_stop_on_a_stand_in(tmp_path: Path) -> None:
-    n = free_instance()
-    sitl = SitlInstance(fake_binary(tmp_path), instance=n, speedup=5, home="1,2,3,4")
-    with sitl:
-        assert sitl.running() and sitl.url == f"tcp:127.0.0.1:{5760 + 10 * n}"
-        assert sitl_tool.listening_addresses(sitl.port) == {"127.0.0.1"}
-        cmd = sitl.command()
-        assert cmd[cmd.index("--speedup") + 1] == "5" and cmd[cmd.index("-I") + 1] == str(n)
-        assert os.getpgid(sitl.pid) == sitl.pid  # its own process group, so stop hits only it
-        with pytest.raises(SitlError, match="in use"):
-            SitlInstance(sitl.binary, instance=n).start()
-        workdir = sitl.workdir
-        assert workdir is not None and (workdir / "arducopter.log").is_file()
-    assert not sitl.running() and not workdir.exists()
-    assert sitl_tool.port_free(sitl.port)
-    assert sitl.stop() is not None  # twice is fine
-
-
-def test_cli_start_status_stop(tmp_path: Path) -> None:
-    n = free_instance()
+def test_cli_start_status_stop(tmp_path: Path, instance: int) -> None:
+    n = instance
     tool = [sys.executable, str(ROOT / "tools/ardupilot_sitl.py"), "--run-dir", str(tmp_path / "run")]
-    r = subprocess.run(tool + ["start", "--binary", str(fake_binary(tmp_path)), "--instance", str(n)],
+    binary = stand_in(tmp_path / "src")
+    r = subprocess.run(tool + ["start", "--binary", str(binary), "--instance", str(n)],
                        capture_output=True, text=True, timeout=60)
+    info: dict = {}
     try:
         assert r.returncode == 0, r.stderr
         assert r.stdout.strip().splitlines()[-1] == f"tcp:127.0.0.1:{5760 + 10 * n}"
         info = json.loads((tmp_path / f"run/instance-{n}.json").read_text())
-        assert sitl_tool.listening_addresses(5760 + 10 * n) == {"127.0.0.1"}
+        assert sitlmod.listening_addresses(5760 + 10 * n) == {"127.0.0.1"}
+        parm = (tmp_path / "src/Tools/autotest/default_params/copter.parm").resolve()
+        assert info["command"][info["command"].index("--defaults") + 1] == str(parm)
         st = subprocess.run(tool + ["status"], capture_output=True, text=True, timeout=30)
         assert f"instance {n}: running" in st.stdout
         again = subprocess.run(tool + ["start", "--binary", info["binary"], "--instance", str(n)],
@@ -156,9 +101,26 @@ def test_cli_start_status_stop(tmp_path: Path) -> None:
     assert s.returncode == 0, s.stderr
     for pid in (info["sitl_pid"], info["supervisor_pid"]):
         assert not Path(f"/proc/{pid}").exists() or "zombie" in Path(f"/proc/{pid}/status").read_text()
-    assert sitl_tool.port_free(5760 + 10 * n)
+    assert not sitlmod.port_listening(5760 + 10 * n)
+    assert (Path(info["workdir"]) / sitlmod.LOG_NAME).is_file()  # the tool's workdir is kept
     s2 = subprocess.run(tool + ["stop", "--instance", str(n)], capture_output=True, text=True, timeout=30)
     assert s2.returncode == 2 and "no PID file" in s2.stderr
+
+
+def test_cli_start_reports_why_sitl_did_not_start(tmp_path: Path, instance: int) -> None:
+    tool = [sys.executable, str(ROOT / "tools/ardupilot_sitl.py"), "--run-dir", str(tmp_path / "run")]
+    bad = stand_in(tmp_path / "src", extra='print("bad model", flush=True); sys.exit(3)')
+    r = subprocess.run(tool + ["start", "--binary", str(bad), "--instance", str(instance)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "exited with code 3" in r.stderr and "bad model" in r.stderr
+    bare = stand_in(tmp_path / "bare", parm=False)
+    r = subprocess.run(tool + ["start", "--binary", str(bare), "--instance", str(instance)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "copter.parm" in r.stderr
+    r = subprocess.run(tool + ["start", "--binary", str(bare), "--instance", str(instance),
+                               "--home=1,2"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "LAT,LON,ALT,HDG" in r.stderr
+    assert not sitlmod.port_listening(sitlmod.mavlink_port(instance))
 
 
 # ---------------------------------------------------------------- real SITL
@@ -169,33 +131,35 @@ needs_sitl = pytest.mark.skipif(
     "LORNA_ARDUPILOT_SRC to its ArduPilot tree) to fly a real ArduCopter; see docs/ardupilot-sitl.md")
 
 
-def _defaults() -> Path:
+def _defaults() -> tuple[Path, ...]:
     if os.environ.get("LORNA_ARDUPILOT_DEFAULTS"):
-        return Path(os.environ["LORNA_ARDUPILOT_DEFAULTS"])
+        return (Path(os.environ["LORNA_ARDUPILOT_DEFAULTS"]),)
     src = os.environ.get("LORNA_ARDUPILOT_SRC")
     if src:
-        return sitl_tool.copter_defaults(src)
+        return (sitlmod.copter_defaults(src),)
     # the binary lives in <src>/build/sitl/bin/arducopter
-    found = sitl_tool.defaults_beside(SITL_BINARY)
+    found = sitlmod.defaults_beside(SITL_BINARY)
     if found is None:
         pytest.skip(f"no copter.parm beside {SITL_BINARY}: set LORNA_ARDUPILOT_SRC")
-    return found
+    return (found,)
 
 
 @pytest.fixture()
-def sitl() -> Iterator[SitlInstance]:
-    inst = SitlInstance(SITL_BINARY, instance=free_instance(), speedup=5, defaults=_defaults())
+def sitl(instance: int, tmp_path: Path) -> Iterator[ArduCopterSitl]:
+    ap = ArduCopterSitl(SitlConfig(sitlmod.find_binary(SITL_BINARY), defaults=_defaults(),
+                                   instance=instance, speedup=5), workdir=tmp_path / "sitl")
     try:
-        yield inst.start()
+        ap.start()
+        yield ap
     finally:
-        inst.stop()
+        ap.stop()
 
 
 @needs_sitl
-def test_real_sitl_link_and_streams(sitl: SitlInstance) -> None:
+def test_real_sitl_link_and_streams(sitl: ArduCopterSitl) -> None:
     from lorna_geo.flight.mavlink_link import ARDUCOPTER_MODES, LandedState, MavLink, mav2
 
-    assert sitl_tool.listening_addresses(sitl.port) == {"127.0.0.1"}, "SITL must listen on loopback only"
+    assert sitlmod.listening_addresses(sitl.port) == {"127.0.0.1"}, "SITL must listen on loopback only"
     with MavLink(sitl.url) as link:
         assert link.wait_heartbeat(timeout_s=30), f"no heartbeat:\n{sitl.log_tail()}"
         hb = link.state.heartbeat
@@ -237,7 +201,7 @@ def _vehicle_armed_sequence(tlog: Path) -> list[bool]:
 
 
 @needs_sitl
-def test_real_sitl_fly_jezero_end_to_end(sitl: SitlInstance, tmp_path: Path) -> None:
+def test_real_sitl_fly_jezero_end_to_end(sitl: ArduCopterSitl, tmp_path: Path) -> None:
     out = tmp_path / "fly"
     cli = ROOT / ".venv/bin/lorna-geo"
     exe = [str(cli)] if cli.exists() else [sys.executable, "-m", "lorna_geo"]
@@ -246,15 +210,17 @@ def test_real_sitl_fly_jezero_end_to_end(sitl: SitlInstance, tmp_path: Path) -> 
                               "--out", str(out)], capture_output=True, text=True, timeout=3600,
                        cwd=ROOT)
     wall = time.monotonic() - t0
-    tail = (r.stdout + r.stderr)[-3000:]
-    assert (out / "landing.json").is_file(), \
-        f"no landing.json after {wall:.0f} s (exit {r.returncode}):\n{tail}"
+    # everything a failure needs to be understood without a rerun
+    why = (f"exit {r.returncode} after {wall:.0f} s; out {out}\n--- fly output (tail):\n"
+           f"{(r.stdout + r.stderr)[-3000:]}\n--- SITL log (tail):\n{sitl.log_tail(30)}")
+    assert (out / "landing.json").is_file(), f"no landing.json: {why}"
     landing = json.loads((out / "landing.json").read_text())
-    assert landing["landed"] is True, (landing, tail)
-    assert landing["safe_in_ground_truth"] is True, landing
-    assert landing["miss_distance_m"] < 0.5, landing
-    assert r.returncode == 0, tail
-    assert landing.get("disarmed", True) is True, landing  # the run's own verdict, where it gives one
+    why = f"landing.json {landing}\n{why}"
+    assert landing["landed"] is True, why
+    assert landing["safe_in_ground_truth"] is True, why
+    assert landing["miss_distance_m"] < 0.5, why
+    assert r.returncode == 0, why
+    assert landing.get("disarmed", True) is True, why  # the run's own verdict, where it gives one
     armed = _vehicle_armed_sequence(out / "flight.tlog")
-    assert True in armed, "the vehicle never reported armed"
-    assert armed[-1] is False, "the vehicle did not report disarm after landing"
+    assert True in armed, f"the vehicle never reported armed: {why}"
+    assert armed[-1] is False, f"the vehicle did not report disarm after landing: {why}"
