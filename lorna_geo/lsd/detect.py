@@ -26,6 +26,7 @@ from lorna_geo.core.lander import Lander
 from lorna_geo.core.landing_site import LandingSite
 from lorna_geo.lsd.config import LsdConfig
 from lorna_geo.lsd.hazards import Hazards, _scratch, compute_hazards, disk_offsets
+from lorna_geo.lsd.hazards_dilate import _copy, _max2, _max3
 
 log = logging.getLogger(__name__)
 
@@ -168,10 +169,12 @@ def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: flo
          n_keep: int) -> list[tuple[int, int]]:
     """Local maxima of the distance map, greedily at least ``radius_m`` apart, largest first."""
     w = max(1, int(round(radius_m / res)))
-    dil = cv2.dilate(dist, np.ones((2 * w + 1, 2 * w + 1), np.uint8),
-                     dst=_scratch("nms_dil", dist.shape, np.float32))  # (a work array: used only here)
-    peak = (dist >= dil) & (dist > 0) & (dist >= min_size_m)
-    flat = np.flatnonzero(peak)  # (row-major, like np.nonzero; much faster on a 2-D mask)
+    # (cells ≥ every cell of their (2w+1)² window: as dist ≥ cv2.dilate(dist, that box),
+    # maxima being exact; the row maxima live in a work array)
+    rowmax = _scratch("nms_rowmax", dist.shape, np.float32)
+    idx = _scratch("nms_peaks", dist.size, np.int64)
+    n = _box_peaks(dist, w, np.float32(min_size_m), rowmax, idx)
+    flat = idx[:n]  # (row-major, like np.flatnonzero of the peak mask)
     if flat.size == 0:
         return []
     ii, jj = np.divmod(flat, dist.shape[1])
@@ -190,6 +193,62 @@ def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: flo
         if len(kept) >= n_keep:
             break
     return kept
+
+
+@njit(cache=True, nogil=True)
+def _box_peaks(dist, w, min_size, rowmax, idx):  # noqa: ANN001, ANN201
+    """Flat indices (ascending, into ``idx``; returns their number) of the cells with
+    dist > 0, dist ≥ ``min_size`` and dist ≥ the maximum of ``dist`` over the centred
+    (2w+1) × (2w+1) box inside the grid: the row maxima of width 2w + 1 by doubling
+    (into ``rowmax``), then per candidate the rows of its box until one holds a larger
+    value. The same comparisons of the same floats as against a box dilation."""
+    H, W = dist.shape
+    zero = np.float32(0.0)
+    ninf = np.float32(-np.inf)
+    P = w
+    L = W + 2 * P
+    a = np.empty(L, np.float32)
+    b = np.empty(L, np.float32)
+    Wu = np.uint64(W)
+    for i in range(H):
+        # the row padded with -inf (in a), its half-width-1 maxima, then the half-width c
+        # doubled (at most to w) until it is w, ping-ponging between a and b; the maxima
+        # of half-width c are valid for x in [c, L - c)
+        x_, y_ = a, b
+        x_[:P] = ninf
+        x_[P + W:] = ninf
+        _copy(x_[P:P + W], dist[i], Wu)
+        _max3(y_[1:L - 1], x_[:L - 2], x_[1:L - 1], x_[2:], np.uint64(L - 2))
+        c = 1
+        while c < w:
+            sh = min(c, w - c)
+            _max2(x_[c + sh:L - c - sh], y_[c:], y_[c + 2 * sh:], np.uint64(L - 2 * (c + sh)))
+            x_, y_ = y_, x_
+            c += sh
+        _copy(rowmax[i], y_[P:P + W], Wu)
+    n = 0
+    flag = np.empty(W, np.uint8)
+    for i in range(H):
+        i0 = max(0, i - w)
+        i1 = min(H, i + w + 1)
+        own = rowmax[i]
+        src = dist[i]
+        for x in range(Wu):  # (vectorised: most cells fail on their own row)
+            d = src[x]
+            flag[x] = (d > zero) & (d >= min_size) & (own[x] <= d)
+        for j in range(W):
+            if not flag[j]:
+                continue
+            d = src[j]
+            peak = True
+            for r in range(i0, i1):
+                if rowmax[r, j] > d:
+                    peak = False
+                    break
+            if peak:
+                idx[n] = i * W + j
+                n += 1
+    return n
 
 
 class _MeanShiftWeights:

@@ -259,3 +259,37 @@ def test_first_call_on_a_size_gives_the_steady_state_sites(cases):
     assert np.array_equal(first.distance_m.view(np.uint32), steady.distance_m.view(np.uint32))
     assert np.array_equal(first.safe_map.safe, steady.safe_map.safe)
     assert [s.to_dict() for s in first.sites] == [s.to_dict() for s in steady.sites]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nms_peaks_are_those_of_a_box_dilation(seed):
+    # _nms finds its local maxima without a (2w+1)² dilation: the same peaks, in the same
+    # order, as dist >= cv2.dilate(dist, box) & dist > 0 & dist >= min size (ties included).
+    import cv2
+
+    from lorna_geo.lsd.detect import _nms
+
+    rng = np.random.default_rng(seed)
+    for _ in range(10):
+        h, w = (int(x) for x in rng.integers(3, 70, 2))
+        dist = np.round(rng.random((h, w)) * 3, 1).astype(np.float32)
+        dist[rng.random((h, w)) < 0.3] = 0.0
+        for radius, min_size in ((0.1, 0.0), (0.35, 0.0), (1.0, 1.0), (2.6, 0.5)):
+            k = max(1, round(radius / 0.1))
+            dil = cv2.dilate(dist, np.ones((2 * k + 1, 2 * k + 1), np.uint8))
+            peak = (dist >= dil) & (dist > 0) & (dist >= min_size)
+            assert _nms(dist, 0.1, radius, min_size, 7) == _greedy_from_mask(dist, peak, radius / 0.1, 7)
+
+
+def _greedy_from_mask(dist: np.ndarray, peak: np.ndarray, r: float, n_keep: int) -> list[tuple[int, int]]:
+    # the suppression from a peak mask, as _nms had it with cv2.dilate
+    ii, jj = np.nonzero(peak)
+    order = np.argsort(-dist[ii, jj], kind="stable")[: max(50 * n_keep, 2000)]
+    kept: list[tuple[int, int]] = []
+    for i, j in zip(ii[order], jj[order], strict=True):
+        if any((ki - i) ** 2 + (kj - j) ** 2 < r * r for ki, kj in kept):
+            continue
+        kept.append((int(i), int(j)))
+        if len(kept) >= n_keep:
+            break
+    return kept
