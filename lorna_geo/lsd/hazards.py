@@ -60,6 +60,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from lorna_geo.core.dem import Dem
@@ -166,6 +167,34 @@ def _rounding_guards(hz: NDArray[np.float32], radius_m: float) -> tuple[float, f
     return e, math.degrees(e / max(radius_m, 1e-6))
 
 
+@njit(cache=True, nogil=True)
+def _considered(base_ok, slope, slim):  # noqa: ANN001, ANN201
+    """base_ok & (slope <= slim) (float32 comparison, as numpy's with a weak scalar)."""
+    out = np.empty(base_ok.shape, np.bool_)
+    b, s, o = base_ok.ravel(), slope.ravel(), out.ravel()
+    for k in range(np.uint64(b.size)):
+        o[k] = b[k] & (s[k] <= slim)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _finish(complete, base_ok, slope, rough, exact, slim, rlim, safe):  # noqa: ANN001, ANN201
+    """In one pass: slope and roughness NaN where the envelope is incomplete, exact only
+    where complete, safe = base_ok & slope <= slim & rough <= rlim (NaN compares false):
+    the numpy expressions' values, without their eight passes over the grid."""
+    c, b, o = complete.ravel(), base_ok.ravel(), safe.ravel()
+    s, r, e = slope.ravel(), rough.ravel(), exact.ravel()
+    nan = np.float32(np.nan)
+    for k in range(np.uint64(c.size)):
+        ck = c[k]
+        sk = s[k] if ck else nan
+        rk = r[k] if ck else nan
+        s[k] = sk
+        r[k] = rk
+        e[k] = e[k] & ck
+        o[k] = b[k] & (sk <= slim) & (rk <= rlim)
+
+
 def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> Hazards:
     """Hazard maps of ``dem`` for ``lander`` (see the module doc for what is exact)."""
     cfg = cfg or LsdConfig()
@@ -232,7 +261,7 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         base_ok = complete & (lander.max_uncertainty_m >= 0.0)
     # (the box maps in work arrays: the blocks live only inside this call)
     blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors, "box_env")
-    consider = base_ok & (slope <= slim_g)
+    consider = _considered(base_ok, slope, np.float32(slim_g))
     rough, exact, n_exact = _clearance(blocks, a, gx, gy, consider, rlim_g, cfg.exact_band_m, gn)
     footpads = cfg.plane_model == "footpads" and lander.n_footpads >= 3
     if footpads:
@@ -247,12 +276,10 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
             exact &= pe | (pr <= rough)
             rough = np.fmax(rough, pr)
             n_exact += k
-    incomplete = ~complete
-    slope[incomplete] = np.nan
-    rough[incomplete] = np.nan
-    with np.errstate(invalid="ignore"):
-        safe = base_ok & (slope <= slim_g) & (rough <= rlim_g)
-    return Hazards(slope, rough.astype(np.float32, copy=False), exact & complete,
+    rough = rough.astype(np.float32, copy=False)
+    safe = np.empty((H, W), bool)
+    _finish(complete, base_ok, slope, rough, exact, np.float32(slim_g), np.float32(rlim_g), safe)
+    return Hazards(slope, rough, exact,
                    unc.astype(np.float32, copy=False), a + np.float32(ref), gx, gy, complete, safe, res, R,
                    slim, rlim, n_exact)
 
