@@ -85,7 +85,15 @@ from lorna_geo.lsd.hazards_dilate import (
     _pack_keys,
     _ring_plan,
 )
-from lorna_geo.lsd.hazards_plane import _disk_moments, _footpad_planes, _kernel_spectrum, _plane, disk_offsets
+from lorna_geo.lsd.hazards_plane import (
+    _disk_moments,
+    _div_rows,
+    _footpad_planes,
+    _hypot_rows,
+    _kernel_spectrum,
+    _moment_stream,
+    disk_offsets,
+)
 from lorna_geo.lsd.hazards_tree import _DiskBlocks, _piece_tree, _sector_maps
 
 __all__ = ["Hazards", "compute_hazards", "disk_offsets", "exact_roughness_at", "refine_exact",
@@ -245,11 +253,14 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
     if filled is not None and filled.any():
         (nf,) = _disk_moments(filled.astype(np.float32), di, dj, (np.ones(len(di)),), "mom")
         complete &= nf <= np.float32(cfg.max_filled_fraction * n + 0.5)
-    # (the moments in work arrays: used only by the plane)
-    sa, sx, sy = _disk_moments(hz, di, dj, (np.ones(len(di)), dx, dy), "mom", padded=True)
+    # the plane a = Σz / n, g = Σ d·z / Σ d² from the moments, each used as soon as it is
+    # made (one shared work array for the three)
     gx, gy = np.empty((H, W), np.float32), np.empty((H, W), np.float32)
     a, gn = _scratch("plane_a", (H, W), np.float32), _scratch("plane_gn", (H, W), np.float32)
-    _plane(sa, sx, sy, np.float32(n), np.float32(np.sum(dx * dx)), np.float32(np.sum(dy * dy)), a, gx, gy, gn)
+    coef = ((np.float32(n), a), (np.float32(np.sum(dx * dx)), gx), (np.float32(np.sum(dy * dy)), gy))
+    for k, mom in _moment_stream(hz, di, dj, (np.ones(len(di)), dx, dy), "mom"):
+        _div_rows(mom, coef[k][0], coef[k][1])
+    _hypot_rows(gx, gy, gn)
     slope = np.arctan(gn)
     slope *= np.float32(180.0 / math.pi)
     if dem.sigma is not None:

@@ -1,11 +1,13 @@
 """The least-squares planes of the hazard maps: disk moments by DFT correlation
-(:func:`_disk_moments`), the plane from them (:func:`_plane`), and the footpad planes
+(:func:`_disk_moments`, :func:`_moment_stream`), the plane from them (:func:`_div_rows`,
+:func:`_hypot_rows`), and the footpad planes
 (:func:`_footpad_planes`)."""
 
 from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Iterator
 
 import cv2
 import numpy as np
@@ -42,6 +44,19 @@ def _disk_moments(img: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[n
     ``padded``: return the whole (C-ordered) padded grids, the results in their first H
     rows and W columns."""
     H, W = img.shape
+    out = []
+    for _, r in _moment_stream(img, di, dj, weights, scratch, shared=False):
+        out.append(r if padded else r[:H, :W])  # (a view: rows of the padded grid)
+    return out
+
+
+def _moment_stream(img: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
+                   weights: tuple[NDArray[np.floating], ...], scratch: str | None = None,
+                   shared: bool = True) -> Iterator[tuple[int, NDArray[np.float32]]]:
+    """(k, padded correlation with weights[k]) of :func:`_disk_moments`, one at a time.
+    ``shared``: every result in the same output buffer, valid until the next one is
+    yielded (a caller that uses each at once saves the cache-cold buffers of the others)."""
+    H, W = img.shape
     m = int(max(np.abs(di).max(), np.abs(dj).max()))
     NH = cv2.getOptimalDFTSize(H + m)
     NW = cv2.getOptimalDFTSize(W + m)
@@ -51,14 +66,11 @@ def _disk_moments(img: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[n
 
     P = cv2.copyMakeBorder(img, 0, NH - H, 0, NW - W, cv2.BORDER_CONSTANT, dst=buf("pad"), value=0.0)
     F = cv2.dft(P, dst=buf("spec"), nonzeroRows=H)
-    out = []
     for k, w in enumerate(weights):
         w32 = np.ascontiguousarray(w, dtype=np.float32)
         K = _kernel_spectrum(NH, NW, di.tobytes(), dj.tobytes(), w32.tobytes())
-        r = cv2.idft(cv2.mulSpectrums(F, K, 0, c=buf("prod")), dst=buf(f"out{k}"),
-                     flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
-        out.append(r if padded else r[:H, :W])  # (a view: rows of the padded grid)
-    return out
+        yield k, cv2.idft(cv2.mulSpectrums(F, K, 0, c=buf("prod")), dst=buf("out0" if shared else f"out{k}"),
+                          flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE)
 
 
 @functools.lru_cache(maxsize=12)
@@ -102,24 +114,22 @@ def _footpad_planes(hm: NDArray[np.float32], lander: Lander, res: float, yaws_de
 
 
 @njit(cache=True, nogil=True)
-def _plane(sa, sx, sy, n, sxx, syy, a, gx, gy, gn):  # noqa: ANN001, ANN201
-    """The disk plane from its moments: a = Σz / n, g = Σ d·z / Σ d², |g| (float32).
-    ``sa``, ``sx``, ``sy``: the padded moment grids (C-ordered, the values in the first
-    rows and columns, :func:`_disk_moments`); the outputs give the grid size. One pass per
-    output over contiguous rows, so each loop is vectorised (the same operations per cell)."""
-    H, W = a.shape
+def _div_rows(src, c, dst):  # noqa: ANN001, ANN201
+    """dst = src[:H, :W] / c (float32), ``src`` a padded moment grid (C-ordered, the values
+    in its first rows and columns, :func:`_moment_stream`), ``dst`` (H, W): one plane
+    coefficient, a = Σz / n or g = Σ d·z / Σ d². One pass over contiguous rows, so the
+    loop is vectorised."""
+    H, W = dst.shape
     for i in range(H):
-        src, dst = sa[i, :W], a[i]
+        s, d = src[i, :W], dst[i]
         for j in range(W):
-            dst[j] = src[j] / n
-    for i in range(H):
-        src, dst = sx[i, :W], gx[i]
-        for j in range(W):
-            dst[j] = src[j] / sxx
-    for i in range(H):
-        src, dst = sy[i, :W], gy[i]
-        for j in range(W):
-            dst[j] = src[j] / syy
+            d[j] = s[j] / c
+
+
+@njit(cache=True, nogil=True)
+def _hypot_rows(gx, gy, gn):  # noqa: ANN001, ANN201
+    """|g| = sqrt(gx² + gy²) (float32, rounded step by step)."""
+    H, W = gn.shape
     for i in range(H):
         rx, ry, dst = gx[i], gy[i], gn[i]
         for j in range(W):
