@@ -1,14 +1,15 @@
 """Keyframe structure from motion (DESIGN §5): the library behind ``lorna-geo reconstruct``.
 
-Every frame: features are tracked from the previous frame (Lucas–Kanade); a GTSAM bundle
-adjustment over the keyframe buffer and the new frame refines the poses, with priors from
-the input poses. The frame becomes a keyframe when the baseline/depth to the last keyframe
-reaches ``keyframes.keyframe_ratio``, or the share of its features still tracked
-(retention) or the image overlap falls below the configured minimum. A new keyframe is
-paired with the buffered keyframe whose overlap is enough and whose baseline/depth ratio is
-in the band (closest to ``keyframes.pair_target_ratio``), and the pair gives a dense cloud
-(rectification from the refined relative pose, SGBM) with σ_z from eq. 5.3 plus the BA
-uncertainty of the relative pose.
+Every frame: features are tracked from the previous frame (Lucas–Kanade; when the camera
+turned, on the previous image turned by the priors' rotation); a GTSAM bundle adjustment
+over the keyframe buffer and the new frame refines the poses, with priors from the input
+poses, and tracks it cannot fit leave the buffer. The frame becomes a keyframe when the
+baseline/depth to the last keyframe reaches ``keyframes.keyframe_ratio``, or the share of
+its features still tracked (retention) or the image overlap falls below the configured
+minimum. A new keyframe is paired with the buffered keyframe whose overlap is enough and
+whose baseline/depth ratio is in the band (closest to ``keyframes.pair_target_ratio``),
+and the pair gives a dense cloud (rectification from the refined relative pose, SGBM) with
+σ_z from eq. 5.3 plus the BA uncertainty of the relative pose.
 
 A frame may carry a range-finder return (boresighted with the camera: the range along the
 optical axis). When it becomes a keyframe a track starts at its principal point — the
@@ -64,6 +65,12 @@ _OUTLIER_ROUNDS = 2
 # frame-to-frame tracking turns the previous image by the priors' rotation when the
 # camera turned at least this much (deg): LK's windows only shift, they do not turn
 _DEROTATE_MIN_DEG = 1.0
+
+
+def _turn_rad(wTc_a: F64, wTc_b: F64) -> float:
+    """Angle (rad) of the rotation between two camera poses."""
+    c = (np.trace(wTc_a[:3, :3].T @ wTc_b[:3, :3]) - 1.0) / 2.0
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 @dataclass(eq=False)
@@ -273,14 +280,11 @@ class KeyframeSfM:
         from resampling them)."""
         if self._last_wTc is None or self._last_prior is None:
             return None
-        R_prev = self._last_wTc[:3, :3]
-        R_cur = (self._last_wTc @ inverse(self._last_prior) @ prior)[:3, :3]
-        cRp = R_cur.T @ R_prev
-        angle = np.degrees(np.arccos(np.clip((np.trace(cRp) - 1.0) / 2.0, -1.0, 1.0)))
-        if angle < _DEROTATE_MIN_DEG:
+        cur = self._last_wTc @ inverse(self._last_prior) @ prior
+        if np.degrees(_turn_rad(self._last_wTc, cur)) < _DEROTATE_MIN_DEG:
             return None
         K = self.camera.K
-        return features.rotation_homography(K, K, cRp)
+        return features.rotation_homography(K, K, cur[:3, :3].T @ self._last_wTc[:3, :3])
 
     def _predict(self, prior: F64) -> NDArray[np.float32] | None:
         """Pixels in the new frame of the previous frame's features, from the refined last
