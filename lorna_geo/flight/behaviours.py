@@ -224,6 +224,8 @@ class GoTo(_Base):
         self._hold: list[tuple[float, float, float]] = []  # (t, x, y) hovering near the point
         self._hold_since = 0.0
         self._widened = False
+        self.wandered = False  # a hold of this behaviour had to widen (see _settled_tolerance)
+        self.below_floor = False  # this leg may go below descent_floor_m (a verified site)
         self.legs: list[Vec3] = []
         self.sent_at = 0.0
         self.deadline = 0.0
@@ -235,6 +237,7 @@ class GoTo(_Base):
         self.legs = []
         self._agl_seen = None
         self._hold, self._widened = [], False
+        self.wandered = self.below_floor = False
         if tgt is None or p is None:
             return
         if self.climb_first and p[2] < tgt[2] - 1.0:
@@ -314,6 +317,7 @@ class GoTo(_Base):
         wide = min(self.ctx.touchdown_slack_m - 2.0 * sigma, self._widen_cap())
         if wide <= tol:
             return tol
+        self.wandered = True
         if not self._widened:
             self._widened = True
             self.ctx.note(f"{self.name}: the hover wanders σ {sigma:.3f} m, {tol:.2f} m not held "
@@ -352,7 +356,7 @@ class GoTo(_Base):
             self.legs[0] = (leg[0], leg[1], max(leg[2], z))
             self.deadline = max(self.deadline, self.ctx.clock() + c.goto_timeout_margin_s)
             self._send()
-        elif leg[2] < g + descent_floor_m(c) and p[2] <= leg[2] + 0.5:
+        elif leg[2] < g + descent_floor_m(c) and p[2] <= leg[2] + 0.5 and not self.below_floor:
             # nearing a target that lies below the floor here: hold the floor instead
             self.legs[0] = (leg[0], leg[1], g + descent_floor_m(c))
             self._send()
@@ -479,6 +483,7 @@ class DescendWatchingHazards(GoTo):
         self.height_fixes = 0
         self.final_requested_at: float | None = None
         self.drop_m = 0.0  # below the final approach altitude (a second final look)
+        self.lowering = False  # the last leg, under the descent floor (see _lower_first)
 
     def update(self) -> Status:
         if self.watching and self.ctx.touchdown is not None:
@@ -499,7 +504,7 @@ class DescendWatchingHazards(GoTo):
                     self.ctx.note("final check passed")
                     # once, at the closest look (re-detections in the descent only watch)
                     if not self._follow(found):
-                        return Status.SUCCESS
+                        return self._lower_first(Status.SUCCESS)
                     # the site is where perception now sees it (the estimate drifted):
                     # hold over that point, then LAND
                     self.watching, self.arrived = False, False
@@ -508,8 +513,8 @@ class DescendWatchingHazards(GoTo):
         if self.arrived:
             return self._final_check()
         st = super().update()
-        if st == Status.SUCCESS and self.final_requested_at is not None:
-            return st  # over the followed site after the final check
+        if st == Status.SUCCESS and (self.lowering or self.final_requested_at is not None):
+            return self._lower_first(st)  # over the (followed) site after the final check
         if st == Status.SUCCESS and self.watching and self.ctx.cfg.final_check:
             # the closest look before LAND: one more re-detection from the final approach
             # altitude, where the stereo rig resolves the footprint best
@@ -517,7 +522,22 @@ class DescendWatchingHazards(GoTo):
                 return Status.RUNNING
             self.arrived = True
             return self._final_check()
-        return st
+        return self._lower_first(st)
+
+    def _lower_first(self, st: Status) -> Status:
+        """Before LAND, a vehicle whose hold had to widen (it wanders) first descends under
+        position control to ``cfg.wander_land_height_m`` over the touchdown, held as
+        before: LAND's own descent holds position loosely (PX4's AUTO.LAND drifted 0.6 m
+        in the 4 s down from 1.6 m on a SIH flight, its OFFBOARD hover ±0.3 m)."""
+        c, t = self.ctx.cfg, self.ctx.touchdown
+        if st != Status.SUCCESS or self.lowering or not self.wandered or t is None \
+                or c.wander_land_height_m <= 0:
+            return st
+        self.lowering, self.watching, self.below_floor, self.arrived = True, False, True, False
+        self.ctx.note(f"{self.name}: the vehicle wanders: down to {c.wander_land_height_m:.1f} m "
+                      "over the touchdown before LAND")
+        self._redirect((t[0], t[1], t[2] + c.wander_land_height_m))
+        return Status.RUNNING
 
     def _widen_cap(self) -> float:
         # before the final check the rig's view must hold the lander's footprint: the

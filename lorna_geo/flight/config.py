@@ -180,6 +180,10 @@ class AutonomyConfig:
     # point (the check altitude is chosen for it: runner.final_centring_m); the hold before
     # the final check never widens beyond it
     final_check_centring_m: float = 0.15
+    # a vehicle whose hold had to widen descends under position control to this height
+    # (m) over the verified touchdown before LAND (it stands on the rangefinder's ground
+    # there, flat to the roughness limit); 0: LAND from the final approach altitude
+    wander_land_height_m: float = 0.4
     # an emergency touchdown is held this closely (horizontally) over the spot its last look
     # re-found, then LAND: that spot was judged over runner.emergency_touchdown_radius_m
     # (0.3 m), and every second spent settling to 5 cm is a second of drift (a random walk

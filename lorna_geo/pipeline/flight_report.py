@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -57,14 +58,17 @@ def truth_safe_at(dem: Dem, lander: Any, x: float, y: float) -> bool:
 def landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLink,
                     truth: Dem | None, terrain_dem: Dem, lander: Any, sites: LandingSiteManager,
                     perception: LivePerception, t_end: float, wall: float,
-                    took_off: bool = True) -> dict[str, Any]:
+                    took_off: bool = True,
+                    track: Sequence[tuple[float, float, float]] = ()) -> dict[str, Any]:
+    """landing.json's result. ``track``: the positions flown (world ENU m, the autopilot's
+    reports against a real one), for :func:`touchdown_point`."""
     if vehicle is not None:
         pos = tuple(float(v) for v in vehicle.pos)
         on_ground = bool(vehicle.on_ground)
     else:
-        p = link.state.position or (math.nan,) * 3
-        pos = tuple(float(v) for v in p)
         on_ground = link.state.landed_state is not None and link.state.landed_state.name == "ON_GROUND"
+        pos = touchdown_point(track, terrain_dem, autonomy.ctx.landed_sites,
+                              link.state.position or (math.nan,) * 3)
     outcome = autonomy.outcome or autonomy.state.value
     if not took_off:
         outcome = f"never took off: {outcome}"
@@ -103,6 +107,30 @@ def landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLink
         "sites_known": len(sites),
         "lander": lander.name,
     }
+
+
+def touchdown_point(track: Sequence[tuple[float, float, float]], terrain_dem: Dem,
+                    landed_at: Sequence[tuple[float, float, float]],
+                    last: tuple[float, float, float]) -> tuple[float, float, float]:
+    """Where a real autopilot's flight touched our terrain (world ENU m): the first point of
+    the final descent (after the track was last 0.5 m above the terrain) at or below the
+    terrain's height, else where the autopilot reported ON_GROUND (its own ground, flat at
+    home's height in SITL, met first), else ``last``.
+
+    After contact the reports mean nothing here: PX4's SIH estimate slides on (1.3 m in
+    the 7 s its land detector took on a rocky flight) while a vehicle on the ground stays
+    put. ArduCopter's does not slide, and both rules give its touchdown."""
+    fallback = tuple(float(v) for v in (landed_at[-1] if landed_at else last))
+    pts = np.asarray(track, dtype=float).reshape(-1, 3)
+    if len(pts) == 0:
+        return fallback  # type: ignore[return-value]
+    hag = pts[:, 2] - np.array([terrain_dem.sample(x, y) for x, y in pts[:, :2]])
+    high = np.flatnonzero(hag > 0.5)
+    k = int(high[-1]) + 1 if high.size else 0
+    below = np.flatnonzero(hag[k:] <= 0.0)
+    if below.size:
+        return tuple(float(v) for v in pts[k + int(below[0])])  # type: ignore[return-value]
+    return fallback  # type: ignore[return-value]
 
 
 def write_outputs(out: Path, result: dict[str, Any], rec: FlightRecord, perception: LivePerception,

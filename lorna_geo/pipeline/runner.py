@@ -434,7 +434,7 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
         cpu = time.process_time() - cpu0
         took_off = bool(rec.pos) and max(z for _, _, z in rec.pos) - rec.pos[0][2] > 1.0
         result = landing_result(autonomy, vehicle, link, truth, terrain.dem, lander, sites,
-                                 perception, clock(), wall, took_off)
+                                perception, clock(), wall, took_off, track=rec.pos)
         result["perception_keeps_up"] = keep_up.summary()
         # seconds of the autopilot's clock from our connection to its EKF using GPS
         result["autopilot_ready_s"] = ready_s

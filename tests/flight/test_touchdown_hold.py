@@ -55,8 +55,10 @@ def test_wind_lands_inside_the_safe_radius_by_the_measured_wander(lockstep) -> N
     v, auto = _fly(lockstep, 0.3, 1.5)
     assert auto.outcome == "landed", auto.ctx.events[-5:]
     notes = _widened(auto)
-    assert len(notes) == 1
-    sigma = _sigma(notes[0])
+    # once over the final approach point, once more at wander_land_height_m, where LAND starts
+    assert len(notes) == 2
+    assert any("down to 0.4 m over the touchdown" in e for _, e in auto.ctx.events)
+    sigma = _sigma(notes[-1])
     assert 0.05 < sigma < 0.4  # the gusts' wander: 0.24 m/axis over 60 s, less over 8 s
     assert v.land_xy is not None
     assert math.dist(v.land_xy, SEEN) <= 1.5 - 2 * sigma + 0.002  # LAND began within the bound
