@@ -158,11 +158,10 @@ def _dt_buffers(shape: tuple[int, int]) -> tuple[NDArray[np.uint8], NDArray[np.f
 
 
 def release_buffers() -> None:
-    """Drop this thread's distance-transform buffers and the per-size disk and circle
-    caches (see :func:`lorna_geo.lsd.hazards.release_work_arrays` for the hazard ones)."""
+    """Drop this thread's distance-transform buffers and the per-size disk cache (see
+    :func:`lorna_geo.lsd.hazards.release_work_arrays` for the hazard ones)."""
     _dt_local.bufs = None
     _disk.cache_clear()
-    _circle.cache_clear()
 
 
 def _nms(dist: NDArray[np.float32], res: float, radius_m: float, min_size_m: float,
@@ -251,100 +250,170 @@ def _box_peaks(dist, w, min_size, rowmax, idx):  # noqa: ANN001, ANN201
     return n
 
 
-class _MeanShiftWeights:
-    """Mean-shift weight of a cell: room (distance map), low roughness, low uncertainty.
-    Computed on demand in tiles (the refinement windows cover a small part of the map),
-    each cell exactly as the whole-map expression would."""
-
-    TILE = 64
-
-    def __init__(self, hz: Hazards, dist: NDArray[np.float32], lander: Lander, dmax: float) -> None:
-        self.hz, self.dist, self.umax = hz, dist, lander.max_uncertainty_m
-        self.dmax = dmax or 1.0
-        # without a σ map every uncertainty factor is exactly 1 (x · 1 = x): skip it
-        self.unc_factor = not (self.umax > 0 and not hz.uncertainty_m.any())
-        self.w = np.empty(dist.shape, np.float32)
-        T = self.TILE
-        self.done = np.zeros((-(-dist.shape[0] // T), -(-dist.shape[1] // T)), bool)
-
-    def window(self, i0: int, i1: int, j0: int, j1: int) -> NDArray[np.float32]:
-        T = self.TILE
-        ti0, tj0 = i0 // T, j0 // T
-        todo = ~self.done[ti0:-(-i1 // T), tj0:-(-j1 // T)]
-        for a, b in zip(*np.nonzero(todo), strict=True):
-            r = slice((ti0 + a) * T, (ti0 + a + 1) * T)
-            c = slice((tj0 + b) * T, (tj0 + b + 1) * T)
-            hz = self.hz
-            _weights_tile(hz.roughness_m[r, c], self.dist[r, c], hz.uncertainty_m[r, c],
-                          np.float32(hz.max_roughness_m), np.float32(self.dmax), np.float32(self.umax),
-                          self.unc_factor, self.w[r, c])
-            self.done[ti0 + a, tj0 + b] = True
-        return self.w[i0:i1, j0:j1]
+@njit(cache=True, nogil=True, inline="always")
+def _weight(r, d, u, rlim, dmax, umax, use_unc):  # noqa: ANN001, ANN202
+    """Mean-shift weight of a cell (room, low roughness, low uncertainty) in float32, as
+    numpy's (d / dmax) · clip(1 − max(nan_to_num(r, nan=rlim), 0) / rlim, 0, 1)
+    [· clip(1 − u / umax, 0, 1)] (clip NaN-propagating, the bound on ties)."""
+    fmax = np.float32(3.4028234663852886e38)
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    if r != r:
+        r = rlim
+    elif r > fmax:
+        r = fmax
+    elif r < -fmax:
+        r = -fmax
+    r = r if r >= zero else zero
+    f = one - r / rlim
+    if f == f:
+        f = f if f > zero else zero
+        f = f if f < one else one
+    wt = (d / dmax) * f
+    if use_unc:
+        g = one - u / umax
+        if g == g:
+            g = g if g > zero else zero
+            g = g if g < one else one
+        wt = wt * g
+    return wt
 
 
 @njit(cache=True, nogil=True)
 def _weights_tile(rough, dist, unc, rlim, dmax, umax, use_unc, out):  # noqa: ANN001, ANN201
-    """One tile of :class:`_MeanShiftWeights` in float32, element by element as numpy's
-    (dist / dmax) · clip(1 − max(nan_to_num(rough, nan=rlim), 0) / rlim, 0, 1)
-    [· clip(1 − unc / umax, 0, 1)] (clip NaN-propagating, the bound on ties)."""
-    fmax = np.float32(3.4028234663852886e38)
-    one = np.float32(1.0)
-    zero = np.float32(0.0)
+    """:func:`_weight` of every cell of a tile."""
     for i in range(rough.shape[0]):
         for j in range(rough.shape[1]):
-            r = rough[i, j]
-            if r != r:
-                r = rlim
-            elif r > fmax:
-                r = fmax
-            elif r < -fmax:
-                r = -fmax
-            r = r if r >= zero else zero
-            f = one - r / rlim
-            if f == f:
-                f = f if f > zero else zero
-                f = f if f < one else one
-            wt = (dist[i, j] / dmax) * f
-            if use_unc:
-                g = one - unc[i, j] / umax
-                if g == g:
-                    g = g if g > zero else zero
-                    g = g if g < one else one
-                wt = wt * g
-            out[i, j] = wt
+            out[i, j] = _weight(rough[i, j], dist[i, j], unc[i, j], rlim, dmax, umax, use_unc)
 
 
-@functools.lru_cache(maxsize=64)
-def _circle(w: int) -> NDArray[np.bool_]:
-    """(2w+1, 2w+1) mask of the offsets (a, b) with a² + b² ≤ w² (centre at [w, w])."""
-    a = np.arange(-w, w + 1)
-    m = a[:, None] ** 2 + a[None, :] ** 2 <= w * w
-    m.setflags(write=False)
-    return m
+@njit(cache=True, nogil=True, inline="always")
+def _pairwise_block(a, lo, n, zero):  # noqa: ANN001, ANN202
+    """numpy's pairwise sum of a block of n ≤ 128 (8 running sums, then the tail)."""
+    if n < 8:
+        res = zero
+        for k in range(n):
+            res += a[lo + k]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    k = 8
+    while k < n - n % 8:
+        r0 += a[lo + k]
+        r1 += a[lo + k + 1]
+        r2 += a[lo + k + 2]
+        r3 += a[lo + k + 3]
+        r4 += a[lo + k + 4]
+        r5 += a[lo + k + 5]
+        r6 += a[lo + k + 6]
+        r7 += a[lo + k + 7]
+        k += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while k < n:
+        res += a[lo + k]
+        k += 1
+    return res
 
 
-def _mean_shift(i: int, j: int, hz: Hazards, dist: NDArray[np.float32], cfg: LsdConfig,
-                weights: _MeanShiftWeights) -> tuple[int, int]:
-    """Refine a site towards the weighted centre of the safe cells around it (weights of
-    :class:`_MeanShiftWeights`). A step that would leave the safe area is not taken."""
-    H, W = hz.safe.shape
-    res = hz.resolution
-    for _ in range(cfg.mean_shift_iterations):
-        w = max(1, int(round(max(dist[i, j], res) * cfg.mean_shift_radius_factor / res)))
-        i0, i1, j0, j1 = max(0, i - w), min(H, i + w + 1), max(0, j - w), min(W, j + w + 1)
-        yy = np.arange(i0, i1).reshape(-1, 1)
-        xx = np.arange(j0, j1).reshape(1, -1)
-        inside = hz.safe[i0:i1, j0:j1] & _circle(w)[i0 - i + w:i1 - i + w, j0 - j + w:j1 - j + w]
-        if not inside.any():
-            break
-        wt = np.where(inside, weights.window(i0, i1, j0, j1) + 1e-6, 0.0)
-        tot = float(wt.sum())
-        ni = int(round(float((wt * yy).sum()) / tot))
-        nj = int(round(float((wt * xx).sum()) / tot))
-        if not hz.safe[ni, nj] or (ni == i and nj == j):
-            break
-        i, j = ni, nj
-    return i, j
+@njit(cache=True, nogil=True)
+def _pairwise(a, n):  # noqa: ANN001, ANN202
+    """numpy's pairwise sum of a[:n] in a's dtype (blocks of ≤ 128 by :func:`_pairwise_block`,
+    larger ranges halved at a multiple of 8, the halves' sums added), so ``np.sum`` of a
+    contiguous array is 0 + this, bit for bit. Iterative: numba cannot cache a recursive
+    function."""
+    zero = a.dtype.type(0)
+    los = np.empty(64, np.int64)
+    ns = np.empty(64, np.int64)
+    st = np.zeros(64, np.uint8)
+    vals = np.empty(64, a.dtype)
+    sp, vp = 1, 0
+    los[0], ns[0], st[0] = 0, n, 0
+    while sp > 0:
+        lo, m = los[sp - 1], ns[sp - 1]
+        if m <= 128:
+            sp -= 1
+            vals[vp] = _pairwise_block(a, lo, m, zero)
+            vp += 1
+        elif st[sp - 1] == 0:
+            st[sp - 1] = 1
+            h = m // 2
+            h -= h % 8
+            los[sp], ns[sp], st[sp] = lo + h, m - h, 0  # (the right half, taken second)
+            los[sp + 1], ns[sp + 1], st[sp + 1] = lo, h, 0
+            sp += 2
+        else:
+            sp -= 1
+            vals[vp - 2] = vals[vp - 2] + vals[vp - 1]
+            vp -= 1
+    return vals[0]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _round_even(x):  # noqa: ANN001, ANN202
+    """Python's round(x) of a float: the nearest integer, ties to even."""
+    f = np.floor(x)
+    d = x - f
+    k = np.int64(f)
+    if d > 0.5 or (d == 0.5 and k % 2 != 0):
+        k += 1
+    return k
+
+
+@njit(cache=True, nogil=True)
+def _mean_shift_all(cands, safe, dist, rough, unc, rlim, dmax, umax, use_unc, res, factor,  # noqa: ANN001, ANN201
+                    iters, out):
+    """Refine each candidate (rows of ``cands``, into ``out``) towards the weighted centre
+    (:func:`_weight` + 1e-6) of the safe cells within round(max(d, res) · factor / res)
+    cells of it, d its distance; a step that would leave the safe area, or not move, ends
+    it. The arithmetic of the numpy formulation: the radius in float32 when d ≥ res
+    (numpy scalars with Python floats), else float64; the weight sum in float32 and the
+    moments in float64, both numpy's pairwise sums over the window in row order; Python's
+    rounding. So the same cells."""
+    H, W = safe.shape
+    eps = np.float32(1e-6)
+    res32 = np.float32(res)
+    fac32 = np.float32(factor)
+    cap = 0
+    wt = np.empty(0, np.float32)
+    my = np.empty(0, np.float64)
+    mx = np.empty(0, np.float64)
+    for c in range(cands.shape[0]):
+        i, j = cands[c, 0], cands[c, 1]
+        for _ in range(iters):
+            d = dist[i, j]
+            v = res * factor / res if res32 > d else np.float64((d * fac32) / res32)
+            w = max(1, _round_even(v))
+            i0, i1 = max(0, i - w), min(H, i + w + 1)
+            j0, j1 = max(0, j - w), min(W, j + w + 1)
+            n = (i1 - i0) * (j1 - j0)
+            if n > cap:
+                cap = n
+                wt = np.empty(cap, np.float32)
+                my = np.empty(cap, np.float64)
+                mx = np.empty(cap, np.float64)
+            any_in = False
+            k = 0
+            for r in range(i0, i1):
+                for q in range(j0, j1):
+                    a, b = r - i, q - j
+                    x = np.float32(0.0)
+                    if safe[r, q] and a * a + b * b <= w * w:
+                        any_in = True
+                        x = _weight(rough[r, q], dist[r, q], unc[r, q], rlim, dmax, umax, use_unc) + eps
+                    wt[k] = x
+                    my[k] = np.float64(x) * np.float64(r)
+                    mx[k] = np.float64(x) * np.float64(q)
+                    k += 1
+            if not any_in:
+                break
+            tot = np.float64(np.float32(0.0) + _pairwise(wt, n))
+            ni = _round_even((0.0 + _pairwise(my, n)) / tot)
+            nj = _round_even((0.0 + _pairwise(mx, n)) / tot)
+            if not safe[ni, nj] or (ni == i and nj == j):
+                break
+            i, j = ni, nj
+        out[c, 0] = i
+        out[c, 1] = j
 
 
 @functools.lru_cache(maxsize=16)
@@ -521,9 +590,14 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
     fh = np.asarray(finest.height)
     fobs = None if finest.observed is None else np.asarray(finest.observed, bool)
     scored: list[tuple[float, int, int, LandingSite]] = []
-    weights = _MeanShiftWeights(hz, dist, lander, float(dist.max()))
-    for ci, cj in cands:
-        i, j = _mean_shift(ci, cj, hz, dist, cfg, weights)
+    # (without a σ map every uncertainty factor is exactly 1, x · 1 = x: skipped)
+    umax = lander.max_uncertainty_m
+    shifted = np.empty((len(cands), 2), np.int64)
+    _mean_shift_all(np.array(cands, np.int64).reshape(-1, 2), hz.safe, dist, hz.roughness_m, hz.uncertainty_m,
+                    np.float32(hz.max_roughness_m), np.float32(float(dist.max()) or 1.0), np.float32(umax),
+                    not (umax > 0 and not hz.uncertainty_m.any()), float(res),
+                    float(cfg.mean_shift_radius_factor), int(cfg.mean_shift_iterations), shifted)
+    for i, j in shifted.tolist():
         st = site_stats_at(d, lander, cfg, i, j, hz, p_sub)
         if st is None:
             continue

@@ -293,3 +293,59 @@ def _greedy_from_mask(dist: np.ndarray, peak: np.ndarray, r: float, n_keep: int)
         if len(kept) >= n_keep:
             break
     return kept
+
+
+def _mean_shift_numpy(i, j, safe, dist, rough, unc, rlim, dmax, umax, use_unc, res, factor, iters):
+    # the numpy formulation _mean_shift_all replaced (window weights + 1e-6, np.sum)
+    from lorna_geo.lsd.detect import _weights_tile
+
+    H, W = safe.shape
+    wmap = np.empty(dist.shape, np.float32)
+    _weights_tile(rough, dist, unc, np.float32(rlim), np.float32(dmax), np.float32(umax), use_unc, wmap)
+    for _ in range(iters):
+        w = max(1, int(round(max(dist[i, j], res) * factor / res)))
+        i0, i1, j0, j1 = max(0, i - w), min(H, i + w + 1), max(0, j - w), min(W, j + w + 1)
+        yy = np.arange(i0, i1).reshape(-1, 1)
+        xx = np.arange(j0, j1).reshape(1, -1)
+        a = np.arange(-w, w + 1)
+        circle = a[:, None] ** 2 + a[None, :] ** 2 <= w * w
+        inside = safe[i0:i1, j0:j1] & circle[i0 - i + w:i1 - i + w, j0 - j + w:j1 - j + w]
+        if not inside.any():
+            break
+        wt = np.where(inside, wmap[i0:i1, j0:j1] + 1e-6, 0.0)
+        tot = float(wt.sum())
+        ni = int(round(float((wt * yy).sum()) / tot))
+        nj = int(round(float((wt * xx).sum()) / tot))
+        if not safe[ni, nj] or (ni == i and nj == j):
+            break
+        i, j = ni, nj
+    return i, j
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_compiled_mean_shift_is_the_numpy_one(seed):
+    # _mean_shift_all reproduces the numpy formulation's arithmetic (float32 radius and
+    # weight sum, float64 moments, numpy's pairwise sums, Python's rounding): the same
+    # cells from the same candidates, with and without σ, radii under a cell too.
+    import cv2
+
+    from lorna_geo.lsd.detect import _distance_m, _mean_shift_all
+
+    rng = np.random.default_rng(seed)
+    H, W = (int(x) for x in rng.integers(40, 160, 2))
+    safe = rng.random((H, W)) > 0.15
+    safe = cv2.erode(safe.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    res = float(rng.choice([0.05, 0.1, 0.2]))
+    dist = _distance_m(safe, res)
+    rough = rng.uniform(-0.02, 0.12, (H, W)).astype(np.float32)
+    rough[rng.random((H, W)) < 0.02] = np.nan
+    unc = rng.uniform(0, 0.15, (H, W)).astype(np.float32)
+    cands = np.argwhere(safe)[rng.choice(int(safe.sum()), 40)] if safe.any() else np.zeros((0, 2), np.int64)
+    for use_unc, factor in ((False, 1.0), (True, 1.0), (True, 0.37)):
+        dmax = float(dist.max()) or 1.0
+        out = np.empty((len(cands), 2), np.int64)
+        _mean_shift_all(cands.astype(np.int64), safe, dist, rough, unc, np.float32(0.1), np.float32(dmax),
+                        np.float32(0.1), use_unc, res, factor, 10, out)
+        want = [_mean_shift_numpy(int(i), int(j), safe, dist, rough, unc, 0.1, dmax, 0.1, use_unc, res,
+                                  factor, 10) for i, j in cands]
+        assert [tuple(r) for r in out.tolist()] == want
