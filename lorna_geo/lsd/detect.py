@@ -373,6 +373,10 @@ def _mean_shift_all(cands, safe, dist, rough, unc, rlim, dmax, umax, use_unc, re
     eps = np.float32(1e-6)
     res32 = np.float32(res)
     fac32 = np.float32(factor)
+    # the weights, computed once per 64 × 64 tile that a window reaches (windows overlap)
+    T = 64
+    wmap = np.empty((H, W), np.float32)
+    done = np.zeros((-(-H // T), -(-W // T)), np.bool_)
     cap = 0
     wt = np.empty(0, np.float32)
     my = np.empty(0, np.float64)
@@ -391,6 +395,14 @@ def _mean_shift_all(cands, safe, dist, rough, unc, rlim, dmax, umax, use_unc, re
                 wt = np.empty(cap, np.float32)
                 my = np.empty(cap, np.float64)
                 mx = np.empty(cap, np.float64)
+            for ti in range(i0 // T, (i1 - 1) // T + 1):
+                for tj in range(j0 // T, (j1 - 1) // T + 1):
+                    if not done[ti, tj]:
+                        done[ti, tj] = True
+                        r0, q0 = ti * T, tj * T
+                        _weights_tile(rough[r0:r0 + T, q0:q0 + T], dist[r0:r0 + T, q0:q0 + T],
+                                      unc[r0:r0 + T, q0:q0 + T], rlim, dmax, umax, use_unc,
+                                      wmap[r0:r0 + T, q0:q0 + T])
             any_in = False
             k = 0
             for r in range(i0, i1):
@@ -399,7 +411,7 @@ def _mean_shift_all(cands, safe, dist, rough, unc, rlim, dmax, umax, use_unc, re
                     x = np.float32(0.0)
                     if safe[r, q] and a * a + b * b <= w * w:
                         any_in = True
-                        x = _weight(rough[r, q], dist[r, q], unc[r, q], rlim, dmax, umax, use_unc) + eps
+                        x = wmap[r, q] + eps
                     wt[k] = x
                     my[k] = np.float64(x) * np.float64(r)
                     mx[k] = np.float64(x) * np.float64(q)
