@@ -54,6 +54,14 @@ What is exact and what is a bound:
   the pads (least squares; exact for 3 pads) gives a slope, and the belly clearance is the
   roughness above that plane over the base plate disk (same coarse-to-fine evaluation). A
   cell is a hazard if the disk plane or any yaw is.
+
+Modules: this one is the entry (:class:`Hazards`, :func:`compute_hazards`,
+:func:`refine_exact`, :func:`exact_roughness_at`; the private names of the others stay
+importable from here); :mod:`~lorna_geo.lsd.hazards_plane` the moments and planes,
+:mod:`~lorna_geo.lsd.hazards_dilate` the grey dilations (disk, boxes, argmax keys),
+:mod:`~lorna_geo.lsd.hazards_tree` the piece tree and its maps (:class:`_DiskBlocks`),
+:mod:`~lorna_geo.lsd.hazards_bnb` the branch and bound, :mod:`~lorna_geo.lsd._work` the
+per-thread work arrays and the rounded-once multiply-add.
 """
 
 import math
