@@ -242,9 +242,16 @@ def build_terrain(scenario: ScenarioConfig | str, seed: int = 0, size_m: float |
 
 def _textured(terrain: Terrain, contrast: float, seed: int) -> Terrain:
     """``terrain`` with its albedo multiplied by procedural surface texture of relative
-    contrast ``contrast`` (mean 1): the heights, and so the ground truth, are unchanged."""
+    contrast ``contrast`` (mean 1): the heights, and so the ground truth, are unchanged.
+
+    The texture is drawn at the procedural background's mean albedo and divided by it:
+    ``albedo_texture`` clips to albedo [0.02, 0.98], so drawn at mean 1 it lost its whole
+    bright half (relative std 0.13 instead of 0.22, cell-scale high-pass 0.03 instead of
+    0.08) and jpl_challenge's 40 m images had a median high-pass of 2.1 DN against the
+    procedural scenarios' 6.0-8.3 DN."""
+    mean = TerrainConfig().albedo_mean
     tex = albedo_texture(terrain.albedo.shape, np.random.default_rng([seed, 0x54455854]),
-                         mean=1.0, contrast=contrast)
+                         mean=mean, contrast=contrast * mean) / np.float32(mean)
     alb = np.clip(terrain.albedo * tex, 0.0, 1.0).astype(np.float32)
     return dataclasses.replace(terrain, albedo=alb,
                                meta={**terrain.meta, "surface_texture": float(contrast)})
