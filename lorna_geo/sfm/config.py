@@ -84,6 +84,12 @@ class DenseConfig:
     sigma_model: the cloud's per-point sigma — "disparity" = eq. 5.3 (DESIGN §5);
     "disparity+pose" adds the BA uncertainty of the pair's relative pose, which is the
     same for every point of the pair (see DenseResult.sigma_z).
+    band_prepass_margin_px: when > 0 and the SGBM search band of a pair is wider than
+    4 × this, SGBM first runs on the rectified pair at half size (3 × 3 block) and the
+    full-size search band shrinks to the disparities it found (0.05–99.95 percentiles)
+    widened by this margin (full-size px) each side: the band from the sparse depths is
+    ±20–25 % of the depth, the ground in view spans far less, and SGBM's cost grows with
+    the band (at ×2 images most of a pair's time). 0 = off.
     """
 
     sigma_d_px: float = 0.25
@@ -100,6 +106,12 @@ class DenseConfig:
     downscale: float = 1.0
     max_points: int = 0
     sigma_model: Literal["disparity", "disparity+pose"] = "disparity"
+    band_prepass_margin_px: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.band_prepass_margin_px < float("inf"):
+            raise ValueError("sfm.dense.band_prepass_margin_px must be a finite value >= 0, "
+                             f"got {self.band_prepass_margin_px}")
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ pixel is z = f·b/d in the rectified reference camera (``cv2.reprojectImageTo3D`
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass
@@ -85,6 +86,33 @@ def _matcher(cfg: DenseConfig, min_disp: int, num_disp: int) -> cv2.StereoSGBM:
         speckleWindowSize=cfg.speckle_window, speckleRange=cfg.speckle_range,
         mode=cv2.StereoSGBM_MODE_SGBM_3WAY,
     )
+
+
+def _prepass_band(L: NDArray[np.uint8], R: NDArray[np.uint8], in_l: NDArray[np.bool_],
+                  cfg: DenseConfig, min_disp: int, num: int) -> tuple[int, int]:
+    """(min_disp, num) of the full-size search from a half-size SGBM pass over the band
+    [min_disp, min_disp + num): the disparities found (0.05–99.95 percentiles, inside the
+    reference's source image) widened by ``cfg.band_prepass_margin_px`` each side; the
+    band as given when the pass finds too few."""
+    h, w = L.shape[0] // 2, L.shape[1] // 2
+    Ls = cv2.resize(L, (w, h), interpolation=cv2.INTER_AREA)
+    Rs = cv2.resize(R, (w, h), interpolation=cv2.INTER_AREA)
+    lo2 = min_disp // 2
+    n2 = int(np.ceil((num / 2 + 2) / 16.0)) * 16
+    pre = dataclasses.replace(cfg, block_size=3, p1_per_area=DenseConfig.p1_per_area,
+                              p2_per_area=DenseConfig.p2_per_area)
+    d = _matcher(pre, lo2, n2).compute(Ls, Rs).astype(np.float32) / 16.0
+    inside = cv2.resize(in_l.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+    ok = (d > lo2) & (d < lo2 + n2 - 1) & inside
+    if ok.sum() < 0.05 * ok.size:
+        return min_disp, num
+    a, b = np.percentile(2.0 * d[ok], [0.05, 99.95])
+    m = cfg.band_prepass_margin_px
+    new_lo = max(min_disp, int(np.floor(a - m)))
+    new_hi = min(min_disp + num, int(np.ceil(b + m)))
+    if new_hi <= new_lo:
+        return min_disp, num
+    return new_lo, int(np.ceil((new_hi - new_lo) / 16.0)) * 16
 
 
 def _rotate(R: F64, p: F64, t: F64 | None = None) -> F64:
@@ -197,6 +225,8 @@ def dense_pair(
     else:
         min_disp, num = 0, int(np.ceil(cfg.num_disparities / 16.0)) * 16
     min_disp = max(min_disp, 0)
+    if cfg.band_prepass_margin_px > 0 and num > 4 * cfg.band_prepass_margin_px:
+        min_disp, num = _prepass_band(L, R, in_l, cfg, min_disp, num)
     disp = _matcher(cfg, min_disp, num).compute(L, R).astype(np.float32) / 16.0
     bad = (disp < max(min_disp, cfg.min_disparity_px)) | ~in_l
     # the match in the right image must lie inside its source image too

@@ -18,8 +18,9 @@ Why each choice (measured figures in docs/resolution.md):
   resolution and p_safe's prior accounts for them instead.
 - multi-view check: where the margin applies (mono flights), every candidate must pass
   the photo-consistency check on the keyframes (:mod:`lorna_geo.sfm.multiview`).
-- dense: twice the keyframes (baseline/depth 0.05 between keyframes), wide pairs (0.4),
-  SGBM on ×2 images with a 1 × 1 block where the margin applies. The fused σ stays
+- dense: wide pairs (baseline/depth 0.4), SGBM on ×2 images with a 1 × 1 block where the
+  margin applies (keyframes every 0.1 × depth, the default: twice as many cost 3.4× fast's
+  time per frame). The fused σ stays
   eq. 5.3's (``sfm.dense.sigma_model`` "disparity"): the pair's pose term is common to the
   whole pair (median 1.2 m on a 12-frame jezero flight at 30 m without range finder,
   against 0.06 m for eq. 5.3) and moves the footprint's plane, not the roughness above
@@ -192,10 +193,13 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
         put("map.finest_resolution_m", map_finest_m(gsd))
         margin = roughness_margin_m(lim, gsd)
         if not stereo:
-            put("sfm.keyframes.keyframe_ratio", 0.05)
-            put("sfm.keyframes.buffer_size", 12)
+            # keyframes stay every 0.1 × depth (the default): every 0.05 × depth doubled
+            # the pairs and made the profile 3.4× fast's time per frame (docs/resolution.md)
             put("sfm.keyframes.pair_target_ratio", 0.4)
-            dense = "keyframes every 0.05 × depth, pairs at 0.4 × depth"
+            # search SGBM's band only round the ground a half-size pass finds (±16 px, ~1.5 m
+            # of relief at 30 m): a third less time per pair, the same depths
+            put("sfm.dense.band_prepass_margin_px", 16.0)
+            dense = "pairs at 0.4 × depth, SGBM band from a half-size pass"
             if margin > 0:
                 up = 2.0
                 put("sfm.dense.block_size", 1)
@@ -204,6 +208,9 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
                 put("sfm.dense.downscale", up)
                 put("sfm.dense.sigma_d_px", default.sfm.dense.sigma_d_px * up)
                 put("sfm.multiview.enabled", True)
+                # a sweep step of 0.1 px of parallax in the widest view: half the views'
+                # samples of 0.05, the parabola through the least cost refines the height
+                put("sfm.multiview.step_px", 0.1)
                 dense += ", SGBM 1×1 on ×2 images"
         multiview = bool(_get(out, "sfm.multiview.enabled")) and not stereo
         put("lsd.resolved_px", RESOLVED_PX_MULTIVIEW if multiview else RESOLVED_PX)

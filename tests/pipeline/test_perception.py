@@ -127,6 +127,7 @@ def test_cruise_map_takes_the_products_resolution_choice_and_the_rig_keeps_its_o
     # a config that sets the pair ratio keeps it
     sfm = dataclasses.replace(cfg.sfm, keyframes=dataclasses.replace(cfg.sfm.keyframes,
                                                                       pair_target_ratio=0.3))
+    assert resolve_config(default_camera(), cruise_m, LANDER, cfg)[0].sfm.keyframes.pair_target_ratio == 0.4
     cam = default_camera()
 
     def no_render(*_a: object) -> None:
@@ -140,8 +141,7 @@ def test_cruise_map_takes_the_products_resolution_choice_and_the_rig_keeps_its_o
     assert p.resolution == dataclasses.replace(res, altitude_source=p.resolution.altitude_source)
     assert p.resolution.ground_pixel_m == pytest.approx(cruise_m / cam.focal_px)
     assert p.sfm.cfg.keyframes == want.sfm.keyframes and p.sfm.cfg.dense == want.sfm.dense
-    assert p.sfm.cfg.keyframes.keyframe_ratio == 0.05  # the product's choice, not the default
-    assert p.sfm.cfg.keyframes.pair_target_ratio == 0.3  # the config's
+    assert p.sfm.cfg.keyframes.pair_target_ratio == 0.3  # the config's, not the product's 0.4
     assert p.lsd_cfg == want.lsd and p.lsd_cfg.altitude_cell_ratio == pytest.approx(1 / cam.focal_px)
     assert p.candidate_lander.roughness_margin_m == want_lander.roughness_margin_m
     assert p.map.cfg.finest_resolution_m == cfg.map.finest_resolution_m

@@ -184,7 +184,7 @@ def test_reconstruct_auto_profile_reports_resolution_and_keeps_config(tmp_path: 
     poses = [T for _, T in cruise((-8.0, 0.0), 0.0, z0 + 15.0, 3.0, 10, 2.0)]
     ds = _dataset(tmp_path / "ds", scene, poses)
     cfg = load_config(None, {"map": {"size_m": 40.0}, "sfm": {"dense": {"block_size": 5}}})
-    rep = reconstruct(ds, tmp_path / "run", cfg, pinned={"sfm.keyframes.buffer_size"})
+    rep = reconstruct(ds, tmp_path / "run", cfg, pinned={"sfm.keyframes.pair_target_ratio"})
     r = rep["resolution"]
     assert r["profile"] == "auto" and r["ground_pixel_m"] == pytest.approx(
         (15.0 + z0) / CAM.focal_px, rel=0.05)
@@ -192,7 +192,8 @@ def test_reconstruct_auto_profile_reports_resolution_and_keeps_config(tmp_path: 
     assert rep["lander"]["roughness_margin_m"] == pytest.approx(0.065)
     saved = load_config(tmp_path / "run" / "config.yaml")
     assert saved.sfm.dense.block_size == 5 and saved.sfm.dense.downscale == 2.0  # kept / chosen
-    assert saved.sfm.keyframes.buffer_size == 6 and saved.sfm.keyframes.keyframe_ratio == 0.05
+    assert saved.sfm.keyframes.pair_target_ratio == 0.25  # pinned at the default
+    assert saved.sfm.multiview.step_px == 0.1 and saved.sfm.keyframes.keyframe_ratio == 0.1
     assert saved.lsd.altitude_cell_ratio == pytest.approx(1 / CAM.focal_px)
     md = (tmp_path / "run" / "report.md").read_text()
     assert "ground pixel 6.0 cm" in md and "smallest hazard resolved" in md and "sfm.dense.block_size=5" in md

@@ -86,3 +86,37 @@ def test_middlebury_motorcycle() -> None:
     assert m["median_rel_depth_error"] <= 0.02
     assert m["bad2_of_valid"] < 0.15
     assert m["coverage"] > 0.6
+
+
+def test_band_prepass_narrows_the_search_and_keeps_the_depths(texture: np.ndarray,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """A half-size SGBM pass shrinks a wide search band (the sparse depths' ±20–25 %) to
+    the ground in view plus the margin: the full-size search is a fraction as wide, the
+    depths as accurate and as many."""
+    import lorna_geo.sfm.dense as dense_mod
+
+    A = nadir_wTc([0.0, 0.0, 10.0], yaw=0.1)
+    B = make_pose(A[:3, :3], A[:3, 3] + np.array([3.0, 0.0, 0.0]))
+    ia, da = render_plane(texture, 0.05, CAM, A)
+    ib, db = render_plane(texture, 0.05, CAM, B)
+    bands: list[int] = []
+    orig = dense_mod._matcher
+
+    def spy(cfg: DenseConfig, lo: int, num: int):  # noqa: ANN202
+        bands.append(num)
+        return orig(cfg, lo, num)
+
+    monkeypatch.setattr(dense_mod, "_matcher", spy)
+    out = {}
+    for m in (0.0, 4.0):
+        bands.clear()
+        r = dense_pair(ia, ib, CAM, CAM, A, B, DenseConfig(band_prepass_margin_px=m),
+                       depth_range_m=(0.8 * 9.0, 1.25 * 11.0))
+        err, sig = depth_errors(r, CAM, da if r.ref == 0 else db)
+        out[m] = (bands[-1], len(bands), len(err), float(np.median(np.abs(err))), float(np.median(sig)))
+    (wide, n0, pts0, e0, s0), (narrow, n1, pts1, e1, _) = out[0.0], out[4.0]
+    assert n0 == 1 and n1 == 2  # one half-size pass first
+    assert narrow <= 0.5 * wide
+    assert pts1 >= 0.97 * pts0 and e1 <= 1.1 * e0 + 0.1 * s0
+    with pytest.raises(ValueError, match="band_prepass_margin_px"):
+        DenseConfig(band_prepass_margin_px=-1.0)
