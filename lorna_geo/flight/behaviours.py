@@ -70,6 +70,9 @@ class FlightContext:
     back_below: bool = False
     # downward range to the ground (m) when the vehicle has a rangefinder, else None
     rangefinder: Callable[[], float | None] | None = None
+    # the lowest ground the vehicle can reach (world z, m): a SITL's own ground, flat at
+    # home's height, under the terrain drawn for it; -inf in a world of one ground
+    ground_floor_z: float = -math.inf
 
     def note(self, text: str) -> None:
         self.events.append((self.clock(), text))
@@ -536,7 +539,9 @@ class DescendWatchingHazards(GoTo):
         self.lowering, self.watching, self.below_floor, self.arrived = True, False, True, False
         self.ctx.note(f"{self.name}: the vehicle wanders: down to {c.wander_land_height_m:.1f} m "
                       "over the touchdown before LAND")
-        self._redirect((t[0], t[1], t[2] + c.wander_land_height_m))
+        # never into the autopilot's own ground: there the vehicle scrapes along it (PX4
+        # SIH: 0.9 m in 15 s at 0.17 m over it, never holding the point)
+        self._redirect((t[0], t[1], max(t[2], self.ctx.ground_floor_z) + c.wander_land_height_m))
         return Status.RUNNING
 
     def _widen_cap(self) -> float:

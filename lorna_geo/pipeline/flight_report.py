@@ -59,16 +59,18 @@ def landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLink
                     truth: Dem | None, terrain_dem: Dem, lander: Any, sites: LandingSiteManager,
                     perception: LivePerception, t_end: float, wall: float,
                     took_off: bool = True,
-                    track: Sequence[tuple[float, float, float]] = ()) -> dict[str, Any]:
+                    track: Sequence[tuple[float, float, float]] = (),
+                    ground_floor_z: float = -math.inf) -> dict[str, Any]:
     """landing.json's result. ``track``: the positions flown (world ENU m, the autopilot's
-    reports against a real one), for :func:`touchdown_point`."""
+    reports against a real one) and ``ground_floor_z`` the autopilot's own ground (world z),
+    for :func:`touchdown_point`."""
     if vehicle is not None:
         pos = tuple(float(v) for v in vehicle.pos)
         on_ground = bool(vehicle.on_ground)
     else:
         on_ground = link.state.landed_state is not None and link.state.landed_state.name == "ON_GROUND"
         pos = touchdown_point(track, terrain_dem, autonomy.ctx.landed_sites,
-                              link.state.position or (math.nan,) * 3)
+                              link.state.position or (math.nan,) * 3, ground_floor_z)
     outcome = autonomy.outcome or autonomy.state.value
     if not took_off:
         outcome = f"never took off: {outcome}"
@@ -111,11 +113,13 @@ def landing_result(autonomy: Autonomy, vehicle: SimVehicle | None, link: MavLink
 
 def touchdown_point(track: Sequence[tuple[float, float, float]], terrain_dem: Dem,
                     landed_at: Sequence[tuple[float, float, float]],
-                    last: tuple[float, float, float]) -> tuple[float, float, float]:
-    """Where a real autopilot's flight touched our terrain (world ENU m): the first point of
-    the final descent (after the track was last 0.5 m above the terrain) at or below the
-    terrain's height, else where the autopilot reported ON_GROUND (its own ground, flat at
-    home's height in SITL, met first), else ``last``.
+                    last: tuple[float, float, float],
+                    ground_floor_z: float = -math.inf) -> tuple[float, float, float]:
+    """Where a real autopilot's flight touched the ground (world ENU m): the first point of
+    the final descent (after the track was last 0.5 m above the ground) at or below it,
+    else where the autopilot reported ON_GROUND, else ``last``. The ground is our terrain
+    or the autopilot's own (``ground_floor_z``: SITL's, flat at home's height), whichever
+    is higher there.
 
     After contact the reports mean nothing here: PX4's SIH estimate slides on (1.3 m in
     the 7 s its land detector took on a rocky flight) while a vehicle on the ground stays
@@ -124,7 +128,8 @@ def touchdown_point(track: Sequence[tuple[float, float, float]], terrain_dem: De
     pts = np.asarray(track, dtype=float).reshape(-1, 3)
     if len(pts) == 0:
         return fallback  # type: ignore[return-value]
-    hag = pts[:, 2] - np.array([terrain_dem.sample(x, y) for x, y in pts[:, :2]])
+    ground = np.array([terrain_dem.sample(x, y) for x, y in pts[:, :2]])
+    hag = pts[:, 2] - np.maximum(ground, ground_floor_z)  # NaN outside the terrain stays NaN
     high = np.flatnonzero(hag > 0.5)
     k = int(high[-1]) + 1 if high.size else 0
     below = np.flatnonzero(hag[k:] <= 0.0)

@@ -337,6 +337,10 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
             return float(p[2] - g + rf_rng.normal(0.0, 0.02)) if math.isfinite(g) else None
 
         autonomy.ctx.rangefinder = rangefinder
+        if connect is not None:
+            # the autopilot's own ground (SITL: flat at home's height) is there too, under
+            # the scenario's terrain: the vehicle stands on whichever is higher
+            autonomy.ctx.ground_floor_z = float(home[2])
         rec = FlightRecord()
         frame_period = 1.0 / rc.camera_rate_hz
         next_frame = [0.0]
@@ -434,7 +438,8 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
         cpu = time.process_time() - cpu0
         took_off = bool(rec.pos) and max(z for _, _, z in rec.pos) - rec.pos[0][2] > 1.0
         result = landing_result(autonomy, vehicle, link, truth, terrain.dem, lander, sites,
-                                perception, clock(), wall, took_off, track=rec.pos)
+                                perception, clock(), wall, took_off, track=rec.pos,
+                                ground_floor_z=autonomy.ctx.ground_floor_z)
         result["perception_keeps_up"] = keep_up.summary()
         # seconds of the autopilot's clock from our connection to its EKF using GPS
         result["autopilot_ready_s"] = ready_s

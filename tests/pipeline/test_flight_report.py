@@ -54,3 +54,12 @@ def test_contact_counts_only_in_the_final_descent() -> None:
     track = _descent(9.5, 2.0, 0.6, slide=0.0)  # crosses x = 10 at z ≈ 0.75, over the step
     x, _, z = touchdown_point(track, DEM, [], track[-1])
     assert x >= 10.0 and z <= 1.0
+
+
+def test_the_autopilots_own_ground_counts_where_it_is_higher() -> None:
+    """SITL's ground lies flat at home's height (+0.3 here) above our terrain (0): the
+    vehicle meets it first, and that is the touchdown, not the slide after it."""
+    track = _descent(4.0, 1.6, 0.3, slide=0.8)
+    x, _, z = touchdown_point(track, DEM, [(5.5, 5.0, 0.3)], (5.5, 5.0, 0.3), ground_floor_z=0.3)
+    assert 0.25 < z <= 0.3
+    assert x == pytest.approx(4.0 + 0.02 * 26, abs=0.1)  # within one sample, not the 0.8 m slide
