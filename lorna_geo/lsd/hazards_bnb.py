@@ -9,6 +9,7 @@ import functools
 
 import numpy as np
 from numba import njit
+from numba.cpython.unsafe.numbers import trailing_zeros
 from numpy.typing import NDArray
 
 from lorna_geo.lsd._work import _fma32, _scratch
@@ -204,6 +205,18 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
     for r in range(ntop):
         n2 = max(n2, k_p1[t_key[r]])
     hot2 = np.zeros((n2, C), np.uint8)
+    # With at most 64 blocks and level-2 pieces, a dense run's per-cell hot sets as bit
+    # masks (built over the run, row by row): a cell then takes up its hot pieces only,
+    # not every piece of its hot blocks (the same entries: the frontier's order does not
+    # change any maximum, nor the stop)
+    bits = n2 <= 64 and ntop <= 64
+    hb = np.zeros(C, np.uint64)
+    tb = np.zeros(C, np.uint64)
+    leafy_top = np.uint64(0)
+    for r in range(ntop):
+        if leafy[t_key[r]]:
+            leafy_top |= np.uint64(1) << np.uint64(r)
+    blk = np.zeros(max(ntop, 1), np.bool_)
     c0 = 0
     while c0 < n:
         k0 = ic[c0]
@@ -279,6 +292,7 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
                 wk[_W_ACT * C + q] = np.float32(x)
                 na += x
             key = t_key[r]
+            blk[r] = na > 0
             if na == 0:  # (hot2 of these pieces is read at active cells only)
                 continue
             for p in range(k_p0[key], k_p1[key]):
@@ -318,6 +332,24 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
                     tm = t if a_ else ninf
                     x = wk[_W_CD * C + q]
                     wk[_W_CD * C + q] = tm if tm > x else x
+        if dense and bits:
+            for q in range(ncu):
+                hb[q] = 0
+                tb[q] = 0
+            for r in range(ntop):
+                hr = hot[r]
+                sr = np.uint64(r)
+                for q in range(ncu):
+                    tb[q] |= np.uint64(hr[q]) << sr
+                if not blk[r]:
+                    continue
+                for p in range(k_p0[t_key[r]], k_p1[t_key[r]]):
+                    if p_child[p] < 0:  # (single cells are never pushed)
+                        continue
+                    hp = hot2[p]
+                    sp = np.uint64(p)
+                    for q in range(ncu):
+                        hb[q] |= np.uint64(hp[q]) << sp
         for c in range(c0, c1):
             k = ic[c]
             q = np.uint64(k - k0)
@@ -342,6 +374,19 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
                     fb[w] = i0
                     ft[w] = zero
                     nf += hot[r, q]
+            elif go[q] and bits:  # (level 2 done above: its hot pieces, as bits)
+                rch = rch or (tb[q] & leafy_top) != 0
+                if lob <= thi:
+                    hq = hb[q]
+                    while hq != 0:
+                        w = np.uint64(nf)
+                        fk[w] = trailing_zeros(hq)
+                        fb[w] = i0
+                        ft[w] = zero
+                        nf += 1
+                        hq &= hq - np.uint64(1)
+                else:
+                    nf = 0
             elif go[q]:  # (level 2 done above: its hot pieces)
                 for r in range(ntop):
                     if hot[r, q]:
