@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
+from lorna_geo.colmap.incremental import IncrementalConfig
+
 
 @dataclass(frozen=True)
 class PycolmapConfig:
@@ -36,7 +38,10 @@ class OursConfig:
     (:func:`lorna_geo.sfm.ba.bundle_adjust`).
 
     prior_sigma_rot_deg / prior_sigma_pos_m: used when the dataset has no
-    ``priors_sigma.csv``. min_inliers: verified matches a pair needs (15, COLMAP's
+    ``priors_sigma.csv``. ransac_px: the essential-matrix RANSAC threshold, px of the
+    working image (COLMAP's is 4): 2, since at 1 px the oblique pairs of odm_data_lewis
+    kept too few of their true matches (ours 1.16° / 0.62 m from COLMAP after Sim(3),
+    0.79° / 0.48 m at 2 px). min_inliers: verified matches a pair needs (15, COLMAP's
     min_num_matches; 30 dropped the tree-covered pairs of brighton_beach and left two
     images prior-dominated, 1.8° from COLMAP). min_points_registered:
     valid BA points an image needs to count as registered (otherwise it only keeps its prior).
@@ -55,6 +60,19 @@ class OursConfig:
     warm_start_sigma_rot_deg: the first (outlier-exposing) BA pass holds the rotations
     within this σ of their priors, the last one starts from its poses with the priors' own
     sigmas (0: every pass with the priors' sigmas).
+    incremental_init: when some priors' rotation σ is at least
+    ``image_attitude_min_sigma_deg`` (photos without gimbal data: the nadir guess), the
+    BA starts from an incremental reconstruction of the images
+    (:mod:`lorna_geo.colmap.incremental`, settings ``incremental``) Sim(3)-placed on the
+    prior centres, not from the priors, and those priors take that reconstruction's
+    rotation, keeping their σ (sets with a known attitude start from their priors as
+    before). Off, the BA starts from the priors:
+    odm_data_lewis (a kite, tilts 7–100°) then registered 10/17 at 5.7° from COLMAP.
+    guided_pairs: after that reconstruction, the pairs whose views overlap by
+    ``guided_min_share`` of one image's points (up to ``guided_per_image`` per image) and
+    the pairs of an image it could not place with its 2 × ``guided_per_image`` nearest
+    priors are matched too, and it is rebuilt
+    (:func:`lorna_geo.colmap.incremental.overlap_pairs`).
     """
 
     seed: int = 0
@@ -67,7 +85,7 @@ class OursConfig:
     ratio: float = 0.8
     flann_trees: int = 1
     flann_checks: int = 32
-    ransac_px: float = 1.0
+    ransac_px: float = 2.0
     min_inliers: int = 15
     exhaustive_max_images: int = 0
     sequential_overlap: int = 2
@@ -85,6 +103,12 @@ class OursConfig:
     fix_prior_yaw: bool = True
     yaw_fix_min_deg: float = 20.0
     warm_start_sigma_rot_deg: float = 1.0
+    incremental_init: bool = True
+    image_attitude_min_sigma_deg: float = 10.0
+    guided_pairs: bool = True
+    guided_min_share: float = 0.2
+    guided_per_image: int = 6
+    incremental: IncrementalConfig = field(default_factory=IncrementalConfig)
 
 
 @dataclass(frozen=True)

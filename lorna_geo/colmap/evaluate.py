@@ -134,6 +134,8 @@ def evaluate(ds: Dataset, ours: SfmRun | None, colmap: SfmRun | None, cfg: Compa
                              "unregistered_images": run.unregistered, "stages_seconds": run.stages}
         if run.unregistered_reasons:
             d["unregistered_reasons"] = dict(run.unregistered_reasons)
+        if run.incremental:
+            d["incremental"] = dict(run.incremental)
         d.update(reconstruction_metrics(run))
         rep[name] = d
     if ours is not None and colmap is not None and ours.seconds > 0:

@@ -51,6 +51,7 @@ class SfmRun:
     prior_wTc: list[F64] | None = None
     yaw_check: dict[str, object] = field(default_factory=dict)  # gauge of the prior-yaw check
     unregistered_reasons: dict[str, str] = field(default_factory=dict)  # image → why not
+    incremental: dict[str, object] = field(default_factory=dict)  # the incremental start
 
     @property
     def registered(self) -> list[str]:

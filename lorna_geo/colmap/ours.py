@@ -26,6 +26,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from lorna_geo.colmap.config import OursConfig
+from lorna_geo.colmap.incremental import incremental_poses, overlap_pairs
 from lorna_geo.colmap.model import SfmRun
 from lorna_geo.core.poses import rot_z
 from lorna_geo.core.progress import ProgressFn, null_progress
@@ -304,6 +305,39 @@ def refine_tracks_lk(images: list[NDArray[np.uint8]], tracks: Tracks, window_px:
     return Tracks(tracks.frame_idx, tracks.track_idx, uv), moved
 
 
+class PairMatcher:
+    """Features of every image of ``ds`` (:func:`_features`), then verified matches of
+    any pairs asked for (:meth:`match`, accumulated in ``matches``/``rel``)."""
+
+    def __init__(self, ds: Dataset, cfg: OursConfig) -> None:
+        self.cfg, self.n, self.K = cfg, len(ds.frames), ds.camera.K
+        self.kps, self.descs = _features(ds, cfg)
+        cam = ds.camera
+        self.kps_u = [cam.undistort_pixels(k) if cam.has_distortion and len(k) else k
+                      for k in self.kps]
+        self.tried: set[tuple[int, int]] = set()
+        self.matches: dict[tuple[int, int], NDArray[np.int64]] = {}
+        self.rel: dict[tuple[int, int], tuple[F64, int, F64]] = {}
+
+    def match(self, pairs: list[tuple[int, int]]) -> int:
+        """Verify the ``pairs`` (i < j) not tried yet; returns how many verified."""
+        pairs = [p for p in pairs if p not in self.tried]
+        self.tried.update(pairs)
+        cfg, n = self.cfg, self.n
+        with ThreadPoolExecutor(_workers()) as ex:
+            found = list(ex.map(lambda p: _match_pair(
+                self.descs[p[0]], self.descs[p[1]], self.kps_u[p[0]], self.kps_u[p[1]],
+                self.K, cfg, cfg.seed * 1_000_003 + p[0] * n + p[1]), pairs))
+        k = 0
+        for p, (m, R, t) in zip(pairs, found, strict=True):
+            if len(m):
+                self.matches[p] = m
+                k += 1
+                if R is not None:
+                    self.rel[p] = (R, len(m), t)
+        return k
+
+
 def match_images(ds: Dataset, cfg: OursConfig, stages: dict[str, float] | None = None,
                  progress: ProgressFn = null_progress
                  ) -> tuple[list[F64], dict[tuple[int, int], NDArray[np.int64]],
@@ -313,27 +347,23 @@ def match_images(ds: Dataset, cfg: OursConfig, stages: dict[str, float] | None =
     {(i, j): (Q, 2) keypoint indices} and the essential-matrix geometry
     {(i, j): (c_j R c_i, inliers, unit t)} of the pairs where it was recovered.
     ``stages`` (optional) receives the seconds of "features" and "matching"."""
+    pm = _matcher(ds, cfg, stages, progress)
+    return pm.kps, pm.matches, pm.rel
+
+
+def _matcher(ds: Dataset, cfg: OursConfig, stages: dict[str, float] | None,
+             progress: ProgressFn) -> PairMatcher:
     stages = {} if stages is None else stages
-    n = len(ds.frames)
     ts = time.perf_counter()
-    kps, descs = _features(ds, cfg)
+    pm = PairMatcher(ds, cfg)
     stages["features"] = time.perf_counter() - ts
     ts = time.perf_counter()
     pairs = select_pairs(np.array([f.wTc[:3, 3] for f in ds.frames]), cfg)
     progress(1, 4, f"ours: matching {len(pairs)} pairs")
-    K = ds.camera.K
-    kps_u = [ds.camera.undistort_pixels(k) if ds.camera.has_distortion and len(k) else k for k in kps]
-    with ThreadPoolExecutor(_workers()) as ex:
-        found = list(ex.map(lambda p: _match_pair(descs[p[0]], descs[p[1]], kps_u[p[0]],
-                                                  kps_u[p[1]], K, cfg,
-                                                  cfg.seed * 1_000_003 + p[0] * n + p[1]),
-                            pairs))
-    matches = {p: m for p, (m, _, _) in zip(pairs, found, strict=True) if len(m)}
-    rel = {p: (R, len(m), t) for p, (m, R, t) in zip(pairs, found, strict=True)
-           if len(m) and R is not None}
+    pm.match(pairs)
     stages["matching"] = time.perf_counter() - ts
-    log.info("matching: %d pairs verified of %d", len(matches), len(pairs))
-    return kps, matches, rel
+    log.info("matching: %d pairs verified of %d", len(pm.matches), len(pairs))
+    return pm
 
 
 def check_prior_yaws(ds: Dataset, cfg: OursConfig | None = None,
@@ -386,6 +416,41 @@ def well_triangulated(wTc: list[F64], points: F64, tracks: Tracks, min_angle_deg
     return front & (min_cos <= np.cos(np.radians(min_angle_deg)))
 
 
+def gps_sigma_from_images(prior_wTc: list[F64], init_wTc: list[F64 | None],
+                          min_images: int = 5) -> tuple[float, float] | None:
+    """Robust horizontal and vertical 1-σ (m) of the prior centres about the centres of
+    the images' own reconstruction Sim(3)-placed on them (``init_wTc``, None where an
+    image was not placed): the geotags' real scatter. A camera-side GPS's height can be off
+    by 20 m over a short flight (odm_data_lewis), five times its nominal 4 m, and priors
+    that tight bend the block to fit it."""
+    r = np.array([T[:3, 3] - P[:3, 3] for P, T in zip(prior_wTc, init_wTc, strict=True)
+                  if T is not None])
+    if len(r) < min_images:
+        return None
+    # median of |r_xy| for a 2-D Gaussian is σ·sqrt(2 ln 2); of |r_z| it is 0.6745 σ
+    sh = float(np.median(np.hypot(r[:, 0], r[:, 1])) / np.sqrt(2 * np.log(2)))
+    sv = float(np.median(np.abs(r[:, 2])) / 0.6745)
+    return sh, sv
+
+
+def _with_prior(q: PosePrior, R: F64, sigma_h: float = 0.0, sigma_v: float = 0.0) -> PosePrior:
+    """``q`` with the rotation ``R`` and its world-axis position σ raised to at least
+    ``sigma_h`` (east, north) and ``sigma_v`` (up), never lowered; the position covariance
+    keeps its world-frame shape and goes into GTSAM's body frame of ``R``."""
+    cov = q.covariance()
+    R0 = q.wTc[:3, :3]
+    world = R0 @ cov[3:, 3:] @ R0.T
+    d = np.sqrt(np.diag(world))
+    s = np.maximum(d, [sigma_h, sigma_h, sigma_v]) / np.maximum(d, 1e-12)
+    world = world * np.outer(s, s)
+    out = np.zeros((6, 6))
+    out[:3, :3] = cov[:3, :3]
+    out[3:, 3:] = R.T @ world @ R
+    T = q.wTc.copy()
+    T[:3, :3] = R
+    return PosePrior(T, q.sigma_rot_rad, q.sigma_pos_m, out)
+
+
 def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None = None,
              progress: ProgressFn = null_progress) -> SfmRun:
     """Priors + features + GTSAM BA on ``ds``. Returns an :class:`SfmRun` named "ours" in
@@ -396,7 +461,8 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
     run = SfmRun("ours", ds.camera, names, {})
     n = len(names)
     progress(0, 4, "ours: features")
-    kps, matches, rel = match_images(ds, cfg, run.stages, progress)
+    pm = _matcher(ds, cfg, run.stages, progress)
+    kps, matches, rel = pm.kps, pm.matches, pm.rel
     tracks = build_tracks(kps, matches)
     if cfg.refine_lk and len(tracks):
         ts = time.perf_counter()
@@ -425,6 +491,45 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
                                     np.full(3, cfg.prior_sigma_pos_m)))
         else:
             priors.append(PosePrior(T0, s.sigma_rot_rad, s.sigma_pos_m))
+    wTc_init: list[F64] | None = None
+    points_init: F64 | None = None
+    loose = np.radians(cfg.image_attitude_min_sigma_deg)
+    unknown_attitude = [q.sigma_rot_rad.max() >= loose for q in priors]
+    if cfg.incremental_init and any(unknown_attitude) and rel and len(tracks):
+        ts = time.perf_counter()
+        inc = incremental_poses(ds.camera, tracks, rel, [q.wTc for q in priors],
+                                cfg.incremental)
+        run.stages["incremental_init"] = time.perf_counter() - ts
+        if inc is not None and cfg.guided_pairs:
+            ts = time.perf_counter()
+            extra = overlap_pairs(ds.camera, inc, tracks, pm.tried, cfg.guided_min_share,
+                                  cfg.guided_per_image, [q.wTc for q in priors])
+            got = pm.match(extra)
+            run.stages["guided_matching"] = time.perf_counter() - ts
+            log.info("ours: %d more pairs from the placed images' overlap, %d verified",
+                     len(extra), got)
+            if got:
+                ts = time.perf_counter()
+                tracks = build_tracks(kps, matches)
+                if cfg.refine_lk:
+                    tracks, _ = refine_tracks_lk(
+                        [ds.load_image(i, grayscale=True) for i in range(n)], tracks,
+                        cfg.lk_window_px)
+                inc = incremental_poses(ds.camera, tracks, rel, [q.wTc for q in priors],
+                                        cfg.incremental)
+                run.stages["incremental_init"] += time.perf_counter() - ts
+        if inc is not None:
+            run.incremental = inc.info
+            wTc_init = [q.wTc if T is None else T for q, T in zip(priors, inc.wTc, strict=True)]
+            points_init = inc.points
+            for k, (q, T) in enumerate(zip(priors, inc.wTc, strict=True)):
+                if T is not None and unknown_attitude[k]:
+                    # attitude unknown (the nadir guess): the images' rotation is the prior
+                    priors[k] = _with_prior(q, T[:3, :3])
+            gps = gps_sigma_from_images([q.wTc for q in priors], inc.wTc)
+            if gps is not None:
+                run.incremental["prior_centre_residual_sigma_m"] = list(gps)
+                priors = [_with_prior(q, q.wTc[:3, :3], *gps) for q in priors]
     # The first pass holds the rotations at most warm_start_sigma_rot_deg from their
     # priors; the last starts from its poses with the priors' own sigmas. Loose rotation
     # priors (photos without gimbal attitude) from the nadir guess let the first solve
@@ -440,8 +545,6 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
     ts = time.perf_counter()
     res = None
     cur = tracks
-    points_init = None
-    wTc_init = None
     for p in range(max(1, cfg.refine_passes)):
         if len(cur) == 0:
             break

@@ -142,7 +142,8 @@ class PhotoSetPath:
             "unregistered_reasons": dict(ours.unregistered_reasons), "points": int(len(ours.points)),
             "reprojection_error_median_px": float(np.nanmedian(ours.reprojection_errors_px()))
             if len(ours.obs_uv) else None,
-            "seconds": ours.seconds, "stages_seconds": ours.stages, "notes": ours.notes}
+            "seconds": ours.seconds, "stages_seconds": ours.stages, "notes": ours.notes,
+            "incremental": dict(ours.incremental)}
         report["photos"] = info
         clouds: list[PointCloud] = []
         if len(ours.registered) >= 2:
