@@ -8,6 +8,8 @@ lander centred on the site's cell is safe), and write the reliability table.
     .venv/bin/python tools/calibrate_psafe.py table DIR      # from DIR/sites.csv
     .venv/bin/python tools/calibrate_psafe.py accept DIR     # per-flight site precision
     .venv/bin/python tools/calibrate_psafe.py bench DATASET OUT [--repeats 2]
+    .venv/bin/python tools/calibrate_psafe.py redetect DIR   # current detector, saved maps
+    .venv/bin/python tools/calibrate_psafe.py slope DIR      # site slope errors vs truth
 
 ``accept`` tabulates the reported sites of each flight of a ``run`` DIR (held-out seeds:
 the issue's acceptance, item 5): top-10 precision per flight and the truly safe share
@@ -259,6 +261,93 @@ def rescore(out: Path, resolved_px: float | None, resolved_px_mv: float | None) 
     return res
 
 
+def redetect(out: Path) -> list[dict]:
+    """Sites and candidates found again by the CURRENT detector and resolution-aware
+    choice (lander margins, prior) on each saved run's map layers, scored like
+    :func:`score_run`, with the estimated slope. Without the multi-view check (the images
+    are gone): only meaningful for flights where it is off (from 45 m)."""
+    from lorna_geo.config import LornaConfig
+    from lorna_geo.core.dem import Dem
+    from lorna_geo.core.lander import load_lander
+    from lorna_geo.dataset.contract import read_camera_yaml, read_frames_csv
+    from lorna_geo.lsd.detect import detect_sites
+    from lorna_geo.pipeline.reconstruct import resolve_run_config
+
+    rows = []
+    for run in sorted(out.glob("run_*")):
+        fl = run.name[4:]
+        ds_dir = out / f"ds_{fl}"
+        if not (ds_dir / "ground_truth" / "hazards.npz").is_file() or not (run / "report.json").is_file():
+            continue
+        rep = json.loads((run / "report.json").read_text())
+        # the images are gone: what the resolution-aware choice reads (camera, priors)
+        ds = SimpleNamespace(root=ds_dir, camera=read_camera_yaml(ds_dir / "camera.yaml"),
+                             frames=read_frames_csv(ds_dir / "frames.csv"), ranges={},
+                             is_stereo=False)
+        cfg, lander, res = resolve_run_config(ds, LornaConfig(), load_lander("default"))
+        if res.multiview:
+            continue
+        layers = [Dem.load_npz(p) for p in sorted(run.glob("dem_layer*.npz"),
+                                                   key=lambda p: int(p.stem[9:]))]
+        alt = float(np.median([f.wTc[2, 3] for f in ds.frames]))
+        det = detect_sites(layers, lander, cfg.lsd, altitude_m=alt,
+                           ground_pixel_m=rep["sites"]["ground_pixel_m"])
+        hz = np.load(ds_dir / "ground_truth" / "hazards.npz")
+        safe, rough = np.asarray(hz["safe"]), np.asarray(hz["roughness_m"])
+        slope = np.asarray(hz["slope_deg"])
+        r, x0, y0 = float(hz["resolution"]), float(hz["x0"]), float(hz["y0"])
+        name, cam, alt_s, seed = fl.split("_")
+        for kind, sites in (("site", det.sites), ("candidate", det.candidates)):
+            for rank, st in enumerate(sites):
+                i, j = int((st.position[1] - y0) / r), int((st.position[0] - x0) / r)
+                if not (0 <= i < safe.shape[0] and 0 <= j < safe.shape[1]):
+                    continue
+                rows.append({"flight": fl, "scenario": name, "camera": cam, "altitude_m": alt_s[:-1],
+                             "seed": seed[1:], "kind": kind, "rank": rank, "p_safe": st.p_safe,
+                             "p_subres": det.p_subres, "roughness_est_m": st.roughness_m,
+                             "roughness_true_m": float(rough[i, j]), "slope_est_deg": st.slope_deg,
+                             "slope_true_deg": float(slope[i, j]), "safe_true": int(bool(safe[i, j]))})
+    return rows
+
+
+def slope_errors(out: Path) -> str:
+    """The footprint plane's slope error (estimate − truth at the site's cell) of every
+    site and candidate of a run DIR, by altitude, against the ground pixel: RMS, and the
+    RMS per metre of ground pixel pooled over flights without the ×2 dense pairs (what
+    :data:`lorna_geo.sfm.resolution.SLOPE_RMS_DEG_PER_M` holds)."""
+    by: dict[str, list[tuple[float, float]]] = {}
+    for run in sorted(out.glob("run_*")):
+        ds_dir = out / f"ds_{run.name[4:]}"
+        if not (ds_dir / "ground_truth" / "hazards.npz").is_file() or not (run / "report.json").is_file():
+            continue
+        rep = json.loads((run / "report.json").read_text())
+        g = float(rep["resolution"]["ground_pixel_m"])
+        key = f"{run.name.split('_')[3]} ({'x2 pairs' if rep['resolution'].get('multiview') else 'x1'})"
+        hz = np.load(ds_dir / "ground_truth" / "hazards.npz")
+        slope, r = np.asarray(hz["slope_deg"]), float(hz["resolution"])
+        x0, y0 = float(hz["x0"]), float(hz["y0"])
+        for kind in ("sites", "candidates"):
+            f = run / f"{kind}.json"
+            for st in (json.loads(f.read_text())["sites"] if f.is_file() else []):
+                i, j = int((st["position"][1] - y0) / r), int((st["position"][0] - x0) / r)
+                if 0 <= i < slope.shape[0] and 0 <= j < slope.shape[1]:
+                    by.setdefault(key, []).append((st["slope_deg"] - float(slope[i, j]), g))
+    lines = ["| altitude | n | ground pixel m | slope error RMS deg | p90 abs | RMS / ground pixel |",
+             "|---|---|---|---|---|---|"]
+    pooled = []
+    for key, v in sorted(by.items(), key=lambda kv: float(kv[0].split("m")[0])):
+        e, g = np.array(v).T
+        rms = float(np.sqrt(np.mean(e ** 2)))
+        lines.append(f"| {key} | {len(e)} | {np.median(g):.3f} | {rms:.2f} | "
+                     f"{np.quantile(np.abs(e), 0.9):.2f} | {rms / np.median(g):.1f} |")
+        if "x1" in key:
+            pooled += list(e / g)
+    if pooled:
+        lines.append(f"\npooled without the x2 pairs: RMS per metre of ground pixel "
+                     f"{float(np.sqrt(np.mean(np.square(pooled)))):.2f} deg/m over {len(pooled)}")
+    return "\n".join(lines) + "\n"
+
+
 def fit(out: Path, grid: tuple[float, ...] = tuple(np.arange(1.5, 5.01, 0.25))) -> str:
     """Maximum-likelihood ``resolved_px`` (without / with the multi-view check) on a run
     DIR's sites and candidates: p = p_map · exp(−λ(resolved_px)), Bernoulli likelihood of
@@ -342,6 +431,10 @@ def main() -> int:
     rs.add_argument("dir")
     rs.add_argument("--resolved-px", type=float, default=None)
     rs.add_argument("--resolved-px-mv", type=float, default=None)
+    sl = sub.add_parser("slope")
+    sl.add_argument("dir")
+    rd = sub.add_parser("redetect")
+    rd.add_argument("dir")
     ft = sub.add_parser("fit")
     ft.add_argument("dir")
     b = sub.add_parser("bench")
@@ -372,6 +465,20 @@ def main() -> int:
         head = (f"p_safe recomputed by the current code on the saved maps (rescore; resolved_px "
                 f"{a.resolved_px}, with the multi-view check {a.resolved_px_mv}; None = the run's)\n\n")
         (Path(a.dir) / "reliability_rescored.md").write_text(head + table(Path(a.dir), rows))
+        return 0
+    if a.cmd == "slope":
+        print(slope_errors(Path(a.dir)))
+        return 0
+    if a.cmd == "redetect":
+        rows = redetect(Path(a.dir))
+        with open(Path(a.dir) / "sites_redetect.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, list(rows[0]) if rows else list(FIELDS))
+            w.writeheader()
+            w.writerows(rows)
+        text = ("sites and candidates found again by the current detector on the saved maps "
+                "(redetect)\n\n" + table(Path(a.dir), rows)) if rows else "no flights\n"
+        (Path(a.dir) / "reliability_redetect.md").write_text(text)
+        print(text)
         return 0
     if a.cmd == "fit":
         print(fit(Path(a.dir)))

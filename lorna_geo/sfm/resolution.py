@@ -16,11 +16,15 @@ Why each choice (measured figures in docs/resolution.md):
   limit × retention: margin = limit × (1 − retention). It applies while the ground pixel
   is ≤ the roughness limit (rocks at the limit span ≥ 2 px); above, such rocks are below
   resolution and p_safe's prior accounts for them instead.
+- slope margin: without the ×2 pairs (from 45 m) the footprint plane's slope errs by
+  ``SLOPE_RMS_DEG_PER_M`` × ground pixel (RMS; correlated dense errors), far more than the
+  map's per-cell σ says: the detector stops ``SLOPE_MARGIN_SIGMAS`` of those under the limit.
 - multi-view check: where the margin applies (mono flights), every candidate must pass
   the photo-consistency check on the keyframes (:mod:`lorna_geo.sfm.multiview`).
-- dense: wide pairs (baseline/depth 0.4), SGBM on ×2 images with a 1 × 1 block where the
-  margin applies (keyframes every 0.1 × depth, the default: twice as many cost 3.4× fast's
-  time per frame). The fused σ stays
+- dense: wide pairs (baseline/depth 0.4), the SGBM band from a half-size pass; where the
+  margin applies SGBM on ×2 images with a 1 × 1 block (keyframes every 0.1 × depth, the
+  default: twice as many cost 3.4× fast's time per frame), above it keyframes every
+  0.05 × depth (cheap ×1 pairs; each cell of a short flight needs them). The fused σ stays
   eq. 5.3's (``sfm.dense.sigma_model`` "disparity"): the pair's pose term is common to the
   whole pair (median 1.2 m on a 12-frame jezero flight at 30 m without range finder,
   against 0.06 m for eq. 5.3) and moves the footprint's plane, not the roughness above
@@ -58,6 +62,15 @@ ROCK_RETENTION_P10 = 0.35
 #: ``tools/calibrate_psafe.py fit DIR`` (docs/resolution.md).
 RESOLVED_PX = 3.0
 RESOLVED_PX_MULTIVIEW = 2.75
+#: RMS error (deg) of the footprint plane's slope per metre of ground pixel, mono flights
+#: without the ×2 dense pairs (from 45 m with f = 400 px): the dense depth's errors are
+#: correlated over a few pixels, so the plane over a footprint of a few such patches tilts
+#: far more than the map's per-cell σ (independent cells) says. Measured on the tuning
+#: flights (seeds 11, 12; jezero, rocky, hirise at 45 and 60 m, f = 400 px, 73 sites and
+#: candidates: 8.97; RMS 0.96° at 45 m, 1.50° at 60 m): ``tools/calibrate_psafe.py slope DIR``.
+SLOPE_RMS_DEG_PER_M = 9.0
+#: the slope margin: this many of those RMS errors (one-sided, ~98 % under normal errors)
+SLOPE_MARGIN_SIGMAS = 2.0
 
 
 @dataclass(frozen=True)
@@ -74,6 +87,7 @@ class Resolution:
     map_finest_m: float
     detection_cell_min_m: float
     roughness_margin_m: float
+    slope_margin_deg: float
     multiview: bool
     dense: str
     resolved_width_m: float
@@ -94,7 +108,8 @@ class Resolution:
                f"- smallest hazard resolved: {100 * self.resolved_height_m:.0f} cm tall and "
                f"{100 * self.resolved_width_m:.0f} cm wide; map finest layer "
                f"{self.map_finest_m:g} m, detection on cells ≥ {self.detection_cell_min_m:.3f} m",
-               f"- below that: roughness margin {100 * self.roughness_margin_m:.1f} cm, "
+               f"- below that: roughness margin {100 * self.roughness_margin_m:.1f} cm, slope "
+               f"margin {self.slope_margin_deg:.1f}° (the map's slope error at this pixel), "
                f"multi-view check {'on' if self.multiview else 'off'}, dense {self.dense}; "
                f"p_safe carries the rock prior (Golombek k = {self.rock_abundance_k:g}) for "
                "narrower rocks"]
@@ -186,6 +201,7 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
 
     lim = lander.max_roughness_m
     margin = 0.0
+    smargin = 0.0
     multiview = False
     dense = "defaults"
     if profile == "auto":
@@ -193,8 +209,6 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
         put("map.finest_resolution_m", map_finest_m(gsd))
         margin = roughness_margin_m(lim, gsd)
         if not stereo:
-            # keyframes stay every 0.1 × depth (the default): every 0.05 × depth doubled
-            # the pairs and made the profile 3.4× fast's time per frame (docs/resolution.md)
             put("sfm.keyframes.pair_target_ratio", 0.4)
             # search SGBM's band only round the ground a half-size pass finds (±16 px, ~1.5 m
             # of relief at 30 m): a third less time per pair, the same depths
@@ -212,6 +226,15 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
                 # samples of 0.05, the parabola through the least cost refines the height
                 put("sfm.multiview.step_px", 0.1)
                 dense += ", SGBM 1×1 on ×2 images"
+            else:
+                # from higher up the pairs are cheap (×1 images) and each cell of a short
+                # flight is seen by few: keyframes every 0.05 × depth, twice the pairs (at
+                # 60 m a 12-frame flight left every cell "more uncertain than 0.1 m" with
+                # the default 0.1); where the ×2 pairs run they stay every 0.1 × depth:
+                # twice as many made the profile 3.4× fast's time per frame
+                put("sfm.keyframes.keyframe_ratio", 0.05)
+                put("sfm.keyframes.buffer_size", 12)
+                dense += ", keyframes every 0.05 × depth"
         multiview = bool(_get(out, "sfm.multiview.enabled")) and not stereo
         put("lsd.resolved_px", RESOLVED_PX_MULTIVIEW if multiview else RESOLVED_PX)
         put("lsd.rock_retention", ROCK_RETENTION_P10)
@@ -220,8 +243,16 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
             margin = lander.roughness_margin_m
         else:
             lander = dataclasses.replace(lander, roughness_margin_m=margin)
+        if not stereo and not multiview:
+            smargin = min(SLOPE_MARGIN_SIGMAS * SLOPE_RMS_DEG_PER_M * gsd, 0.5 * lander.max_slope_deg)
+        if lander.slope_margin_deg > 0:
+            kept.append(f"lander.slope_margin_deg={lander.slope_margin_deg:g}")
+            smargin = lander.slope_margin_deg
+        else:
+            lander = dataclasses.replace(lander, slope_margin_deg=smargin)
     else:
         margin = lander.roughness_margin_m
+        smargin = lander.slope_margin_deg
         multiview = bool(cfg.sfm.multiview.enabled) and not stereo
     lsd = out.lsd
     # what the prior counts as resolved (lorna_geo.lsd.psafe): the narrowest rock whose
@@ -238,7 +269,8 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
                    footprint_m=(camera.width * gsd, camera.height * gsd),
                    map_finest_m=float(out.map.finest_resolution_m),
                    detection_cell_min_m=float(altitude_agl_m * out.lsd.altitude_cell_ratio),
-                   roughness_margin_m=float(margin), multiview=multiview, dense=dense,
+                   roughness_margin_m=float(margin), slope_margin_deg=float(smargin),
+                   multiview=multiview, dense=dense,
                    resolved_width_m=float(res_w), resolved_height_m=float(res_h),
                    rock_abundance_k=float(lsd.rock_abundance_k), kept=tuple(kept))
     return out, lander, r

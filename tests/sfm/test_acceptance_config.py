@@ -62,6 +62,15 @@ def test_resolve_config_profiles_and_pins() -> None:
     # from 0.286 m tall (0.571 m wide): that, not 3 px, is what the prior counts up to
     _, far, r45 = resolve_config(cam, 45.0, Lander(), base)
     assert far.roughness_margin_m == 0.0
+    # and the footprint plane's slope errs by ~9° per metre of ground pixel (RMS) without
+    # the ×2 pairs: the detector stops two of those under the limit; with them, no margin
+    assert far.slope_margin_deg == pytest.approx(2 * 9.0 * 45.0 / 400.0)
+    assert r45.slope_margin_deg == far.slope_margin_deg and al.slope_margin_deg == 0.0
+    assert "slope margin 2.0°" in "\n".join(r45.markdown())
+    _, own_s, r_own = resolve_config(cam, 45.0, Lander(slope_margin_deg=1.0), base)
+    assert own_s.slope_margin_deg == 1.0 and any("slope_margin" in k for k in r_own.kept)
+    _, high, _ = resolve_config(cam, 400.0, Lander(), base)
+    assert high.slope_margin_deg == pytest.approx(5.0)  # at most half the slope limit
     assert r45.resolved_height_m == pytest.approx(0.1 / 0.35)
     assert r45.resolved_width_m == pytest.approx(0.2 / 0.35)
     # a lander that carries its own margin keeps it
