@@ -92,7 +92,7 @@ CLOSED_LOOP_PINNED = ("map.finest_resolution_m",)
 
 
 def cruise_config(camera: Camera, cruise_altitude_m: float, lander: Lander, map_cfg: MapConfig,
-                  sfm_cfg: SfmConfig, lsd_cfg: LsdConfig
+                  sfm_cfg: SfmConfig, lsd_cfg: LsdConfig, cruise_length_m: float | None = None
                   ) -> tuple[MapConfig, SfmConfig, LsdConfig, Lander, Any]:
     """The cruise map's, SfM's and detector's settings and the candidate lander for
     ``camera`` at ``cruise_altitude_m`` above the ground: the product's resolution-aware
@@ -105,7 +105,8 @@ def cruise_config(camera: Camera, cruise_altitude_m: float, lander: Lander, map_
     base = dataclasses.replace(LornaConfig(), map=map_cfg, sfm=sfm_cfg, lsd=lsd_cfg)
     out, cruise_lander, res = resolve_config(camera, cruise_altitude_m, lander, base, "auto",
                                              pinned=CLOSED_LOOP_PINNED,
-                                             altitude_source="the mission's cruise altitude")
+                                             altitude_source="the mission's cruise altitude",
+                                             track_length_m=cruise_length_m)
     log.info("cruise map: %s", "; ".join(res.markdown()))
     return out.map, out.sfm, out.lsd, cruise_lander, res
 
@@ -126,7 +127,8 @@ class LivePerception:
         # rig's close-range frames
         rig_sfm_cfg = sfm_cfg
         map_cfg, sfm_cfg, lsd_cfg, cruise_lander, self.resolution = cruise_config(
-            mono_camera, cfg.cruise_altitude_m, lander, map_cfg, sfm_cfg, lsd_cfg)
+            mono_camera, cfg.cruise_altitude_m, lander, map_cfg, sfm_cfg, lsd_cfg,
+            cfg.cruise_length_m)
         self.mono_camera = mono_camera
         self.stereo_camera = stereo_camera
         self.render_mono = render_mono

@@ -363,8 +363,10 @@ def resolve_run_config(ds: Dataset, cfg: LornaConfig, lander: Lander, profile: s
         cfg = dataclasses.replace(cfg, lsd=dataclasses.replace(cfg.lsd, rock_abundance_k=k))
         pinned = {*pinned, "lsd.rock_abundance_k"}
     agl, src = flight_altitude_agl(ds, cfg)
+    xy = np.array([f.wTc[:2, 3] for f in ds.frames])
+    track = float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
     return resolve_config(ds.camera, agl, lander, cfg, profile, pinned, altitude_source=src,
-                          stereo=ds.is_stereo)
+                          stereo=ds.is_stereo, track_length_m=track)
 
 
 def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaConfig | None = None,

@@ -71,6 +71,12 @@ RESOLVED_PX_MULTIVIEW = 2.75
 SLOPE_RMS_DEG_PER_M = 9.0
 #: the slope margin: this many of those RMS errors (one-sided, ~98 % under normal errors)
 SLOPE_MARGIN_SIGMAS = 2.0
+#: with the ×2 pairs, keyframes are spaced so that each ground point is covered by about
+#: this many pairs (between 0.05 and 0.1 × depth): a long flight's points are seen by 16
+#: pairs at 0.05, and SGBM on ×2 images is most of the profile's time (3.4× fast's per frame
+#: on a 30-frame flight at 30 m; 10 of 10 sites truly safe there with 8); a short flight
+#: keeps 0.05 (a 12-frame flight at 30 m with 0.1 had ~2 pairs over a point: no safe cell)
+PAIRS_PER_POINT = 8.0
 
 
 @dataclass(frozen=True)
@@ -166,14 +172,15 @@ def flatten_keys(mapping: Mapping[str, Any], prefix: str = "") -> set[str]:
 
 def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: Any,
                    profile: str = "auto", pinned: Collection[str] = (),
-                   altitude_source: str = "given", stereo: bool | None = None
-                   ) -> tuple[Any, Lander, Resolution]:
+                   altitude_source: str = "given", stereo: bool | None = None,
+                   track_length_m: float | None = None) -> tuple[Any, Lander, Resolution]:
     """(LornaConfig, Lander, Resolution) for a flight with ``camera`` at ``altitude_agl_m``
     above the ground. ``profile`` "fast" returns ``cfg`` and ``lander`` unchanged (today's
     defaults). "auto" sets the knobs of the module docstring, except those the config
     holds: a knob whose value differs from the default, or whose dotted key is in
     ``pinned`` (e.g. :func:`flatten_keys` of the config file), is kept as given; so is a
-    lander with a roughness margin of its own."""
+    lander with a roughness margin of its own. ``track_length_m``: the flight's ground track
+    (m; None = unknown, taken as short), for the keyframe spacing (:data:`PAIRS_PER_POINT`)."""
     from lorna_geo.config import LornaConfig
     from lorna_geo.lsd.psafe import resolved_width_m
 
@@ -226,6 +233,18 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
                 # samples of 0.05, the parabola through the least cost refines the height
                 put("sfm.multiview.step_px", 0.1)
                 dense += ", SGBM 1×1 on ×2 images"
+                # a point is seen over min(track, footprint) of flight, less one pair's
+                # baseline, by (that) / spacing pairs
+                span = min(camera.width, camera.height) * gsd
+                if track_length_m is None or not math.isfinite(track_length_m):
+                    span = 0.0  # an unknown track: the dense spacing
+                else:
+                    span = min(span, track_length_m)
+                ratio = (span - 0.4 * altitude_agl_m) / (PAIRS_PER_POINT * altitude_agl_m)
+                ratio = float(min(max(ratio, 0.05), 0.1))
+                put("sfm.keyframes.keyframe_ratio", ratio)
+                put("sfm.keyframes.buffer_size", 12 if ratio < 0.075 else 6)
+                dense += f", keyframes every {ratio:.3f} × depth"
             else:
                 # from higher up the pairs are cheap (×1 images) and each cell of a short
                 # flight is seen by few: keyframes every 0.05 × depth, twice the pairs (at

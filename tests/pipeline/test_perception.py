@@ -137,7 +137,8 @@ def test_cruise_map_takes_the_products_resolution_choice_and_the_rig_keeps_its_o
                        cfg.map, sfm, cfg.lsd, rc, np.random.default_rng(0), (0.0, 0.0))
     want, want_lander, res = resolve_config(cam, cruise_m, LANDER,
                                             dataclasses.replace(cfg, sfm=sfm), "auto",
-                                            pinned=("map.finest_resolution_m",))
+                                            pinned=("map.finest_resolution_m",),
+                                            track_length_m=rc.cruise_length_m)
     assert p.resolution == dataclasses.replace(res, altitude_source=p.resolution.altitude_source)
     assert p.resolution.ground_pixel_m == pytest.approx(cruise_m / cam.focal_px)
     assert p.sfm.cfg.keyframes == want.sfm.keyframes and p.sfm.cfg.dense == want.sfm.dense

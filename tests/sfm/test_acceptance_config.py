@@ -69,6 +69,12 @@ def test_resolve_config_profiles_and_pins() -> None:
     assert "slope margin 2.0°" in "\n".join(r45.markdown())
     _, own_s, r_own = resolve_config(cam, 45.0, Lander(slope_margin_deg=1.0), base)
     assert own_s.slope_margin_deg == 1.0 and any("slope_margin" in k for k in r_own.kept)
+    # keyframes with the ×2 pairs: ~8 pairs over each ground point of a long flight, every
+    # 0.05 × depth on a short (or unknown) one
+    for track, want in ((None, 0.05), (16.5, 0.05), (43.5, 0.0998), (200.0, 0.0998)):
+        c, _, _ = resolve_config(cam, 30.0, Lander(), base, track_length_m=track)
+        assert c.sfm.keyframes.keyframe_ratio == pytest.approx(want, abs=2e-3), track
+        assert c.sfm.keyframes.buffer_size == (12 if want < 0.075 else 6)
     _, high, _ = resolve_config(cam, 400.0, Lander(), base)
     assert high.slope_margin_deg == pytest.approx(5.0)  # at most half the slope limit
     assert r45.resolved_height_m == pytest.approx(0.1 / 0.35)
