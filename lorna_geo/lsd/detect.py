@@ -404,18 +404,33 @@ def _mean_shift_all(cands, safe, dist, rough, unc, rlim, dmax, umax, use_unc, re
                                       unc[r0:r0 + T, q0:q0 + T], rlim, dmax, umax, use_unc,
                                       wmap[r0:r0 + T, q0:q0 + T])
             any_in = False
-            k = 0
+            nw = j1 - j0
+            nwu = np.uint64(nw)
+            zero32 = np.float32(0.0)
             for r in range(i0, i1):
-                for q in range(j0, j1):
-                    a, b = r - i, q - j
-                    x = np.float32(0.0)
-                    if safe[r, q] and a * a + b * b <= w * w:
+                # the circle's columns on this row: (q − j)² ≤ w² − (r − i)²
+                rem = w * w - (r - i) * (r - i)
+                h = np.int64(np.sqrt(np.float64(rem)))
+                while h * h > rem:
+                    h -= 1
+                while (h + 1) * (h + 1) <= rem:
+                    h += 1
+                qa, qb = max(j0, j - h), min(j1, j + h + 1)
+                row = wt[(r - i0) * nw:(r - i0 + 1) * nw]
+                for x in range(nwu):
+                    row[x] = zero32
+                sr, wr = safe[r], wmap[r]
+                for q in range(qa, qb):
+                    if sr[q]:
                         any_in = True
-                        x = wmap[r, q] + eps
-                    wt[k] = x
-                    my[k] = np.float64(x) * np.float64(r)
-                    mx[k] = np.float64(x) * np.float64(q)
-                    k += 1
+                        row[q - j0] = wr[q] + eps
+                yr = my[(r - i0) * nw:(r - i0 + 1) * nw]
+                xr = mx[(r - i0) * nw:(r - i0 + 1) * nw]
+                fr = np.float64(r)
+                for x in range(nwu):
+                    v = np.float64(row[x])
+                    yr[x] = v * fr
+                    xr[x] = v * np.float64(j0 + np.int64(x))
             if not any_in:
                 break
             tot = np.float64(np.float32(0.0) + _pairwise(wt, n))
