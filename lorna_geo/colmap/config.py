@@ -39,15 +39,20 @@ class OursConfig:
 
     prior_sigma_rot_deg / prior_sigma_pos_m: used when the dataset has no
     ``priors_sigma.csv``. ransac_px: the essential-matrix RANSAC threshold, px of the
-    working image (COLMAP's is 4): 2, since at 1 px the oblique pairs of odm_data_lewis
-    kept too few of their true matches (ours 1.16° / 0.62 m from COLMAP after Sim(3),
-    0.79° / 0.48 m at 2 px). min_inliers: verified matches a pair needs (15, COLMAP's
+    working image (COLMAP's is 4); ``ransac_px_unknown_attitude`` instead when a prior's
+    rotation σ is ≥ ``image_attitude_min_sigma_deg`` (photos without gimbal data, whose
+    views are oblique to each other): at 1 px the pairs of odm_data_lewis kept too few of
+    their true matches (ours 1.16° / 0.62 m from COLMAP after Sim(3), 0.79° / 0.48 m at
+    2 px), while brighton_beach's DJI nadir set is better at 1 px (0.07° / 0.04 m against
+    0.08° / 0.06 m). min_inliers: verified matches a pair needs (15, COLMAP's
     min_num_matches; 30 dropped the tree-covered pairs of brighton_beach and left two
     images prior-dominated, 1.8° from COLMAP). min_points_registered:
     valid BA points an image needs to count as registered (otherwise it only keeps its prior).
-    detect_scale: SIFT runs on the image scaled by this (OpenCV's SIFT upsamples ×2 first;
-    0.75 costs ~half with the same accuracy on fountain-P11 at 1024 px), but never below
-    ``detect_min_width_px`` columns (at 512 px the scaled detection lost accuracy). refine_lk:
+    detect_scale: SIFT runs on the image scaled by this (OpenCV's SIFT upsamples ×2 first,
+    so its finest octave is at 2 × this scale), but never below ``detect_min_width_px``
+    columns (at 512 px the scaled detection lost accuracy): 1000-px photos detect at
+    768 px, fountain-P11's 3072 px at 1152. There, against the true poses: 0.75 →
+    0.036°, 14.6 s CPU; 0.5 → 0.027°, 8.8 s; 0.375 → 0.027°, 7.6 s (one run each). refine_lk:
     optional Lucas–Kanade refinement of each observation against its track's first one
     (off: it did not help consistently). first_pass_*/last_pass_tol: LM stopping of the
     outlier-exposing pass and of the final pass. detector "orb" exists for experiments
@@ -78,14 +83,15 @@ class OursConfig:
     seed: int = 0
     detector: Literal["sift", "orb"] = "sift"
     max_features: int = 3000
-    detect_scale: float = 0.75
+    detect_scale: float = 0.375
     detect_min_width_px: int = 768
     refine_lk: bool = False
     lk_window_px: int = 15
     ratio: float = 0.8
     flann_trees: int = 1
     flann_checks: int = 32
-    ransac_px: float = 2.0
+    ransac_px: float = 1.0
+    ransac_px_unknown_attitude: float = 2.0
     min_inliers: int = 15
     exhaustive_max_images: int = 0
     sequential_overlap: int = 2

@@ -14,6 +14,7 @@ seen in it; the others keep only their prior and are listed in the notes.
 
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import logging
 import time
@@ -461,6 +462,12 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
     run = SfmRun("ours", ds.camera, names, {})
     n = len(names)
     progress(0, 4, "ours: features")
+    sig = read_prior_sigmas(ds.root) or {}
+    if any(q.sigma_rot_rad.max() >= np.radians(cfg.image_attitude_min_sigma_deg)
+           for q in sig.values()):
+        # attitude unknown: the views are oblique to each other, SIFT's localisation with
+        # them, and the epipolar threshold looser (see OursConfig.ransac_px)
+        cfg = dataclasses.replace(cfg, ransac_px=cfg.ransac_px_unknown_attitude)
     pm = _matcher(ds, cfg, run.stages, progress)
     kps, matches, rel = pm.kps, pm.matches, pm.rel
     tracks = build_tracks(kps, matches)
@@ -482,7 +489,6 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
                 run.notes.append(f"ours: prior yaw of {names[k]} contradicts the image geometry "
                                  f"by {np.degrees(a):+.1f} deg; corrected before the BA")
         run.prior_wTc = prior_wTc
-    sig = read_prior_sigmas(ds.root) or {}
     priors = []
     for f, T0 in zip(ds.frames, prior_wTc, strict=True):
         s = sig.get(f.image)
@@ -635,12 +641,17 @@ def _colors(ds: Dataset, run: SfmRun) -> NDArray[np.uint8]:
     by_img: dict[int, list[int]] = {}
     for j, r in first.items():
         by_img.setdefault(int(run.obs_image[r]), []).append(j)
+    # a point's colour is cosmetic: on large images decode at a quarter size (libjpeg's
+    # DCT scaling: a tenth of fountain-P11's run went into decoding them at full size)
+    f = 4 if ds.camera.width >= 2048 else 1
     for k, js in by_img.items():
-        img = ds.load_image(k)
+        img = cv2.imread(str(ds.image_path(k)), cv2.IMREAD_REDUCED_COLOR_4) if f > 1 else None
+        if img is None:
+            img, f = ds.load_image(k), 1
         if img.ndim == 2:
             img = np.repeat(img[:, :, None], 3, axis=2)
         js_a = np.array(js)
-        uv = np.rint(run.obs_uv[[first[j] for j in js]]).astype(int)
+        uv = np.rint((run.obs_uv[[first[j] for j in js]] + 0.5) / f - 0.5).astype(int)
         u = np.clip(uv[:, 0], 0, img.shape[1] - 1)
         v = np.clip(uv[:, 1], 0, img.shape[0] - 1)
         cols[js_a] = img[v, u, :3][:, ::-1]

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-COLMAP_REGISTERED = {"seneca": 24, "caliterra": 30}  # of 29 and 30 imported photos
+# of 29, 30 and 17 imported photos; lewis is a kite's (tilts 7-100°): the incremental start
+COLMAP_REGISTERED = {"seneca": 24, "caliterra": 30, "lewis": 17}
 ROOT = Path(os.environ.get("LORNA_PHOTOSETS", "/work/photosets"))
 
 
