@@ -27,7 +27,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from lorna_geo.colmap.config import OursConfig
-from lorna_geo.colmap.incremental import incremental_poses, overlap_pairs
+from lorna_geo.colmap.incremental import IncrementalResult, incremental_poses, overlap_pairs
 from lorna_geo.colmap.model import SfmRun
 from lorna_geo.core.poses import rot_z
 from lorna_geo.core.progress import ProgressFn, null_progress
@@ -521,8 +521,14 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
                     tracks, _ = refine_tracks_lk(
                         [ds.load_image(i, grayscale=True) for i in range(n)], tracks,
                         cfg.lk_window_px)
-                inc = incremental_poses(ds.camera, tracks, rel, [q.wTc for q in priors],
-                                        cfg.incremental)
+                if inc.info["not_resected"]:
+                    inc = incremental_poses(ds.camera, tracks, rel, [q.wTc for q in priors],
+                                            cfg.incremental)
+                else:
+                    # every image placed: keep the poses; the BA triangulates the new
+                    # tracks from them (a second build cost a seventh of garfield's run)
+                    inc = IncrementalResult(inc.wTc, np.full((tracks.n_tracks, 3), np.nan),
+                                            inc.order, inc.info)
                 run.stages["incremental_init"] += time.perf_counter() - ts
         if inc is not None:
             run.incremental = inc.info
