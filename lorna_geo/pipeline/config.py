@@ -137,9 +137,10 @@ class RunnerConfig:
     camera_mount: against a real autopilot, how the mono camera and the rig are mounted:
         "gimbal" (roll and pitch stabilised, heading the vehicle's: the views the perception
         is validated on, and what the built-in vehicle's camera does) or "body" (fixed to
-        the airframe: ArduCopter SITL cruises at ~12° nose-down and turns at up to ~20°,
-        and the cruise SfM's depths then drift by decimetres to metres where the tilt
-        changes from frame to frame; see the README's SITL section).
+        the airframe: ArduCopter SITL cruises at ~12° nose-down and turns at up to ~20°;
+        the cruise SfM de-rotates its tracks by the priors' rotation and drops outlying
+        tracks from the BA, so the depths hold across those turns — body-mounted SITL
+        flights land on verified sites, see the README's SITL section).
     max_flight_s: the autonomy times out after this much simulated time.
     pose_walk_m / pose_walk_yaw_deg / pose_walk_time_s: random walk of the pose estimate
         (position m and yaw deg 1-σ reached after pose_walk_time_s) the perception sees.
