@@ -107,6 +107,11 @@ def cruise_config(camera: Camera, cruise_altitude_m: float, lander: Lander, map_
                                              pinned=CLOSED_LOOP_PINNED,
                                              altitude_source="the mission's cruise altitude",
                                              track_length_m=cruise_length_m)
+    # the candidates are verified by the rig, which measures the slope at ~1 cm per pixel:
+    # the cruise keeps the lander's own slope margin (the product's is for sites reported
+    # without such a check; with it, 4.5° at 100 m, the flight over jezero seed 0
+    # discarded 14 sites in its final checks and landed after 468 s; without, 0 and 196 s)
+    cruise_lander = dataclasses.replace(cruise_lander, slope_margin_deg=lander.slope_margin_deg)
     log.info("cruise map: %s", "; ".join(res.markdown()))
     return out.map, out.sfm, out.lsd, cruise_lander, res
 

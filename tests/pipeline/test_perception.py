@@ -145,6 +145,9 @@ def test_cruise_map_takes_the_products_resolution_choice_and_the_rig_keeps_its_o
     assert p.sfm.cfg.keyframes.pair_target_ratio == 0.3  # the config's, not the product's 0.4
     assert p.lsd_cfg == want.lsd and p.lsd_cfg.altitude_cell_ratio == pytest.approx(1 / cam.focal_px)
     assert p.candidate_lander.roughness_margin_m == want_lander.roughness_margin_m
+    # the rig verifies the slope: the cruise keeps the lander's own slope margin
+    assert p.candidate_lander.slope_margin_deg == LANDER.slope_margin_deg
+    assert cruise_m < 45 or want_lander.slope_margin_deg > 0
     assert p.map.cfg.finest_resolution_m == cfg.map.finest_resolution_m
     assert p.rig.dense.downscale == cfg.sfm.dense.downscale
     assert p.rig.dense.block_size == cfg.sfm.dense.block_size
