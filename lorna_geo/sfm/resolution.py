@@ -72,11 +72,11 @@ SLOPE_RMS_DEG_PER_M = 9.0
 #: the slope margin: this many of those RMS errors (one-sided, ~98 % under normal errors)
 SLOPE_MARGIN_SIGMAS = 2.0
 #: with the ×2 pairs, keyframes are spaced so that each ground point is covered by about
-#: this many pairs (between 0.05 and 0.1 × depth): a long flight's points are seen by 16
-#: pairs at 0.05, and SGBM on ×2 images is most of the profile's time (3.4× fast's per frame
-#: on a 30-frame flight at 30 m; 10 of 10 sites truly safe there with 8); a short flight
-#: keeps 0.05 (a 12-frame flight at 30 m with 0.1 had ~2 pairs over a point: no safe cell)
-PAIRS_PER_POINT = 8.0
+#: this many pairs (between 0.05 and 0.1 × depth). 8 (0.1 × depth on a 30-frame flight at
+#: 30 m, f = 400 px) cut the time per frame from 3.85× fast's to 2.34× but, held out
+#: (jezero seeds 201–212), 4 of 119 sites were unsafe against 0 of the first 70 with 16:
+#: the pairs' number over a point is what the map's roughness reading rests on
+PAIRS_PER_POINT = 16.0
 
 
 @dataclass(frozen=True)

@@ -193,7 +193,7 @@ def test_reconstruct_auto_profile_reports_resolution_and_keeps_config(tmp_path: 
     saved = load_config(tmp_path / "run" / "config.yaml")
     assert saved.sfm.dense.block_size == 5 and saved.sfm.dense.downscale == 2.0  # kept / chosen
     assert saved.sfm.keyframes.pair_target_ratio == 0.25  # pinned at the default
-    assert saved.sfm.multiview.step_px == 0.1 and saved.sfm.keyframes.keyframe_ratio == 0.1
+    assert saved.sfm.multiview.step_px == 0.1 and saved.sfm.keyframes.keyframe_ratio == 0.05
     assert saved.lsd.altitude_cell_ratio == pytest.approx(1 / CAM.focal_px)
     md = (tmp_path / "run" / "report.md").read_text()
     assert "ground pixel 6.0 cm" in md and "smallest hazard resolved" in md and "sfm.dense.block_size=5" in md

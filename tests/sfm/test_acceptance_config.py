@@ -69,9 +69,13 @@ def test_resolve_config_profiles_and_pins() -> None:
     assert "slope margin 2.0°" in "\n".join(r45.markdown())
     _, own_s, r_own = resolve_config(cam, 45.0, Lander(slope_margin_deg=1.0), base)
     assert own_s.slope_margin_deg == 1.0 and any("slope_margin" in k for k in r_own.kept)
-    # keyframes with the ×2 pairs: ~8 pairs over each ground point of a long flight, every
-    # 0.05 × depth on a short (or unknown) one
-    for track, want in ((None, 0.05), (16.5, 0.05), (43.5, 0.0998), (200.0, 0.0998)):
+    # keyframes with the ×2 pairs: ~16 pairs over each ground point of a long flight (its
+    # footprint decides), every 0.05 × depth on a short (or unknown) one
+    wide = Camera(960, 720, 400.0, 400.0, 479.5, 359.5)  # a footprint 1.5 times as long
+    c, _, _ = resolve_config(wide, 30.0, Lander(), base, track_length_m=200.0)
+    assert c.sfm.keyframes.keyframe_ratio == pytest.approx((54.0 - 12.0) / (16 * 30.0))
+    assert c.sfm.keyframes.buffer_size == 6
+    for track, want in ((None, 0.05), (16.5, 0.05), (43.5, 0.05), (200.0, 0.05)):
         c, _, _ = resolve_config(cam, 30.0, Lander(), base, track_length_m=track)
         assert c.sfm.keyframes.keyframe_ratio == pytest.approx(want, abs=2e-3), track
         assert c.sfm.keyframes.buffer_size == (12 if want < 0.075 else 6)
