@@ -60,7 +60,10 @@ F64 = NDArray[np.float64]
 _FREE_POS_VAR = 1.0e4
 _FREE_ROT_VAR = 1.0e2
 # bundle adjustment: rounds of removing observations beyond ba.max_reproj_px and solving
-# again (a few wrong tracks tilt the pair; see ba.bundle_adjust)
+# again (a few wrong tracks tilt the pair; see ba.bundle_adjust), in a window whose camera
+# turned (a de-rotated track): there LK locks onto look-alikes. Not otherwise: on nadir
+# lock-step flights with drifting priors the rounds dropped enough tracks that rocky
+# cruises mapped no site at all (Monte Carlo, 30 trials: 6 emergency landings on a hazard)
 _OUTLIER_ROUNDS = 2
 # frame-to-frame tracking turns the previous image by the priors' rotation when the
 # camera turned at least this much (deg): LK's windows only shift, they do not turn
@@ -198,6 +201,7 @@ class KeyframeSfM:
         self._min_matches = max(15, self.cfg.features.min_features // 2)
         self._last_wTc: F64 | None = None
         self._last_prior: F64 | None = None
+        self._turned_at = -(1 << 62)  # index of the latest frame tracked de-rotated
         self._index = -1
         self._range: tuple[float, float] | None = None  # the current frame's return
 
@@ -233,6 +237,8 @@ class KeyframeSfM:
                 return res
             ts = time.perf_counter()
             H = self._turn(prior)
+            if H is not None:
+                self._turned_at = res.index
             uv, ok = features.track(self._prev, img, self._prev_uv, fc, homography=H)
             pred = None
             if ok.sum() < max(fc.min_features, 0.5 * ok.size):
@@ -273,6 +279,11 @@ class KeyframeSfM:
                 self.stats.reasons[res.reason.split(" (")[0].split(":")[0]] += 1
 
     # ------------------------------------------------------------------------------------
+    def _rounds(self, first_index: int) -> int:
+        """BA outlier rounds for a window starting at frame ``first_index``: _OUTLIER_ROUNDS
+        when a frame since then was tracked de-rotated (the camera turned), else 0."""
+        return _OUTLIER_ROUNDS if self._turned_at >= first_index else 0
+
     def _turn(self, prior: F64) -> F64 | None:
         """The rotation homography from the previous frame to this one by the priors'
         relative rotation (features.rotation_homography), or None when the camera turned
@@ -479,7 +490,7 @@ class KeyframeSfM:
         ba = bundle_adjust(self.camera, [self._window_prior(k, i == 0) for i, k in enumerate(kfs)]
                            + [self._prior(prior, res.index, first=False)],
                            tracks, pts0, self._ba_cfg, wTc_init=init, motion=motion,
-                           ranges=self._ranges(kfs, uniq_kept), outlier_rounds=_OUTLIER_ROUNDS)
+                           ranges=self._ranges(kfs, uniq_kept), outlier_rounds=self._rounds(kfs[0].index))
         res.seconds["ba"] = time.perf_counter() - ts
         if ba.outliers.any():
             # wrong tracks leave the buffer for good: else every later solve meets them
@@ -638,7 +649,7 @@ class KeyframeSfM:
                            tracks, None,
                            self._ba_cfg, wTc_init=[k.wTc for k in kfs],
                            motion=self._motion([(k.index, k.prior) for k in kfs]),
-                           ranges=self._ranges(kfs, kept_ids), outlier_rounds=_OUTLIER_ROUNDS)
+                           ranges=self._ranges(kfs, kept_ids), outlier_rounds=self._rounds(kfs[0].index))
         self.stats.n_ranges = ba.n_ranges
         out.ba = ba
         out.wTc = {k.index: T for k, T in zip(kfs, ba.wTc, strict=True)}
