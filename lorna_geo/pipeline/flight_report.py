@@ -128,7 +128,7 @@ def touchdown_point(track: Sequence[tuple[float, float, float]], terrain_dem: De
     pts = np.asarray(track, dtype=float).reshape(-1, 3)
     if len(pts) == 0:
         return fallback  # type: ignore[return-value]
-    ground = np.array([terrain_dem.sample(x, y) for x, y in pts[:, :2]])
+    ground = np.asarray(terrain_dem.sample(pts[:, 0], pts[:, 1]), dtype=float)
     hag = pts[:, 2] - np.maximum(ground, ground_floor_z)  # NaN outside the terrain stays NaN
     high = np.flatnonzero(hag > 0.5)
     k = int(high[-1]) + 1 if high.size else 0
