@@ -107,13 +107,30 @@ def cruise_config(camera: Camera, cruise_altitude_m: float, lander: Lander, map_
                                              pinned=CLOSED_LOOP_PINNED,
                                              altitude_source="the mission's cruise altitude",
                                              track_length_m=cruise_length_m)
-    # the candidates are verified by the rig, which measures the slope at ~1 cm per pixel:
-    # the cruise keeps the lander's own slope margin (the product's is for sites reported
-    # without such a check; with it, 4.5° at 100 m, the flight over jezero seed 0
-    # discarded 14 sites in its final checks and landed after 468 s; without, 0 and 196 s)
-    cruise_lander = dataclasses.replace(cruise_lander, slope_margin_deg=lander.slope_margin_deg)
+    # the candidates are verified by the rig, which measures slope and relief at ~1 cm per
+    # pixel: the cruise keeps the lander's own slope and roughness margins (the product's
+    # are for sites reported without such a check). With its slope margin, 4.5° at 100 m,
+    # the flight over jezero seed 0 discarded 14 sites in its final checks and landed after
+    # 468 s; without, 0 and 196 s. With its roughness margin, 6.5 cm at a 40 m cruise
+    # (8 cm pixels), every cell of the cruise map over rocky and jezero read rougher than
+    # the 3.5 cm left of the limit: no candidate, and an emergency landing
+    cruise_lander = dataclasses.replace(cruise_lander, slope_margin_deg=lander.slope_margin_deg,
+                                        roughness_margin_m=lander.roughness_margin_m)
     log.info("cruise map: %s", "; ".join(res.markdown()))
     return out.map, out.sfm, out.lsd, cruise_lander, res
+
+
+def cruise_candidates(det: Detection, landing_margin_m: float) -> list[LandingSite]:
+    """What a cruise detection hands the site manager to verify: its sites and its
+    candidates under ``lsd.min_p_safe`` alike, best first within each, less those whose
+    safe area (``size_m``, m) is under ``landing_margin_m``: the footprint centre may land
+    that far off the site, and such a site would fail its verification anyway.
+
+    The candidates are what the rig's look from the verification altitude is for: from
+    cruise altitude the sub-resolution rock prior alone holds p_safe under the limit over
+    rough ground (rocky and jezero from a 40 m cruise), and a cruise that handed over only
+    the sites above it mapped none and ended in an emergency landing."""
+    return [s for s in [*det.sites, *det.candidates] if s.size_m >= landing_margin_m]
 
 
 class LivePerception:
@@ -247,10 +264,10 @@ class LivePerception:
                                self.candidate_lander)
             # a candidate whose safe area cannot hold the landing margin would fail its
             # verification anyway: do not spend a descent on it
-            self._keep_landable(det)
-            if det.sites:
-                ids = self.sites.add(det.sites)
-                for s, i in zip(det.sites, ids, strict=True):
+            found = cruise_candidates(det, self.cfg.landing_margin_m)
+            if found:
+                ids = self.sites.add(found)
+                for s, i in zip(found, ids, strict=True):
                     self.log.sites_detected.append({"t": t, "id": i, **s.to_dict()})
 
     def service(self, t: float, wTc_true: F64, wTc_est: F64, agl_m: float) -> None:
@@ -650,7 +667,8 @@ class LivePerception:
                            timestamp=t)
         if self.area is not None:
             x0, x1, y0, y1 = self.area
-            det.sites[:] = [s for s in det.sites
+            for found in (det.sites, det.candidates):
+                found[:] = [s for s in found
                             if x0 <= s.position[0] <= x1 and y0 <= s.position[1] <= y1]
         self.log.detections += 1
         self.log.seconds["detect"] += time.perf_counter() - t0

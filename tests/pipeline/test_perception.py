@@ -144,12 +144,36 @@ def test_cruise_map_takes_the_products_resolution_choice_and_the_rig_keeps_its_o
     assert p.sfm.cfg.keyframes == want.sfm.keyframes and p.sfm.cfg.dense == want.sfm.dense
     assert p.sfm.cfg.keyframes.pair_target_ratio == 0.3  # the config's, not the product's 0.4
     assert p.lsd_cfg == want.lsd and p.lsd_cfg.altitude_cell_ratio == pytest.approx(1 / cam.focal_px)
-    assert p.candidate_lander.roughness_margin_m == want_lander.roughness_margin_m
-    # the rig verifies the slope: the cruise keeps the lander's own slope margin
+    # the rig verifies slope and relief: the cruise keeps the lander's own margins
+    assert p.candidate_lander.roughness_margin_m == LANDER.roughness_margin_m
     assert p.candidate_lander.slope_margin_deg == LANDER.slope_margin_deg
     assert cruise_m < 45 or want_lander.slope_margin_deg > 0
     assert p.map.cfg.finest_resolution_m == cfg.map.finest_resolution_m
     assert p.rig.dense.downscale == cfg.sfm.dense.downscale
     assert p.rig.dense.block_size == cfg.sfm.dense.block_size
     if cruise_m == 30.0:  # the ×2, 1×1 SGBM is for the cruise camera only
-        assert p.sfm.cfg.dense.downscale == 2.0 and p.candidate_lander.roughness_margin_m > 0
+        assert p.sfm.cfg.dense.downscale == 2.0 and want_lander.roughness_margin_m > 0
+
+
+def test_cruise_hands_over_the_candidates_under_min_p_safe_too(rock_dem: Dem) -> None:
+    """A cruise detection whose sites are all under ``lsd.min_p_safe`` (the rock prior
+    from cruise altitude) still gives the site manager its candidates to verify, best
+    first; a safe area under the landing margin is left out, sites or candidates alike."""
+    from lorna_geo.pipeline.perception import cruise_candidates
+
+    cfg = LsdConfig(max_filled_fraction=0.0, exact_band_m=0.05)
+    det = detect_sites(rock_dem, LANDER, cfg)
+    assert len(det.sites) >= 2 and not det.candidates
+    assert cruise_candidates(det, 0.0) == det.sites
+    low = [dataclasses.replace(s, p_safe=0.8 * s.p_safe) for s in det.sites]
+    held = dataclasses.replace(det, sites=[], candidates=low)
+    assert [s.position for s in cruise_candidates(held, 0.0)] == [s.position for s in held.candidates]
+    # with both lists filled: the sites first, then the candidates
+    both = dataclasses.replace(det, candidates=held.candidates)
+    got = cruise_candidates(both, 0.0)
+    assert got[:len(det.sites)] == det.sites and got[len(det.sites):] == held.candidates
+    # the landing margin drops what cannot hold it
+    margin = float(np.median([s.size_m for s in got]))
+    kept = cruise_candidates(both, margin)
+    assert kept and all(s.size_m >= margin for s in kept)
+    assert len(kept) == sum(s.size_m >= margin for s in got) < len(got)
