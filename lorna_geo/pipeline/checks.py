@@ -5,6 +5,7 @@ follow from the stereo rig and the lander (its view must hold the lander's envel
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 
 import numpy as np
@@ -15,6 +16,8 @@ from lorna_geo.core.lander import Lander
 from lorna_geo.lsd.detect import Detection
 from lorna_geo.pipeline.config import RunnerConfig
 from lorna_geo.sfm.config import DenseConfig
+
+log = logging.getLogger(__name__)
 
 
 def touchdown_roughness(det: Detection, x: float, y: float, radius_m: float) -> float:
@@ -42,10 +45,17 @@ def touchdown_roughness(det: Detection, x: float, y: float, radius_m: float) -> 
 
 def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float = 0.0,
                      min_safe_radius_m: float = 0.0,
-                     within: tuple[float, float, float] | None = None) -> tuple[int, int] | None:
+                     within: tuple[float, float, float] | None = None,
+                     least_steep: bool = False) -> tuple[int, int] | None:
     """(row, col) of the landing-map cell with the lowest roughness among those whose
     footprint the map covers (finite roughness) and whose slope is within the lander's
     limit — the spot least likely to hurt when nothing passes; None if there is none.
+
+    ``least_steep``: when every known cell is steeper than the limit, the least steep of
+    them (the least rough on a tie) instead of None, logged as such; the caller tells it
+    apart by its slope (``det.slope_deg`` over ``lander.max_slope_deg``). It is a last
+    resort's place, for an emergency that has nowhere else left to look: a tilt is what
+    tips a lander over, so the least tilted ground is the least bad.
 
     ``touchdown_radius_m`` > 0 judges each cell by the worst cell within that radius (as
     :func:`touchdown_roughness` does: where the lander may actually touch down);
@@ -60,7 +70,8 @@ def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float =
         disk = di * di + dj * dj <= k * k
         # outside the map counts as unknown (inf): a spot at the map's edge is not judged
         r = ndimage.grey_dilation(r, footprint=disk, mode="constant", cval=np.inf)
-    ok = np.isfinite(r) & (np.asarray(det.slope_deg) <= lander.max_slope_deg)
+    slope = np.asarray(det.slope_deg, dtype=float)
+    known = np.isfinite(r)
     if within is not None:
         xs, ys = det.safe_map.cell_centers()
         x, y, rad = within
@@ -68,12 +79,21 @@ def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float =
         i, j = det.safe_map.world_to_cell(x, y)
         if 0 <= i < r.shape[0] and 0 <= j < r.shape[1]:
             near[int(i), int(j)] = True
-        ok &= near
+        known &= near
+    ok = known & (slope <= lander.max_slope_deg)
     if min_safe_radius_m > 0:
         wide = ok & (np.asarray(det.distance_m) >= min_safe_radius_m)
         ok = wide if wide.any() else ok
     if not ok.any():
-        return None
+        known &= np.isfinite(slope)
+        if not least_steep or not known.any():
+            return None
+        # lexicographic (slope, roughness): the least tilted, then the least rough of those
+        order = np.lexsort((np.where(known, r, np.inf).ravel(), np.where(known, slope, np.inf).ravel()))
+        i, j = np.unravel_index(int(order[0]), r.shape)
+        log.info("every known cell is steeper than %.1f°: the least steep, %.1f° at cell (%d, %d)",
+                 lander.max_slope_deg, slope[i, j], i, j)
+        return int(i), int(j)
     i, j = np.unravel_index(int(np.argmin(np.where(ok, r, np.inf))), r.shape)
     return int(i), int(j)
 

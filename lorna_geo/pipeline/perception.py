@@ -357,6 +357,22 @@ class LivePerception:
                     **self._scoring(det, least.position[0], least.position[1]),
                     "safe_radius_m": least.size_m, "refound": refind is not None})
                 det.sites[:] = [self._from_map(least)]
+            elif refind is None and (steep := self._least_rough_site(
+                    det, self.verify_lander, t, wTc_est[2, 3], least_steep=True)) is not None:
+                # every cell the rig measured is steeper than the lander's limit: no spot.
+                # The answer still says where the least steep ground of this look is, as
+                # no landing spot — infinite roughness, p_safe 0: never a fall-back, never
+                # taken as found — so that the emergency can look around towards it and,
+                # with nothing left to try, land on the least tilted ground it saw rather
+                # than blind (Monte Carlo trial 22 over jpl_challenge_s4 landed straight
+                # below, on a true 15.4° slope)
+                det.sites[:] = [dataclasses.replace(self._from_map(steep), roughness_m=math.inf,
+                                                    p_safe=0.0)]
+                self.log.emergency_looks.append({
+                    "t": t, "altitude_m": agl_m, "spot": list(steep.position),
+                    **self._scoring(det, steep.position[0], steep.position[1]),
+                    "safe_radius_m": 0.0, "refound": False, "too_steep": True,
+                    "slope_deg": steep.slope_deg})
             elif refind is not None:
                 # re-found, but the drift put the fall-back's footprint out of this view:
                 # where it is now (unjudged, NaN roughness), to be looked at from over it
@@ -539,13 +555,14 @@ class LivePerception:
         return self._site_at_cell(det, int(i), int(j), lander, t, altitude_z)
 
     def _least_rough_site(self, det: Detection, lander: Lander, t: float, altitude_z: float,
-                          within: tuple[float, float, float] | None = None) -> LandingSite | None:
-        """The site at :func:`least_rough_cell` (``within`` as there) judged over the
-        emergency touchdown radius, its ``roughness_m`` the roughness read there (the worst
-        cell within that radius, where an uncorrected touchdown may end up); None if there
-        is none."""
+                          within: tuple[float, float, float] | None = None,
+                          least_steep: bool = False) -> LandingSite | None:
+        """The site at :func:`least_rough_cell` (``within`` and ``least_steep`` as there)
+        judged over the emergency touchdown radius, its ``roughness_m`` the roughness read
+        there (the worst cell within that radius, where an uncorrected touchdown may end
+        up); None if there is none."""
         radius = self.cfg.emergency_touchdown_radius_m
-        ij = least_rough_cell(det, lander, radius, self.cfg.landing_margin_m, within)
+        ij = least_rough_cell(det, lander, radius, self.cfg.landing_margin_m, within, least_steep)
         site = None if ij is None else self._site_at_cell(det, ij[0], ij[1], lander, t, altitude_z)
         if site is None:
             return None

@@ -110,6 +110,43 @@ def test_least_rough_cell_over_a_wider_touchdown_radius_keeps_clear_of_rock(rock
     assert k is not None and math.hypot(k[0] - i, k[1] - (j + 3)) > 3.0
 
 
+def test_least_rough_cell_falls_back_to_the_least_steep_cell_only_when_asked(rock_dem: Dem) -> None:
+    """Every known cell steeper than the limit: no spot, or with ``least_steep`` the least
+    steep known cell (the least rough of the least steep on a tie), never an unknown one,
+    within ``within`` when given; a cell within the limit is still the least rough one."""
+    det = detect_sites(rock_dem, LANDER, LsdConfig(max_filled_fraction=0.0, exact_band_m=0.05))
+    H, W = det.slope_deg.shape
+    # steeper eastwards, 12° to 20°, all over the limit; the least steep known column
+    # made unknown too
+    ramp = np.broadcast_to(np.linspace(12.0, 20.0, W), (H, W)).copy()
+    r = np.array(det.roughness_m, copy=True)
+    first = int(np.flatnonzero(np.isfinite(r).any(axis=0))[0])  # the map's edge is unknown
+    r[:, first] = np.nan
+    steep = dataclasses.replace(det, slope_deg=ramp, roughness_m=r)
+    assert least_rough_cell(steep, LANDER) is None
+    got = least_rough_cell(steep, LANDER, least_steep=True)
+    assert got is not None and np.isfinite(r[got]) and got[1] == first + 1
+    assert r[got] == np.nanmin(r[:, first + 1])  # the least rough of the least steep
+    assert ramp[got] > LANDER.max_slope_deg  # the caller tells it apart by its slope
+    # judged over the touchdown radius, the cell next to the unknown column is unknown too
+    wide = least_rough_cell(steep, LANDER, touchdown_radius_m=RES, least_steep=True)
+    assert wide is not None and wide[1] == first + 2
+    # within a disc of 1 m around the centre: the disc's least steep cell, 1 m west
+    xs, ys = det.safe_map.cell_centers()
+    c = W // 2
+    near = least_rough_cell(steep, LANDER, within=(float(xs[c]), float(ys[c]), 1.0), least_steep=True)
+    assert near is not None and near[1] == c - 10 and near[0] == c
+    # nothing known at all: None all the same
+    blank = dataclasses.replace(steep, roughness_m=np.full_like(r, np.nan))
+    assert least_rough_cell(blank, LANDER, least_steep=True) is None
+    # one column within the limit: that column, by roughness, least_steep or not
+    ok = ramp.copy()
+    ok[:, c + 10] = 5.0
+    flat = dataclasses.replace(steep, slope_deg=ok)
+    k = least_rough_cell(flat, LANDER)
+    assert k is not None and k[1] == c + 10 and least_rough_cell(flat, LANDER, least_steep=True) == k
+
+
 @pytest.mark.parametrize("cruise_m", [30.0, 100.0])
 def test_cruise_map_takes_the_products_resolution_choice_and_the_rig_keeps_its_own(cruise_m) -> None:
     """LivePerception's cruise SfM, map and candidate lander are what ``reconstruct``
