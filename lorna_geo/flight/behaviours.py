@@ -66,6 +66,16 @@ class FlightContext:
     # fall-back, and whether the fall-back's second look sent the vehicle back to it
     emergency_below: tuple[Vec3, float] | None = None
     back_below: bool = False
+    # the last emergency look found a spot to land on (not blind, not too steep)
+    emergency_found: bool = False
+    # the least steep ground the emergency looks saw where every cell was steeper than
+    # the lander's limit (position, slope in degrees): the last resort's touchdown
+    emergency_last_resort: tuple[Vec3, float] | None = None
+    # the look-around legs flown so far, and the point (world ENU) the next one flies to
+    lookaround_legs: int = 0
+    lookaround_point: Vec3 | None = None
+    # where the look-around started (x, y) and the heading (rad) of its first leg
+    lookaround_centre: tuple[float, float, float] | None = None
     # downward range to the ground (m) when the vehicle has a rangefinder, else None
     rangefinder: Callable[[], float | None] | None = None
     # the lowest ground the vehicle can reach (world z, m): a SITL's own ground, flat at

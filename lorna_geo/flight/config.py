@@ -220,12 +220,40 @@ class AutonomyConfig:
     # that much rougher than the spot below (ConfirmFallback)
     emergency_fallback_radius_m: float = 40.0
     emergency_fallback_gain_m: float = 0.02
+    # when the look below finds no spot at all (nothing measured, or all of it steeper
+    # than the lander's limit) a fall-back this far (m) is flown to instead of landing
+    # there: landing blind is worse than any spot seen up close. The simulated vehicle
+    # takes 50 s from the look below to touchdown on one 60 m away (the climb to the
+    # transit height, the second look and LAND included); a critical battery keeps to
+    # emergency_fallback_radius_m
+    emergency_blind_fallback_radius_m: float = 100.0
+    # with no spot below and no fall-back: fly up to this many look-around legs (0: none),
+    # to points a view's width from the first look's, and look at each, taking the first
+    # spot found; then, with nothing found, land on the least steep ground the looks saw.
+    # A leg (a hop, the descent to the look's height, the look) took 9-11 s in the
+    # simulated vehicle with a 1 s look (the live rig's takes verify_frames at
+    # stereo_rate_hz: 4 s); none is flown on a critical battery, nor without perception.
+    # The points are emergency_lookaround_spacing_ratio ×
+    # verification_altitude_m apart: the rig's view per metre of height across its
+    # short side (1.86 for the default stereo camera and its 64-disparity band,
+    # checks.rig_view_m), so that neighbouring views abut
+    emergency_lookaround_legs: int = 4
+    emergency_lookaround_spacing_ratio: float = 1.86
     emergency_retry_limit: int = 5
     # GUIDED / arm refused on the ground: try again, every arm_retry_delay_s, while the
     # autopilot's pre-arm checks settle (a minute: ArduCopter's gyro/EKF checks can lag the
     # position estimate by several seconds); each refusal is logged with its STATUSTEXT
     arm_retries: int = 60
     arm_retry_delay_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        legs = self.emergency_lookaround_legs
+        if isinstance(legs, bool) or not isinstance(legs, int) or not 0 <= legs <= 100:
+            raise ConfigError("flight.autonomy.emergency_lookaround_legs",
+                              f"expected a whole number of legs in [0, 100], got {legs!r}")
+        _check(self, "flight.autonomy", {
+            "emergency_blind_fallback_radius_m": (0, 1e4),
+            "emergency_lookaround_spacing_ratio": (0.1, 20)})
 
 
 @dataclass(frozen=True)
