@@ -36,12 +36,12 @@ from py_trees.common import Status
 from lorna_geo.flight.behaviours import (
     FlightContext,
     Vec3,
-    emergency_tree,
     landing_tree,
     mission_tree,
     takeoff_tree,
 )
 from lorna_geo.flight.config import AutonomyConfig
+from lorna_geo.flight.emergency import emergency_tree
 from lorna_geo.flight.healthguard import HealthEvent, Healthguard
 from lorna_geo.flight.mavlink_link import Clock, LandedState, MavLink, PendingCommand
 from lorna_geo.flight.perception import Perception

@@ -849,11 +849,3 @@ def landing_tree(ctx: FlightContext) -> py_trees.behaviour.Behaviour:
         ]), ctx, ctx.cfg.search_rounds),
     ])
 
-
-def emergency_tree(ctx: FlightContext, in_place: bool) -> py_trees.behaviour.Behaviour:
-    """The emergency tree, which lives in :mod:`lorna_geo.flight.emergency` (it builds on
-    this module: imported here when called, so the two modules do not import each other
-    at load time); kept under this name for the state machine, which imports it here."""
-    from lorna_geo.flight.emergency import emergency_tree as tree
-
-    return tree(ctx, in_place)

@@ -248,7 +248,9 @@ def test_emergency_look_is_taken_at_the_verification_altitude(lockstep) -> None:
     touchdown roughness holds only there (0.3 m higher it reads decimetres high). The
     height is checked again on arrival: here the range read up high is 0.3 m short (as
     when the estimate the vehicle flies on drifts vertically during the descent)."""
-    cfg = AutonomyConfig(search_legs=1, search_spacing_m=5.0, hover_s=1.0, verification_altitude_m=4.0)
+    # (no look-around legs: this is about the look's altitude)
+    cfg = AutonomyConfig(search_legs=1, search_spacing_m=5.0, hover_s=1.0, verification_altitude_m=4.0,
+                         emergency_lookaround_legs=0)
     v, link = lockstep()
     lsm = LandingSiteManager()
     perception = ScriptedPerception(v.clock, lambda req: [])
