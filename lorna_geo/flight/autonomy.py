@@ -33,14 +33,9 @@ from collections.abc import Callable, Sequence
 import py_trees
 from py_trees.common import Status
 
-from lorna_geo.flight.behaviours import (
-    FlightContext,
-    Vec3,
-    landing_tree,
-    mission_tree,
-    takeoff_tree,
-)
+from lorna_geo.flight.behaviours import landing_tree, mission_tree, takeoff_tree
 from lorna_geo.flight.config import AutonomyConfig
+from lorna_geo.flight.context import FlightContext, Vec3
 from lorna_geo.flight.emergency import emergency_tree
 from lorna_geo.flight.healthguard import HealthEvent, Healthguard
 from lorna_geo.flight.mavlink_link import Clock, LandedState, MavLink, PendingCommand

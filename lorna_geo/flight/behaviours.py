@@ -18,109 +18,24 @@ Landing tree::
 
 When the landing tree fails (no site left after the searches) the state machine runs the
 emergency tree (:mod:`lorna_geo.flight.emergency`, built on the behaviours here).
+
+The context the behaviours share and their base class are in
+:mod:`lorna_geo.flight.context`; GoTo, the motion behaviour FlyOver, the descents and the
+search legs fly, and its ground floors are in :mod:`lorna_geo.flight.goto`.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 
 import py_trees
 from py_trees.common import Status
 
 from lorna_geo.core.landing_site import LandingSite
-from lorna_geo.flight.config import AutonomyConfig
-from lorna_geo.flight.mavlink_link import Clock, LandedState, MavLink, PendingCommand
-from lorna_geo.flight.perception import DetectionRequest, Perception, Purpose
-from lorna_geo.flight.site_manager import LandingSiteManager, ManagedSite
-
-log = logging.getLogger(__name__)
-
-Vec3 = tuple[float, float, float]
-
-
-@dataclass
-class FlightContext:
-    """What the behaviours share (instead of a py_trees blackboard: typed and explicit)."""
-
-    link: MavLink
-    sites: LandingSiteManager
-    perception: Perception | None
-    clock: Clock
-    cfg: AutonomyConfig
-    target: ManagedSite | None = None
-    touchdown: Vec3 | None = None  # where to land: the verified (re-detected) position
-    # how far (m) from the touchdown the look that placed it found the ground still safe
-    # (the verified site's size_m); 0 when nothing is known beyond the point itself
-    touchdown_slack_m: float = 0.0
-    redetection: list[LandingSite] | None = None
-    no_sites: bool = False
-    search_found: bool = False  # the last search pattern found a site
-    events: list[tuple[float, str]] = field(default_factory=list)
-    landed_sites: list[Vec3] = field(default_factory=list)
-    # the roughness (m) perception read at the emergency spot chosen (inf: none, blind)
-    emergency_roughness_m: float = math.inf
-    # the spot found below (touchdown, roughness read) when an emergency left it for a
-    # fall-back, and whether the fall-back's second look sent the vehicle back to it
-    emergency_below: tuple[Vec3, float] | None = None
-    back_below: bool = False
-    # the last emergency look found a spot to land on (not blind, not too steep)
-    emergency_found: bool = False
-    # the least steep ground the emergency looks saw where every cell was steeper than
-    # the lander's limit (position, slope in degrees): the last resort's touchdown
-    emergency_last_resort: tuple[Vec3, float] | None = None
-    # the look-around legs flown so far, and the point (world ENU) the next one flies to
-    lookaround_legs: int = 0
-    lookaround_point: Vec3 | None = None
-    # where the look-around started (x, y) and the heading (rad) of its first leg
-    lookaround_centre: tuple[float, float, float] | None = None
-    # downward range to the ground (m) when the vehicle has a rangefinder, else None
-    rangefinder: Callable[[], float | None] | None = None
-    # the lowest ground the vehicle can reach (world z, m): a SITL's own ground, flat at
-    # home's height, under the terrain drawn for it; -inf in a world of one ground
-    ground_floor_z: float = -math.inf
-
-    def note(self, text: str) -> None:
-        self.events.append((self.clock(), text))
-        log.info("%.1f s: %s", self.clock(), text)
-
-    def position(self) -> Vec3 | None:
-        return self.link.state.position
-
-    def ground_below(self) -> float | None:
-        """Height (m) of the ground under the vehicle in the frame the vehicle flies in (its
-        position minus the rangefinder's range); None without a rangefinder or a reading."""
-        if self.rangefinder is None:
-            return None
-        rng, p = self.rangefinder(), self.position()
-        if p is None or rng is None or not math.isfinite(rng):
-            return None
-        return p[2] - rng
-
-    def home_z(self) -> float:
-        h = self.link.state.home
-        return h.position[2] if h is not None else 0.0
-
-    def request(self, purpose: Purpose, target: Vec3 | None) -> bool:
-        """Send a detection request; False when there is no perception."""
-        if self.perception is None:
-            return False
-        p = self.position() or (0.0, 0.0, 0.0)
-        ref = target[2] if target is not None else self.home_z()
-        self.perception.request_detection(DetectionRequest(purpose, p, target, p[2] - ref, self.clock()))
-        return True
-
-
-class _Base(py_trees.behaviour.Behaviour):
-    def __init__(self, name: str, ctx: FlightContext) -> None:
-        super().__init__(name)
-        self.ctx = ctx
-
-    def setup(self, **kwargs: object) -> None:
-        if self.ctx.link is None:
-            raise RuntimeError(f"{self.name}: FlightContext has no MAVLink link")
+from lorna_geo.flight.context import FlightContext, Vec3, _Base
+from lorna_geo.flight.goto import GoTo
+from lorna_geo.flight.mavlink_link import LandedState, MavLink, PendingCommand
 
 
 class SendCommand(_Base):
@@ -192,185 +107,6 @@ class WaitUntil(_Base):
             self.ctx.note(f"{self.name} timed out after {self.timeout_s:.0f} s")
             return Status.FAILURE
         return Status.RUNNING
-
-
-def transit_floor_m(cfg: AutonomyConfig) -> float:
-    """Height above the ground (m) a transit leg (mission, search, flight to a site) may
-    not go below: half the hop altitude, the lowest transit the autonomy plans."""
-    return 0.5 * cfg.hop_altitude_m
-
-
-def descent_floor_m(cfg: AutonomyConfig) -> float:
-    """Height above the ground (m) no GoTo goes below (only LAND does): half the final
-    approach altitude, the lowest point a GoTo is sent to."""
-    return 0.5 * cfg.final_approach_altitude_m
-
-
-class GoTo(_Base):
-    """Fly to ``target_fn(ctx)`` (world ENU) with SET_POSITION_TARGET_LOCAL_NED; climbs
-    vertically first when the target is higher (no low lateral flight near hazards).
-    SUCCESS when within ``tolerance_m`` (of the horizontal position only with
-    ``horizontal``) and slower than ``cfg.arrive_speed_mps``.
-
-    With a rangefinder the ground below bounds every leg (relief of ±13 m on the challenge
-    DEMs, 40 m on the HiRISE crop: a height planned over one spot is not a height over the
-    next): a transit leg (``climb_first``) that comes within :func:`transit_floor_m` of the
-    ground climbs to the hop altitude above it as it goes on, and stays at least that
-    high; any other leg is held :func:`descent_floor_m` above the ground (no descent into
-    a slope).
-
-    ``settle``: the hold before LAND. A vehicle that has hovered within
-    ``cfg.arrive_tolerance_m`` of the point for ``cfg.touchdown_settle_s`` without holding
-    ``tolerance_m`` is judged by its wander instead (see :meth:`_settled_tolerance`)."""
-
-    def __init__(self, name: str, ctx: FlightContext, target_fn: Callable[[FlightContext], Vec3 | None],
-                 climb_first: bool = True, tolerance_m: float | None = None,
-                 horizontal: bool = False, settle: bool = False) -> None:
-        super().__init__(name, ctx)
-        self.target_fn = target_fn
-        self.climb_first = climb_first
-        self.tolerance_m = tolerance_m
-        self.horizontal = horizontal
-        self.settle = settle
-        self._hold: list[tuple[float, float, float]] = []  # (t, x, y) hovering near the point
-        self._hold_since = 0.0
-        self._widened = False
-        self.wandered = False  # a hold of this behaviour had to widen (see _settled_tolerance)
-        self.below_floor = False  # this leg may go below descent_floor_m (a verified site)
-        self.legs: list[Vec3] = []
-        self.sent_at = 0.0
-        self.deadline = 0.0
-        self._agl_seen: tuple[float, float] | None = None  # (t, height above the ground)
-
-    def initialise(self) -> None:
-        tgt = self.target_fn(self.ctx)
-        p = self.ctx.position()
-        self.legs = []
-        self._agl_seen = None
-        self._hold, self._widened = [], False
-        self.wandered = self.below_floor = False
-        if tgt is None or p is None:
-            return
-        if self.climb_first and p[2] < tgt[2] - 1.0:
-            self.legs.append((p[0], p[1], tgt[2]))
-        self.legs.append(tgt)
-        dist = math.dist(p, tgt)
-        self.deadline = self.ctx.clock() + dist / 2.0 + self.ctx.cfg.goto_timeout_margin_s
-        self._send()
-
-    def _send(self) -> None:
-        self.ctx.link.goto_local_enu(*self.legs[0])
-        self.sent_at = self.ctx.clock()
-
-    def _redirect(self, target: Vec3) -> None:
-        """Fly to ``target`` instead (one leg), with the deadline extended for it."""
-        self.legs = [target]
-        self._hold, self._widened = [], False
-        self.deadline = max(self.deadline, self.ctx.clock() + self.ctx.cfg.goto_timeout_margin_s)
-        self._send()
-
-    def update(self) -> Status:
-        if not self.legs:
-            return Status.FAILURE
-        s = self.ctx.link.state
-        p, v = s.position, s.velocity
-        if s.mode not in (None, "GUIDED", "OFFBOARD"):
-            self.ctx.note(f"{self.name}: vehicle left GUIDED (now {s.mode})")
-            return Status.FAILURE
-        tol = self.tolerance_m if self.tolerance_m is not None else self.ctx.cfg.arrive_tolerance_m
-        off = None if p is None else math.dist(p[:2], self.legs[0][:2]) if self.horizontal \
-            else math.dist(p, self.legs[0])
-        if self.settle and p is not None and len(self.legs) == 1:
-            wide = self._settled_tolerance(p, tol)
-            if wide > tol and abs(p[2] - self.legs[0][2]) <= self.ctx.cfg.arrive_tolerance_m:
-                tol, off = wide, math.dist(p[:2], self.legs[0][:2])
-        if off is not None and v is not None and off <= tol \
-                and math.hypot(*v) <= self.ctx.cfg.arrive_speed_mps:
-            self.legs.pop(0)
-            if not self.legs:
-                return Status.SUCCESS
-            self._send()
-        if p is not None:
-            self._keep_clear(p)
-        now = self.ctx.clock()
-        if now > self.deadline:
-            self.ctx.note(f"{self.name}: not reached in time")
-            return Status.FAILURE
-        if now - self.sent_at >= self.ctx.cfg.setpoint_resend_s:
-            self._send()  # setpoints are not acknowledged: repeat them
-        return Status.RUNNING
-
-
-    def _settled_tolerance(self, p: Vec3, tol: float) -> float:
-        """The horizontal tolerance the hold may use now (m): ``tol`` until the vehicle
-        has hovered within ``cfg.arrive_tolerance_m`` of the point for
-        ``cfg.touchdown_settle_s``; then the touchdown's safe radius
-        (``ctx.touchdown_slack_m``) less two σ of the hover's wander over that time, when
-        that is more. LAND descends from wherever the vehicle is, and wanders on the way
-        down as it did in the hover: the touchdown then stays inside the ground the last
-        look judged safe at about 2σ."""
-        c = self.ctx.cfg
-        now, leg = self.ctx.clock(), self.legs[0]
-        if not self._hold:
-            if math.dist(p[:2], leg[:2]) > c.arrive_tolerance_m:
-                return tol  # still on the way (the hover starts at the first arrival)
-            self._hold_since = now
-        self._hold.append((now, p[0], p[1]))
-        while self._hold and self._hold[0][0] < now - c.touchdown_settle_s:
-            self._hold.pop(0)
-        if now - self._hold_since < c.touchdown_settle_s or len(self._hold) < 3:
-            return tol
-        xs = [h[1] for h in self._hold]
-        ys = [h[2] for h in self._hold]
-        mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
-        sigma = math.sqrt(sum((x - mx) ** 2 + (y - my) ** 2 for x, y in zip(xs, ys, strict=True))
-                          / (2 * len(xs)))  # per axis
-        wide = min(self.ctx.touchdown_slack_m - 2.0 * sigma, self._widen_cap())
-        if wide <= tol:
-            return tol
-        self.wandered = True
-        if not self._widened:
-            self._widened = True
-            self.ctx.note(f"{self.name}: the hover wanders σ {sigma:.3f} m, {tol:.2f} m not held "
-                          f"in {c.touchdown_settle_s:.0f} s: LAND within {wide:.2f} m (safe radius "
-                          f"{self.ctx.touchdown_slack_m:.2f} m)")
-        return wide
-
-    def _widen_cap(self) -> float:
-        """How far (m) :meth:`_settled_tolerance` may ever widen the hold."""
-        return math.inf
-
-    def _keep_clear(self, p: Vec3) -> None:
-        """Keep the leg clear of the ground below (see the class docstring)."""
-        g = self.ctx.ground_below()
-        if g is None or not self.legs:
-            return
-        leg = self.legs[0]
-        c = self.ctx.cfg
-        now, agl = self.ctx.clock(), p[2] - g
-        prev, self._agl_seen = self._agl_seen, (now, agl)
-        if self.climb_first:
-            # the height above the ground a second ahead, at the rate it changes now: the
-            # rangefinder looks straight down, and the vehicle needs about a second to
-            # reach its full climb rate
-            ahead = agl
-            if prev is not None and now > prev[0]:
-                ahead = min(agl, agl + (agl - prev[1]) / (now - prev[0]) * 1.0)
-            z = g + c.hop_altitude_m
-            if ahead >= transit_floor_m(c) or leg[2] >= z - 0.5 \
-                    or math.hypot(leg[0] - p[0], leg[1] - p[1]) < 1.0:
-                return
-            self.ctx.note(f"{self.name}: {p[2] - g:.1f} m above the ground: climbing to {z - g:.1f} m")
-            # climb while going on (stopping first takes metres at cruise speed, over which a
-            # 20° slope rises more than the floor): the vehicle climbs at its full vertical
-            # speed at once; the ground rising further brings it here again
-            self.legs[0] = (leg[0], leg[1], max(leg[2], z))
-            self.deadline = max(self.deadline, self.ctx.clock() + c.goto_timeout_margin_s)
-            self._send()
-        elif leg[2] < g + descent_floor_m(c) and p[2] <= leg[2] + 0.5 and not self.below_floor:
-            # nearing a target that lies below the floor here: hold the floor instead
-            self.legs[0] = (leg[0], leg[1], g + descent_floor_m(c))
-            self._send()
 
 
 class SelectBestSite(_Base):

@@ -37,14 +37,12 @@ from py_trees.common import Status
 from lorna_geo.core.landing_site import LandingSite
 from lorna_geo.flight.behaviours import (
     ConfirmLanded,
-    FlightContext,
-    GoTo,
-    Vec3,
-    _Base,
     _land_cmd,
     _over_touchdown,
     _RetryWhile,
 )
+from lorna_geo.flight.context import FlightContext, Vec3, _Base
+from lorna_geo.flight.goto import GoTo
 
 
 def battery_critical(ctx: FlightContext) -> bool:
@@ -267,7 +265,7 @@ class DescendToLook(GoTo):
 def _hop_to(c: FlightContext, xy: tuple[float, float]) -> Vec3 | None:
     """Over ``xy`` at the current height, and no lower than ``cfg.hop_altitude_m`` above
     the ground below: a low transit (a climb-first GoTo keeps it clear of ground that
-    rises on the way, see :class:`~lorna_geo.flight.behaviours.GoTo`)."""
+    rises on the way, see :class:`~lorna_geo.flight.goto.GoTo`)."""
     p, g = c.position(), c.ground_below()
     if p is None:
         return None

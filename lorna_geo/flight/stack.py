@@ -17,8 +17,8 @@ from pathlib import Path
 
 from lorna_geo.core.dem import Dem
 from lorna_geo.flight.autonomy import Autonomy, FlightState
-from lorna_geo.flight.behaviours import Vec3
 from lorna_geo.flight.config import FlightConfig
+from lorna_geo.flight.context import Vec3
 from lorna_geo.flight.mavlink_link import MavLink
 from lorna_geo.flight.perception import Perception
 from lorna_geo.flight.site_manager import LandingSiteManager

@@ -9,8 +9,10 @@ import py_trees
 import pytest
 
 from lorna_geo.flight.autonomy import Autonomy, FlightState
-from lorna_geo.flight.behaviours import FlightContext, descent_floor_m, landing_tree, transit_floor_m
+from lorna_geo.flight.behaviours import landing_tree
 from lorna_geo.flight.config import AutonomyConfig
+from lorna_geo.flight.context import FlightContext
+from lorna_geo.flight.goto import descent_floor_m, transit_floor_m
 from lorna_geo.flight.perception import DetectionRequest
 from lorna_geo.flight.site_manager import LandingSiteManager
 from tests.flight.conftest import ScriptedPerception, make_site

@@ -22,9 +22,9 @@ from lorna_geo.core.errors import ConfigError
 from lorna_geo.core.lander import load_lander
 from lorna_geo.core.landing_site import LandingSite
 from lorna_geo.flight.autonomy import Autonomy, FlightState
-from lorna_geo.flight.behaviours import descent_floor_m
 from lorna_geo.flight.config import AutonomyConfig
 from lorna_geo.flight.emergency import lookaround_point
+from lorna_geo.flight.goto import descent_floor_m
 from lorna_geo.flight.perception import DetectionRequest
 from lorna_geo.flight.site_manager import LandingSiteManager
 from lorna_geo.lsd import LsdConfig
@@ -220,7 +220,7 @@ def test_a_critical_battery_keeps_the_emergency_short(lockstep) -> None:
 def test_look_around_points_ring_the_first_look_a_view_apart() -> None:
     """Four points a view's width from the look below, the first towards the heading
     given; the next ring twice as far, between the first ring's points."""
-    from lorna_geo.flight.behaviours import FlightContext
+    from lorna_geo.flight.context import FlightContext
 
     ctx = FlightContext(None, LandingSiteManager(), None, lambda: 0.0, CFG)  # type: ignore[arg-type]
     ctx.lookaround_centre = (10.0, -5.0, math.pi / 2)
