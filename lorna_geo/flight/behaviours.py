@@ -1,4 +1,5 @@
-"""py_trees behaviours and the takeoff / mission / landing / emergency trees (DESIGN §8).
+"""py_trees behaviours and the takeoff / mission / landing trees (DESIGN §8; the emergency
+tree is in :mod:`lorna_geo.flight.emergency`).
 
 Lifecycle as py_trees intends: ``__init__`` takes configuration only, ``setup`` checks the
 connections (link, perception), ``initialise`` sends a command or a request, ``update``
