@@ -12,12 +12,60 @@ import numpy as np
 from scipy import ndimage
 
 from lorna_geo.core.camera import Camera
+from lorna_geo.core.dem import Dem
 from lorna_geo.core.lander import Lander
 from lorna_geo.lsd.detect import Detection
+from lorna_geo.lsd.hazards import disk_offsets
 from lorna_geo.pipeline.config import RunnerConfig
 from lorna_geo.sfm.config import DenseConfig
 
 log = logging.getLogger(__name__)
+
+
+def clearance_above_ground(ground: Dem, top: Dem, lander: Lander, x: float, y: float,
+                           radius_m: float) -> float:
+    """Belly clearance (m) the lander needs at world (x, y): the highest ``top`` cell (the
+    map's per-cell upper height quantile, :meth:`MultiResMap.upper_dem`) above the plane
+    fitted over the lander's envelope disk to ``ground`` (the cell means, same grid), the
+    worst over the cells within ``radius_m`` of (x, y); inf where a disk leaves the grid or
+    holds an unknown cell.
+
+    Why the plane comes from the means: fitted to the upper quantile, as the detector does
+    on the close-range map, it sits 0.025-0.045 m above the true ground plane (the quantile
+    lifts every cell by the rig's noise and the cell's own relief), while a narrow rock tip
+    reads at its full height in that statistic: against the lifted plane the tip loses
+    the lift. Monte Carlo trial 36 (jezero) landed over a tip 0.1005 m above the true
+    plane that the final check read 0.054 m; this reads it 0.091-0.102 m. Over 48 points
+    of jezero and rocky at 1.6 m (true pose) it read 0.006 m under the truth at worst and
+    0.024 m over it at the median (docs/flight.md, "The final check's clearance")."""
+    if ground.shape != top.shape or ground.resolution != top.resolution:
+        raise ValueError(f"clearance_above_ground: ground {ground.shape} at {ground.resolution} m "
+                         f"and top {top.shape} at {top.resolution} m must share one grid")
+    res = ground.resolution
+    g, u = np.asarray(ground.height, np.float64), np.asarray(top.height, np.float64)
+    H, W = g.shape
+    di, dj = disk_offsets(lander.envelope_radius_m, res)
+    dx, dy = dj * res, di * res
+    sxx, syy = float(np.dot(dx, dx)), float(np.dot(dy, dy))
+    xs, ys = ground.cell_centers()
+    ic, jc = (int(v) for v in ground.world_to_cell(x, y))
+    k = int(math.ceil(radius_m / res))
+    worst = -math.inf
+    for i in range(ic - k, ic + k + 1):
+        for j in range(jc - k, jc + k + 1):
+            if (i, j) != (ic, jc) and not (0 <= i < H and 0 <= j < W
+                                           and (xs[j] - x) ** 2 + (ys[i] - y) ** 2 <= radius_m ** 2):
+                continue
+            ii, jj = i + di, j + dj
+            if ii.min() < 0 or jj.min() < 0 or ii.max() >= H or jj.max() >= W:
+                return math.inf
+            z, t = g[ii, jj], u[ii, jj]
+            if not (np.isfinite(z).all() and np.isfinite(t).all()):
+                return math.inf
+            a = float(z.mean())
+            gx, gy = float(np.dot(dx, z)) / sxx, float(np.dot(dy, z)) / syy
+            worst = max(worst, float(np.max(t - a - gx * dx - gy * dy)))
+    return worst
 
 
 def touchdown_roughness(det: Detection, x: float, y: float, radius_m: float) -> float:

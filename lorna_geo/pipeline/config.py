@@ -28,6 +28,12 @@ class RunnerConfig:
         is this far under the lander's limit (the cells around them need only the limit).
     final_roughness_margin_m: the same for the final check (hovering at the final approach
         altitude, the closest look before LAND, on a map of its own frames).
+    final_clearance_margin_m: the final check also needs the belly clearance measured
+        against the ground plane of the cell means (:func:`lorna_geo.pipeline.checks.
+        clearance_above_ground`) this far under the lander's limit; a narrow rock tip reads
+        at full height there, where the detector's plane (fitted to the upper quantile, and
+        lifted by it) hides 3-4.5 cm of it. Its error against truth is one-sided (−0.006 m
+        at worst over 48 calibration points), so a small margin holds. Negative: off.
     final_recheck_band_m: a final check that passes with the touchdown area read within
         this of its limit (lander limit − final_roughness_margin_m) looks once more, from
         0.15 m lower (AutonomyConfig.final_recheck_*), and must pass again (0 = never).
@@ -190,6 +196,7 @@ class RunnerConfig:
     verify_local_map: bool = True
     touchdown_roughness_margin_m: float = 0.01
     final_roughness_margin_m: float = 0.04
+    final_clearance_margin_m: float = 0.01
     final_recheck_band_m: float = 0.01
     touchdown_radius_m: float = 0.1
     emergency_touchdown_radius_m: float = 0.3

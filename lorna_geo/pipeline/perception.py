@@ -33,6 +33,7 @@ from lorna_geo.map.config import MapConfig
 from lorna_geo.map.multires import MultiResMap
 from lorna_geo.pipeline.checks import (  # noqa: F401 - re-exported: the checks' reads
     check_altitudes,
+    clearance_above_ground,
     clearance_sigma_gate_m,
     close_range_lander,
     least_rough_cell,
@@ -406,11 +407,18 @@ class LivePerception:
         if final:
             self._touchdown_margin(det, lander, self.cfg.final_roughness_margin_m
                                    if req.purpose == "final" else self.cfg.touchdown_roughness_margin_m)
+        clearance = None
         if req.purpose == "final":
             # the final check judges the verified target itself: taking another spot of
             # its map instead would take the cell the rig happened to under-read most (a
             # selection bias towards rock the noise hides)
             det.sites[:] = [s for s in det.sites if s is here]
+            if final and det.sites and self.cfg.final_clearance_margin_m >= 0:
+                clearance = self._clearance(det.sites[0], lander)
+                if clearance > lander.max_roughness_m - self.cfg.final_clearance_margin_m:
+                    log.info("%.1f s: final check: clearance %.3f m over the ground plane "
+                             "(detector read %.3f m)", t, clearance, here.roughness_m)
+                    det.sites[:] = []
         if req.purpose == "verify" or final:
             self.log.verification_detection = det
         if req.purpose in ("verify", "final") and req.target is not None:
@@ -424,6 +432,8 @@ class LivePerception:
                 "target_safe_radius_m": float(det.distance_m[int(i), int(j)]) if inside else 0.0,
                 # the target itself (a verification may still pass on a site near it)
                 "passed": any(s is here for s in det.sites)}
+            if clearance is not None:
+                entry["clearance_m"] = clearance
             (self.log.final_checks if req.purpose == "final" else self.log.verifications).append(entry)
         if final:
             # whatever this close look decides, its least rough spot is a fall-back for an
@@ -523,6 +533,14 @@ class LivePerception:
             s, position=(x + float(self.nav_delta[0]), y + float(self.nav_delta[1]), z))
 
     # ------------------------------------------------------------------ internals
+    def _clearance(self, site: LandingSite, lander: Lander) -> float:
+        """The belly clearance ``site`` (map frame) needs on the check's map, against the
+        ground plane of the cell means (:func:`clearance_above_ground`), the worst within
+        the touchdown radius."""
+        m = self._local if self._local is not None else self.map
+        return clearance_above_ground(m.layer_dem(-1), m.upper_dem(-1), lander, site.position[0],
+                                      site.position[1], self.cfg.touchdown_radius_m)
+
     def _touchdown_margin(self, det: Detection, lander: Lander, margin_m: float) -> None:
         """Keep the sites whose touchdown area (:func:`touchdown_roughness`) is ``margin_m``
         under the lander's roughness limit: a margin for what the rig under-reads (its

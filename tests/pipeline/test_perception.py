@@ -214,3 +214,38 @@ def test_cruise_hands_over_the_candidates_under_min_p_safe_too(rock_dem: Dem) ->
     kept = cruise_candidates(both, margin)
     assert kept and all(s.size_m >= margin for s in kept)
     assert len(kept) == sum(s.size_m >= margin for s in got) < len(got)
+
+
+def test_clearance_is_measured_against_the_ground_plane_of_the_cell_means() -> None:
+    """A rig map's upper quantile lifts every cell by the noise (here 0.035 m) but reads a
+    narrow rock tip at its height: the detector's plane, fitted to that statistic, hides
+    the lift of the tip; the clearance over the plane of the cell means does not."""
+    from lorna_geo.pipeline.checks import clearance_above_ground
+
+    n = 60
+    xs = -3.0 + RES * (np.arange(n) + 0.5)
+    X, Y = np.meshgrid(xs, xs)
+    rng = np.random.default_rng(3)
+    ground = 0.05 * X - 0.02 * Y + rng.normal(0.0, 0.003, X.shape)
+    top = ground + 0.035 + rng.normal(0.0, 0.003, X.shape)
+    tip = (int(np.argmin(np.abs(xs - 0.6))), int(np.argmin(np.abs(xs + 0.4))))  # (i, j): x -0.4, y 0.6
+    top[tip] = ground[tip] + 0.10  # the tip: its top read at full height, not lifted
+    sig, seen = np.full(X.shape, 0.005, np.float32), np.ones(X.shape, bool)
+    g = Dem(ground.astype(np.float32), -3.0, -3.0, RES, sig, seen)
+    u = Dem(top.astype(np.float32), -3.0, -3.0, RES, sig, seen)
+    # the detector on the upper quantile alone: the tip reads ~the lift less
+    det = detect_sites(u, LANDER, LsdConfig(max_filled_fraction=0.0, exact_band_m=0.2))
+    under = touchdown_roughness(det, 0.0, 0.0, 0.1)
+    assert under < 0.075
+    got = clearance_above_ground(g, u, LANDER, 0.0, 0.0, 0.1)
+    assert got == pytest.approx(0.10, abs=0.012)
+    # without a tip within the envelope: the lift and the noise, far under the limit
+    assert clearance_above_ground(g, u, LANDER, 1.6, -1.5, 0.1) < 0.06
+    # the envelope leaving the grid, or an unknown cell in it: no clearance to claim
+    assert clearance_above_ground(g, u, LANDER, 2.9, 0.0, 0.1) == math.inf
+    holed = Dem(np.where((X > 0.3) & (X < 0.5) & (np.abs(Y) < 0.1), np.nan, ground).astype(np.float32),
+                -3.0, -3.0, RES, sig, seen)
+    assert clearance_above_ground(holed, u, LANDER, 0.0, 0.0, 0.1) == math.inf
+    # two grids that do not match are an error, not a number
+    with pytest.raises(ValueError, match="share one grid"):
+        clearance_above_ground(g, Dem(top[:-1].astype(np.float32), -3.0, -3.0, RES), LANDER, 0.0, 0.0, 0.1)
