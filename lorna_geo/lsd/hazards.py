@@ -331,9 +331,12 @@ def refine_exact(hz: Hazards, dem: Dem, lander: Lander, where: NDArray[np.bool_]
     return int(idx.size)
 
 
-def exact_roughness_at(dem: Dem, lander: Lander, i: int, j: int) -> tuple[float, float, float]:
+def exact_roughness_at(dem: Dem, lander: Lander, i: int, j: int,
+                       top: Dem | None = None) -> tuple[float, float, float]:
     """(roughness_m, slope_deg, plane_z) of the envelope disk plane at cell (i, j), exact
-    in float64; NaN when the envelope leaves the grid or holds unknown cells."""
+    in float64; NaN when the envelope leaves the grid or holds unknown cells. With
+    ``top`` (same grid): the plane is still ``dem``'s, the roughness the highest ``top``
+    cell above it (a map's upper height quantile over the plane of its cell means)."""
     h = np.asarray(dem.height, dtype=np.float64)
     H, W = h.shape
     di, dj = disk_offsets(lander.envelope_radius_m, dem.resolution)
@@ -345,9 +348,14 @@ def exact_roughness_at(dem: Dem, lander: Lander, i: int, j: int) -> tuple[float,
         return math.nan, math.nan, math.nan
     if not np.isfinite(z).all():
         return math.nan, math.nan, math.nan
+    up = z
+    if top is not None:
+        up = np.asarray(top.height, dtype=np.float64)[ii, jj]
+        if not np.isfinite(up).all():
+            return math.nan, math.nan, math.nan
     dx, dy = dj * dem.resolution, di * dem.resolution
     a = z.mean()
     gx = float(np.dot(dx, z) / np.dot(dx, dx))
     gy = float(np.dot(dy, z) / np.dot(dy, dy))
-    r = float(np.max(z - a - gx * dx - gy * dy))
+    r = float(np.max(up - a - gx * dx - gy * dy))
     return r, math.degrees(math.atan(math.hypot(gx, gy))), float(a)

@@ -15,7 +15,7 @@ from lorna_geo.core.camera import Camera
 from lorna_geo.core.dem import Dem
 from lorna_geo.core.lander import Lander
 from lorna_geo.lsd.detect import Detection
-from lorna_geo.lsd.hazards import disk_offsets
+from lorna_geo.lsd.hazards import exact_roughness_at
 from lorna_geo.pipeline.config import RunnerConfig
 from lorna_geo.sfm.config import DenseConfig
 
@@ -41,31 +41,41 @@ def clearance_above_ground(ground: Dem, top: Dem, lander: Lander, x: float, y: f
     if ground.shape != top.shape or ground.resolution != top.resolution:
         raise ValueError(f"clearance_above_ground: ground {ground.shape} at {ground.resolution} m "
                          f"and top {top.shape} at {top.resolution} m must share one grid")
-    res = ground.resolution
-    g, u = np.asarray(ground.height, np.float64), np.asarray(top.height, np.float64)
-    H, W = g.shape
-    di, dj = disk_offsets(lander.envelope_radius_m, res)
-    dx, dy = dj * res, di * res
-    sxx, syy = float(np.dot(dx, dx)), float(np.dot(dy, dy))
-    xs, ys = ground.cell_centers()
-    ic, jc = (int(v) for v in ground.world_to_cell(x, y))
-    k = int(math.ceil(radius_m / res))
+    # the window the disks of the cells near (x, y) reach, heights only (a known height is
+    # usable here: the check's map was made of the rig's own frames)
+    h = lander.envelope_radius_m + radius_m + 2.0 * ground.resolution
+    try:
+        g, t = (d.crop(x - h, x + h, y - h, y + h) for d in (ground, top))
+    except ValueError:
+        return math.inf
+    g, t = (Dem(d.height, d.x0, d.y0, d.resolution) for d in (g, t))
+    cells = cells_near(g, x, y, radius_m)
+    if cells is None:
+        return math.inf
     worst = -math.inf
-    for i in range(ic - k, ic + k + 1):
-        for j in range(jc - k, jc + k + 1):
-            if (i, j) != (ic, jc) and not (0 <= i < H and 0 <= j < W
-                                           and (xs[j] - x) ** 2 + (ys[i] - y) ** 2 <= radius_m ** 2):
-                continue
-            ii, jj = i + di, j + dj
-            if ii.min() < 0 or jj.min() < 0 or ii.max() >= H or jj.max() >= W:
-                return math.inf
-            z, t = g[ii, jj], u[ii, jj]
-            if not (np.isfinite(z).all() and np.isfinite(t).all()):
-                return math.inf
-            a = float(z.mean())
-            gx, gy = float(np.dot(dx, z)) / sxx, float(np.dot(dy, z)) / syy
-            worst = max(worst, float(np.max(t - a - gx * dx - gy * dy)))
+    for i, j in cells:
+        r = exact_roughness_at(g, lander, i, j, top=t)[0]
+        if not math.isfinite(r):
+            return math.inf
+        worst = max(worst, r)
     return worst
+
+
+def cells_near(grid: Dem, x: float, y: float, radius_m: float) -> list[tuple[int, int]] | None:
+    """(row, col) of ``grid``'s cells whose centres lie within ``radius_m`` of world (x, y),
+    and always the cell holding (x, y); None when (x, y) is off the grid."""
+    xs, ys = grid.cell_centers()
+    i, j = (int(v) for v in grid.world_to_cell(x, y))
+    H, W = grid.shape
+    if not (0 <= i < H and 0 <= j < W):
+        return None
+    k = int(math.ceil(radius_m / grid.resolution))
+    i0, i1, j0, j1 = max(0, i - k), min(H, i + k + 1), max(0, j - k), min(W, j + k + 1)
+    dx = xs[j0:j1][None, :] - x
+    dy = ys[i0:i1][:, None] - y
+    near = dx * dx + dy * dy <= radius_m * radius_m
+    near[i - i0, j - j0] = True
+    return [(int(a) + i0, int(b) + j0) for a, b in np.argwhere(near)]
 
 
 def touchdown_roughness(det: Detection, x: float, y: float, radius_m: float) -> float:
@@ -74,21 +84,11 @@ def touchdown_roughness(det: Detection, x: float, y: float, radius_m: float) -> 
     itself; inf outside the map or where one of them is unknown. Exact only where the
     detection evaluated roughness exactly (``LsdConfig.exact_band_m``): elsewhere the map
     holds the detector's conservative bound."""
-    sm = det.safe_map
-    xs, ys = sm.cell_centers()
-    i, j = sm.world_to_cell(x, y)
-    i, j = int(i), int(j)
-    H, W = sm.shape
-    if not (0 <= i < H and 0 <= j < W):
+    cells = cells_near(det.safe_map, x, y, radius_m)
+    if cells is None:
         return math.inf
-    k = int(math.ceil(radius_m / sm.resolution))
-    i0, i1, j0, j1 = max(0, i - k), min(H, i + k + 1), max(0, j - k), min(W, j + k + 1)
-    dx = xs[j0:j1][None, :] - x
-    dy = ys[i0:i1][:, None] - y
-    near = dx * dx + dy * dy <= radius_m * radius_m
-    near[i - i0, j - j0] = True
-    vals = np.asarray(det.roughness_m)[i0:i1, j0:j1][near]
-    return float(vals.max()) if vals.size and np.isfinite(vals).all() else math.inf
+    vals = np.asarray(det.roughness_m)[tuple(np.array(cells).T)]
+    return float(vals.max()) if np.isfinite(vals).all() else math.inf
 
 
 def least_rough_cell(det: Detection, lander: Lander, touchdown_radius_m: float = 0.0,
