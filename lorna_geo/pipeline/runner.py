@@ -270,15 +270,16 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
 
         def render_mono(cam: Any, wTc: F64) -> NDArray[np.uint8]:
             c0 = time.process_time()
-            img = renderer.render(cam, wTc, render_rng).image
+            img = renderer.render_image(cam, wTc, render_rng)
             render_cpu[0] += time.process_time() - c0
             return img
 
         def render_stereo(cam: Any, wTc: F64) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
             c0 = time.process_time()
-            left, right = renderer.render_stereo(cam, wTc, render_rng)
+            # the rig's frames of one instant share a pose: cast once, noise per frame
+            left, right = renderer.render_stereo_images(cam, wTc, render_rng)
             render_cpu[0] += time.process_time() - c0
-            return left.image, right.image
+            return left, right
 
         range_finder = None
         if rc.mono_rangefinder:

@@ -128,6 +128,9 @@ class Renderer:
     detail_contrast: relative std of the sub-cell detail texture (0 = none).
     """
 
+    #: poses whose noise-free radiance :meth:`render_image` keeps (a stereo pair and a mono frame)
+    RADIANCE_CACHE_POSES = 3
+
     def __init__(self, terrain: Terrain, sun_azimuth_deg: float = 135.0,
                  sun_elevation_deg: float = 35.0, shadows: bool = True, ambient: float = 0.2,
                  noise_sigma_dn: float = 1.5, brightness_dn: float = 110.0,
@@ -159,6 +162,9 @@ class Renderer:
         self._vertices = V
         self.normals = dem_normals(d.height, d.resolution)
         self._rays_cache: dict[Camera, NDArray[np.float64]] = {}
+        # (camera, wTc bytes) → (noise-free radiance, hit mask) of the last poses rendered
+        # by render_image, oldest first
+        self._radiance_cache: dict[tuple[Camera, bytes], tuple[NDArray[np.float32], NDArray[np.bool_]]] = {}
         self.lit: NDArray[np.float32] | None = None
         if shading == "baked":
             cos_i = np.clip(self.normals @ self.sun.astype(np.float32), 0.0, None)
@@ -203,9 +209,7 @@ class Renderer:
     def cast(self, camera: Camera, wTc: F64) -> tuple[NDArray[np.float32], F64, F64]:
         """Ray-cast only: depth (H, W) float32 (NaN no hit), world points (H, W, 3),
         world ray directions (H, W, 3) with unit camera-z component."""
-        T = np.asarray(wTc, dtype=float)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError(f"wTc must be a finite 4x4 pose, got shape {T.shape}")
+        T = _pose(wTc)
         d_c = self._camera_rays(camera)
         d_w = d_c @ T[:3, :3].T
         o = T[:3, 3]
@@ -223,10 +227,10 @@ class Renderer:
         t = float(self.scene.cast_rays(o3d.core.Tensor.from_numpy(ray))["t_hit"].numpy()[0])
         return t if math.isfinite(t) else float("nan")
 
-    def render(self, camera: Camera, wTc: F64, rng: np.random.Generator | None = None) -> Rendered:
-        """Render one frame from pose ``wTc`` (camera→world). Noise only when ``rng`` is given."""
-        depth, pts, d_w = self.cast(camera, wTc)
-        hit = np.isfinite(depth)
+    def _texture(self, camera: Camera, depth: NDArray[np.float32], pts: F64,
+                 d_w: F64) -> tuple[NDArray[np.float32], NDArray[np.float32], NDArray[np.float32]]:
+        """The sampled texture (H, W) (baked: the radiance) of a cast frame, and the DEM
+        cell coordinates (u, v) it was sampled at."""
         d = self.dem
         # Ground footprint of a pixel, in cells: range / f.
         u, v, level, ud, vd, lvl_d = _texel_coords(
@@ -236,6 +240,13 @@ class Renderer:
         if self._detail is not None:
             det = _sample_trilinear(self._detail, ud, vd, lvl_d, wrap=True)
             tex = _detailed(tex, det)
+        return tex, u, v
+
+    def render(self, camera: Camera, wTc: F64, rng: np.random.Generator | None = None) -> Rendered:
+        """Render one frame from pose ``wTc`` (camera→world). Noise only when ``rng`` is given."""
+        depth, pts, d_w = self.cast(camera, wTc)
+        hit = np.isfinite(depth)
+        tex, u, v = self._texture(camera, depth, pts, d_w)
         if self.shading == "baked":
             if rng is not None and self.noise_sigma_dn > 0:
                 noise = rng.normal(0.0, self.noise_sigma_dn, tex.shape)
@@ -256,6 +267,37 @@ class Renderer:
         img = np.clip(np.rint(dn), 0, 255).astype(np.uint8)
         return Rendered(img, depth, pts)
 
+    def render_image(self, camera: Camera, wTc: F64,
+                     rng: np.random.Generator | None = None) -> NDArray[np.uint8]:
+        """``render(camera, wTc, rng).image``, bit for bit, without the depth and points.
+
+        The noise-free radiance of the last few poses is kept (baked shading): frames of
+        one instant — a hovering rig's several frames from the same pose — cast their rays
+        once and differ by their read noise alone, drawn from ``rng`` as ``render`` draws it."""
+        if self.shading != "baked":
+            return self.render(camera, wTc, rng).image
+        T = _pose(wTc)
+        key = (camera, T.tobytes())
+        got = self._radiance_cache.pop(key, None)
+        if got is None:
+            depth, pts, d_w = self.cast(camera, T)
+            got = (self._texture(camera, depth, pts, d_w)[0], np.isfinite(depth))
+        self._radiance_cache[key] = got  # the most recent last (dicts keep insertion order)
+        while len(self._radiance_cache) > self.RADIANCE_CACHE_POSES:
+            del self._radiance_cache[next(iter(self._radiance_cache))]
+        tex, hit = got
+        if rng is not None and self.noise_sigma_dn > 0:
+            noise = rng.normal(0.0, self.noise_sigma_dn, tex.shape)
+        else:
+            noise = np.zeros((0, 0))
+        return _sensor(tex, np.float32(self.gain), noise, hit)
+
+    def render_stereo_images(self, camera: Camera, wTc_left: F64, rng: np.random.Generator | None = None
+                             ) -> tuple[NDArray[np.uint8], NDArray[np.uint8]]:
+        """The images of :meth:`render_stereo`, bit for bit (see :meth:`render_image`)."""
+        wTc_r = right_wTc(camera, wTc_left)
+        return self.render_image(camera, wTc_left, rng), self.render_image(camera, wTc_r, rng)
+
     def _pixel_lit(self, pts: F64, nrm: NDArray[np.float32], hit: NDArray[np.bool_]) -> NDArray[np.float32]:
         eps = max(1e-3, 0.05 * self.dem.resolution)
         o = np.where(hit[..., None], pts + eps * nrm, 0.0)
@@ -274,6 +316,13 @@ class Renderer:
     def height_at(self, x: float, y: float) -> float:
         """True terrain height (bilinear) at world (x, y); NaN outside."""
         return float(self.dem.sample(np.array([x]), np.array([y]))[0])
+
+
+def _pose(wTc: F64) -> F64:
+    T = np.asarray(wTc, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"wTc must be a finite 4x4 pose, got shape {T.shape}")
+    return T
 
 
 def _pyramid(img: NDArray[np.float32], max_levels: int = 8) -> list[NDArray[np.float32]]:

@@ -249,3 +249,49 @@ def test_frames_do_not_depend_on_the_thread_count():
     a = Renderer(terrain, nthreads=1).render(stereo_camera(), wTc, np.random.default_rng(1))
     b = Renderer(terrain, nthreads=0).render(stereo_camera(), wTc, np.random.default_rng(1))
     assert np.array_equal(a.image, b.image) and np.array_equal(a.depth, b.depth)
+
+
+def test_render_image_is_the_frame_bit_for_bit_and_casts_a_repeated_pose_once():
+    """render_image / render_stereo_images give render's images for the same draws of
+    the generator, whether the pose's radiance is cached (a rig's frames of one instant)
+    or not (new poses, evicted ones); only a pose not among the last few is cast."""
+    from lorna_geo.sim.terrain import spectral_noise
+
+    rng = np.random.default_rng(4)
+    n = 200
+    h = 2.0 * spectral_noise((n, n), 3.0, rng)
+    terrain = Terrain(Dem(h.astype(np.float32), -10.0, -10.0, 0.1), albedo_texture((n, n), rng))
+    R = Renderer(terrain, 120.0, 40.0, nthreads=1)
+    cam, mono = stereo_camera(), default_camera()
+    poses = [nadir_wTc([x, y, float(terrain.dem.sample(x, y)) + agl], yaw)
+             for x, y, agl, yaw in [(1.0, 2.0, 3.0, 0.3), (-2.0, 1.0, 5.0, 1.2), (0.5, -3.0, 8.0, 2.5)]]
+    casts = [0]
+    cast = R.cast
+
+    def counting_cast(c: Camera, T: np.ndarray) -> tuple:
+        casts[0] += 1
+        return cast(c, T)
+
+    # the same pose four times (a verification), the others, then the first again (evicted)
+    seq = [0, 0, 0, 0, 1, 1, 2, 0]
+    ra, rb = np.random.default_rng(9), np.random.default_rng(9)
+    for k in seq:
+        R.cast = counting_cast  # type: ignore[method-assign]
+        left, right = R.render_stereo_images(cam, poses[k], ra)
+        img = R.render_image(mono, poses[k], None)
+        R.cast = cast  # type: ignore[method-assign]
+        want_l, want_r = R.render_stereo(cam, poses[k], rb)
+        assert np.array_equal(left, want_l.image) and np.array_equal(right, want_r.image)
+        assert np.array_equal(img, R.render(mono, poses[k]).image)
+    # a left, right and mono frame for each of the four runs of new (or evicted) poses
+    assert casts[0] == 3 * 4
+    # the generator advanced by the same draws
+    assert ra.random() == rb.random()
+    # per-pixel shading has no radiance to keep: the frame as render makes it
+    P = Renderer(terrain, 120.0, 40.0, shading="per_pixel", nthreads=1)
+    assert np.array_equal(P.render_image(cam, poses[1], np.random.default_rng(2)),
+                          P.render(cam, poses[1], np.random.default_rng(2)).image)
+    with pytest.raises(ValueError, match="4x4"):
+        R.render_image(cam, np.eye(3))
+    with pytest.raises(ValueError, match="4x4"):
+        R.render_image(cam, np.full((4, 4), np.nan))
