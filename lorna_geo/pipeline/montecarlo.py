@@ -386,6 +386,7 @@ def summarize(out: Path, specs: list[TrialSpec]) -> dict[str, Any]:
         "per_fault": per_fault, "per_scenario": per_scenario,
         "per_scenario_lander": per_group(rows),
         "packages": _package_sets(docs),
+        "stage_seconds": stage_totals(docs),
     }
     atomic_write_json(out / "summary.json", summary)
     atomic_write_text(out / "summary.md", _summary_md(summary))
@@ -426,6 +427,16 @@ def per_group(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def stage_totals(docs: list[tuple[TrialSpec, dict[str, Any]]]) -> dict[str, float]:
+    """Wall seconds by stage of the flights (``stage_seconds`` of their results), summed
+    over the trials, largest first: where a Monte Carlo run's time goes."""
+    tot: dict[str, float] = {}
+    for _, doc in docs:
+        for k, v in (doc["result"].get("stage_seconds") or {}).items():
+            tot[k] = tot.get(k, 0.0) + float(v)
+    return dict(sorted(tot.items(), key=lambda kv: -kv[1]))
+
+
 def _package_sets(docs: list[tuple[TrialSpec, dict[str, Any]]]) -> list[dict[str, Any]]:
     """The distinct library version sets the trials ran with, each with its trial count."""
     sets: dict[str, dict[str, Any]] = {}
@@ -434,6 +445,14 @@ def _package_sets(docs: list[tuple[TrialSpec, dict[str, Any]]]) -> list[dict[str
         d = sets.setdefault(json.dumps(pk, sort_keys=True), {"packages": pk, "trials": 0})
         d["trials"] += 1
     return list(sets.values())
+
+
+def _stages_md(st: dict[str, float]) -> list[str]:
+    tot = sum(st.values())
+    if tot <= 0:
+        return []
+    return ["- flights' wall seconds by stage, all trials: "
+            + ", ".join(f"{k} {v:.1f} s ({100 * v / tot:.0f} %)" for k, v in st.items())]
 
 
 def _summary_md(s: dict[str, Any]) -> str:
@@ -455,7 +474,8 @@ def _summary_md(s: dict[str, Any]) -> str:
         f"- real-time factor (simulated s per wall s): {_fmt(s['realtime_factor'])}",
         f"- real-time factor on CPU time (simulated s per CPU s of the trial's process): "
         f"{_fmt(s.get('realtime_factor_cpu', {}))}",
-        f"- sites discarded in all: {s['sites_discarded_total']}", "",
+        f"- sites discarded in all: {s['sites_discarded_total']}",
+        *_stages_md(s.get("stage_seconds") or {}), "",
         "| fault | trials | success | outcomes |", "|---|---|---|---|",
     ]
     for f, d in sorted(s["per_fault"].items()):

@@ -125,6 +125,46 @@ class DriftingNavVehicle(SimVehicle):
             self.target = self.target - self.drift.dpos
 
 
+class _StageClock:
+    """Wall seconds of a flight by stage. ``with clock(name):`` adds a block's time to
+    ``name``; an inner block's time is its own stage's and not the outer's, so that the
+    stages partition the time they cover (the loop's: :meth:`split_loop`)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._inner: list[float] = []
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        self._inner.append(0.0)
+        try:
+            yield
+        finally:
+            dt = time.perf_counter() - t0
+            inner = self._inner.pop()
+            self.seconds[name] = self.seconds.get(name, 0.0) + dt - inner
+            if self._inner:
+                self._inner[-1] += dt
+
+    def total(self, name: str, since: float) -> None:
+        """``name``: the time since ``since`` (perf_counter) that no stage took."""
+        self.seconds[name] = time.perf_counter() - since - sum(self.seconds.values())
+
+    def split_loop(self, since: float, perception_s: dict[str, float], threaded: bool) -> None:
+        """The control loop's time since ``since``: perception's by its own stages
+        (render, sfm, stereo, map, detect, and its bookkeeping as ``perception_other``),
+        and what no stage took as ``autonomy`` (behaviour trees, the MAVLink link, the
+        flight record). ``threaded``: perception ran in its own thread (against a real
+        autopilot), its stages beside the loop's time rather than within it."""
+        loop = time.perf_counter() - since
+        p = self.seconds.pop("perception", 0.0)  # in the loop's thread
+        self.seconds.update(perception_s)
+        # threaded: the loop only hands frames over (that is all of p)
+        self.seconds["perception_other"] = p if threaded else max(0.0, p - sum(perception_s.values()))
+        self.seconds["autonomy"] = max(0.0, loop - self.seconds.get("vehicle", 0.0) - p)
+
+
 def faults_for(kind: str | None, rng: np.random.Generator,
                ready_s: float = 0.0) -> tuple[list[Fault], float]:
     """Vehicle faults and a camera frame-drop probability for a Monte Carlo fault name.
@@ -208,7 +248,10 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
     if sun is not None:
         scn = dataclasses.replace(scn, sun_azimuth_deg=float(sun[0]), sun_elevation_deg=float(sun[1]))
     progress(0, 100, "terrain")
-    terrain = build_terrain(scn, seed, size_m=rc.terrain_size_m)
+    # wall seconds by stage (result["stage_seconds"]): where a flight's time goes
+    stages = _StageClock()
+    with stages("terrain"):
+        terrain = build_terrain(scn, seed, size_m=rc.terrain_size_m)
     lander = load_lander(scn.lander)
     if connect is None and rc.operating_area_margin_m is not None:
         rc = fit_mission(rc, terrain.dem.extent, rc.operating_area_margin_m + lander.envelope_radius_m + 5.0)
@@ -261,7 +304,8 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
                         terrain.dem.resolution, safe=hz.safe)
             truth.save_npz(out / "ground_truth" / "dem.npz")
         progress(10, 100, "scene")
-        renderer = make_renderer(scn, terrain, nthreads=rc.threads)
+        with stages("scene"):
+            renderer = make_renderer(scn, terrain, nthreads=rc.threads)
         render_rng = np.random.default_rng([seed, 1])
 
         # CPU seconds the simulated cameras took: not perception's work (a lock-step run's
@@ -388,7 +432,8 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
                 time.sleep(0.01)
 
         def step() -> None:
-            advance()
+            with stages("vehicle"):  # a real autopilot's: the wait for its clock
+                advance()
             t = clock()
             if autonomy.state in (FlightState.IDLE, FlightState.INIT, FlightState.PRECHECKS):
                 # on the ground waiting for the autopilot's EKF (ArduCopter: ~41 s): nothing to
@@ -418,9 +463,10 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
                 # CPU time of this process, the simulated camera's left out: what the flight
                 # computer would spend, whatever else shares this machine's cores
                 c0, r0 = time.process_time(), render_cpu[0]
-                if due:
-                    perception.on_frame(t, wTc, est, agl, speed)
-                perception.service(t, wTc, est, agl)
+                with stages("perception"):
+                    if due:
+                        perception.on_frame(t, wTc, est, agl, speed)
+                    perception.service(t, wTc, est, agl)
                 keep_up.add(t, max(0.0, time.process_time() - c0 - (render_cpu[0] - r0)))
             rec.t.append(t)
             rec.pos.append((float(wTc[0, 3]), float(wTc[1, 3]), float(wTc[2, 3])))
@@ -432,10 +478,13 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
 
         keep_up = KeepUp(frame_period, realtime=vehicle is None)
         progress(12, 100, "flying")
+        stages.total("setup", wall0)
+        loop0 = time.perf_counter()
         autonomy.run(step, timeout_s=rc.max_flight_s)
         # let the vehicle settle and report disarm/landed state
         for _ in range(5):
             step()
+        stages.split_loop(loop0, perception.log.seconds, threaded=worker is not None)
         if worker is not None:
             worker.join()
             keep_up.add_work(worker.job_seconds, worker.frames_skipped, worker.frames_due)
@@ -455,6 +504,7 @@ def _fly(scenario: str, out_dir: str | Path, cfg: LornaConfig, seed: int, connec
         # CPU seconds of this process (all its threads): what a flight costs on a machine
         # shared with other work, where the wall time also holds the waits for a core
         result["cpu_seconds"] = float(cpu)
+        result["stage_seconds"] = stages.seconds
         if truth is not None:
             write_outputs(out, result, rec, perception, sites, autonomy, truth, terrain,
                            scn.name, seed)

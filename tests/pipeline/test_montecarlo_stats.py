@@ -103,3 +103,20 @@ def test_summary_counts_verified_landings_discards_and_emergency_safety(tmp_path
     rows = (tmp_path / "results.csv").read_text().splitlines()
     assert rows[0].split(",")[3] == "lander" and len(rows) == 7
     assert (tmp_path / "montecarlo.png").stat().st_size > 0
+
+
+def test_summary_adds_up_the_flights_stage_seconds(tmp_path):
+    """summary.json's stage_seconds: each stage summed over the trials that report one,
+    largest first; summary.md gives the shares of their total."""
+    specs = plan_trials(3, MonteCarloConfig(seed=5))
+    stages = [{"render": 3.0, "sfm": 1.0, "vehicle": 0.5}, {"render": 2.0, "sfm": 3.5}, None]
+    for s, st in zip(specs, stages, strict=True):
+        r = _result("landed", True, 0, "default")
+        if st is not None:  # a trial file written before stage_seconds existed has none
+            r["stage_seconds"] = st
+        _save_trial(tmp_path, s, r)
+    summ = summarize(tmp_path, specs)
+    assert summ["stage_seconds"] == {"render": 5.0, "sfm": 4.5, "vehicle": 0.5}
+    assert list(summ["stage_seconds"]) == ["render", "sfm", "vehicle"]
+    md = (tmp_path / "summary.md").read_text()
+    assert "render 5.0 s (50 %), sfm 4.5 s (45 %), vehicle 0.5 s (5 %)" in md

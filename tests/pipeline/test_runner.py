@@ -54,6 +54,12 @@ def test_lands_safely_in_ground_truth(flight):
     # lock-step never waits on the wall clock: the flight costs less CPU than it simulates
     # (CPU, not wall, time: the machine is shared)
     assert r["flight_seconds"] > r["cpu_seconds"]
+    # the stages partition the flight's wall time (the run folder's writing is not in it)
+    st = r["stage_seconds"]
+    assert {"terrain", "scene", "setup", "vehicle", "render", "sfm", "stereo", "map", "detect",
+            "perception_other", "autonomy"} == set(st)
+    assert all(v >= 0 for v in st.values())
+    assert sum(st.values()) == pytest.approx(r["wall_seconds"], abs=0.05)
 
 
 def test_mono_rangefinder_feeds_the_cruise_sfm(flight, tmp_path):
