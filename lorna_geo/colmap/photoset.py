@@ -61,6 +61,10 @@ MIN_SHIFT_SHARE = 0.2
 # to shot; odm_data_garfield_msp: ratio 0.6-0.7, axes 10-20° apart, no pair at 0.5 / 10°)
 PHOTO_MAX_BASELINE_RATIO = 0.8
 PHOTO_MAX_AXIS_DEG = 20.0
+# The plane sweep (photos no pair rectifies) maps the ground a registered photo sees at a
+# ground pixel of at most this many map cells: farther ground (an oblique camera's
+# horizon) is too coarse for the map's finest layer
+SWEEP_GSD_CELLS = 2.0
 
 
 def recorded_reference(ds: Dataset | str | Path) -> dict[str, Any]:
@@ -182,6 +186,11 @@ class PhotoSetPath:
                     progress=progress, max_axis_deg=PHOTO_MAX_AXIS_DEG)
             clouds = [r.cloud for r in results if len(r.cloud)]
             info["dense"] = dense
+        if not clouds and len(ours.registered) >= 2:
+            # no pair rectifies (an oblique camera moving along its view: the epipoles lie
+            # inside the images) or none gave points: the multi-view plane sweep
+            with timer("photo_sweep"):
+                clouds, info["sweep"] = _sweep(ds, ours, cfg, progress)
         info["clouds"] = len(clouds)
         info["dense_points"] = int(sum(len(c) for c in clouds))
         if not clouds:
@@ -194,7 +203,8 @@ class PhotoSetPath:
                      f"{max(cfg.sfm.keyframes.max_baseline_ratio, PHOTO_MAX_BASELINE_RATIO)}]"
                      f" with optical axes within {PHOTO_MAX_AXIS_DEG:g} deg"
                      + (f" gave points ({len(why)} in it were degenerate, e.g. {why[0]})"
-                        if why else ""))
+                        if why else "")
+                     + ("; nor did the multi-view plane sweep" if "sweep" in info else ""))
         idx = {f.image: k for k, f in enumerate(ds.frames)}
         refined = {idx[n]: T for n, T in ours.wTc.items()}
         priors = {k: ds.frames[k].wTc for k in refined}
@@ -269,6 +279,13 @@ class PhotoSetPath:
              f"- dense pairs: {len((p.get('dense') or {}).get('pairs', []))} used, "
              f"{len((p.get('dense') or {}).get('skipped_pairs', []))} skipped; "
              f"{p.get('clouds')} clouds, {p.get('dense_points')} points"]
+        sw = p.get("sweep")
+        if sw:
+            L.append(f"- no rectified pair gave points: multi-view plane sweep at "
+                     f"{sw.get('cell_m', float('nan')):g} m, {sw.get('swept', 0)} of "
+                     f"{sw.get('tiles', 0)} tiles swept, {sw.get('points', 0)} points"
+                     + (f" (skipped: {', '.join(f'{k} {v}' for k, v in sw['skipped'].items())})"
+                        if sw.get("skipped") else ""))
         if p.get("no_cloud_reason"):
             L.append(f"- no cloud: {p['no_cloud_reason']}")
         lv = p.get("level") or {}
@@ -320,6 +337,43 @@ def _width_hint(resolution: dict[str, Any], import_report: dict[str, Any] | None
     if full is not None and width > full:
         return msg + f", more than the {full} px the camera took: narrower rocks stay p_safe's prior"
     return msg + (f": `import-photos --width {width}`" + (f" (the photos are {full} px)" if full else ""))
+
+
+def _sweep(ds: Dataset, ours: SfmRun, cfg: LornaConfig, progress: ProgressFn
+           ) -> tuple[list[PointCloud], dict[str, Any]]:
+    """:func:`lorna_geo.sfm.sweep.sweep_clouds` over the registered photos at the map's
+    finest cell, over the ground the photos see finely enough: the sparse points within
+    ``SWEEP_GSD_CELLS`` map cells of ground pixel (range ≤ f × that) of a registered
+    camera, their 2nd–98th percentiles, at most ``MAX_MAP_CELLS`` cells a side round their
+    median. The summary's ``bounds_m`` is the window (``reconstruct`` centres its map there:
+    an oblique camera sees ground far from below itself)."""
+    from lorna_geo.sfm.resolution import MAX_MAP_CELLS
+    from lorna_geo.sfm.sweep import sweep_clouds
+
+    names = [f.image for f in ds.frames if f.image in ours.wTc]
+    idx = {f.image: k for k, f in enumerate(ds.frames)}
+    P = np.asarray(ours.points, np.float64).reshape(-1, 3)
+    P = P[np.isfinite(P).all(axis=1)]
+    cell = float(cfg.map.finest_resolution_m)
+    C = np.array([ours.wTc[n][:3, 3] for n in names])
+    if len(P):
+        near = np.min(np.linalg.norm(P[:, None, :] - C[None, :, :], axis=-1), axis=1)
+        P = P[near <= ds.camera.focal_px * SWEEP_GSD_CELLS * cell]
+    if len(P) < 20:
+        return [], {"skipped": {"too_few_sparse_points_in_range": len(P)}}
+    lo = np.percentile(P[:, :2], 2.0, axis=0)
+    hi = np.percentile(P[:, :2], 98.0, axis=0)
+    mid, half = np.median(P[:, :2], axis=0), 0.5 * MAX_MAP_CELLS * cell
+    lo, hi = np.maximum(lo, mid - half), np.minimum(hi, mid + half)
+    if not (hi > lo).all():
+        return [], {"skipped": {"degenerate_window": len(P)}}
+    bounds = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+    images = [ds.load_image(idx[n], grayscale=True) for n in names]
+    clouds, summary = sweep_clouds(images, [ours.wTc[n] for n in names], ds.camera, P, cell,
+                                   bounds=bounds, progress=progress,
+                                   timestamp=float(ds.frames[idx[names[-1]]].timestamp))
+    summary["bounds_m"] = list(bounds)
+    return clouds, summary
 
 
 def _level(ds: Dataset, ours: SfmRun) -> dict[str, Any]:

@@ -507,6 +507,13 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     with timer("map"):
         cams = np.array([f.wTc[:3, 3] for f in ds.frames])
         centre = cams[:, :2].mean(axis=0)
+        swept = (report.get("photos") or {}).get("sweep") or {}
+        if clouds and swept.get("bounds_m"):
+            # oblique photos: the swept ground lies ahead of the cameras, not below them
+            x_lo, y_lo, x_hi, y_hi = swept["bounds_m"]
+            centre = np.array([0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)])
+            size = max(cfg.map.size_m, x_hi - x_lo, y_hi - y_lo)
+            cfg = dataclasses.replace(cfg, map=dataclasses.replace(cfg.map, size_m=float(size)))
         m = MultiResMap(cfg.map, center_xy=centre)
         span = float(np.ptp(cams[:, :2], axis=0).max()) if len(cams) > 1 else 0.0
         if span > m.extent_m:

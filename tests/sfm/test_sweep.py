@@ -1,0 +1,153 @@
+"""The multi-view plane sweep (sfm/sweep.py) against the true terrain: rendered oblique
+flights that look ahead along their track, where no consecutive pair rectifies."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lorna_geo.core.camera import Camera
+from lorna_geo.core.dem import Dem
+from lorna_geo.dataset.contract import Frame, write_dataset
+from lorna_geo.sfm.dense import DegeneratePairError, dense_pair
+from lorna_geo.sfm.sweep import BaseSurface, SweepConfig, sweep_clouds
+from lorna_geo.sim.render import Renderer
+from lorna_geo.sim.terrain import TerrainConfig, generate_terrain
+
+CAM = Camera(640, 480, 500.0, 500.0, 319.5, 239.5)
+WINDOW = (-10.0, -15.0, 10.0, 20.0)
+
+
+def _oblique(tilt_deg: float, y: float, ground_z: float, height: float = 20.0) -> np.ndarray:
+    """A camera tilted ``tilt_deg`` from nadir towards +y (north), image x east."""
+    th = np.radians(tilt_deg)
+    xc = np.array([1.0, 0.0, 0.0])
+    zc = np.array([0.0, np.sin(th), -np.cos(th)])
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([xc, np.cross(zc, xc), zc])
+    T[:3, 3] = [0.0, y, ground_z + height]
+    return T
+
+
+@pytest.fixture(scope="module")
+def world() -> tuple[Renderer, np.ndarray]:
+    rng = np.random.default_rng(3)
+    ter = generate_terrain(TerrainConfig(size_m=80, resolution_m=0.1, rms_slope_deg=6,
+                                         rock_abundance_k=0.05), rng)
+    r = Renderer(ter)
+    # sparse points as an SfM would give them: on the surface, 3 cm of noise
+    xs, ys = rng.uniform(-12, 12, 2000), rng.uniform(-20, 25, 2000)
+    zs = np.array([r.height_at(a, b) for a, b in zip(xs, ys, strict=True)])
+    return r, np.column_stack([xs, ys, zs + rng.normal(0.0, 0.03, len(xs))])
+
+
+def _flight(r: Renderer, tilt_deg: float, n: int = 10) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    poses = [_oblique(tilt_deg, -30.0 + 2.5 * k, r.height_at(0.0, -30.0 + 2.5 * k)) for k in range(n)]
+    imgs = [r.render(CAM, T, np.random.default_rng(k)).image for k, T in enumerate(poses)]
+    return [i if i.ndim == 2 else i[..., 0] for i in imgs], poses
+
+
+def _errors(r: Renderer, clouds: list) -> tuple[np.ndarray, np.ndarray]:
+    xyz = np.vstack([c.xyz for c in clouds])
+    sig = np.concatenate([c.sigma for c in clouds])
+    truth = np.array([r.height_at(a, b) for a, b in xyz[:, :2]])
+    return xyz[:, 2] - truth, sig
+
+
+@pytest.mark.parametrize(("tilt", "mad_max", "cover_min"), [(45.0, 0.06, 0.6), (75.0, 0.10, 0.4)])
+def test_oblique_flight_heights_against_truth(world: tuple[Renderer, np.ndarray], tilt: float,
+                                              mad_max: float, cover_min: float) -> None:
+    r, sparse = world
+    imgs, poses = _flight(r, tilt)
+    if tilt >= 70.0:  # looking 15° off the track: the epipole lies inside the image
+        with pytest.raises(DegeneratePairError):
+            dense_pair(imgs[0], imgs[1], CAM, CAM, poses[0], poses[1])
+    clouds, summary = sweep_clouds(imgs, poses, CAM, sparse, 0.1, bounds=WINDOW)
+    e, sig = _errors(r, clouds)
+    n_cells = (WINDOW[2] - WINDOW[0]) * (WINDOW[3] - WINDOW[1]) / 0.01
+    assert len(e) >= cover_min * n_cells, summary
+    assert abs(np.median(e)) < 0.015
+    mad = 1.4826 * np.median(np.abs(e - np.median(e)))
+    assert mad < mad_max
+    # σ_z is a claim: measured 0.75-0.77 of the cells within 1 σ at both tilts
+    assert 0.55 <= float(np.mean(np.abs(e) <= sig)) <= 0.92
+    assert summary["check_m"]["median"] < 2 * float(np.median(sig))
+    assert all(c.footprint[0] == pytest.approx(0.1) for c in clouds)
+
+
+def test_tiles_the_held_out_points_contradict_are_refused(world: tuple[Renderer, np.ndarray]
+                                                        ) -> None:
+    """Images that are not the poses' (the flight reversed) agree with nothing: tiles whose
+    held-out sparse points disagree with the swept heights are left out, not mapped."""
+    r, sparse = world
+    imgs, poses = _flight(r, 45.0)
+    good, s_good = sweep_clouds(imgs, poses, CAM, sparse, 0.1, bounds=WINDOW)
+    bad, s_bad = sweep_clouds(imgs[::-1], poses, CAM, sparse, 0.1, bounds=WINDOW)
+    n_good = sum(len(c) for c in good)
+    n_bad = sum(len(c) for c in bad)
+    assert n_bad < 0.2 * n_good
+    assert s_bad["skipped"].get("disagrees_with_sparse", 0) > s_good["skipped"].get(
+        "disagrees_with_sparse", 0)
+    if bad:
+        e, _ = _errors(r, bad)
+        assert np.median(np.abs(e)) < 0.5  # what survives is near the surface
+
+
+def test_base_surface_is_the_median_per_cell_filled_from_the_nearest() -> None:
+    P = np.array([[0.5, 0.5, 1.0], [0.6, 0.4, 3.0], [0.7, 0.2, 2.0],  # cell (0, 0): median 2
+                  [3.5, 0.5, 10.0]])  # cell (0, 3); cells (0, 1) and (0, 2) empty
+    s = BaseSurface.from_points(P, 1.0)
+    assert s.grid.shape == (1, 4)
+    np.testing.assert_allclose(s.at(np.array([0.55, 3.6]), np.array([0.3, 0.3])), [2.0, 10.0])
+    # an empty cell takes its nearest filled cell's value
+    assert s.at(np.array([1.2]), np.array([0.5]))[0] == 2.0
+    assert s.at(np.array([2.9]), np.array([0.5]))[0] == 10.0
+    assert s.on_grid(np.array([0.5, 3.5]), np.array([0.5])).shape == (1, 2)
+
+
+def test_bad_input() -> None:
+    img = np.zeros((480, 640), np.uint8)
+    T = _oblique(45.0, 0.0, 0.0)
+    pts = np.zeros((30, 3))
+    with pytest.raises(ValueError, match="cell_m"):
+        sweep_clouds([img] * 3, [T] * 3, CAM, pts, 0.0)
+    with pytest.raises(ValueError, match="3 images but 2 poses"):
+        sweep_clouds([img] * 3, [T] * 2, CAM, pts, 0.1)
+    with pytest.raises(ValueError, match="min_views"):
+        SweepConfig(min_views=1)
+    with pytest.raises(ValueError, match="window_cells"):
+        SweepConfig(window_cells=4)
+    clouds, summary = sweep_clouds([img] * 3, [T] * 3, CAM, pts[:2], 0.1)
+    assert clouds == [] and summary["skipped"] == {"too_few_inputs": 1}
+
+
+def test_reconstruct_maps_an_oblique_photo_set_with_the_sweep(world: tuple[Renderer, np.ndarray],
+                                                             tmp_path: Path) -> None:
+    """The photo path: SIFT + BA on the rendered photos, no pair rectifies, so the map comes
+    from the sweep, centred on the ground ahead of the cameras; its heights match the truth."""
+    from lorna_geo.pipeline.reconstruct import reconstruct
+
+    r, _ = world
+    imgs, poses = _flight(r, 75.0, n=8)
+    frames = [Frame(f"{k:03d}.png", float(k), T) for k, T in enumerate(poses)]
+    root = write_dataset(tmp_path / "ds", CAM, frames, {f.image: im for f, im in
+                                                         zip(frames, imgs, strict=True)})
+    (root / "import_report.json").write_text(json.dumps({"origin": {}}))  # the photo marker
+    rep = reconstruct(root, tmp_path / "run")
+    ph = rep["photos"]
+    assert rep["mode"] == "photos" and ph["registered"] == len(frames)
+    assert ph["sweep"]["swept"] > 0 and ph["dense_points"] > 10_000, ph.get("sweep")
+    assert "no_cloud_reason" not in ph
+    d = Dem.load_npz(tmp_path / "run" / "dem_layer3.npz")
+    h = np.asarray(d.height, np.float64)
+    ok = np.isfinite(h) & np.asarray(d.observed, bool)
+    ii, jj = np.nonzero(ok)
+    x, y = d.x0 + (jj + 0.5) * d.resolution, d.y0 + (ii + 0.5) * d.resolution
+    e = h[ok] - np.array([r.height_at(a, b) for a, b in zip(x, y, strict=True)])
+    assert ok.sum() > 10_000
+    # (the photo path's BA frame is the priors', here the true poses: no datum shift)
+    assert abs(np.median(e)) < 0.05 and np.percentile(np.abs(e), 90) < 0.3
+    assert "multi-view plane sweep" in (tmp_path / "run" / "report.md").read_text()
