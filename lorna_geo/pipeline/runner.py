@@ -526,7 +526,9 @@ def fly_trial(spec: Any, out: Path, quick: bool = False,
     """One Monte Carlo trial (:class:`lorna_geo.pipeline.montecarlo.TrialSpec`);
     ``max_flight_s`` caps its simulated time (the autonomy then times out); ``outputs`` as
     :func:`fly` ("light" when the trial's folder is not kept); ``threads`` as
-    ``RunnerConfig.threads`` (the flight is the same for any number); ``connect``: fly the
+    ``RunnerConfig.threads`` (the flight is the same for any number, but for the last
+    float32 bits of some sites' ``size_m``, from OpenCV's parallel distance transform in
+    the detector: seen on default-plan trial 4, 1 against 2 threads); ``connect``: fly the
     autopilot at this URL instead of the built-in vehicle (only faults our side injects —
     camera frame drops — apply then)."""
     rng = np.random.default_rng([spec.seed, 7])
