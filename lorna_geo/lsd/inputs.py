@@ -7,7 +7,9 @@
   saved :class:`~lorna_geo.map.multires.MultiResMap` state (all its layers);
 - a challenge ``.raw`` (square big-endian float32, ``resolution`` default 0.2 m; its
   ``*.invHazard.pgm`` beside it is the truth);
-- an ``.npy`` 2-D float DEM (``resolution`` required; rows north, centred on the origin).
+- an ``.npy`` 2-D float DEM (``resolution`` required; rows north, centred on the origin);
+- a GeoTIFF (``.tif``/``.tiff``: :func:`lorna_geo.dataset.geotiff.read_geotiff_dem`; world
+  x, y = the CRS's easting, northing, or UTM's where it had to be reprojected).
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ class DetectInput:
     truth: Dem | None = None
     challenge_truth: NDArray[np.bool_] | None = None
     truth_path: Path | None = None
+    crs_wkt: str | None = None  # the world frame's CRS (a GeoTIFF input), else None
 
 
 def _layers_in(folder: Path) -> list[Path]:
@@ -118,7 +121,16 @@ def load_detect_input(path: str | Path, resolution: float | None = None) -> Dete
         H, W = a.shape
         return DetectInput([Dem(a.astype(np.float32), -W * resolution / 2, -H * resolution / 2,
                                 float(resolution))], "npy DEM")
-    raise DatasetError(path, "unknown input: expected a run/dataset folder, .npz, .raw or .npy")
+    if suf in (".tif", ".tiff"):
+        from lorna_geo.dataset.geotiff import read_geotiff_dem
+
+        g = read_geotiff_dem(path)
+        _check_resolution(path, g.dem, resolution)
+        kind = f"GeoTIFF DEM ({f'EPSG:{g.epsg}' if g.epsg else 'custom CRS'}"
+        kind += f"; {g.reprojected})" if g.reprojected else ")"
+        return DetectInput([g.dem], kind, crs_wkt=g.crs_wkt)
+    raise DatasetError(path, "unknown input: expected a run/dataset folder, .npz, .raw, .npy "
+                       "or a GeoTIFF (.tif)")
 
 
 def check_fits(inp: DetectInput, lander: Lander, source: Path) -> None:

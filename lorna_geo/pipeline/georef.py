@@ -169,6 +169,26 @@ def sites_geojson(sites: Sequence[LandingSite], enu: LocalEnu) -> dict[str, Any]
             "enu_origin": {"lat_deg": enu.lat0, "lon_deg": enu.lon0, "height_m": enu.h0}}
 
 
+def sites_geojson_in_crs(sites: Sequence[LandingSite], crs_wkt: str) -> dict[str, Any]:
+    """As :func:`sites_geojson` for sites whose world x, y are a CRS's easting and northing
+    (a GeoTIFF DEM's): WGS84 lon/lat by pyproj, the height as given."""
+    pyproj = require("pyproj", "sites.geojson", "geo")
+    to_ll = pyproj.Transformer.from_crs(pyproj.CRS.from_wkt(crs_wkt), "EPSG:4326", always_xy=True)
+    feats = []
+    for k, s in enumerate(sites):
+        lon, lat = to_ll.transform(s.position[0], s.position[1])
+        props = s.to_dict()
+        props["position_crs"] = props.pop("position")
+        props["rank"] = k + 1
+        feats.append({"type": "Feature", "id": k + 1,
+                      "geometry": {"type": "Point",
+                                   "coordinates": [float(lon), float(lat), float(s.position[2])]},
+                      "properties": props})
+    crs = pyproj.CRS.from_wkt(crs_wkt)
+    return {"type": "FeatureCollection", "name": "landing_sites", "features": feats,
+            "source_crs": crs.to_string()}
+
+
 def write_sites_geojson(path: str | Path, sites: Sequence[LandingSite], enu: LocalEnu
                         ) -> dict[str, Any]:
     atomic_write_json(path, sites_geojson(sites, enu))
@@ -260,5 +280,5 @@ def write_georeferenced(run: str | Path, origin: GeodeticOrigin, layers: Sequenc
 
 
 __all__ = ["DEM_TIF", "SITES_GEOJSON", "crop_to_observed", "dem_to_utm", "finest_layer",
-           "sites_geojson", "utm_grid_of", "write_cloud_las", "write_dem_geotiff",
+           "sites_geojson", "sites_geojson_in_crs", "utm_grid_of", "write_cloud_las", "write_dem_geotiff",
            "write_georeferenced", "write_sites_geojson"]

@@ -88,6 +88,22 @@ def test_dem_geotiff_carries_the_absolute_sigma_as_a_third_band(tmp_path: Path) 
     ok = np.isfinite(s)
     assert ok.sum() > 1000 and np.array_equal(ok, np.isfinite(sa))
     assert np.allclose(sa[ok], np.hypot(s[ok], 0.3), atol=1e-6)
+    # and it reads back as a DEM (``lorna-geo detect run/dem.tif``): UTM as stored, the
+    # three bands by name, rows flipped to the DEM convention
+    from lorna_geo.dataset.geotiff import read_geotiff_dem
+
+    g = read_geotiff_dem(tmp_path / "dem.tif")
+    assert g.epsg == 32615 and g.reprojected is None and g.dem.resolution == 0.5
+    np.testing.assert_array_equal(g.dem.height, src_h := _read_band(tmp_path / "dem.tif", 1))
+    assert np.allclose(g.dem.sigma_abs[g.dem.observed], np.hypot(g.dem.sigma, 0.3)[g.dem.observed],
+                       atol=1e-6)
+    assert g.dem.observed.sum() == np.isfinite(src_h).sum()
+
+
+def _read_band(path: Path, k: int) -> np.ndarray:
+    """Band k of a GeoTIFF, rows flipped to run north."""
+    with rasterio.open(path) as src:
+        return src.read(k)[::-1]
 
 
 def test_sites_geojson_positions_and_properties(tmp_path: Path) -> None:

@@ -12,14 +12,16 @@ from lorna_geo.core.lander import lander_presets, load_lander
 from lorna_geo.core.run import prepare_run_dir, write_report
 
 NAME = "detect"
-HELP = "detect landing sites on a map/run folder, a DEM (.npz/.npy) or a challenge .raw DEM"
+HELP = ("detect landing sites on a map/run folder, a DEM (.npz/.npy/GeoTIFF) or a "
+        "challenge .raw DEM")
 
 log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="run folder (dem_layer*.npz), dataset folder, DEM/map .npz, "
-                   "challenge .raw, or .npy DEM")
+                   "GeoTIFF DEM (.tif: sites.geojson in WGS84 beside sites.json), challenge "
+                   ".raw, or .npy DEM")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--lander", default=None,
                    help=f"lander preset ({', '.join(lander_presets())}) or a .yaml file; "
@@ -48,8 +50,14 @@ def run(args: argparse.Namespace) -> int:
     det = detect_sites(inp.layers, lander, cfg, altitude_m=args.altitude)
     dem = inp.layers[det.layer] if det.layer >= 0 else inp.layers[-1]
     write_detection(out, det, dem)
+    if inp.crs_wkt is not None:  # a GeoTIFF: the sites on a map too
+        from lorna_geo.core.io import atomic_write_json
+        from lorna_geo.pipeline.georef import SITES_GEOJSON, sites_geojson_in_crs
+
+        atomic_write_json(out / SITES_GEOJSON, sites_geojson_in_crs(det.sites, inp.crs_wkt))
     report: dict = {
         "input": str(src), "kind": inp.kind, "lander": dataclasses.asdict(lander),
+        "crs": inp.crs_wkt,
         "layer": det.layer, "n_sites": len(det.sites), "reason": det.reason,
         "n_candidates": len(det.candidates), "min_p_safe": cfg.min_p_safe,
         "safe_fraction": float(det.safe_map.safe.mean()) if det.safe_map.safe is not None else 0.0,
