@@ -26,6 +26,8 @@ from lorna_geo.core.poses import inverse
 from lorna_geo.sfm.config import DenseConfig
 
 log = logging.getLogger(__name__)
+# the outer pixels of a distorted camera's images that dense pairs leave out (see dense_pair)
+DISTORTED_BORDER_PX = 2
 
 F64 = NDArray[np.float64]
 
@@ -246,6 +248,18 @@ def dense_pair(
     R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
         *args, flags=cv2.STEREO_ZERO_DISPARITY, alpha=1, newImageSize=new_size)
     f = float(P1[0, 0])
+    if cl.has_distortion or cr.has_distortion:
+        # undistorted, a barrel lens's corners reach farther out than the image's size:
+        # alpha = 1 then shrinks the focal length to fit them (k1 = -0.25 at 640 px: 500 →
+        # 419 px, a sixth of the depth resolution lost). Grow the output instead.
+        for _ in range(3):
+            if f >= cl.focal_px * (1.0 - 1e-6):
+                break
+            s_up = cl.focal_px / f
+            new_size = (int(np.ceil(new_size[0] * s_up)), int(np.ceil(new_size[1] * s_up)))
+            R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+                *args, flags=cv2.STEREO_ZERO_DISPARITY, alpha=1, newImageSize=new_size)
+            f = float(P1[0, 0])
     b = float(np.linalg.norm(rTl[:3, 3]))
     m1 = cv2.initUndistortRectifyMap(cl.K, np.asarray(cl.dist), R1, P1, new_size, cv2.CV_16SC2)
     m2 = cv2.initUndistortRectifyMap(cr.K, np.asarray(cr.dist), R2, P2, new_size, cv2.CV_16SC2)
@@ -253,10 +267,19 @@ def dense_pair(
     R = cv2.remap(imgs[1], m2[0], m2[1], cv2.INTER_LINEAR)
     # pixels that came from inside both source images (SGBM must not match the borders)
     ones = np.full((cl.height, cl.width), 255, np.uint8)
+    ones_r = np.full((cr.height, cr.width), 255, np.uint8)
+    if cl.has_distortion or cr.has_distortion:
+        # undistorted and rectified, the outermost source pixels blend with the black
+        # beyond them along a curved edge the 1-px erosion below does not cover; there
+        # matches went wrong by metres (k1 = -0.25, jezero 30 m: 200 points a flight at
+        # depths up to 33 % long, the DEM's RMSE 0.26-1.0 m). Leaving out the outer
+        # DISTORTED_BORDER_PX removed all of them (2, 4 and 8 px alike)
+        e = DISTORTED_BORDER_PX
+        for o in (ones, ones_r):
+            o[:e], o[-e:], o[:, :e], o[:, -e:] = 0, 0, 0, 0
     kern = np.ones((cfg.block_size + 2, cfg.block_size + 2), np.uint8)
     in_l = cv2.erode(cv2.remap(ones, m1[0], m1[1], cv2.INTER_NEAREST), kern) > 0
-    in_r = cv2.erode(cv2.remap(np.full((cr.height, cr.width), 255, np.uint8), m2[0], m2[1],
-                               cv2.INTER_NEAREST), kern) > 0
+    in_r = cv2.erode(cv2.remap(ones_r, m2[0], m2[1], cv2.INTER_NEAREST), kern) > 0
     # what stereoRectify decided is authoritative (it may differ from our guess)
     is_vert = abs(P2[1, 3]) > abs(P2[0, 3])
     if is_vert:

@@ -136,3 +136,33 @@ def test_band_prepass_narrows_the_search_and_keeps_the_depths(texture: np.ndarra
     assert pts1 >= 0.97 * pts0 and e1 <= 1.1 * e0 + 0.1 * s0
     with pytest.raises(ValueError, match="band_prepass_margin_px"):
         DenseConfig(band_prepass_margin_px=-1.0)
+
+
+def test_a_distorted_lens_keeps_its_focal_length_and_no_edge_outliers() -> None:
+    """A barrel lens (k1 = -0.25): rectification keeps the focal length (alpha = 1 used to
+    shrink it to 419 of 500 px to fit the undistorted corners), and the outermost source
+    pixels, which blend with the black beyond along the curved edge, give no points (they
+    were depths metres long). The depths stay as good as an ideal pinhole's."""
+    from lorna_geo.sim.render import Renderer
+    from lorna_geo.sim.scenarios import build_terrain, load_scenario
+
+    ter = build_terrain(load_scenario("jezero"), seed=21, size_m=70.0)
+    rend = Renderer(ter)
+    pin = Camera(640, 480, 500.0, 500.0, 319.5, 239.5)
+    lens = Camera(640, 480, 500.0, 500.0, 319.5, 239.5, dist=(-0.25, 0.08, 0.001, -0.0005))
+    A = nadir_wTc([-3.0, 0.0, rend.height_at(-3.0, 0.0) + 30.0])
+    B = nadir_wTc([3.0, 0.0, rend.height_at(3.0, 0.0) + 30.0])
+    out = {}
+    for name, cam in (("pinhole", pin), ("lens", lens)):
+        ia, ib = (rend.render(cam, T, np.random.default_rng(k)).image for k, T in enumerate((A, B)))
+        res = dense_pair(ia, ib, cam, cam, A, B, DenseConfig(), depth_range_m=(20.0, 40.0))
+        p = res.cloud.xyz
+        e = p[:, 2] - ter.dem.sample(p[:, 0], p[:, 1])
+        out[name] = (res.focal_px, len(p), e)
+    f_lens, n_lens, e_lens = out["lens"]
+    f_pin, n_pin, e_pin = out["pinhole"]
+    assert f_lens == pytest.approx(500.0, rel=2e-3) and f_pin == pytest.approx(500.0, rel=2e-3)
+    assert n_lens > n_pin  # the lens sees more ground
+    assert np.sum(np.abs(e_lens) > 1.0) == 0
+    mad = [1.4826 * np.median(np.abs(e - np.median(e))) for e in (e_pin, e_lens)]
+    assert mad[1] < 1.25 * mad[0] + 0.005
