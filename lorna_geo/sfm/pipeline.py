@@ -614,9 +614,20 @@ class KeyframeSfM:
         gu, gv = np.meshgrid(np.linspace(0, c.width - 1, 8), np.linspace(0, c.height - 1, 6))
         g = np.stack([gu.ravel(), gv.ravel()], axis=1)
         p_w = c.backproject(g, np.full(len(g), z)) @ wTc[:3, :3].T + wTc[:3, 3]
-        uv, front = project_points(c, k.wTc, p_w)
-        inside = front & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & (uv[:, 0] <= c.width - 1) \
-            & (uv[:, 1] <= c.height - 1)
+        if c.has_distortion:
+            # back through the lens: backproject removed the distortion, and the ideal
+            # pinhole put a barrel lens's undistorted border outside the image even without
+            # motion (k1 = -0.25: overlap 0.5 < min_overlap, every frame a keyframe). The
+            # pixels' own extent, not their centres, bounds the image: the grid's border
+            # points come back from the round trip a hair off the edge
+            pc = (p_w - k.wTc[:3, 3]) @ k.wTc[:3, :3]
+            uv, front = c.project(pc), pc[:, 2] > 0
+            lo, hi_u, hi_v = -0.5, c.width - 0.5, c.height - 0.5
+        else:
+            uv, front = project_points(c, k.wTc, p_w)
+            lo, hi_u, hi_v = 0.0, c.width - 1.0, c.height - 1.0
+        inside = front & (uv[:, 0] >= lo) & (uv[:, 1] >= lo) & (uv[:, 0] <= hi_u) \
+            & (uv[:, 1] <= hi_v)
         return b / z, retention, float(inside.mean())
 
     def _replenish(self, kf: _Keyframe) -> None:
