@@ -141,6 +141,9 @@ class ScenarioConfig:
         0 = the scenario camera's own (``camera``: the project's default 640 × 480,
         f = 500 px, or the thesis stereo rig); the principal point stays at the centre.
         A wider view sees more ground: a procedural ``terrain.size_m`` must cover it.
+    distortion: the camera's radial-tangential lens (k1, k2, p1, p2; OpenCV's model, the
+        one camera.yaml carries); all 0 = an ideal pinhole. The renderer casts each pixel's
+        ray through it, so the images are those of the lens.
     """
 
     name: str = "custom"
@@ -159,6 +162,7 @@ class ScenarioConfig:
     focal_px: float = 0.0
     image_width: int = 0
     image_height: int = 0
+    distortion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     drift: DriftConfig = field(default_factory=DriftConfig)
     rangefinder: RangefinderConfig = field(default_factory=RangefinderConfig)
@@ -174,6 +178,11 @@ class ScenarioConfig:
             if v < 0 or 0 < v < 16:
                 raise ConfigError(f"scenario.{key}", f"must be at least 16 px (0 = the camera's "
                                   f"own), got {v}")
+        d = tuple(self.distortion)
+        if len(d) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in d):
+            raise ConfigError("scenario.distortion", "must be four finite numbers (k1, k2, p1, "
+                              f"p2), got {self.distortion!r}")
+        object.__setattr__(self, "distortion", tuple(float(v) for v in d))
 
 
 def scenario_dir() -> Path:
@@ -278,11 +287,15 @@ def scenario_camera(scn: ScenarioConfig) -> Camera:
     from lorna_geo.sim.render import default_camera, stereo_camera
 
     base = stereo_camera() if scn.camera == "stereo" or scn.stereo else default_camera()
-    if not (scn.focal_px or scn.image_width or scn.image_height):
+    lens = any(scn.distortion)
+    if not (scn.focal_px or scn.image_width or scn.image_height or lens):
         return base
     w, h = scn.image_width or base.width, scn.image_height or base.height
     f = scn.focal_px or base.focal_px
-    return Camera(w, h, f, f, 0.5 * (w - 1), 0.5 * (h - 1), stereo=base.stereo)
+    if not (scn.focal_px or scn.image_width or scn.image_height):
+        return dataclasses.replace(base, dist=scn.distortion)
+    return Camera(w, h, f, f, 0.5 * (w - 1), 0.5 * (h - 1),
+                  dist=scn.distortion if lens else base.dist, stereo=base.stereo)
 
 
 def make_renderer(scn: ScenarioConfig, terrain: Terrain, nthreads: int = 0) -> Renderer:

@@ -233,3 +233,32 @@ def test_cli_simulate_refuses_a_bad_camera(tmp_path, capsys):
     assert "focal_px" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="image_width"):
         ScenarioConfig(image_width=8)
+
+
+def test_cli_simulate_with_a_distorted_lens(tmp_path, capsys):
+    """--distortion: camera.yaml carries the lens, and the true depth is the lens's: a
+    pixel's depth, back-projected through the lens from the true pose, lands on the terrain."""
+    scn = tmp_path / "tiny.yaml"
+    scn.write_text("description: tiny\nterrain: {size_m: 40.0, resolution_m: 0.1}\n"
+                   "trajectory: {kind: cruise, n_frames: 1, altitude_m: 10.0}\n")
+    k = (-0.25, 0.08, 0.001, -0.0005)
+    assert main(["simulate", "--scenario", str(scn), "--out", str(tmp_path / "o"), "--seed", "2",
+                 "--distortion=" + ",".join(str(v) for v in k)]) == 0
+    ds = read_dataset(tmp_path / "o")
+    assert ds.camera.dist == k and (ds.camera.width, ds.camera.fx) == (640, 500.0)
+    depth = np.load(tmp_path / "o" / "ground_truth" / "depth" / f"{ds.frames[0].image.rsplit('.', 1)[0]}.npy")
+    tdem = ds.true_dem()
+    T = ds.true_frames[0].wTc
+    uv = np.array([[5.0, 5.0], [634.0, 474.0], [320.0, 240.0], [600.0, 30.0]])  # corners too
+    z = depth[uv[:, 1].astype(int), uv[:, 0].astype(int)]
+    p = ds.camera.backproject(uv, z) @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(p[:, 2], tdem.sample(p[:, 0], p[:, 1]), atol=0.02)
+    # the ideal pinhole would put the corner pixels' ground a metre off (10 m up)
+    xy = (uv - [ds.camera.cx, ds.camera.cy]) / ds.camera.fx
+    q = np.column_stack([xy * z[:, None], z]) @ T[:3, :3].T + T[:3, 3]
+    assert np.linalg.norm(q[:2, :2] - p[:2, :2], axis=1).min() > 0.5
+    assert main(["simulate", "--scenario", str(scn), "--out", str(tmp_path / "b"),
+                 "--distortion=0.1,0.2"]) == 2
+    assert "four numbers" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="distortion"):
+        ScenarioConfig(distortion=(0.1, float("nan"), 0.0, 0.0))

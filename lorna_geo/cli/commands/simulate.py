@@ -32,6 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "f = 500 px)")
     p.add_argument("--image-size", default=None, metavar="WxH",
                    help="the camera's image size, e.g. 1024x768 (default: 640x480)")
+    p.add_argument("--distortion", default=None, metavar="K1,K2,P1,P2",
+                   help="the camera's lens distortion (OpenCV radial-tangential), e.g. "
+                        "--distortion=-0.25,0.08,0,0 (with '=': the value starts with a "
+                        "minus; default: an ideal pinhole)")
     p.add_argument("--config", default=None, help="lorna_geo config .yaml/.toml")
     p.add_argument("--no-depth", action="store_true", help="do not write true depth maps")
     p.add_argument("--rangefinder", action="store_true",
@@ -70,6 +74,15 @@ def run(args: argparse.Namespace) -> int:
             raise LornaError(f"--image-size {args.image_size!r}: expected WIDTHxHEIGHT in "
                              "pixels, e.g. 640x480") from None
         cam.update(image_width=w, image_height=h)
+    if args.distortion is not None:
+        try:
+            k = [float(v) for v in args.distortion.split(",")]
+        except ValueError:
+            k = []
+        if len(k) != 4:
+            raise LornaError(f"--distortion {args.distortion!r}: expected four numbers "
+                             "K1,K2,P1,P2, e.g. -0.25,0.08,0,0")
+        cam["distortion"] = k
     scn = load_scenario(config.sim.scenario, overrides=cam or None)
     if config.sim.rangefinder:
         scn = dataclasses.replace(scn, rangefinder=dataclasses.replace(scn.rangefinder, enabled=True))
