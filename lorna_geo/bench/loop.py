@@ -26,6 +26,7 @@ from lorna_geo.flight.mavlink_link import MavLink
 from lorna_geo.flight.vehicle import SimVehicle
 from lorna_geo.pipeline.montecarlo import MonteCarloConfig, plan_trials
 from lorna_geo.pipeline.runner import fly_trial
+from lorna_geo.sim.scenarios import clear_terrain_cache
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +56,7 @@ def run(quick: bool = False) -> dict[str, Any]:
     walls, cpus, refs, stages, landings = [], [], [], [], []
     flown = 0.0
     for _ in range(repeats):
+        clear_terrain_cache()  # each repeat builds its terrain, as a trial of a new seed does
         with tempfile.TemporaryDirectory() as d:
             c0 = time.process_time()
             r = fly_trial(spec, Path(d) / "run", quick=quick, outputs="light", threads=1)

@@ -223,6 +223,12 @@ _CACHE: dict[tuple, Terrain] = {}
 _CACHE_MAX = 4
 
 
+def clear_terrain_cache() -> None:
+    """Forget the terrains :func:`build_terrain` keeps (a benchmark's repeat then builds
+    its terrain as a Monte Carlo trial, whose seed is new, does)."""
+    _CACHE.clear()
+
+
 def _resolve_data(path: str) -> Path:
     p = Path(path)
     return p if p.is_absolute() else shared_data_dir() / p

@@ -16,6 +16,7 @@ from lorna_geo.sim.scenarios import (
     ScenarioConfig,
     TrajectoryConfig,
     build_terrain,
+    clear_terrain_cache,
     load_scenario,
     scenario_names,
     simulate,
@@ -47,6 +48,10 @@ def test_build_terrain_overrides_and_cache():
     assert t.dem.shape == (100, 100) and t.dem.resolution == pytest.approx(0.2)
     assert build_terrain("jezero", 3, size_m=20.0, resolution_m=0.2) is t
     assert build_terrain("jezero", 4, size_m=20.0, resolution_m=0.2) is not t
+    # once forgotten, the terrain is built again: a new object, the same heights
+    clear_terrain_cache()
+    again = build_terrain("jezero", 3, size_m=20.0, resolution_m=0.2)
+    assert again is not t and np.array_equal(again.dem.height, t.dem.height)
 
 
 def small(kind: str = "cruise", stereo: bool = False, **traj) -> ScenarioConfig:
