@@ -514,6 +514,7 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
             centre = np.array([0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)])
             size = max(cfg.map.size_m, x_hi - x_lo, y_hi - y_lo)
             cfg = dataclasses.replace(cfg, map=dataclasses.replace(cfg.map, size_m=float(size)))
+            prepare_run_dir(run, cfg)  # config.yaml: the window the map really has
         m = MultiResMap(cfg.map, center_xy=centre)
         span = float(np.ptp(cams[:, :2], axis=0).max()) if len(cams) > 1 else 0.0
         if span > m.extent_m:

@@ -151,3 +151,8 @@ def test_reconstruct_maps_an_oblique_photo_set_with_the_sweep(world: tuple[Rende
     # (the photo path's BA frame is the priors', here the true poses: no datum shift)
     assert abs(np.median(e)) < 0.05 and np.percentile(np.abs(e), 90) < 0.3
     assert "multi-view plane sweep" in (tmp_path / "run" / "report.md").read_text()
+    # the run folder's config is the one the map had (rerunnable as it stands)
+    from lorna_geo.config import load_config
+
+    assert load_config(tmp_path / "run" / "config.yaml").map.size_m == pytest.approx(
+        rep["map"]["extent_m"], abs=2 * d.resolution * 8)
