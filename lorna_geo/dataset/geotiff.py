@@ -34,6 +34,10 @@ from lorna_geo.core.extras import require
 log = logging.getLogger(__name__)
 F32 = NDArray[np.float32]
 
+#: the most cells a GeoTIFF DEM may hold: detection keeps ~40 bytes a cell in hazard maps
+#: (4096² ≈ 0.7 GB); a larger survey DSM is resampled first (gdalwarp -tr) or cropped
+MAX_CELLS = 4096 * 4096
+
 
 @dataclass(frozen=True)
 class GeoDem:
@@ -96,6 +100,12 @@ def read_geotiff_dem(path: str | Path) -> GeoDem:
             raise DatasetError(path, "the GeoTIFF has no CRS: its cell size and position are "
                                "unknown (assign one, e.g. gdal_edit.py -a_srs EPSG:32633)",
                                field="crs")
+        if src.width * src.height > MAX_CELLS:
+            raise DatasetError(path, f"the GeoTIFF is {src.width} x {src.height} = "
+                               f"{src.width * src.height / 1e6:.0f} M cells, more than the "
+                               f"{MAX_CELLS / 1e6:.0f} M a detection holds: resample it to cells "
+                               "of a few centimetres (gdalwarp -tr 0.1 0.1 -r average) or crop it",
+                               field="size")
         names = tuple(src.descriptions)
         kh = _band(names, "height") or 1
         ks, ka = _band(names, "sigma"), _band(names, "sigma_abs")
@@ -148,4 +158,4 @@ def read_geotiff_dem(path: str | Path) -> GeoDem:
     return GeoDem(dem, crs.to_wkt(), crs.to_epsg(), why)
 
 
-__all__ = ["GeoDem", "read_geotiff_dem"]
+__all__ = ["MAX_CELLS", "GeoDem", "read_geotiff_dem"]

@@ -136,6 +136,14 @@ def test_bad_geotiffs(tmp_path: Path) -> None:
            tr, nodata=-1.0)
     with pytest.raises(DatasetError, match="no height"):
         read_geotiff_dem(tmp_path / "empty.tif")
+    # a DSM too large to detect on whole is refused with what to do about it (the file is
+    # sparse: only its header is read)
+    with rasterio.open(tmp_path / "huge.tif", "w", driver="GTiff", width=5000, height=4000,
+                       count=1, dtype="float32", crs="EPSG:32633", transform=tr,
+                       tiled=True, sparse_ok=True) as dst:
+        pass
+    with pytest.raises(DatasetError, match="20 M cells.*gdalwarp"):
+        read_geotiff_dem(tmp_path / "huge.tif")
     (tmp_path / "junk.tif").write_bytes(b"not a tiff")
     with pytest.raises(DatasetError, match="not a readable GeoTIFF"):
         read_geotiff_dem(tmp_path / "junk.tif")
