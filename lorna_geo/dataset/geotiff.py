@@ -34,8 +34,9 @@ from lorna_geo.core.extras import require
 log = logging.getLogger(__name__)
 F32 = NDArray[np.float32]
 
-#: the most cells a GeoTIFF DEM may hold: detection keeps ~40 bytes a cell in hazard maps
-#: (4096² ≈ 0.7 GB); a larger survey DSM is resampled first (gdalwarp -tr) or cropped
+#: the most cells a GeoTIFF DEM may hold: detection's peak is ~190 bytes a cell (measured:
+#: 0.73 GB more for a 2000² DEM), 4096² ≈ 3.2 GB; a larger DSM is resampled (gdalwarp -tr)
+#: or cropped first
 MAX_CELLS = 4096 * 4096
 
 
