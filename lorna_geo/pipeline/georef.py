@@ -150,21 +150,32 @@ def write_dem_geotiff(path: str | Path, dem: Dem, enu: LocalEnu, layer: int | No
             "cells_with_height": int(np.isfinite(height).sum())}
 
 
+def _point_features(sites: Sequence[LandingSite], lon: ArrayLike, lat: ArrayLike,
+                    h: ArrayLike, position_key: str, height_prop: bool) -> list[dict[str, Any]]:
+    """GeoJSON Point features of the sites, best first: (lon, lat, h) as coordinates, every
+    ``sites.json`` property, the world position renamed ``position_key``, the rank and, with
+    ``height_prop``, ``height_m`` = h."""
+    lon, lat, h = (np.asarray(a, float).reshape(-1) for a in (lon, lat, h))
+    feats = []
+    for k, s in enumerate(sites):
+        props = s.to_dict()
+        props[position_key] = props.pop("position")
+        props["rank"] = k + 1
+        if height_prop:
+            props["height_m"] = float(h[k])
+        coords = [float(lon[k]), float(lat[k]), float(h[k])]
+        feats.append({"type": "Feature", "id": k + 1,
+                      "geometry": {"type": "Point", "coordinates": coords}, "properties": props})
+    return feats
+
+
 def sites_geojson(sites: Sequence[LandingSite], enu: LocalEnu) -> dict[str, Any]:
     """A GeoJSON FeatureCollection (RFC 7946: WGS84 lon/lat, height as the third
     coordinate) of the sites, best first, each with every ``sites.json`` property."""
-    feats = []
+    feats: list[dict[str, Any]] = []
     if sites:
         lat, lon, h = enu.to_geodetic(np.array([s.position for s in sites], float))
-        for k, s in enumerate(sites):
-            props = s.to_dict()
-            props["position_enu"] = props.pop("position")
-            props["rank"] = k + 1
-            props["height_m"] = float(h[k])
-            feats.append({"type": "Feature", "id": k + 1,
-                          "geometry": {"type": "Point",
-                                       "coordinates": [float(lon[k]), float(lat[k]), float(h[k])]},
-                          "properties": props})
+        feats = _point_features(sites, lon, lat, h, "position_enu", height_prop=True)
     return {"type": "FeatureCollection", "name": "landing_sites", "features": feats,
             "enu_origin": {"lat_deg": enu.lat0, "lon_deg": enu.lon0, "height_m": enu.h0}}
 
@@ -173,18 +184,11 @@ def sites_geojson_in_crs(sites: Sequence[LandingSite], crs_wkt: str) -> dict[str
     """As :func:`sites_geojson` for sites whose world x, y are a CRS's easting and northing
     (a GeoTIFF DEM's): WGS84 lon/lat by pyproj, the height as given."""
     pyproj = require("pyproj", "sites.geojson", "geo")
-    to_ll = pyproj.Transformer.from_crs(pyproj.CRS.from_wkt(crs_wkt), "EPSG:4326", always_xy=True)
-    feats = []
-    for k, s in enumerate(sites):
-        lon, lat = to_ll.transform(s.position[0], s.position[1])
-        props = s.to_dict()
-        props["position_crs"] = props.pop("position")
-        props["rank"] = k + 1
-        feats.append({"type": "Feature", "id": k + 1,
-                      "geometry": {"type": "Point",
-                                   "coordinates": [float(lon), float(lat), float(s.position[2])]},
-                      "properties": props})
     crs = pyproj.CRS.from_wkt(crs_wkt)
+    to_ll = pyproj.Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
+    P = np.array([s.position for s in sites], float).reshape(-1, 3)
+    lon, lat = to_ll.transform(P[:, 0], P[:, 1])
+    feats = _point_features(sites, lon, lat, P[:, 2], "position_crs", height_prop=False)
     return {"type": "FeatureCollection", "name": "landing_sites", "features": feats,
             "source_crs": crs.to_string()}
 

@@ -248,11 +248,7 @@ class Renderer:
         hit = np.isfinite(depth)
         tex, u, v = self._texture(camera, depth, pts, d_w)
         if self.shading == "baked":
-            if rng is not None and self.noise_sigma_dn > 0:
-                noise = rng.normal(0.0, self.noise_sigma_dn, tex.shape)
-            else:
-                noise = np.zeros((0, 0))
-            return Rendered(_sensor(tex, np.float32(self.gain), noise, hit), depth, pts)
+            return Rendered(self._baked_sensor(tex, hit, rng), depth, pts)
         else:
             nrm = np.stack([cv2.remap(self.normals[..., k], u, v, cv2.INTER_LINEAR,
                                       borderMode=cv2.BORDER_REPLICATE) for k in range(3)], axis=-1)
@@ -285,7 +281,12 @@ class Renderer:
         self._radiance_cache[key] = got  # the most recent last (dicts keep insertion order)
         while len(self._radiance_cache) > self.RADIANCE_CACHE_POSES:
             del self._radiance_cache[next(iter(self._radiance_cache))]
-        tex, hit = got
+        return self._baked_sensor(*got, rng)
+
+    def _baked_sensor(self, tex: NDArray[np.float32], hit: NDArray[np.bool_],
+                      rng: np.random.Generator | None) -> NDArray[np.uint8]:
+        """The sensor's image of a baked radiance: gain, read noise drawn from ``rng``
+        (none without it), no-hit pixels black."""
         if rng is not None and self.noise_sigma_dn > 0:
             noise = rng.normal(0.0, self.noise_sigma_dn, tex.shape)
         else:
