@@ -61,7 +61,7 @@ def _band(descriptions: tuple[str | None, ...], name: str) -> int | None:
 
 def _metre_units(crs: Any) -> bool:
     try:
-        unit, factor = crs.linear_units_factor
+        _, factor = crs.linear_units_factor
     except Exception:  # noqa: BLE001 - a geographic CRS has no linear unit
         return False
     return abs(float(factor) - 1.0) < 1e-9
@@ -130,8 +130,8 @@ def read_geotiff_dem(path: str | Path) -> GeoDem:
         if why is not None:
             dst_crs = _utm_of(crs, src.bounds)
             # square cells of the pixel's area in metres at the centre
-            tr0, w0, h0 = calculate_default_transform(crs, dst_crs, src.width, src.height,
-                                                      *src.bounds)
+            tr0, _, _ = calculate_default_transform(crs, dst_crs, src.width, src.height,
+                                                    *src.bounds)
             res = math.sqrt(abs(tr0.a * tr0.e))
             tr, w, h = calculate_default_transform(crs, dst_crs, src.width, src.height,
                                                    *src.bounds, resolution=res)

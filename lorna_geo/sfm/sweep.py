@@ -111,7 +111,7 @@ class BaseSurface:
 
     @classmethod
     def from_points(cls, points: F64, cell_m: float) -> BaseSurface:
-        from scipy.ndimage import distance_transform_edt
+        from scipy.ndimage import distance_transform_edt, median
 
         P = np.asarray(points, np.float64).reshape(-1, 3)
         x0, y0 = float(P[:, 0].min()), float(P[:, 1].min())
@@ -121,11 +121,8 @@ class BaseSurface:
         i = np.minimum(((P[:, 1] - y0) / cell_m).astype(np.int64), ny - 1)
         grid = np.full((ny, nx), np.nan)
         flat = i * nx + j
-        order = np.argsort(flat, kind="stable")
-        f, z = flat[order], P[order, 2]
-        starts = np.flatnonzero(np.r_[True, f[1:] != f[:-1]])
-        for s, e in zip(starts, np.r_[starts[1:], len(f)], strict=True):
-            grid.flat[f[s]] = np.median(z[s:e])
+        cells = np.unique(flat)
+        grid.flat[cells] = median(P[:, 2], labels=flat, index=cells)
         empty = ~np.isfinite(grid)
         if empty.any():
             _, (ii, jj) = distance_transform_edt(empty, return_indices=True)
@@ -162,10 +159,11 @@ def sweep_clouds(images: Sequence[NDArray[Any]], wTcs: Sequence[F64], camera: Ca
         raise ValueError(f"sweep: cell_m must be positive, got {cell_m}")
     P = np.asarray(points, np.float64).reshape(-1, 3)
     P = P[np.isfinite(P).all(axis=1)]
-    summary: dict[str, Any] = {"tiles": 0, "swept": 0, "skipped": {}, "points": 0,
+    skipped: dict[str, int] = {}
+    summary: dict[str, Any] = {"tiles": 0, "swept": 0, "skipped": skipped, "points": 0,
                                "cell_m": float(cell_m)}
     if len(P) < cfg.min_sparse or len(images) < cfg.min_views:
-        summary["skipped"]["too_few_inputs"] = 1
+        skipped["too_few_inputs"] = 1
         return [], summary
     if len(images) != len(wTcs):
         raise ValueError(f"sweep: {len(images)} images but {len(wTcs)} poses")
@@ -191,7 +189,8 @@ def sweep_clouds(images: Sequence[NDArray[Any]], wTcs: Sequence[F64], camera: Ca
         Pc = P
     surface = BaseSurface.from_points(P, cfg.base_cell_m)
     clouds: list[PointCloud] = []
-    skipped: dict[str, int] = {}
+    chk: list[float] = []  # held-out points' median distance to the swept heights, a tile each
+    summary["tiles"] = nx * ny
     done = 0
     for ti in range(ny):
         for tj in range(nx):
@@ -237,7 +236,7 @@ def sweep_clouds(images: Sequence[NDArray[Any]], wTcs: Sequence[F64], camera: Ca
             ci = np.clip(((Pc[own, 1] - y[0]) / cell_m + 0.5).astype(np.int64), 0, t - 1)
             cj = np.clip(((Pc[own, 0] - x[0]) / cell_m + 0.5).astype(np.int64), 0, t - 1)
             disagree = float(np.median(np.abs(hf.z[ci, cj] - Pc[own, 2])))
-            summary.setdefault("check_median_m", []).append(disagree)
+            chk.append(disagree)
             if not disagree <= cfg.check_sigmas * math.hypot(sig, 0.5 * cell_m):
                 skipped["disagrees_with_sparse"] = skipped.get("disagrees_with_sparse", 0) + 1
                 continue
@@ -249,10 +248,6 @@ def sweep_clouds(images: Sequence[NDArray[Any]], wTcs: Sequence[F64], camera: Ca
                                      timestamp=float(timestamp)))
             summary["swept"] += 1
             summary["points"] += n
-    summary["tiles"] = nx * ny
-    summary["skipped"] = skipped
-    chk = summary.pop("check_median_m", [])
-    # the held-out sparse points' median distance to the swept heights, over checked tiles
     summary["check_m"] = ({"tiles": len(chk), "median": float(np.median(chk)),
                            "p90": float(np.percentile(chk, 90))} if chk else None)
     log.info("plane sweep: %d of %d tiles swept, %d points at %.3f m", summary["swept"],
@@ -266,8 +261,8 @@ def _sigma_z(camera: Camera, wTcs: Sequence[F64], x: F64, y: F64, base: F64,
     it: σ_z = Z²/(f·B)·σ_d with B their largest horizontal separation, Z the median range
     from those views to the tile's centre (the slant range: an oblique view sees the
     ground farther than its height above it) and σ_d = ``sigma_px``; inf without parallax.
-    On rendered oblique flights (45° and 65° off nadir, 20 m up) the share of cells within
-    1 σ_z was 0.65 and 0.85 at σ_d = 0.5 px (tests/sfm/test_sweep.py)."""
+    On rendered oblique flights (45° and 75° off nadir, 20 m up) the share of cells within
+    1 σ_z is 0.75 and 0.76 at the default σ_d = 0.35 px (tests/sfm/test_sweep.py)."""
     zc = float(np.median(base))
     corners = np.array([[x[a], y[b], zc + o] for a in (0, -1) for b in (0, -1)
                         for o in (cfg.min_offset_m, cfg.max_offset_m)])
