@@ -87,6 +87,11 @@ class OursConfig:
     the pairs of an image it could not place with its 2 × ``guided_per_image`` nearest
     priors are matched too, and it is rebuilt
     (:func:`lorna_geo.colmap.incremental.overlap_pairs`).
+    max_width_px: the width the SfM sees the images at
+    (:meth:`~lorna_geo.dataset.contract.Dataset.at_width`; every pixel threshold above is
+    of that view, the run's observations are returned in the images' own pixels). None
+    takes the width import-photos recorded (``--sfm-width``, 1000 px by default) or,
+    without one, the images' own (fountain-P11's 3072 px); 0 the images' own always.
     """
 
     seed: int = 0
@@ -94,6 +99,7 @@ class OursConfig:
     max_features: int = 3000
     detect_scale: float = 0.375
     detect_min_width_px: int = 768
+    max_width_px: int | None = None
     refine_lk: bool = False
     lk_window_px: int = 15
     ratio: float = 0.8

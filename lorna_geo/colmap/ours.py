@@ -29,9 +29,11 @@ from scipy.sparse.csgraph import connected_components
 from lorna_geo.colmap.config import OursConfig
 from lorna_geo.colmap.incremental import IncrementalResult, incremental_poses, overlap_pairs
 from lorna_geo.colmap.model import SfmRun
+from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import rot_z
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import Dataset
+from lorna_geo.dataset.photos import recorded_sfm_width
 from lorna_geo.dataset.priors import read_prior_sigmas
 from lorna_geo.sfm.ba import PosePrior, bundle_adjust
 from lorna_geo.sfm.config import BAConfig
@@ -359,6 +361,22 @@ class PairMatcher:
         return k
 
 
+def sfm_view(ds: Dataset, cfg: OursConfig) -> Dataset:
+    """``ds`` at the width the SfM works at (``cfg.max_width_px``; None: the width
+    import-photos recorded, else the images' own)."""
+    w = cfg.max_width_px if cfg.max_width_px is not None else recorded_sfm_width(ds.root)
+    return ds.at_width(int(w)) if w else ds
+
+
+def _in_image_pixels(uv: F64, view: Camera, full: Camera) -> F64:
+    """Pixels (N, 2) of the ``view`` camera (``full`` scaled, :meth:`Camera.scaled`) in
+    ``full``'s pixels (pixel-centre convention)."""
+    if view is full:
+        return uv
+    s = np.array([view.width / full.width, view.height / full.height])
+    return (np.asarray(uv, np.float64) + 0.5) / s - 0.5
+
+
 def match_images(ds: Dataset, cfg: OursConfig, stages: dict[str, float] | None = None,
                  progress: ProgressFn = null_progress
                  ) -> tuple[list[F64], dict[tuple[int, int], NDArray[np.int64]],
@@ -367,9 +385,11 @@ def match_images(ds: Dataset, cfg: OursConfig, stages: dict[str, float] | None =
     (:func:`select_pairs`). Returns keypoints (N_i, 2) px per image, matches
     {(i, j): (Q, 2) keypoint indices} and the essential-matrix geometry
     {(i, j): (c_j R c_i, inliers, unit t)} of the pairs where it was recovered.
-    ``stages`` (optional) receives the seconds of "features" and "matching"."""
-    pm = _matcher(ds, cfg, stages, progress)
-    return pm.kps, pm.matches, pm.rel
+    ``stages`` (optional) receives the seconds of "features" and "matching". The images
+    are seen at :func:`sfm_view`'s width; the keypoints are returned in their own pixels."""
+    view = sfm_view(ds, cfg)
+    pm = _matcher(view, cfg, stages, progress)
+    return [_in_image_pixels(k, view.camera, ds.camera) for k in pm.kps], pm.matches, pm.rel
 
 
 def _matcher(ds: Dataset, cfg: OursConfig, stages: dict[str, float] | None,
@@ -475,8 +495,25 @@ def _with_prior(q: PosePrior, R: F64, sigma_h: float = 0.0, sigma_v: float = 0.0
 def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None = None,
              progress: ProgressFn = null_progress) -> SfmRun:
     """Priors + features + GTSAM BA on ``ds``. Returns an :class:`SfmRun` named "ours" in
-    the priors' world frame (ENU for imported photos)."""
+    the priors' world frame (ENU for imported photos). The images are seen at
+    :func:`sfm_view`'s width; the run's camera and observations are ``ds``'s own."""
     cfg = cfg or OursConfig()
+    full = ds
+    ds = sfm_view(ds, cfg)
+    if ds is not full:
+        log.info("ours: SfM on the images at %d px (they are %d px)", ds.camera.width,
+                 full.camera.width)
+    run = _run_ours(ds, cfg, ba_cfg, progress)
+    if ds is not full:
+        run.obs_uv = _in_image_pixels(run.obs_uv, ds.camera, full.camera)
+        run.camera = full.camera
+        run.notes.append(f"ours: SfM on the images at {ds.camera.width} px (they are "
+                         f"{full.camera.width} px)")
+    return run
+
+
+def _run_ours(ds: Dataset, cfg: OursConfig, ba_cfg: BAConfig | None,
+              progress: ProgressFn) -> SfmRun:
     t0 = time.perf_counter()
     names = [f.image for f in ds.frames]
     run = SfmRun("ours", ds.camera, names, {})

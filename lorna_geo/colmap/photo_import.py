@@ -36,7 +36,9 @@ def yaw_check(cfg: ImportConfig) -> PriorCheck:
     def check(out: Path, frames: list[Frame], sig_world: dict[str, tuple[F64, F64]],
               rep: ImportReport, progress: ProgressFn) -> list[Frame]:
         ds = read_dataset(out, check_images=False)
-        psi, info = check_prior_yaws(ds, OursConfig(max_features=cfg.yaw_check_features),
+        # (the import report, with the SfM width, is written after the checks)
+        psi, info = check_prior_yaws(ds, OursConfig(max_features=cfg.yaw_check_features,
+                                                    max_width_px=rep.sfm_width_px or 0),
                                      progress=lambda *a: None)
         fixed: dict[str, float] = {}
         out_frames = []
@@ -86,7 +88,8 @@ def attitude_check(cfg: ImportConfig) -> PriorCheck:
             return yaw(out, frames, sig_world, rep, progress)
         ds = read_dataset(out, check_images=False)
         ocfg = OursConfig(max_features=cfg.yaw_check_features,
-                          spatial_neighbors=cfg.attitude_neighbors)
+                          spatial_neighbors=cfg.attitude_neighbors,
+                          max_width_px=rep.sfm_width_px or 0)
         _, matches, rel = match_images(ds, ocfg)
         centres = np.array([f.wTc[:3, 3] for f in frames])
         est, info = attitudes_from_images(len(frames), rel, centres)

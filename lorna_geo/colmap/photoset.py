@@ -47,6 +47,7 @@ if TYPE_CHECKING:
     from lorna_geo.core.pointcloud import PointCloud
     from lorna_geo.core.run import StageTimer
     from lorna_geo.lsd.detect import Detection
+    from lorna_geo.sfm.config import DenseConfig
 
 log = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
@@ -141,6 +142,30 @@ class PhotoSetPath:
                 self.level = _level(ds, self.ours)
         return self.ours
 
+    def sfm_width(self, ds: Dataset) -> int:
+        """The width (px) our SfM sees the photos at (:func:`lorna_geo.colmap.ours.sfm_view`)."""
+        from lorna_geo.colmap.ours import sfm_view
+
+        return int(sfm_view(ds, self.compare.ours).camera.width)
+
+    def dense_view(self, ds: Dataset, cfg: LornaConfig, profile: str = "auto"
+                   ) -> tuple[Dataset, DenseConfig]:
+        """The photos as the dense step and the plane sweep read them, and their dense
+        settings: ``sfm.dense.downscale`` of the photos' width (the resolution-aware
+        choice, :func:`lorna_geo.sfm.resolution.photo_dense_width`) read by a reduced
+        decode, the SGBM then on them as they come (downscale 1); profile fast at the SfM's
+        width."""
+        import dataclasses
+
+        dense = cfg.sfm.dense
+        s = float(dense.downscale)
+        if profile == "fast" and s == 1.0:
+            return ds.at_width(self.sfm_width(ds)), dense
+        if s >= 1.0:
+            return ds, dense
+        width = max(1, int(round(ds.camera.width * s)))
+        return ds.at_width(width), dataclasses.replace(dense, downscale=1.0)
+
     def altitude_agl(self) -> tuple[float, str] | None:
         """The survey's height above the ground its SfM mapped: the median over registered
         photos of (camera height − the median height of the sparse points), with the source
@@ -176,11 +201,14 @@ class PhotoSetPath:
             "incremental": dict(ours.incremental), "level": dict(self.level)}
         report["photos"] = info
         clouds: list[PointCloud] = []
+        view, dcfg = self.dense_view(ds, cfg, (report.get("resolution") or {}).get("profile",
+                                                                                   "auto"))
+        info["dense_width_px"] = int(view.camera.width)
         if len(ours.registered) >= 2:
             kf = cfg.sfm.keyframes
             with timer("photo_dense"):
                 results, dense = dense_clouds(
-                    ds, ours.wTc, cfg.sfm.dense, points=ours.points,
+                    view, ours.wTc, dcfg, points=ours.points,
                     min_ratio=kf.min_baseline_ratio,
                     max_ratio=max(kf.max_baseline_ratio, PHOTO_MAX_BASELINE_RATIO),
                     progress=progress, max_axis_deg=PHOTO_MAX_AXIS_DEG)
@@ -190,7 +218,7 @@ class PhotoSetPath:
             # no pair rectifies (an oblique camera moving along its view: the epipoles lie
             # inside the images) or none gave points: the multi-view plane sweep
             with timer("photo_sweep"):
-                clouds, info["sweep"] = _sweep(ds, ours, cfg, progress)
+                clouds, info["sweep"] = _sweep(view, ours, cfg, progress)
         info["clouds"] = len(clouds)
         info["dense_points"] = int(sum(len(c) for c in clouds))
         if not clouds:
@@ -276,7 +304,8 @@ class PhotoSetPath:
              f"/{len(ds.frames)} registered, {p.get('points')} points, median reprojection "
              f"error {p.get('reprojection_error_median_px') or float('nan'):.3f} px, "
              f"{p.get('seconds', float('nan')):.1f} s",
-             f"- dense pairs: {len((p.get('dense') or {}).get('pairs', []))} used, "
+             f"- dense pairs (photos read at {p.get('dense_width_px')} px): "
+             f"{len((p.get('dense') or {}).get('pairs', []))} used, "
              f"{len((p.get('dense') or {}).get('skipped_pairs', []))} skipped; "
              f"{p.get('clouds')} clouds, {p.get('dense_points')} points"]
         sw = p.get("sweep")

@@ -29,6 +29,7 @@ Every malformed input raises :class:`DatasetError` naming the file and the field
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import logging
 from collections.abc import Iterable, Mapping
@@ -105,16 +106,46 @@ class Dataset:
     extra: dict[str, object] = field(default_factory=dict)
     #: origin.yaml: the geodetic origin of the ENU frame (None: a local frame only)
     origin: GeodeticOrigin | None = None
+    #: the camera of the images on disk when ``camera`` is of a working view of them
+    #: (:meth:`at_width`: :meth:`load_image` resizes them to ``camera``); None otherwise
+    images_camera: Camera | None = None
 
     @property
     def is_stereo(self) -> bool:
         return self.camera.stereo is not None
 
+    def at_width(self, width: int) -> Dataset:
+        """This dataset as seen at ``width`` px (never wider than the images): the camera
+        scaled, the images resized on load (OpenCV's reduced JPEG decode, then area
+        averaging), the same frames and poses. Poses and world points are independent of
+        the width; pixel quantities of the view are in its own pixels. ``self`` when the
+        images are that narrow already."""
+        full = self.images_camera or self.camera
+        if not (isinstance(width, int | np.integer) and width > 0):
+            raise ValueError(f"Dataset.at_width: width must be a positive int (px), got {width!r}")
+        if width >= full.width:
+            return self if self.images_camera is None else dataclasses.replace(
+                self, camera=full, images_camera=None)
+        return dataclasses.replace(self, camera=full.scaled(width / full.width),
+                                   images_camera=full)
+
+    @property
+    def scale(self) -> float:
+        """Width of ``camera`` over that of the images on disk (1 unless a working view)."""
+        return 1.0 if self.images_camera is None else self.camera.width / self.images_camera.width
+
     def image_path(self, i: int, right: bool = False) -> Path:
         return self.root / ("images_right" if right else "images") / self.frames[i].image
 
     def load_image(self, i: int, right: bool = False, grayscale: bool = False) -> NDArray[np.uint8]:
-        return _imread(self.image_path(i, right), grayscale=grayscale)
+        if self.images_camera is None:
+            return _imread(self.image_path(i, right), grayscale=grayscale)
+        c = self.camera
+        img = _imread(self.image_path(i, right), grayscale=grayscale,
+                      reduce=self.images_camera.width // c.width)
+        if (img.shape[1], img.shape[0]) != (c.width, c.height):
+            img = cv2.resize(img, (c.width, c.height), interpolation=cv2.INTER_AREA)
+        return img
 
     def load_depth(self, i: int, true: bool = False) -> NDArray[np.float32]:
         folder = self.root / ("ground_truth/depth" if true else "depth")
@@ -129,11 +160,23 @@ class Dataset:
         return self.ranges.get(self.frames[i].image)
 
 
-def _imread(path: Path, grayscale: bool = False) -> NDArray[np.uint8]:
+# OpenCV's reduced decodes (JPEG DCT scaling: a fraction of a full decode's time)
+_REDUCED = {True: {8: cv2.IMREAD_REDUCED_GRAYSCALE_8, 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+                   2: cv2.IMREAD_REDUCED_GRAYSCALE_2},
+            False: {8: cv2.IMREAD_REDUCED_COLOR_8, 4: cv2.IMREAD_REDUCED_COLOR_4,
+                    2: cv2.IMREAD_REDUCED_COLOR_2}}
+
+
+def _imread(path: Path, grayscale: bool = False, reduce: int = 1) -> NDArray[np.uint8]:
+    """The image at ``path``; with ``reduce`` ≥ 2, decoded at 1/2, 1/4 or 1/8 of its size
+    (the largest of those not above ``reduce``), still at least 1/reduce of it."""
     if not path.is_file():
         raise DatasetError(path, f"image '{path.name}' is listed in frames.csv but absent",
                            field="image")
     flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_UNCHANGED
+    k = max((k for k in (8, 4, 2) if k <= reduce), default=1)
+    if k > 1 and path.suffix.lower() in (".jpg", ".jpeg"):
+        flag = _REDUCED[grayscale][k]
     img = cv2.imread(str(path), flag)
     if img is None:
         raise DatasetError(path, f"image '{path.name}' cannot be decoded (corrupt or not "

@@ -54,6 +54,7 @@ Photos without GPS, unreadable or corrupt files are skipped and listed with the 
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 from collections.abc import Callable
@@ -262,7 +263,15 @@ def gimbal_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> 
 class ImportConfig:
     """Importer settings. Sigmas are 1-σ; angles in degrees (DESIGN §3)."""
 
-    width: int | None = 1000
+    # width (px) of the images written; None: as the camera took them. The dense step
+    # then reads them at the width that resolves the lander's limit rock (reconstruct's
+    # resolution-aware choice), which a fixed working width would cap
+    width: int | None = None
+    # the width (px) the SfM works at (features, matching, the BA; and the import's own
+    # checks of the priors against the images), recorded in import_report.json: the poses
+    # do not depend on how wide the images are stored (lewis at 2000 px: 1.19° from a
+    # COLMAP at 2000 px against 0.80° at 1000 px). None: the images' width
+    sfm_width: int | None = 1000
     origin: str = "first"  # "first" image or "centroid" of the GPS fixes
     sigma_gps_horizontal_m: float = 2.0
     # a geotag without the drone's flight data (no DJI XMP: a camera-side or logger GPS):
@@ -302,6 +311,8 @@ class ImportReport:
     camera: dict[str, object] = field(default_factory=dict)
     camera_source: str = ""
     metadata: dict[str, dict[str, object]] = field(default_factory=dict)
+    # the width (px) the SfM works at (ImportConfig.sfm_width, never above the images')
+    sfm_width_px: int | None = None
     # references for reconstruct/compare-colmap: {"cloud": LAS/LAZ path, "colmap": bool}
     reference: dict[str, object] = field(default_factory=dict)
     # prior-yaw check: gauge info and {file: correction deg} of the priors corrected
@@ -378,8 +389,8 @@ def import_photos(
 ) -> ImportReport:
     """Import a folder of geotagged photos into a contract dataset at ``out``.
 
-    Writes ``camera.yaml`` (EXIF-derived or the ``camera_yaml`` override, at the working
-    width), ``images/`` (downscaled to ``cfg.width`` px wide, JPEG), ``frames.csv`` (wTc
+    Writes ``camera.yaml`` (EXIF-derived or the ``camera_yaml`` override, at the images'
+    width), ``images/`` (JPEG, as wide as the photos or ``cfg.width`` px), ``frames.csv`` (wTc
     priors in local ENU, sorted by capture time then name), ``priors_sigma.csv`` and
     ``import_report.json`` (origin, skipped files with reasons, raw metadata, and the
     references ``reconstruct`` compares against: ``reference_cloud``, a LAS/LAZ in UTM such
@@ -447,6 +458,8 @@ def import_photos(
     rep.camera_source = "camera.yaml override" if override is not None else (
         f"EXIF focal {kept[0].focal_mm} mm, model {kept[0].model!r}")
     rep.camera = camera.to_dict()
+    if cfg.sfm_width is not None and cfg.sfm_width < camera.width:
+        rep.sfm_width_px = int(cfg.sfm_width)
 
     # Origin: horizontal at the first image (or the centroid); vertical at the take-off
     # height when DJI relative altitude exists.
@@ -527,6 +540,19 @@ def import_photos(
     return rep
 
 
+def recorded_sfm_width(root: str | Path) -> int | None:
+    """The SfM working width (px) import-photos recorded for the dataset at ``root``
+    (``import_report.json`` → ``sfm_width_px``); None without one (the images' width)."""
+    p = Path(root) / "import_report.json"
+    if not p.is_file():
+        return None
+    try:
+        w = json.loads(p.read_text()).get("sfm_width_px")
+    except (json.JSONDecodeError, OSError, AttributeError):
+        return None
+    return int(w) if isinstance(w, int | float) and w > 0 else None
+
+
 def source_name(rep: ImportReport, image: str) -> str:
     """The source photo name of a dataset image (``DJI_0018.jpg`` ← ``DJI_0018.JPG``)."""
     stem = Path(image).stem
@@ -542,5 +568,5 @@ def read_import_origin(root: str | Path) -> LocalEnu | None:
 
 __all__ = ["PRIORS_SIGMA_FILE", "ImportConfig", "ImportReport", "LocalEnu", "PhotoMeta",
            "PhotoSkipError", "PriorCheck", "PriorSigma", "camera_from_meta", "gimbal_rotation",
-           "import_photos", "parse_dji_xmp", "read_import_origin", "read_photo_meta",
+           "import_photos", "parse_dji_xmp", "read_import_origin", "read_photo_meta", "recorded_sfm_width",
            "read_prior_sigmas", "source_name", "utm_from_geodetic", "write_prior_sigmas"]

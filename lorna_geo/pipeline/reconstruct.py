@@ -419,7 +419,8 @@ def _scenario_rock_abundance(ds: Dataset) -> float | None:
 
 def resolve_run_config(ds: Dataset, cfg: LornaConfig, lander: Lander, profile: str = "auto",
                        pinned: Collection[str] = (), altitude: tuple[float, str] | None = None,
-                       photos: bool = False) -> tuple[LornaConfig, Lander, Any]:
+                       photos: bool = False, photo_min_width_px: int = 1000
+                       ) -> tuple[LornaConfig, Lander, Any]:
     """The run's config and lander after the resolution-aware choice
     (:func:`lorna_geo.sfm.resolution.resolve_config`) for this dataset's camera and
     altitude, with a simulated dataset's own rock abundance as p_safe's prior (unless the
@@ -438,7 +439,8 @@ def resolve_run_config(ds: Dataset, cfg: LornaConfig, lander: Lander, profile: s
     span = float(np.ptp(xy, axis=0).max()) if len(xy) > 1 else 0.0
     return resolve_config(ds.camera, agl, lander, cfg, profile, pinned, altitude_source=src,
                           stereo=ds.is_stereo, track_length_m=track, photos=photos,
-                          survey_span_m=span if photos else None)
+                          survey_span_m=span if photos else None,
+                          photo_min_width_px=photo_min_width_px)
 
 
 def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaConfig | None = None,
@@ -470,11 +472,14 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     # its SfM runs first, as it knows the height above the ground the priors may not
     photo = photo_set_path(ds)  # None for stereo sets and video-rate flights
     agl = None
+    min_width = 1000
     if photo is not None:
         photo.sfm(ds, timer, progress)
         agl = photo.altitude_agl()
+        min_width = photo.sfm_width(ds)
     cfg, lander_obj, resolution = resolve_run_config(ds, cfg, lander_obj, profile, pinned,
-                                                     altitude=agl, photos=photo is not None)
+                                                     altitude=agl, photos=photo is not None,
+                                                     photo_min_width_px=min_width)
     run = prepare_run_dir(out, cfg)
     report: dict[str, Any] = {"command": "reconstruct", "dataset": str(ds.root),
                               "mode": "stereo" if ds.is_stereo else "sfm",
@@ -548,7 +553,7 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
         ks = sorted(refined)
         mv_check = MultiViewSiteCheck([kf_images[k] for k in ks], [refined[k] for k in ks],
                                       ds.camera, lander_obj, cfg.sfm.multiview)
-    gsd = _ground_pixel_at_detection(layers, alt, ds, resolution.ground_pixel_m)
+    gsd = _ground_pixel_at_detection(layers, alt, resolution.focal_px, resolution.ground_pixel_m)
     with timer("detect"):
         det = detect_sites(layers, lander_obj, cfg.lsd, altitude_m=alt,
                            timestamp=float(ds.frames[-1].timestamp), verify=mv_check,
@@ -609,16 +614,18 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     return report
 
 
-def _ground_pixel_at_detection(layers: list[Dem], alt_z: float, ds: Dataset, fallback: float) -> float:
+def _ground_pixel_at_detection(layers: list[Dem], alt_z: float, focal_px: float,
+                               fallback: float) -> float:
     """Ground pixel (m) of the flight over the mapped ground: (median camera z − median
-    observed height) / f; ``fallback`` (the pre-run estimate) without observed cells."""
+    observed height) / f, with f (px) of the images as the dense step read them;
+    ``fallback`` (the pre-run estimate) without observed cells."""
     for d in reversed(layers):
         h = np.asarray(d.height)
         ok = np.isfinite(h) if d.observed is None else np.isfinite(h) & np.asarray(d.observed, bool)
         if ok.any():
             agl = alt_z - float(np.median(h[ok]))
             if agl > 0:
-                return float(agl / ds.camera.focal_px)
+                return float(agl / focal_px)
     return float(fallback)
 
 

@@ -32,7 +32,8 @@ Why each choice (measured figures in docs/resolution.md):
   it; in the map's ``sigma`` it made every cell "too uncertain" (docs/resolution.md). The
   map keeps it apart instead, as ``Dem.sigma_abs`` (docs/uncertainty.md).
 - photo surveys (``photos=True``: real camera photos, ``reconstruct``'s photo-set path):
-  SGBM's 3 × 3 block on the images as imported (:data:`PHOTO_DENSE`), rocks resolved
+  SGBM's 3 × 3 block (:data:`PHOTO_DENSE`) on the photos read at
+  :func:`photo_dense_width` (the limit rock 5 px wide where they hold it), rocks resolved
   from 5 px (:data:`PHOTO_RESOLVED_PX`). The 1 × 1 block on ×2 images is calibrated on
   rendered ground; on real photos (JPEG, grass and leaves that change with the view) it
   matches noise: on brighton_beach at 6.9 cm ground pixel it left 0 of the 233 k cells that
@@ -111,9 +112,28 @@ MAX_MAP_CELLS = 4096
 #: images keeps more on rendered ground but matches the noise of real photos; 5 × 5
 #: blocks were smoother on brighton_beach's lawn but lose small rocks.
 PHOTO_DENSE: dict[str, float] = {"sfm.dense.block_size": 3, "sfm.dense.p1_per_area": 0.5,
-                                 "sfm.dense.p2_per_area": 2.0, "sfm.dense.downscale": 1.0}
+                                 "sfm.dense.p2_per_area": 2.0}
 #: rocks this many ground pixels wide are resolved by the photo path's dense settings
 PHOTO_RESOLVED_PX = 5.0
+#: the photo path's dense step reads the photos no wider than this (px): SGBM's time and
+#: memory grow with the pixels of a pair
+PHOTO_MAX_DENSE_PX = 4000
+
+
+def photo_dense_width(camera: Camera, altitude_agl_m: float, limit_rock_width_m: float,
+                      resolved_px: float = PHOTO_RESOLVED_PX, min_width_px: int = 1000) -> int:
+    """The width (px) the photo path's dense step reads ``camera``'s photos at: where the
+    lander's limit rock (``limit_rock_width_m`` wide) spans ``resolved_px`` ground pixels
+    from ``altitude_agl_m``, rounded up to 100 px; never under ``min_width_px`` (the SfM's
+    width: fewer pixels would save little and resolve less) nor over the photos' own
+    width or :data:`PHOTO_MAX_DENSE_PX`. Narrower rocks then stay p_safe's prior."""
+    w = float(camera.width)
+    if limit_rock_width_m > 0 and resolved_px > 0 and altitude_agl_m > 0:
+        need_gsd = limit_rock_width_m / resolved_px
+        w = math.ceil(camera.width * ground_pixel_m(camera, altitude_agl_m) / need_gsd
+                      / 100.0) * 100.0
+    w = max(w, float(min_width_px))
+    return int(min(w, camera.width, PHOTO_MAX_DENSE_PX))
 
 
 @dataclass(frozen=True)
@@ -225,7 +245,8 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
                    profile: str = "auto", pinned: Collection[str] = (),
                    altitude_source: str = "given", stereo: bool | None = None,
                    track_length_m: float | None = None, photos: bool = False,
-                   survey_span_m: float | None = None) -> tuple[Any, Lander, Resolution]:
+                   survey_span_m: float | None = None,
+                   photo_min_width_px: int = 1000) -> tuple[Any, Lander, Resolution]:
     """(LornaConfig, Lander, Resolution) for a flight with ``camera`` at ``altitude_agl_m``
     above the ground. ``profile`` "fast" returns ``cfg`` and ``lander`` unchanged (today's
     defaults). "auto" sets the knobs of the module docstring, except those the config
@@ -235,7 +256,9 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
     (m; None = unknown, taken as short), for the keyframe spacing (:data:`PAIRS_PER_POINT`).
     ``photos``: a real photo survey (the photo-set path): :data:`PHOTO_DENSE`, no keyframe
     or multi-view knobs, and with ``survey_span_m`` (the cameras' larger east/north spread,
-    m) a map window over the whole survey."""
+    m) a map window over the whole survey; its dense step then reads the photos at
+    :func:`photo_dense_width` (``sfm.dense.downscale``, at least ``photo_min_width_px``),
+    and every figure (ground pixel, margin, resolved rock) is of that width."""
     from lorna_geo.config import LornaConfig
     from lorna_geo.lsd.psafe import resolved_width_m
 
@@ -248,10 +271,25 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
                     "from 1 m", altitude_agl_m)
         altitude_agl_m = 1.0
     stereo = camera.stereo is not None if stereo is None else stereo
-    gsd = ground_pixel_m(camera, altitude_agl_m)
     default = LornaConfig()
     kept: list[str] = []
     out = cfg
+    photo_scale = None
+    if photos and not stereo and profile == "auto":
+        key = "sfm.dense.downscale"
+        if key in pinned or _get(cfg, key) != _get(default, key):
+            photo_scale = float(_get(cfg, key))
+        else:
+            w = photo_dense_width(camera, altitude_agl_m,
+                                  lander.max_roughness_m / cfg.lsd.rock_height_ratio,
+                                  PHOTO_RESOLVED_PX, photo_min_width_px)
+            photo_scale = w / camera.width
+    elif photos and not stereo and camera.width > photo_min_width_px:
+        photo_scale = photo_min_width_px / camera.width  # profile fast: at the SfM's width
+    if photo_scale is not None and photo_scale != 1.0:
+        # the figures below are of the photos as the dense step reads them
+        camera = camera.scaled(photo_scale)
+    gsd = ground_pixel_m(camera, altitude_agl_m)
 
     def put(key: str, value: Any) -> None:
         nonlocal out
@@ -279,6 +317,7 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
         if photos and not stereo:
             for key, value in PHOTO_DENSE.items():
                 put(key, type(_get(default, key))(value))
+            put("sfm.dense.downscale", float(photo_scale or 1.0))
             put("sfm.multiview.enabled", False)
             if survey_span_m is not None and math.isfinite(survey_span_m):
                 size = float(survey_span_m) + max(camera.width, camera.height) * gsd
@@ -287,8 +326,8 @@ def resolve_config(camera: Camera, altitude_agl_m: float, lander: Lander, cfg: A
                     fine *= 2.0
                 put("map.size_m", max(size, _get(default, "map.size_m")))
                 put("map.finest_resolution_m", fine)
-            dense = ("photo pairs, SGBM 3×3 with penalties 0.5/2 per pixel² on the images as "
-                     "imported, band from a half-size pass")
+            dense = ("photo pairs, SGBM 3×3 with penalties 0.5/2 per pixel² on the photos "
+                     f"read at {camera.width} px, band from a half-size pass")
         elif not stereo:
             put("sfm.keyframes.pair_target_ratio", 0.4)
             dense = "pairs at 0.4 × depth, SGBM band from a half-size pass"

@@ -192,3 +192,45 @@ def test_rangefinder_bad_header_and_duplicates(small_dataset):
     p.write_text(f"image,range_m,sigma_m\n{img},30,0.1\n{img},31,0.1\n")
     with pytest.raises(DatasetError, match="listed twice"):
         read_dataset(small_dataset)
+
+
+def test_a_working_view_sees_the_same_ground_at_fewer_pixels(tmp_path, rng):
+    """Dataset.at_width: the camera scaled, the images resized to it (reduced JPEG decode,
+    then area averaging), poses unchanged; a world point projects where the full camera
+    puts it, divided by the scale (pixel-centre convention)."""
+    import cv2
+
+    from lorna_geo.colmap.ours import _in_image_pixels
+    from lorna_geo.core.camera import Camera
+
+    cam = Camera(800, 600, 700.0, 700.0, 399.5, 299.5)
+    frames = make_frames(rng, 2)
+    frames = [Frame(f.image.replace(".png", ".jpg"), f.timestamp, f.wTc) for f in frames]
+    # smooth texture, so that area averaging and the DCT-scaled decode agree closely
+    big = cv2.GaussianBlur(rng.integers(0, 256, (600, 800), dtype=np.uint8), (0, 0), 6)
+    big = cv2.normalize(big, None, 0, 255, cv2.NORM_MINMAX)
+    images = {}
+    for f in frames:
+        ok, buf = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, 98])
+        images[f.image] = buf.tobytes()
+    ds = read_dataset(write_dataset(tmp_path / "ds", cam, frames, images))
+    for width, reduced in ((400, True), (300, False), (250, False)):
+        v = ds.at_width(width)
+        assert v.camera.width == width and v.scale == pytest.approx(width / 800)
+        img = v.load_image(1, grayscale=True)
+        assert img.shape == (v.camera.height, v.camera.width)
+        ref = cv2.resize(big, (v.camera.width, v.camera.height), interpolation=cv2.INTER_AREA)
+        assert np.median(np.abs(img.astype(int) - ref)) <= 2, (width, reduced)
+        for a, b in zip(v.frames, ds.frames, strict=True):
+            np.testing.assert_array_equal(a.wTc, b.wTc)
+        # the view's pixels back in the images' own: the same ray
+        pc = np.column_stack([rng.uniform(-3, 3, (50, 2)), rng.uniform(5, 9, 50)])
+        back = _in_image_pixels(v.camera.project(pc), v.camera, ds.camera)
+        np.testing.assert_allclose(back, ds.camera.project(pc), atol=1e-9)
+        # a view of a view is the view of the full images
+        assert v.at_width(200).camera == ds.at_width(200).camera
+        assert v.at_width(5000).camera == ds.camera
+    assert ds.at_width(800) is ds and ds.at_width(4000) is ds
+    for bad in (0, -5, 2.5):
+        with pytest.raises(ValueError, match="width must be a positive int"):
+            ds.at_width(bad)  # type: ignore[arg-type]

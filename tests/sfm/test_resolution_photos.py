@@ -88,3 +88,36 @@ def test_the_width_that_would_resolve_the_limit_rock() -> None:
     msg = _width_hint(r.to_dict(), {"metadata": {"a": {"width": 1280}}})
     assert "more than the 1280 px" in msg and "--width" not in msg
     assert _width_hint({"bad": 1}, None) is None
+
+
+def test_full_size_photos_are_read_at_the_width_that_resolves_the_limit_rock() -> None:
+    """brighton as taken (4000 px, f = 2340 px) from 40 m: the 0.2 m limit rock needs 4 cm
+    ground pixels, 1710 px → 1800; every figure is then of the photos at 1800 px. From 10 m
+    the SfM's 1000 px already resolve it (never narrower than them); from 200 m even
+    4000 px do not: all of them, and the rock prior covers the rest."""
+    from lorna_geo.sfm.resolution import PHOTO_MAX_DENSE_PX, photo_dense_width
+
+    full = CAM.scaled(4.0)
+    cfg, lander, r = resolve_config(full, 40.0, Lander(), LornaConfig(), photos=True,
+                                    survey_span_m=84.0, photo_min_width_px=1000)
+    assert cfg.sfm.dense.downscale == pytest.approx(1800 / 4000)
+    assert r.image_px == (1800, round(2248 * 0.45))
+    assert r.ground_pixel_m == pytest.approx(40.0 / (full.focal_px * 0.45), rel=1e-3)
+    assert r.ground_pixel_m <= r.limit_rock_width_m / PHOTO_RESOLVED_PX
+    assert r.width_for_limit_rock() is None
+    assert "read at 1800 px" in r.dense
+    assert cfg.lsd.altitude_cell_ratio == pytest.approx(1.0 / (full.focal_px * 0.45), rel=1e-3)
+    assert photo_dense_width(full, 10.0, 0.2, min_width_px=1000) == 1000
+    assert photo_dense_width(full, 200.0, 0.2, min_width_px=1000) == min(4000, PHOTO_MAX_DENSE_PX)
+    low, _, rl = resolve_config(full, 200.0, Lander(), LornaConfig(), photos=True,
+                                survey_span_m=84.0, photo_min_width_px=1000)
+    assert low.sfm.dense.downscale == 1.0 and rl.width_for_limit_rock() > 4000
+    # the user's downscale is kept, and its figures follow it
+    own = dataclasses.replace(LornaConfig(), sfm=dataclasses.replace(
+        LornaConfig().sfm, dense=dataclasses.replace(LornaConfig().sfm.dense, downscale=0.25)))
+    mine, _, rm = resolve_config(full, 40.0, Lander(), own, photos=True, survey_span_m=84.0)
+    assert mine.sfm.dense.downscale == 0.25 and rm.image_px[0] == 1000
+    # profile fast: today's settings, figures at the SfM's width
+    fast, _, rf = resolve_config(full, 40.0, Lander(), LornaConfig(), "fast", photos=True,
+                                 survey_span_m=84.0, photo_min_width_px=1000)
+    assert fast == LornaConfig() and rf.image_px[0] == 1000

@@ -16,8 +16,12 @@ HELP = "import geotagged drone photos (EXIF/DJI XMP) as a dataset with ENU pose 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("src", help="folder of photos (JPEG/PNG/TIFF)")
     p.add_argument("--out", required=True, help="dataset folder to write")
-    p.add_argument("--width", type=int, default=ImportConfig.width,
-                   help=f"working image width in px (default {ImportConfig.width}; 0 = full size)")
+    p.add_argument("--width", type=int, default=0,
+                   help="width in px of the images written (default 0: as the camera took "
+                        "them; reconstruct's dense step picks the width it needs)")
+    p.add_argument("--sfm-width", type=int, default=ImportConfig.sfm_width,
+                   help=f"width in px the SfM works at (default {ImportConfig.sfm_width}; "
+                        "0 = the images' width)")
     p.add_argument("--camera", default=None,
                    help="camera.yaml overriding the EXIF intrinsics (any size of the same aspect)")
     p.add_argument("--origin", choices=["first", "centroid"], default="first",
@@ -48,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
         require("pycolmap", f"{NAME} --colmap-reference", "colmap")
     from lorna_geo.colmap.photo_import import import_photos  # the images' checks: OpenCV, GTSAM
 
-    cfg = dataclasses.replace(ImportConfig(), width=args.width or None, origin=args.origin,
+    cfg = dataclasses.replace(ImportConfig(), width=args.width or None,
+                              sfm_width=args.sfm_width or None, origin=args.origin,
                               sigma_yaw_deg=args.sigma_yaw, check_yaw=not args.no_yaw_check)
     if args.sigma_gps is not None:
         cfg = dataclasses.replace(cfg, sigma_gps_horizontal_m=args.sigma_gps,
@@ -59,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
                         colmap_reference=args.colmap_reference)
     c = rep.camera
     print(f"{args.out}: {len(rep.imported)} photos imported, {len(rep.skipped)} skipped; "
-          f"camera {c['width']}x{c['height']} fx {float(c['fx']):.1f} px ({rep.camera_source})")
+          f"camera {c['width']}x{c['height']} fx {float(c['fx']):.1f} px ({rep.camera_source})"
+          + (f"; SfM at {rep.sfm_width_px} px" if rep.sfm_width_px else ""))
     print(f"  ENU origin lat {rep.origin['lat']:.7f} lon {rep.origin['lon']:.7f} "
           f"h {rep.origin['h']:.2f} m")
     for name, deg in (rep.yaw_check.get("corrected_deg") or {}).items():
