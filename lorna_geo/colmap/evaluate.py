@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from lorna_geo.colmap.align import align_sim3
+from lorna_geo.colmap.align import align_sim3, align_sim3_poses
 from lorna_geo.colmap.config import CompareConfig
 from lorna_geo.colmap.metrics import (
     cloud_distances,
@@ -168,6 +168,12 @@ def evaluate(ds: Dataset, ours: SfmRun | None, colmap: SfmRun | None, cfg: Compa
     if ours is not None and colmap_in_ours is not None:
         rep["ours_vs_colmap"] = pose_metrics(ours.wTc, colmap_in_ours.wTc, names,
                                              cfg.auc_thresholds_deg)
+        fit = align_sim3_poses(colmap.wTc, ours.wTc) if colmap is not None else None
+        if fit is not None:
+            # GTSfM's fit (rotation from the orientations): see align_sim3_poses
+            m = pose_metrics(ours.wTc, fit.apply(colmap).wTc, names, cfg.auc_thresholds_deg)
+            rep["ours_vs_colmap_pose_fit"] = {
+                k: m[k] for k in ("rotation_angle_error_deg", "translation_error_distance")}
         if len(ours.points) and len(colmap_in_ours.points):
             rep["ours_vs_colmap"]["cloud_distance"] = cloud_distances(
                 ours.points, colmap_in_ours.points, cfg.max_cloud_points, rng)

@@ -383,6 +383,11 @@ def markdown(comp: Comparison, plots: dict[str, str]) -> str:
         for k in ("rotation_angle_error_deg", "translation_error_distance",
                   "relative_rotation_angle_error_deg", "relative_translation_angle_error_deg"):
             L.append(f"| {k} | {_f(_med(m, k))} | {_f((m.get(k) or {}).get('max'))} |")
+        pf = rep.get("ours_vs_colmap_pose_fit") or {}
+        for k in ("rotation_angle_error_deg", "translation_error_distance"):
+            if k in pf:
+                L.append(f"| {k}, GTSfM's fit (rotation from the orientations) | "
+                         f"{_f(_med(pf, k))} | {_f((pf.get(k) or {}).get('max'))} |")
         for k in m:
             if k.startswith("pose_auc_@"):
                 L.append(f"| {k} | {_f(m[k])} | |")

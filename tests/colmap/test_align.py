@@ -55,3 +55,40 @@ def test_too_few_common_cameras(rng: np.random.Generator) -> None:
     two = {n: ref[n] for n in list(ref)[:2]}
     s = align_sim3(two, ref)  # 2 cameras: a pose hypothesis still aligns them
     assert s is not None and s.s == pytest.approx(1.0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.05, 20.0))
+def test_the_pose_fit_recovers_a_random_similarity(seed: int, scale: float) -> None:
+    from lorna_geo.colmap.align import align_sim3_poses
+
+    rng = np.random.default_rng(seed)
+    ref = _scene(rng, 6)
+    run = SfmRun("x", CAM, list(ref), ref).transformed(scale, so3_exp(rng.normal(size=3)),
+                                                        rng.normal(size=3) * 100)
+    s = align_sim3_poses(run.wTc, ref)
+    assert s is not None and s.s == pytest.approx(1 / scale, rel=1e-6)
+    back = s.apply(run)
+    for n in ref:
+        np.testing.assert_allclose(back.wTc[n][:3, 3], ref[n][:3, 3], atol=1e-6 * max(1, scale))
+        assert rotation_angle_deg(back.wTc[n][:3, :3].T @ ref[n][:3, :3]) < 1e-5
+    assert align_sim3_poses({"zzz": np.eye(4)}, ref) is None
+
+
+def test_collinear_centres_leave_the_centre_fit_loose_not_the_pose_fit(
+        rng: np.random.Generator) -> None:
+    """Cameras along one line, 0.3 m of noise on the centres, orientations exact: the
+    centre fit turns about the line by what the noise allows; the pose fit takes the
+    rotation from the orientations (GTSfM's align_poses_sim3)."""
+    from lorna_geo.colmap.align import align_sim3_poses
+
+    ref = {f"{k}.png": make_pose(so3_exp(rng.normal(size=3) * 0.2),
+                                 [2.0 * k, 0.0, 30.0]) for k in range(10)}
+    src = {n: T.copy() for n, T in ref.items()}
+    for T in src.values():
+        T[:3, 3] += rng.normal(size=3) * 0.3
+    rot = [rotation_angle_deg(s.apply(SfmRun("x", CAM, list(src), src)).wTc[n][:3, :3].T
+                              @ ref[n][:3, :3])
+           for s in (align_sim3(src, ref), align_sim3_poses(src, ref)) for n in ref]
+    centre, pose = np.median(rot[:10]), np.median(rot[10:])
+    assert pose < 1e-6 < 0.5 < centre, (centre, pose)

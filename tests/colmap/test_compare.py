@@ -45,6 +45,11 @@ def test_report_keys_and_accuracy(comparison: Comparison) -> None:
     assert 0.6 < o["pose_auc"]["5"] <= 10 / 15 + 1e-9
     assert any(NOISE in n for n in rep["notes"])
     assert rep["ours_vs_colmap"]["translation_error_distance"]["median"] < 0.05
+    # GTSfM's fit takes the roll the short arc leaves loose from the orientations
+    pf, cf = rep["ours_vs_colmap_pose_fit"], rep["ours_vs_colmap"]
+    assert pf["translation_error_distance"]["median"] < 0.05
+    assert (pf["rotation_angle_error_deg"]["median"]
+            <= cf["rotation_angle_error_deg"]["median"] + 0.05)
 
 
 def test_models_open_in_colmap(comparison: Comparison) -> None:
