@@ -164,21 +164,29 @@ def plot_dems(comp: Comparison, path: Path) -> bool:
     return True
 
 
-def mosaic(comp: Comparison, dem: Dem, resolution: float = 0.1,
-           max_size: int = 1400) -> tuple[NDArray[np.uint8], tuple[float, float, float, float]]:
+def mosaic(comp: Comparison, dem: Dem, resolution: float = 0.1, max_size: int = 1400,
+           cache: dict[tuple[str, int], NDArray[np.uint8]] | None = None
+           ) -> tuple[NDArray[np.uint8], tuple[float, float, float, float]]:
     """:func:`mosaic_image` of a comparison's dataset through our refined poses (priors
     where unregistered)."""
     ds = comp.dataset
     poses = dict({f.image: f.wTc for f in ds.frames}, **(comp.ours.wTc if comp.ours else {}))
-    return mosaic_image(ds, poses, dem, resolution, max_size)
+    return mosaic_image(ds, poses, dem, resolution, max_size, cache)
+
+
+#: decoded photos :func:`mosaic_image` keeps between calls given one ``cache`` (the site
+#: close-ups come back to the same few)
+MOSAIC_CACHE_IMAGES = 4
 
 
 def mosaic_image(ds: Dataset, poses: dict[str, F64], dem: Dem, resolution: float = 0.1,
-                 max_size: int = 1400) -> tuple[NDArray[np.uint8], tuple[float, float, float, float]]:
+                 max_size: int = 1400, cache: dict[tuple[str, int], NDArray[np.uint8]] | None = None
+                 ) -> tuple[NDArray[np.uint8], tuple[float, float, float, float]]:
     """Orthophoto-like mosaic (H, W, 3) RGB over ``dem``'s extent and that extent
     (x0, x1, y0, y1, m): each ground cell takes the colour of the camera whose centre is
     horizontally nearest, projected through its pose in ``poses`` (name → wTc); heights
-    from the DEM (holes: its median)."""
+    from the DEM (holes: its median). ``cache``: decoded photos kept across calls (at most
+    :data:`MOSAIC_CACHE_IMAGES`)."""
     x0, x1, y0, y1 = dem.extent
     res = max(resolution, (x1 - x0) / max_size, (y1 - y0) / max_size)
     W, H = int((x1 - x0) / res), int((y1 - y0) / res)
@@ -193,6 +201,13 @@ def mosaic_image(ds: Dataset, poses: dict[str, F64], dem: Dem, resolution: float
     d2 = (X[..., None] - C[:, 0]) ** 2 + (Y[..., None] - C[:, 1]) ** 2
     nearest = np.argmin(d2, axis=2)
     out = np.zeros((H, W, 3), np.uint8)
+    # the photos need not be read finer than the mosaic samples them: JPEG's reduced
+    # decode (1/2, 1/4, 1/8) while that keeps ≥ 1.5 image pixels per mosaic cell
+    height = float(np.median(C[:, 2])) - fill
+    if height > 0:
+        need = ds.camera.width * 1.5 * (height / ds.camera.focal_px) / res
+        k = int(np.clip(np.floor(np.log2(ds.camera.width / max(need, 1.0))), 0, 3))
+        ds = ds.at_width(ds.camera.width // 2 ** k) if k else ds
     cam = ds.camera
     for k, n in enumerate(names):
         m = nearest == k
@@ -202,7 +217,14 @@ def mosaic_image(ds: Dataset, poses: dict[str, F64], dem: Dem, resolution: float
         P = np.stack([X[m], Y[m], Z[m]], axis=1)
         pc = (P - T[:3, 3]) @ T[:3, :3]
         uv = cam.project(pc)
-        img = ds.load_image(k)
+        key = (str(ds.image_path(k)), cam.width)
+        img = cache.get(key) if cache is not None else None
+        if img is None:
+            img = ds.load_image(k)
+            if cache is not None:
+                while len(cache) >= MOSAIC_CACHE_IMAGES:
+                    cache.pop(next(iter(cache)))
+                cache[key] = img
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         u = np.rint(uv[:, 0]).astype(int)
@@ -266,11 +288,12 @@ def plot_site_closeups(comp: Comparison, sites: list[dict[str, Any]], path: Path
     fig, axs = plt.subplots(rows, cols, figsize=(4 * cols, 4.2 * rows), squeeze=False)
     for ax in axs.ravel():
         ax.axis("off")
+    cache: dict[tuple[str, int], NDArray[np.uint8]] = {}
     for k, (ax, st) in enumerate(zip(axs.ravel(), sites, strict=False)):
         x, y, z = st["position"]
         n = int(2 * half_m / 0.2)
         d = Dem(np.full((n, n), z, np.float32), x - half_m, y - half_m, 0.2)
-        img, ext = mosaic(comp, d, resolution=0.03)
+        img, ext = mosaic(comp, d, resolution=0.03, cache=cache)
         ax.axis("on")
         ax.imshow(img, origin="lower", extent=ext)
         r = footprint_radius_m
