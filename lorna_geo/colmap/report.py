@@ -198,8 +198,9 @@ def mosaic_image(ds: Dataset, poses: dict[str, F64], dem: Dem, resolution: float
     Z = np.where(np.isfinite(Z), Z, fill)
     names = [f.image for f in ds.frames]
     C = np.array([poses[n][:3, 3] for n in names])
-    d2 = (X[..., None] - C[:, 0]) ** 2 + (Y[..., None] - C[:, 1]) ** 2
-    nearest = np.argmin(d2, axis=2)
+    from scipy.spatial import cKDTree
+
+    nearest = cKDTree(C[:, :2]).query(np.column_stack([X.ravel(), Y.ravel()]))[1].reshape(X.shape)
     out = np.zeros((H, W, 3), np.uint8)
     # the photos need not be read finer than the mosaic samples them: JPEG's reduced
     # decode (1/2, 1/4, 1/8) while that keeps ≥ 1.5 image pixels per mosaic cell
