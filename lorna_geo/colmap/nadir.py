@@ -59,6 +59,39 @@ def _depths_in_view(camera: Any, wTc: np.ndarray, points: np.ndarray | None,
     return d if len(d) >= min_points else None
 
 
+# A dense point this far below the sparse points' ground (a share of its depth, at least
+# BELOW_GROUND_MIN_M) is a false match, not ground: see drop_below_sparse_ground
+BELOW_GROUND_DEPTH_SHARE = 0.1
+BELOW_GROUND_MIN_M = 3.0
+# the sparse ground: the median height of the sparse points in squares of this side (m)
+SPARSE_GROUND_CELL_M = 10.0
+
+
+def drop_below_sparse_ground(res: Any, ground: Any) -> tuple[Any, int]:
+    """``res`` (a :class:`~lorna_geo.sfm.dense.DenseResult`) without the points more than
+    max(BELOW_GROUND_DEPTH_SHARE × depth, BELOW_GROUND_MIN_M) below ``ground`` (a
+    :class:`~lorna_geo.sfm.sweep.BaseSurface` of the sparse points), and how many went.
+
+    On real photos SGBM's smoothness carries a wrong disparity along rows of low texture:
+    odm_data_seneca's pairs at 2200 px put 0.4–12 % of their points (2.0 % in all) in thin
+    stripes 20–30 m below the fields, where no sparse point lies. Ground that deep below
+    every sparse point round it would be a pit no feature was matched in; its cells stay
+    unobserved (never safe). Points above the ground (trees, buildings) are all kept."""
+    import dataclasses
+
+    P = res.cloud.xyz
+    if not len(P):
+        return res, 0
+    dz = P[:, 2] - ground.at(P[:, 0], P[:, 1])
+    keep = dz >= -np.maximum(BELOW_GROUND_DEPTH_SHARE * res.depth, BELOW_GROUND_MIN_M)
+    n = int((~keep).sum())
+    if not n:
+        return res, 0
+    return dataclasses.replace(res, cloud=res.cloud.select(keep), points_cam=res.points_cam[keep],
+                               depth=res.depth[keep], sigma_z=res.sigma_z[keep],
+                               sigma_z_disparity=res.sigma_z_disparity[keep]), n
+
+
 def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
                  ground_z: float = 0.0, points: np.ndarray | None = None,
                  min_ratio: float = 0.1, max_ratio: float = 0.6,
@@ -70,10 +103,13 @@ def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
     (an :class:`lorna_geo.sfm.config.DenseConfig`). A pair's depth (for the baseline/depth
     ratio) and SGBM depth band come from the sparse ``points`` (N, 3) the first photo sees:
     their median depth along its optical axis and their 5–95 % depth range ± 20 % of it;
-    without such points, the height above ``ground_z`` and 0.5–1.5 × that. Returns the per-pair
-    :class:`~lorna_geo.sfm.dense.DenseResult` list and a summary (pairs used / skipped)."""
+    without such points, the height above ``ground_z`` and 0.5–1.5 × that. With the sparse
+    points, a pair's points far below their ground go (:func:`drop_below_sparse_ground`).
+    Returns the per-pair :class:`~lorna_geo.sfm.dense.DenseResult` list and a summary
+    (pairs used / skipped)."""
     from lorna_geo.sfm.config import DenseConfig
     from lorna_geo.sfm.dense import DegeneratePairError, dense_pair
+    from lorna_geo.sfm.sweep import BaseSurface
 
     dense_cfg = dense_cfg or DenseConfig()
     names = [f.image for f in ds.frames if f.image in wTc]
@@ -81,6 +117,7 @@ def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
     P = None if points is None or len(points) < 20 else np.asarray(points, float)
     summary: dict[str, Any] = {"pairs": [], "skipped_pairs": []}
     results = []
+    ground = BaseSurface.from_points(P, SPARSE_GROUND_CELL_M) if P is not None else None
     for k in range(len(names) - 1):
         a, b = names[k], names[k + 1]
         A, B = wTc[a], wTc[b]
@@ -110,10 +147,14 @@ def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
         except DegeneratePairError as e:
             summary["skipped_pairs"].append({"pair": [a, b], "reason": str(e)})
             continue
+        below = 0
+        if ground is not None:
+            res, below = drop_below_sparse_ground(res, ground)
         results.append(res)
         summary["pairs"].append({"pair": [a, b], "baseline_ratio": ratio,
                                  "depth_band_m": [float(band[0]), float(band[1])],
-                                 "points": int(len(res.cloud.xyz))})
+                                 "points": int(len(res.cloud.xyz)),
+                                 "below_sparse_ground": below})
         progress(k + 1, len(names) - 1, f"dense {a}+{b}")
     return results, summary
 
