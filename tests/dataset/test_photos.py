@@ -216,3 +216,33 @@ def test_photos_without_gimbal_attitude(tmp_path: Path) -> None:
     np.testing.assert_allclose(s.sigma_pos_m, [5.0, 5.0, 4.0], atol=1e-6)
     np.testing.assert_allclose(np.degrees(s.sigma_rot_rad), [20.0, 20.0, 60.0], atol=1e-6)
     assert ds.origin is not None and ds.origin.lat_deg == pytest.approx(41.0, abs=1e-6)
+
+
+def test_the_photos_stay_full_size_and_the_sfm_width_is_recorded(photo_dir: Path,
+                                                                 tmp_path: Path) -> None:
+    """By default the photos are written as taken and the SfM's 1000 px recorded; our SfM
+    then sees them through a 1000-px view and hands its observations back in full-size
+    pixels (they reproject there: errors in full-size px, 4× those at 1000 px)."""
+    from lorna_geo.colmap.config import OursConfig
+    from lorna_geo.colmap.ours import run_ours, sfm_view
+    from lorna_geo.dataset.photos import recorded_sfm_width
+
+    rep = import_photos(photo_dir, tmp_path / "ds", ImportConfig(check_yaw=False))
+    ds = read_dataset(tmp_path / "ds")
+    assert (ds.camera.width, ds.camera.height) == (4000, 2250)
+    assert rep.sfm_width_px == 1000 == recorded_sfm_width(tmp_path / "ds")
+    view = sfm_view(ds, OursConfig())
+    assert view.camera.width == 1000 and view.load_image(0).shape[:2] == (562, 1000)
+    assert sfm_view(ds, OursConfig(max_width_px=0)) is ds
+    run = run_ours(ds)
+    small = run_ours(view, OursConfig(max_width_px=0))
+    assert run.camera == ds.camera and len(run.registered) == len(small.registered) == 3
+    for n in run.registered:
+        np.testing.assert_allclose(run.wTc[n], small.wTc[n], atol=1e-9)
+    s = np.array([4000 / 1000, 2250 / view.camera.height])  # the view's rows: 562
+    np.testing.assert_allclose(run.obs_uv, (small.obs_uv + 0.5) * s - 0.5, atol=1e-9)
+    e_full, e_small = run.reprojection_errors_px(), small.reprojection_errors_px()
+    np.testing.assert_allclose(np.nanmedian(e_full), 4.0 * np.nanmedian(e_small), rtol=2e-3)
+    # --width still narrows the images; a set narrower than the SfM width records none
+    rep2 = import_photos(photo_dir, tmp_path / "ds2", ImportConfig(width=640, check_yaw=False))
+    assert rep2.sfm_width_px is None and recorded_sfm_width(tmp_path / "ds2") is None
