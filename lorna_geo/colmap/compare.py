@@ -81,12 +81,15 @@ def compare_colmap(dataset: str | Path, out: str | Path, cfg: CompareConfig | No
     if dense_sites and ours_run is None and ours is not None and is_nadir(ds) \
             and len(ours.registered) >= 2:
         from lorna_geo.colmap.nadir import nadir_map_and_sites
+        from lorna_geo.colmap.ours import sfm_view
 
         t0 = time.perf_counter()
         gz = float(np.median(ours.points[:, 2])) if len(ours.points) else 0.0
         ours_run = out / "ours_dense"
-        dense_info = nadir_map_and_sites(ds, ours.wTc, ours_run, ground_z=gz,
-                                         progress=progress, points=ours.points)
+        # the fallback's 0.2 m map needs no more pixels than the SfM's (full-size photos
+        # at 4000 px would cost each pair 16× the SGBM of the 1000 px it was made for)
+        dense_info = nadir_map_and_sites(sfm_view(ds, cfg.ours), ours.wTc, ours_run,
+                                         ground_z=gz, progress=progress, points=ours.points)
         dense_info["seconds"] = time.perf_counter() - t0
 
     if reference_cloud is None:
