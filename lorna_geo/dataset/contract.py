@@ -54,6 +54,7 @@ FRAMES_HEADER = ["image", "timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
 RANGE_HEADER = ["image", "range_m", "sigma_m"]
 QUAT_NORM_TOL = 1e-3
 ORIGIN_FILE = "origin.yaml"
+IMPORT_REPORT = "import_report.json"  # written by import-photos (lorna_geo.dataset.photos)
 
 
 @dataclass(frozen=True)
@@ -141,8 +142,8 @@ class Dataset:
         if self.images_camera is None:
             return _imread(self.image_path(i, right), grayscale=grayscale)
         c = self.camera
-        img = _imread(self.image_path(i, right), grayscale=grayscale,
-                      reduce=self.images_camera.width // c.width)
+        img = _imread(self.image_path(i, right), grayscale=grayscale, target_width=c.width,
+                      full_width=self.images_camera.width)
         if (img.shape[1], img.shape[0]) != (c.width, c.height):
             img = cv2.resize(img, (c.width, c.height), interpolation=cv2.INTER_AREA)
         return img
@@ -167,16 +168,26 @@ _REDUCED = {True: {8: cv2.IMREAD_REDUCED_GRAYSCALE_8, 4: cv2.IMREAD_REDUCED_GRAY
                     2: cv2.IMREAD_REDUCED_COLOR_2}}
 
 
-def _imread(path: Path, grayscale: bool = False, reduce: int = 1) -> NDArray[np.uint8]:
-    """The image at ``path``; with ``reduce`` ≥ 2, decoded at 1/2, 1/4 or 1/8 of its size
-    (the largest of those not above ``reduce``), still at least 1/reduce of it."""
+def reduced_decode_flag(full_width: int, target_width: int, grayscale: bool = False) -> int:
+    """The fastest OpenCV decode flag (JPEG's 1/2, 1/4, 1/8 DCT scaling) that still yields
+    at least ``target_width`` of an image ``full_width`` px wide; IMREAD_COLOR or
+    IMREAD_GRAYSCALE when no reduction does."""
+    for k in (8, 4, 2):
+        if full_width // k >= target_width:
+            return _REDUCED[grayscale][k]
+    return cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
+
+
+def _imread(path: Path, grayscale: bool = False, target_width: int | None = None,
+            full_width: int = 0) -> NDArray[np.uint8]:
+    """The image at ``path``; with ``target_width``, a JPEG decoded reduced
+    (:func:`reduced_decode_flag`, ``full_width`` its width) to at least that width."""
     if not path.is_file():
         raise DatasetError(path, f"image '{path.name}' is listed in frames.csv but absent",
                            field="image")
     flag = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_UNCHANGED
-    k = max((k for k in (8, 4, 2) if k <= reduce), default=1)
-    if k > 1 and path.suffix.lower() in (".jpg", ".jpeg"):
-        flag = _REDUCED[grayscale][k]
+    if target_width is not None and path.suffix.lower() in (".jpg", ".jpeg"):
+        flag = reduced_decode_flag(full_width, target_width, grayscale)
     img = cv2.imread(str(path), flag)
     if img is None:
         raise DatasetError(path, f"image '{path.name}' cannot be decoded (corrupt or not "
@@ -253,15 +264,27 @@ def read_origin(root: str | Path) -> GeodeticOrigin | None:
     return _legacy_import_origin(root)
 
 
-def _legacy_import_origin(root: Path) -> GeodeticOrigin | None:
-    """The origin an older import-photos recorded only in ``import_report.json``."""
+def read_import_report(root: str | Path) -> dict[str, object] | None:
+    """The ``import_report.json`` import-photos wrote into the dataset at ``root``, as a
+    dict; None when there is none or it cannot be read."""
     import json
 
-    p = root / "import_report.json"
+    p = Path(root) / IMPORT_REPORT
+    if not p.is_file():
+        return None
     try:
-        o = json.loads(p.read_text()).get("origin") if p.is_file() else None
+        rep = json.loads(p.read_text())
+    except (json.JSONDecodeError, OSError, UnicodeDecodeError):
+        return None
+    return rep if isinstance(rep, dict) else None
+
+
+def _legacy_import_origin(root: Path) -> GeodeticOrigin | None:
+    """The origin an older import-photos recorded only in ``import_report.json``."""
+    o = (read_import_report(root) or {}).get("origin")
+    try:
         return GeodeticOrigin(float(o["lat"]), float(o["lon"]), float(o["h"])) if o else None
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError):
+    except (KeyError, TypeError, ValueError):
         return None
 
 

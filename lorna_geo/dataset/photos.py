@@ -54,7 +54,6 @@ Photos without GPS, unreadable or corrupt files are skipped and listed with the 
 
 from __future__ import annotations
 
-import json
 import logging
 import re
 from collections.abc import Callable
@@ -72,9 +71,12 @@ from lorna_geo.core.io import atomic_write_json
 from lorna_geo.core.poses import make_pose
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import (
+    IMPORT_REPORT,
     Frame,
     read_camera_yaml,
+    read_import_report,
     read_origin,
+    reduced_decode_flag,
     write_dataset,
     write_frames_csv,
 )
@@ -331,15 +333,6 @@ def _timestamp(meta: PhotoMeta) -> float | None:
         return None
 
 
-def _reduced_flag(full_width: int, target_width: int) -> int:
-    """The fastest OpenCV decode flag that still yields at least ``target_width`` px."""
-    for k, flag in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4),
-                    (2, cv2.IMREAD_REDUCED_COLOR_2)):
-        if full_width // k >= target_width:
-            return flag
-    return cv2.IMREAD_COLOR
-
-
 def _track_yaws_deg(enu: NDArray[np.float64]) -> list[float]:
     """Heading (deg clockwise from north) of the GPS track at each photo: the direction
     from the previous photo to the next (one-sided at the ends; 0 for a single photo)."""
@@ -356,7 +349,7 @@ def _read_8bit(path: Path, full_width: int, target_width: int) -> NDArray[np.uin
     """The photo as 8-bit BGR: JPEGs decoded at reduced size; 16-bit images (multispectral
     TIFFs) stretched from their 0.5–99.5 % range, which OpenCV's 8-bit conversion would
     leave at a few grey levels."""
-    img = cv2.imread(str(path), _reduced_flag(full_width, target_width))
+    img = cv2.imread(str(path), reduced_decode_flag(full_width, target_width))
     if img is None or path.suffix.lower() not in (".tif", ".tiff", ".png"):
         return img
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -535,7 +528,7 @@ def import_photos(
                                    camera_sigma(fr.wTc[:3, :3], sig_world[fr.image][1]))
               for fr in frames}
     write_prior_sigmas(out, sigmas)
-    atomic_write_json(out / "import_report.json", rep.to_dict())
+    atomic_write_json(out / IMPORT_REPORT, rep.to_dict())
     log.info("imported %d photos into %s, skipped %d", len(frames), out, len(rep.skipped))
     return rep
 
@@ -543,13 +536,7 @@ def import_photos(
 def recorded_sfm_width(root: str | Path) -> int | None:
     """The SfM working width (px) import-photos recorded for the dataset at ``root``
     (``import_report.json`` → ``sfm_width_px``); None without one (the images' width)."""
-    p = Path(root) / "import_report.json"
-    if not p.is_file():
-        return None
-    try:
-        w = json.loads(p.read_text()).get("sfm_width_px")
-    except (json.JSONDecodeError, OSError, AttributeError):
-        return None
+    w = (read_import_report(root) or {}).get("sfm_width_px")
     return int(w) if isinstance(w, int | float) and w > 0 else None
 
 
