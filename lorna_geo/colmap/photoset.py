@@ -27,7 +27,6 @@ image — and reconstructed with the same pieces ``compare-colmap`` uses for "ou
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +38,7 @@ from numpy.typing import NDArray
 from lorna_geo.colmap.config import CompareConfig
 from lorna_geo.colmap.model import SfmRun
 from lorna_geo.core.progress import ProgressFn, null_progress
-from lorna_geo.dataset.contract import Dataset
+from lorna_geo.dataset.contract import IMPORT_REPORT, Dataset, read_import_report
 
 if TYPE_CHECKING:
     from lorna_geo.config import LornaConfig
@@ -52,7 +51,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
 
-IMPORT_MARKER = "import_report.json"
+IMPORT_MARKER = IMPORT_REPORT
 COLMAP_MODEL_DIR = "colmap_model"
 # A consecutive pair whose ground footprints are shifted by this share of the image (or
 # more) is beyond what pyramidal LK tracking follows (video-rate flights move ~1-5 %).
@@ -72,14 +71,7 @@ def recorded_reference(ds: Dataset | str | Path) -> dict[str, Any]:
     """The references import-photos recorded for the dataset (``import_report.json`` →
     ``reference``): ``cloud`` (path of a LAS/LAZ in UTM) and ``colmap`` (bool: run pycolmap
     for a reference model). Empty when none."""
-    root = Path(ds.root if isinstance(ds, Dataset) else ds)
-    p = root / IMPORT_MARKER
-    if not p.is_file():
-        return {}
-    try:
-        ref = json.loads(p.read_text()).get("reference") or {}
-    except (json.JSONDecodeError, OSError):
-        return {}
+    ref = (read_import_report(ds.root if isinstance(ds, Dataset) else ds) or {}).get("reference")
     return ref if isinstance(ref, dict) else {}
 
 
@@ -324,8 +316,7 @@ class PhotoSetPath:
                      f"{lv['axes_from_priors_deg']:.1f}° from their priors (σ "
                      f"{lv['prior_tilt_sigma_deg']:.1f}°), {lv['axes_from_ground_normal_deg']:.1f}° "
                      "from the ground's normal")
-        imp = ds.root / IMPORT_MARKER
-        rep = json.loads(imp.read_text()) if imp.is_file() else None
+        rep = read_import_report(ds.root)
         hint = _width_hint(report.get("resolution") or {}, rep)
         if hint:
             L.append(hint)
