@@ -140,23 +140,18 @@ class PhotoSetPath:
 
         return int(sfm_view(ds, self.compare.ours).camera.width)
 
-    def dense_view(self, ds: Dataset, cfg: LornaConfig, profile: str = "auto"
-                   ) -> tuple[Dataset, DenseConfig]:
+    @staticmethod
+    def dense_view(ds: Dataset, cfg: LornaConfig, width: int) -> tuple[Dataset, DenseConfig]:
         """The photos as the dense step and the plane sweep read them, and their dense
-        settings: ``sfm.dense.downscale`` of the photos' width (the resolution-aware
-        choice, :func:`lorna_geo.sfm.resolution.photo_dense_width`) read by a reduced
-        decode, the SGBM then on them as they come (downscale 1); profile fast at the SfM's
-        width."""
+        settings: at ``width`` px, the image width of the resolution-aware choice
+        (:func:`lorna_geo.sfm.resolution.resolve_config`: the limit rock's width, or the
+        SfM's under profile fast) by a reduced decode, the SGBM then on them as they come
+        (downscale 1); as stored, with the config's downscale, when that is not narrower."""
         import dataclasses
 
-        dense = cfg.sfm.dense
-        s = float(dense.downscale)
-        if profile == "fast" and s == 1.0:
-            return ds.at_width(self.sfm_width(ds)), dense
-        if s >= 1.0:
-            return ds, dense
-        width = max(1, int(round(ds.camera.width * s)))
-        return ds.at_width(width), dataclasses.replace(dense, downscale=1.0)
+        if width >= ds.camera.width:
+            return ds, cfg.sfm.dense
+        return ds.at_width(width), dataclasses.replace(cfg.sfm.dense, downscale=1.0)
 
     def altitude_agl(self) -> tuple[float, str] | None:
         """The survey's height above the ground its SfM mapped: the median over registered
@@ -193,8 +188,8 @@ class PhotoSetPath:
             "incremental": dict(ours.incremental), "level": dict(self.level)}
         report["photos"] = info
         clouds: list[PointCloud] = []
-        view, dcfg = self.dense_view(ds, cfg, (report.get("resolution") or {}).get("profile",
-                                                                                   "auto"))
+        res_px = (report.get("resolution") or {}).get("image_px") or (ds.camera.width,)
+        view, dcfg = self.dense_view(ds, cfg, int(res_px[0]))
         info["dense_width_px"] = int(view.camera.width)
         if len(ours.registered) >= 2:
             kf = cfg.sfm.keyframes
