@@ -28,39 +28,29 @@ import collections
 import dataclasses
 import logging
 import time
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from lorna_geo.core.camera import Camera
-from lorna_geo.core.pointcloud import PointCloud
 from lorna_geo.core.poses import inverse
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.sfm import features
-from lorna_geo.sfm.ba import (
-    BAResult,
-    MotionPrior,
-    PosePrior,
-    RangeObservation,
-    bundle_adjust,
-    project_points,
-    relative_pose_sigmas,
-)
+from lorna_geo.sfm.ba import bundle_adjust, project_points, relative_pose_sigmas
 from lorna_geo.sfm.config import SfmConfig
-from lorna_geo.sfm.dense import DegeneratePairError, DenseResult, dense_pair
-from lorna_geo.sfm.shared_error import pair_shared_sigma
+from lorna_geo.sfm.dense import DegeneratePairError, dense_pair
+from lorna_geo.sfm.global_pass import global_pass, share_error
+from lorna_geo.sfm.priors import WindowPriors, range_observations
+from lorna_geo.sfm.records import FrameResult, GlobalResult, Keyframe, PairPlan, SfmStats
 from lorna_geo.sfm.tracks import Tracks
+
+# the records (lorna_geo.sfm.records) stay importable from here, where they were made
+__all__ = ["FrameResult", "GlobalResult", "Keyframe", "KeyframeSfM", "PairPlan", "SfmStats"]
 
 log = logging.getLogger(__name__)
 
 F64 = NDArray[np.float64]
 
-# prior_model "drift": variances (m², rad²) of the position and yaw of frames whose
-# absolute pose only the motion priors tie down — no information, numerically safe
-_FREE_POS_VAR = 1.0e4
-_FREE_ROT_VAR = 1.0e2
 # bundle adjustment: rounds of removing observations beyond ba.max_reproj_px and solving
 # again (a few wrong tracks tilt the pair; see ba.bundle_adjust), in a window whose camera
 # turned (a de-rotated track): there LK locks onto look-alikes. Not otherwise: on nadir
@@ -78,90 +68,6 @@ def _turn_rad(wTc_a: F64, wTc_b: F64) -> float:
     return float(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
-@dataclass(eq=False)
-class FrameResult:
-    """What :meth:`KeyframeSfM.add_frame` did with one frame.
-
-    cloud: world cloud of the dense pair made at this frame, or None (``reason`` says why).
-    wTc: refined pose (the prior when the frame was skipped); pose_cov: its (6, 6) marginal
-    covariance (GTSAM order) or None. pair_index: frame index of the keyframe paired with.
-    seconds: wall time per step ("track", "ba", "dense", "total").
-    """
-
-    index: int
-    timestamp: float
-    wTc_prior: F64
-    wTc: F64
-    cloud: PointCloud | None = None
-    reason: str = ""
-    skipped: bool = False
-    is_keyframe: bool = False
-    pose_cov: F64 | None = None
-    n_tracked: int = 0
-    pair_index: int | None = None
-    baseline_ratio: float = float("nan")
-    ba: BAResult | None = None
-    dense: DenseResult | None = None
-    seconds: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass(eq=False)
-class _Keyframe:
-    index: int
-    timestamp: float
-    image: NDArray[np.uint8]
-    prior: F64
-    wTc: F64
-    ids: NDArray[np.int64]
-    uv: NDArray[np.float32]
-    # prior "drift": the estimate and marginal covariance this keyframe had when the
-    # keyframe before it left the buffer; replaces its input prior as the window's oldest
-    anchor: PosePrior | None = None
-    # range-finder return at this keyframe: (track id of the laser spot, range m, 1-σ m)
-    laser: tuple[int, float, float] | None = None
-
-
-@dataclass(frozen=True)
-class PairPlan:
-    """A dense pair chosen while tracking: keyframe ``index`` with keyframe ``pair_index``,
-    expected depth range (m)."""
-
-    index: int
-    pair_index: int
-    timestamp: float
-    depth_range_m: tuple[float, float]
-
-
-@dataclass(eq=False)
-class GlobalResult:
-    """:meth:`KeyframeSfM.finalize`: a bundle adjustment over every keyframe of the run.
-
-    wTc: refined pose per keyframe index; clouds: (keyframe index, DenseResult) of the
-    pairs made with these poses; ba: the solve (None with fewer than two keyframes)."""
-
-    wTc: dict[int, F64]
-    ba: BAResult | None
-    clouds: list[tuple[int, DenseResult]] = field(default_factory=list)
-    reasons: list[str] = field(default_factory=list)
-    seconds: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass
-class SfmStats:
-    """Counts over a run of :class:`KeyframeSfM`."""
-
-    n_frames: int = 0
-    n_skipped: int = 0
-    n_keyframes: int = 0
-    n_clouds: int = 0
-    n_points: int = 0
-    n_restarts: int = 0
-    n_ranges: int = 0  # range factors in the last global BA (finalize)
-    n_laser_keyframes: int = 0  # keyframes that started a laser-spot track
-    reasons: collections.Counter = field(default_factory=collections.Counter)
-    seconds: dict[str, float] = field(default_factory=lambda: collections.defaultdict(float))
-
-
 class KeyframeSfM:
     """Incremental keyframe SfM for one monocular camera.
 
@@ -176,19 +82,14 @@ class KeyframeSfM:
         self.camera = camera
         self.cfg = cfg or SfmConfig()
         kc = self.cfg.keyframes
-        t, y = np.radians(kc.prior_sigma_tilt_deg), np.radians(kc.prior_sigma_yaw_deg)
-        self._rot_cov_world = np.diag([t * t, t * t, y * y])
-        self._sig_pos = np.full(3, kc.prior_sigma_pos_m)
-        # prior_model "drift": covariance (rad², world axes) of the walk's rotation per frame
-        t, y = np.radians(kc.drift_sigma_tilt_deg), np.radians(kc.drift_sigma_yaw_deg)
-        self._drift_rot_step = np.diag([t * t, t * t, y * y])
+        self.priors = WindowPriors(kc)
         self.dense_online = dense_online
         # per-frame solves skip the marginals; keyframes ask for the ones they need
         self._ba_cfg = dataclasses.replace(self.cfg.ba, compute_covariance=False)
         self.keep_history = keep_history
-        self.history: list[_Keyframe] = []
+        self.history: list[Keyframe] = []
         self.pair_plans: list[PairPlan] = []
-        self.keyframes: collections.deque[_Keyframe] = collections.deque(maxlen=kc.buffer_size)
+        self.keyframes: collections.deque[Keyframe] = collections.deque(maxlen=kc.buffer_size)
         self.stats = SfmStats()
         self.keyframe_poses: dict[int, F64] = {}
         self.keyframe_priors: dict[int, F64] = {}
@@ -358,22 +259,14 @@ class KeyframeSfM:
             return
         ids = np.arange(self._next_id, self._next_id + len(pts), dtype=np.int64)
         self._next_id += len(pts)
-        kf = _Keyframe(res.index, res.timestamp, img, prior, prior, ids, pts)
+        kf = Keyframe(res.index, res.timestamp, img, prior, prior, ids, pts)
         self._seed_laser(kf)
         self._add_keyframe(kf)
         self._prev, self._prev_uv, self._prev_ids = img, kf.uv, kf.ids
         self._last_wTc, self._last_prior = prior, prior
         res.is_keyframe, res.reason, res.n_tracked = True, why, len(pts)
 
-    def _share(self, d: DenseResult, joint_cov: F64, wTc_a: F64, wTc_b: F64) -> None:
-        """Give ``d``'s cloud the error its points share (the pair's poses: the map keeps
-        it apart from the per-point noise, ``PointCloud.sigma_common``)."""
-        shared = pair_shared_sigma(d, joint_cov, wTc_a, wTc_b,
-                                   relative=self.cfg.dense.sigma_model == "disparity")
-        if shared is not None:
-            d.cloud = d.cloud.with_sigma_common(shared)
-
-    def _seed_laser(self, kf: _Keyframe) -> None:
+    def _seed_laser(self, kf: Keyframe) -> None:
         """A new keyframe with a range-finder return starts a track at the principal point
         (the boresight: where the beam hits), tracked from here like any other feature."""
         if self._range is None:
@@ -385,20 +278,7 @@ class KeyframeSfM:
         kf.laser = (tid, *self._range)
         self.stats.n_laser_keyframes += 1
 
-    @staticmethod
-    def _ranges(kfs: list[_Keyframe], kept_ids: NDArray[np.int64]) -> list[RangeObservation]:
-        """Range observations of the keyframes ``kfs`` (graph order) whose laser track is
-        among ``kept_ids`` (sorted: the graph's track ids)."""
-        out = []
-        for i, k in enumerate(kfs):
-            if k.laser is None:
-                continue
-            j = int(np.searchsorted(kept_ids, k.laser[0]))
-            if j < kept_ids.size and kept_ids[j] == k.laser[0]:
-                out.append(RangeObservation(i, j, k.laser[1], k.laser[2]))
-        return out
-
-    def _add_keyframe(self, kf: _Keyframe) -> None:
+    def _add_keyframe(self, kf: Keyframe) -> None:
         self.keyframes.append(kf)
         if self.keep_history:
             self.history.append(kf)
@@ -407,66 +287,6 @@ class KeyframeSfM:
         self.stats.n_keyframes += 1
         self.keyframe_poses[kf.index] = kf.wTc
         self.keyframe_priors[kf.index] = kf.prior
-
-    def _prior(self, T: F64, index: int, first: bool) -> PosePrior:
-        """The input prior of frame ``index`` (its position in the sequence).
-
-        prior_model "absolute": the configured sigmas. "drift": the priors are a random
-        walk, so given the motion priors between consecutive frames only the first frame
-        of a graph (``first``) carries absolute position and yaw, with the initial sigmas
-        grown by the walk, σ_k² = σ_0² + k·σ_step²; every other frame keeps only its
-        tilt (gravity: absolute in every frame) — further absolute priors would count the
-        same walk twice and make the solve overconfident."""
-        # rotation covariance given about world axes (tilt, tilt, yaw), moved to the body
-        # frame of GTSAM's Pose3 tangent: ω_world = R·ω_body
-        kc = self.cfg.keyframes
-        rot, sp2 = self._rot_cov_world.copy(), self._sig_pos**2
-        if kc.prior_model == "drift":
-            if first:
-                rot = rot + index * self._drift_rot_step
-                sp2 = sp2 + index * kc.drift_sigma_pos_m**2
-            else:
-                rot[2, 2] = _FREE_ROT_VAR
-                sp2 = np.full(3, _FREE_POS_VAR)
-        R = T[:3, :3]
-        cov = np.zeros((6, 6))
-        cov[:3, :3] = R.T @ rot @ R
-        cov[3:, 3:] = np.diag(sp2)
-        sr = np.sqrt(np.clip(np.diag(cov[:3, :3]), 1e-12, None))
-        return PosePrior(T, sr, np.sqrt(sp2), cov=cov)
-
-    def _window_prior(self, k: _Keyframe, first: bool) -> PosePrior:
-        if first and k.anchor is not None:
-            return k.anchor
-        return self._prior(k.prior, k.index, first)
-
-    def _anchor_next(self, ba: BAResult, kfs: list[_Keyframe]) -> None:
-        """Before the oldest keyframe leaves a full buffer (prior_model "drift"), the next
-        one keeps its refined pose and marginal covariance as its prior: the information
-        of the keyframes that leave (heading, position) stays in the window, as a
-        fixed-lag smoother's marginalisation would keep it (cross-correlations dropped)."""
-        if (self.cfg.keyframes.prior_model != "drift" or len(kfs) < 2
-                or len(self.keyframes) < (self.keyframes.maxlen or 0)):
-            return
-        C = ba.marginal(1)
-        if not np.isfinite(C).all() or np.linalg.eigvalsh(0.5 * (C + C.T)).min() <= 0:
-            return
-        d = np.sqrt(np.diag(C))
-        kfs[1].anchor = PosePrior(ba.wTc[1], d[:3], d[3:], cov=C)
-
-    def _motion(self, frames: list[tuple[int, F64]]) -> list[MotionPrior] | None:
-        """Motion priors between consecutive entries of ``frames`` ((frame index, prior
-        wTc) in graph order) when keyframes.prior_model is "drift"; else None."""
-        kc = self.cfg.keyframes
-        if kc.prior_model != "drift":
-            return None
-        step = self._drift_rot_step
-        out = []
-        for a in range(len(frames) - 1):
-            (ia, Ta), (ib, Tb) = frames[a], frames[a + 1]
-            n = max(1, abs(ib - ia))
-            out.append(MotionPrior(a, a + 1, Ta, Tb, kc.drift_sigma_pos_m * np.sqrt(n), step * n))
-        return out
 
     def _step(self, img: NDArray[np.uint8], prior: F64, uv: NDArray[np.float32],
               ids: NDArray[np.int64], res: FrameResult) -> None:
@@ -496,11 +316,12 @@ class KeyframeSfM:
         guess = self._last_wTc @ inverse(self._last_prior) @ prior
         init = [k.wTc for k in kfs] + [guess]
         pts0 = np.array([self._points.get(int(t), (np.nan,) * 3) for t in uniq_kept]).reshape(-1, 3)
-        motion = self._motion([(k.index, k.prior) for k in kfs] + [(res.index, prior)])
-        ba = bundle_adjust(self.camera, [self._window_prior(k, i == 0) for i, k in enumerate(kfs)]
-                           + [self._prior(prior, res.index, first=False)],
+        motion = self.priors.motion([(k.index, k.prior) for k in kfs] + [(res.index, prior)])
+        pri = [self.priors.window_prior(k, i == 0) for i, k in enumerate(kfs)]
+        ba = bundle_adjust(self.camera, pri + [self.priors.prior(prior, res.index, first=False)],
                            tracks, pts0, self._ba_cfg, wTc_init=init, motion=motion,
-                           ranges=self._ranges(kfs, uniq_kept), outlier_rounds=self._rounds(kfs[0].index))
+                           ranges=range_observations(kfs, uniq_kept),
+                           outlier_rounds=self._rounds(kfs[0].index))
         res.seconds["ba"] = time.perf_counter() - ts
         if ba.outliers.any():
             # wrong tracks leave the buffer for good: else every later solve meets them
@@ -556,7 +377,7 @@ class KeyframeSfM:
         cand = [(abs(np.log(g[0] / kc.pair_target_ratio)), i) for i, g in enumerate(geo)
                 if kc.min_baseline_ratio <= g[0] <= kc.max_baseline_ratio
                 and g[2] >= kc.pair_min_overlap and g[1] >= kc.pair_min_retention]
-        new_kf = _Keyframe(res.index, res.timestamp, img, prior, wTc, ids.copy(), uv.copy())
+        new_kf = Keyframe(res.index, res.timestamp, img, prior, wTc, ids.copy(), uv.copy())
         res.is_keyframe = True
         if not cand:
             res.reason = ("no keyframe pair with baseline/depth in "
@@ -590,7 +411,7 @@ class KeyframeSfM:
             except DegeneratePairError as e:
                 res.reason = f"pair degenerate: {e}"
             else:
-                self._share(d, C, wTc, k.wTc)
+                share_error(d, C, wTc, k.wTc, cfg.dense)
                 res.dense, res.cloud = d, d.cloud
                 self.stats.n_clouds += 1
                 self.stats.n_points += len(d.cloud)
@@ -601,10 +422,11 @@ class KeyframeSfM:
             self._seed_laser(new_kf)
             self._prev_uv, self._prev_ids = new_kf.uv, new_kf.ids
             self._replenish(new_kf)
-            self._anchor_next(ba, kfs)
+            full = len(self.keyframes) >= (self.keyframes.maxlen or 0)
+            self.priors.anchor_next(ba, kfs, full)
             self._add_keyframe(new_kf)
 
-    def _geometry(self, k: _Keyframe, wTc: F64, ids: NDArray[np.int64], z: float
+    def _geometry(self, k: Keyframe, wTc: F64, ids: NDArray[np.int64], z: float
                   ) -> tuple[float, float, float]:
         """(baseline/depth, feature retention, image overlap) of keyframe ``k`` to the new
         frame at scene depth ``z``."""
@@ -630,7 +452,7 @@ class KeyframeSfM:
             & (uv[:, 1] <= hi_v)
         return b / z, retention, float(inside.mean())
 
-    def _replenish(self, kf: _Keyframe) -> None:
+    def _replenish(self, kf: Keyframe) -> None:
         """Top the tracked features of a new keyframe up to cfg.features.max_features."""
         fc = self.cfg.features
         n_new = fc.max_features - kf.ids.size
@@ -651,61 +473,11 @@ class KeyframeSfM:
         with ``dense``, make the dense cloud of every planned pair from those poses
         (``dense_online=False``: tracking only plans them). The longer span pins the scale
         and heading of the whole flight better than any one buffer."""
-        t0 = time.perf_counter()
-        kfs = self.history
-        out = GlobalResult({k.index: k.wTc for k in kfs}, None)
-        if len(kfs) < 2:
-            out.reasons.append(f"global BA needs two keyframes, have {len(kfs)}")
-            return out
-        pos = {k.index: i for i, k in enumerate(kfs)}
-        obs_f = np.concatenate([np.full(k.ids.size, i) for i, k in enumerate(kfs)])
-        obs_id = np.concatenate([k.ids for k in kfs])
-        obs_uv = np.concatenate([k.uv for k in kfs]).astype(float)
-        _, tidx, counts = np.unique(obs_id, return_inverse=True, return_counts=True)
-        keep = counts[tidx] >= 2
-        kept_ids, tidx = np.unique(obs_id[keep], return_inverse=True)
-        tracks = Tracks(obs_f[keep], tidx, obs_uv[keep])
-        plans = [p for p in self.pair_plans if p.index in pos and p.pair_index in pos]
-        pairs = [(pos[p.index], pos[p.pair_index]) for p in plans] if dense else []
-        ba = bundle_adjust(self.camera, [self._prior(k.prior, k.index, i == 0) for i, k in enumerate(kfs)],
-                           tracks, None,
-                           self._ba_cfg, wTc_init=[k.wTc for k in kfs],
-                           motion=self._motion([(k.index, k.prior) for k in kfs]),
-                           ranges=self._ranges(kfs, kept_ids), outlier_rounds=self._rounds(kfs[0].index))
-        self.stats.n_ranges = ba.n_ranges
-        out.ba = ba
-        out.wTc = {k.index: T for k, T in zip(kfs, ba.wTc, strict=True)}
-        out.seconds["ba"] = time.perf_counter() - t0
-        if not dense:
-            return out
-        td = time.perf_counter()
-        jobs = []
-        for p, (i, j) in zip(plans, pairs, strict=True):
-            C = ba.joint_marginal(i, j)
-            sig = relative_pose_sigmas(C, ba.wTc[i], ba.wTc[j]) if np.isfinite(C).all() else None
-            jobs.append((p, i, j, C, sig))
-
-        def one(job: tuple) -> DenseResult | DegeneratePairError:
-            p, i, j, _, sig = job
-            try:
-                return dense_pair(kfs[i].image, kfs[j].image, self.camera, self.camera, ba.wTc[i],
-                                  ba.wTc[j], self.cfg.dense, depth_range_m=p.depth_range_m,
-                                  timestamp=p.timestamp, pose_sigmas=sig)
-            except DegeneratePairError as e:
-                return e
-
-        # two pairs at a time: SGBM and the numpy work round it release the GIL; the
-        # results are taken in plan order, so the clouds are the same, in the same order
-        with ThreadPoolExecutor(max_workers=2, thread_name_prefix="dense") as ex:
-            for n, (job, d) in enumerate(zip(jobs, ex.map(one, jobs), strict=True)):
-                p, i, j, C, _ = job
-                if isinstance(d, DegeneratePairError):
-                    out.reasons.append(f"keyframe {p.index}: pair degenerate: {d}")
-                else:
-                    self._share(d, C, ba.wTc[i], ba.wTc[j])
-                    out.clouds.append((p.index, d))
-                    self.stats.n_clouds += 1
-                    self.stats.n_points += len(d.cloud)
-                progress(n + 1, len(plans), f"dense {p.index}-{p.pair_index}")
-        out.seconds["dense"] = time.perf_counter() - td
+        out = global_pass(self.camera, self.cfg, self._ba_cfg, self.history, self.pair_plans,
+                          self.priors, self._rounds(self.history[0].index) if self.history else 0,
+                          dense, progress)
+        if out.ba is not None:
+            self.stats.n_ranges = out.ba.n_ranges
+        self.stats.n_clouds += len(out.clouds)
+        self.stats.n_points += sum(len(d.cloud) for _, d in out.clouds)
         return out

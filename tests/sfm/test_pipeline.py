@@ -228,13 +228,13 @@ def test_keyframe_overlap_goes_back_through_the_lens(dist: tuple) -> None:
     no motion it is 1 for any lens (with the ideal pinhole on the way back a barrel lens
     read 0.5 and made every frame a keyframe); a move by half the footprint halves it."""
     from lorna_geo.core.camera import Camera
-    from lorna_geo.sfm.pipeline import _Keyframe
+    from lorna_geo.sfm.records import Keyframe
 
     cam = Camera(640, 480, 500.0, 500.0, 319.5, 239.5, dist=dist)
     sfm = KeyframeSfM(cam)
     A = nadir_wTc([0.0, 0.0, 30.0])
-    kf = _Keyframe(0, 0.0, np.zeros((480, 640), np.uint8), A, A, np.zeros(0, np.int64),
-                   np.zeros((0, 2), np.float32))
+    kf = Keyframe(0, 0.0, np.zeros((480, 640), np.uint8), A, A, np.zeros(0, np.int64),
+                  np.zeros((0, 2), np.float32))
     assert sfm._geometry(kf, A, np.zeros(0, np.int64), 30.0)[2] == 1.0
     # half the ideal footprint east (the lens may see a little more or less of it)
     B = nadir_wTc([0.5 * 640 / 500.0 * 30.0, 0.0, 30.0])
