@@ -18,24 +18,35 @@ Works for any camera orientation and per-frame intrinsics. Lens distortion is re
 the measurements before they enter the graph (Cal3_S2 is an ideal pinhole), so the
 reprojection errors are those of the ideal pinhole camera with the same K.
 
+With a :class:`LensPrior` the one camera all frames share is calibrated in the same solve
+(self-calibration): one ``Cal3Bundler`` variable ``K(0)`` — focal length f and radial
+k1, k2, COLMAP's RADIAL model, principal point held — with a Gaussian prior around the
+camera's own values, and a ``GeneralSFMFactor2Cal3Bundler`` per observation on the raw
+(distorted) pixels. A consumer camera's EXIF focal length is a nominal figure and its lens
+unknown; a few pixels of radial error at the corners bend every pair's depth into a dome.
+
 GTSAM is used only inside ``lorna_geo.sfm``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
+import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import cv2
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L, X
+from gtsam.symbol_shorthand import K, L, X
 from numpy.typing import ArrayLike, NDArray
 
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import inverse
-from lorna_geo.sfm.config import BAConfig
+from lorna_geo.sfm.config import BAConfig, LensPrior
 from lorna_geo.sfm.tracks import Tracks
 
 log = logging.getLogger(__name__)
@@ -204,6 +215,8 @@ class BAResult:
     stats: dict[str, float] = field(default_factory=dict)
     joint_cov: dict[tuple[int, int], F64] = field(default_factory=dict)
     outliers: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    #: the calibrated camera (a :class:`LensPrior` solve), else None
+    camera: Camera | None = None
     _graph: object | None = field(default=None, repr=False)
     _values: object | None = field(default=None, repr=False)
     _marg: object | None = field(default=None, repr=False)
@@ -402,13 +415,76 @@ def _rmse(err: F64) -> float:
     return float(np.sqrt(np.mean(e * e))) if e.size else float("nan")
 
 
+@dataclass(eq=False)
+class _Lens:
+    """The self-calibration's state: the camera the prior is centred on, the current
+    estimate, the prior's σ (f px, k1, k2) and the raw pixels with v scaled to fx's
+    aspect (Cal3Bundler has one focal length)."""
+
+    prior: Camera
+    current: Camera
+    sigmas: F64
+    uv_raw: F64
+
+    @staticmethod
+    def start(nominal: Camera, c: Camera, lp: LensPrior, uv: F64) -> _Lens:
+        for k in (nominal, c):
+            if k.dist[2] != 0.0 or k.dist[3] != 0.0:
+                raise ValueError("bundle_adjust: lens self-calibration models radial k1, k2 "
+                                 f"only; the camera has tangential terms p1, p2 = {k.dist[2:]}")
+        if (nominal.width, nominal.height, nominal.cx, nominal.cy) != (c.width, c.height, c.cx,
+                                                                       c.cy):
+            raise ValueError("bundle_adjust: lens_nominal must be the camera's size and "
+                             "principal point")
+        raw = np.asarray(uv, float).copy()
+        raw[:, 1] = c.cy + (raw[:, 1] - c.cy) * (c.fx / c.fy)
+        return _Lens(nominal, c, np.array([lp.sigma_f_rel * nominal.fx, lp.sigma_k1,
+                                           lp.sigma_k2]), raw)
+
+    @staticmethod
+    def cal(c: Camera) -> gtsam.Cal3Bundler:
+        return gtsam.Cal3Bundler(float(c.fx), c.dist[0], c.dist[1], float(c.cx), float(c.cy))
+
+    def camera_of(self, cal: gtsam.Cal3Bundler) -> Camera:
+        c = self.current
+        f = float(cal.fx())
+        return Camera(c.width, c.height, f, f * c.fy / c.fx, c.cx, c.cy,
+                      (float(cal.k1()), float(cal.k2()), 0.0, 0.0), c.stereo)
+
+
+@contextlib.contextmanager
+def _quiet_stdout(on: bool) -> Iterator[None]:
+    """File descriptor 1 to /dev/null while ``on``: GeneralSFMFactor2 prints a line to
+    C++'s stdout for every point an LM step puts behind a camera (it then gives the
+    observation no error: the point leaves the solve, which is what the BA wants of it,
+    and the validity check after the solve drops it)."""
+    if not on:
+        yield
+        return
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+    except OSError:  # no stdout to quieten
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _graph(priors: list[PosePrior], poses: list[F64], pts: F64, in_graph: NDArray[np.bool_],
            tracks: Tracks, uv: F64, obs: NDArray[np.int64], gcal: list[gtsam.Cal3_S2],
-           motion: list[MotionPrior], ranges: list[RangeObservation], cfg: BAConfig
-           ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
+           motion: list[MotionPrior], ranges: list[RangeObservation], cfg: BAConfig,
+           lens: _Lens | None = None) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
     """The factor graph of :func:`bundle_adjust` over observations ``obs`` (rows of
     ``tracks``) and the points ``in_graph``, initial values ``poses`` and ``pts``; and the
-    number of range factors in it."""
+    number of range factors in it. With ``lens``, the observations are raw pixels on the
+    shared calibration ``K(0)``, which starts at ``lens.current`` with a prior at
+    ``lens.prior``."""
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     for i, pr in enumerate(priors):
@@ -421,9 +497,18 @@ def _graph(priors: list[PosePrior], poses: list[F64], pts: F64, in_graph: NDArra
     base = gtsam.noiseModel.Isotropic.Sigma(2, cfg.pixel_sigma_px)
     noise = gtsam.noiseModel.Robust.Create(
         gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_k_px / cfg.pixel_sigma_px), base)
-    for r in obs:
-        i, j = int(tracks.frame_idx[r]), int(tracks.track_idx[r])
-        graph.add(gtsam.GenericProjectionFactorCal3_S2(uv[r], noise, X(i), L(j), gcal[i]))
+    if lens is None:
+        for r in obs:
+            i, j = int(tracks.frame_idx[r]), int(tracks.track_idx[r])
+            graph.add(gtsam.GenericProjectionFactorCal3_S2(uv[r], noise, X(i), L(j), gcal[i]))
+    else:
+        values.insert(K(0), _Lens.cal(lens.current))
+        graph.add(gtsam.PriorFactorCal3Bundler(K(0), _Lens.cal(lens.prior),
+                                               gtsam.noiseModel.Diagonal.Sigmas(lens.sigmas)))
+        for r in obs:
+            i, j = int(tracks.frame_idx[r]), int(tracks.track_idx[r])
+            graph.add(gtsam.GeneralSFMFactor2Cal3Bundler(lens.uv_raw[r], noise, X(i), L(j),
+                                                         K(0)))
     for j in np.flatnonzero(in_graph):
         values.insert(L(int(j)), pts[j])
     n_ranges = 0
@@ -447,6 +532,8 @@ def bundle_adjust(
     motion: list[MotionPrior] | None = None,
     ranges: list[RangeObservation] | None = None,
     outlier_rounds: int = 0,
+    lens: LensPrior | None = None,
+    lens_nominal: Camera | None = None,
 ) -> BAResult:
     """Refine poses and points by a GTSAM bundle adjustment with pose priors.
 
@@ -467,6 +554,11 @@ def bundle_adjust(
     outlier_rounds: up to this many times, the tracks with an observation whose
     reprojection error exceeds cfg.max_reproj_px after the solve are removed and the graph
     solved again from the solution (``BAResult.outliers`` marks their observations).
+    lens: calibrate the camera in the solve (:class:`LensPrior`; one Camera for all
+    frames, radial distortion only), starting from ``cameras`` with the prior centred on
+    ``lens_nominal`` (default: ``cameras``; e.g. a warm start from an earlier calibration
+    with the prior still on EXIF's camera); the result is ``BAResult.camera`` and the
+    reprojection errors are of that camera.
     Returns a :class:`BAResult`. Frames without observations keep their prior (with the
     prior covariance as marginal).
     """
@@ -476,6 +568,9 @@ def bundle_adjust(
     if n == 0:
         raise ValueError("bundle_adjust: no pose priors given")
     cams = _as_camera_list(cameras, n)
+    if lens is not None and any(c != cams[0] for c in cams):
+        raise ValueError("bundle_adjust: lens self-calibration needs one camera shared by "
+                         "every frame")
     if len(tracks) and tracks.n_frames > n:
         raise ValueError(f"bundle_adjust: tracks refer to frame {tracks.n_frames - 1} but only "
                          f"{n} pose priors were given")
@@ -522,26 +617,57 @@ def bundle_adjust(
     if outlier_rounds < 0:
         raise ValueError(f"bundle_adjust: outlier_rounds must be >= 0, got {outlier_rounds}")
     gcal = [_cal(c) for c in cams]
+    lstate = _Lens.start(lens_nominal or cams[0], cams[0], lens, tracks.uv) \
+        if lens is not None else None
     err0, _ = _reproj_residuals(cams, wTc0, pts, tracks.select(obs), uv[obs])
     outlier = np.zeros(len(tracks), dtype=bool)
     poses, iterations = wTc0, 0
     initial_error = float("nan")
-    for rnd in range(outlier_rounds + 1):
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(cfg.max_iterations)
+    params.setRelativeErrorTol(cfg.relative_error_tol)
+    params.setAbsoluteErrorTol(cfg.absolute_error_tol)
+    # With a lens to calibrate, the camera as given is solved first: from a start with
+    # points behind a camera GeneralSFMFactor2 gives those observations no error and no
+    # gradient (gtsam's CheiralityException path), where the fixed camera's factor gives
+    # them a large one, and the free lens then settles in a minimum with them there
+    # (odm_data_seneca: 3.7 deg from COLMAP against 0.29 deg).
+    stages = ([None] if lstate is None else [None, lstate]) + [lstate] * outlier_rounds
+    for rnd, lens_now in enumerate(stages):
         graph, values, n_ranges = _graph(priors, poses, pts, in_graph, tracks, uv, obs, gcal,
-                                         motion or [], ranges, cfg)
+                                         motion or [], ranges, cfg, lens_now)
         if rnd == 0:
             initial_error = float(graph.error(values))
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(cfg.max_iterations)
-        params.setRelativeErrorTol(cfg.relative_error_tol)
-        params.setAbsoluteErrorTol(cfg.absolute_error_tol)
+        if lens_now is not None:
+            # the points first, the poses and the calibration last (the Schur order):
+            # COLAMD left to itself pulls K(0), which every factor touches, in early
+            ordering = gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(
+                graph, gtsam.KeyVector([X(i) for i in range(n)] + [K(0)]))
+            params.setOrdering(ordering)
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        result = optimizer.optimize()
+        with _quiet_stdout(lens_now is not None):
+            result = optimizer.optimize()
         iterations += int(optimizer.iterations())
         poses = [np.asarray(result.atPose3(X(i)).matrix(), dtype=float) for i in range(n)]
         for j in np.flatnonzero(in_graph):
             pts[j] = np.asarray(result.atPoint3(L(int(j))), dtype=float).reshape(3)
-        if rnd == outlier_rounds:
+        if lens_now is None and lstate is not None:
+            # on to the lens from this solution, without the tracks it leaves behind a
+            # camera: GeneralSFMFactor2 would hold them by nothing
+            _, front = _reproj_residuals(cams, poses, pts, tracks.select(obs), uv[obs])
+            behind = np.unique(tracks.track_idx[obs[~front]])
+            if behind.size:
+                gone = np.isin(tracks.track_idx[obs], behind)
+                outlier[obs[gone]] = True
+                obs = obs[~gone]
+                in_graph[behind] = False
+            continue
+        if lstate is not None:
+            # the residuals below are of the camera as calibrated so far
+            lstate.current = lstate.camera_of(result.atCal3Bundler(K(0)))
+            cams = [lstate.current] * n
+            uv = undistorted_uv(cams, tracks)
+        if rnd == len(stages) - 1:
             break
         # A wrong track (LK locked onto a look-alike, typical when the attitude changes
         # between frames and the image moves far) keeps pulling with Huber's constant
@@ -582,7 +708,8 @@ def bundle_adjust(
         reproj_rmse_initial_px=_rmse(err0[np.isin(obs0, obs) & valid[tracks.track_idx[obs0]]]),
         iterations=iterations,
         n_observations=int(obs.size), n_points_in_graph=int(in_graph.sum()), n_ranges=n_ranges,
-        outliers=outlier, _graph=graph, _values=result,
+        outliers=outlier, camera=None if lstate is None else lstate.current,
+        _graph=graph, _values=result,
     )
     if cfg.compute_covariance:
         for i in range(n):
@@ -590,7 +717,7 @@ def bundle_adjust(
     for i, j in joint_pairs or []:
         res.joint_marginal(i, j)
     res.seconds = time.perf_counter() - t0
-    log.debug("BA: %d frames, %d points, %d obs, %d it, error %.4g -> %.4g, rmse %.3f px",
-              n, res.n_points_in_graph, res.n_observations, res.iterations, initial_error,
-              final_error, res.reproj_rmse_px)
+    log.debug("BA: %d frames, %d points, %d obs, %d it, error %.4g -> %.4g, rmse %.3f px, "
+              "%.2f s", n, res.n_points_in_graph, res.n_observations, res.iterations,
+              initial_error, final_error, res.reproj_rmse_px, res.seconds)
     return res

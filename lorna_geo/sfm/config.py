@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -41,6 +42,28 @@ class BAConfig:
             raise ValueError(f"ba.min_track_length must be >= 2, got {self.min_track_length}")
         if self.max_iterations < 1:
             raise ValueError(f"ba.max_iterations must be >= 1, got {self.max_iterations}")
+
+
+@dataclass(frozen=True)
+class LensPrior:
+    """Self-calibration of the camera all frames share: f, k1 and k2 free in the solve.
+
+    sigma_f_rel: 1-σ of the focal length as a share of the camera's own (EXIF's nominal
+    focal length is good to a few per cent). sigma_k1, sigma_k2: 1-σ of the radial terms
+    around the camera's own (0 for a camera without a known lens). The aspect fy/fx and
+    the principal point are held: over a survey they are barely observable and trade
+    against the poses.
+    """
+
+    sigma_f_rel: float = 0.1
+    sigma_k1: float = 0.2
+    sigma_k2: float = 0.2
+
+    def __post_init__(self) -> None:
+        for k in ("sigma_f_rel", "sigma_k1", "sigma_k2"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"LensPrior.{k} must be a positive number, got {v}")
 
 
 @dataclass(frozen=True)
