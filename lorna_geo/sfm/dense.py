@@ -248,17 +248,28 @@ def dense_pair(
     R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
         *args, flags=cv2.STEREO_ZERO_DISPARITY, alpha=1, newImageSize=new_size)
     f = float(P1[0, 0])
+    if not (np.isfinite(f) and f > 0):
+        raise DegeneratePairError(f"stereo rectification gave a focal length of {f:.3g} px")
     if cl.has_distortion or cr.has_distortion:
         # undistorted, a barrel lens's corners reach farther out than the image's size:
         # alpha = 1 then shrinks the focal length to fit them (k1 = -0.25 at 640 px: 500 →
-        # 419 px, a sixth of the depth resolution lost). Grow the output instead.
+        # 419 px, a sixth of the depth resolution lost). Grow the output instead, to at
+        # most twice its size a side: a pair turned far from its images (a tilted photo
+        # pair) would otherwise ask for a canvas of any size.
+        base = new_size
         for _ in range(3):
             if f >= cl.focal_px * (1.0 - 1e-6):
                 break
             s_up = cl.focal_px / f
-            new_size = (int(np.ceil(new_size[0] * s_up)), int(np.ceil(new_size[1] * s_up)))
-            R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
-                *args, flags=cv2.STEREO_ZERO_DISPARITY, alpha=1, newImageSize=new_size)
+            grown = (min(int(np.ceil(new_size[0] * s_up)), 2 * base[0]),
+                     min(int(np.ceil(new_size[1] * s_up)), 2 * base[1]))
+            if grown == new_size:
+                break
+            trial = cv2.stereoRectify(*args, flags=cv2.STEREO_ZERO_DISPARITY, alpha=1,
+                                      newImageSize=grown)
+            if not (np.isfinite(trial[2][0, 0]) and trial[2][0, 0] > 0):
+                break
+            new_size, (R1, R2, P1, P2, Q) = grown, trial[:5]
             f = float(P1[0, 0])
     b = float(np.linalg.norm(rTl[:3, 3]))
     m1 = cv2.initUndistortRectifyMap(cl.K, np.asarray(cl.dist), R1, P1, new_size, cv2.CV_16SC2)
