@@ -6,7 +6,6 @@ dilations (:func:`_disk_dilate`), the top-left box maxima of the piece tree
 from __future__ import annotations
 
 import functools
-from typing import Any
 
 import cv2
 import numpy as np
@@ -233,55 +232,95 @@ def _box_maxima(hm: NDArray[np.float32], shapes: set[_Shape], scratch: str | Non
     [i, i + h) × [j, j + w) inside the grid (``cv2.dilate`` with a top-left anchor and a
     −inf border, bit for bit: a maximum is exact). A box is the maximum of two overlapping
     boxes of an already made map (h0, w0), h0 ≤ h ≤ 2·h0 and w0 ≤ w ≤ 2·w0 (one shifted
-    ``np.maximum`` per axis), the largest such map first; the rest come from the halves.
+    maximum per axis), the largest such map first; the rest come from the halves. The
+    maps are made row by row together (:func:`_box_rows`), so each row's sources are
+    still in cache, instead of one pass over the grid per map.
 
     Returns (maps by shape, the stack (K, H, W) holding every map — slot 0 a copy of
     ``hm`` —, the slot of each shape). ``scratch``: the stack lives in this thread's work
     array of that name (:func:`_scratch`: valid until the next call with the same name),
     else in a new array."""
-    plan: dict[tuple[int, int], None] = {(1, 1): None}
+    order, ops = _box_plan(frozenset(shapes))
+    slot = {k: n for n, k in enumerate(order)}
+    stack = (np.empty((len(order), *hm.shape), np.float32) if scratch is None
+             else _scratch(scratch, (len(order), *hm.shape), np.float32))
+    _box_rows(np.ascontiguousarray(hm, dtype=np.float32), ops, stack)
+    maps: dict[tuple[int, int], NDArray[np.float32]] = {(1, 1): hm}
+    for k in order[1:]:
+        maps[k] = stack[slot[k]]
+    return maps, stack, slot
 
-    def make(h: int, w: int, grow: Any) -> None:
+
+@functools.lru_cache(maxsize=16)
+def _box_plan(shapes: frozenset[_Shape]) -> tuple[tuple[_Shape, ...], NDArray[np.int64]]:
+    """(map shapes in slot order, ops): each op (dst slot, src slot, shift, axis, lag)
+    makes a map as the maximum of a made one and itself shifted along an axis; ``lag``:
+    the row pass in which :func:`_box_rows` makes row 0 of dst (a row of dst along axis 0
+    needs the source rows up to ``shift`` further down)."""
+    plan: dict[tuple[int, int], None] = {(1, 1): None}
+    grows: list[tuple[_Shape, int, int, _Shape]] = []
+
+    def make(h: int, w: int) -> None:
         if (h, w) in plan:
             return
         base = [k for k in plan if k[0] <= h <= 2 * k[0] and k[1] <= w <= 2 * k[1] and k != (h, w)]
         h0, w0 = max(base, key=lambda k: k[0] * k[1]) if base else ((h + 1) // 2, (w + 1) // 2)
-        make(h0, w0, grow)
+        make(h0, w0)
         src = (h0, w0)
         if w > w0:
             if (h0, w) not in plan:
-                grow(src, w - w0, 1, (h0, w))
+                grows.append((src, w - w0, 1, (h0, w)))
                 plan[(h0, w)] = None
             src = (h0, w)
         if h > h0:
-            grow(src, h - h0, 0, (h, w))
+            grows.append((src, h - h0, 0, (h, w)))
         plan[(h, w)] = None
 
-    order: list[tuple[int, int]] = [(1, 1)]
     for kk in sorted(shapes, key=lambda k: k[0] * k[1]):
-        make(*kk, lambda src, s, axis, shape: order.append(shape))
+        make(*kk)
+    order: list[_Shape] = [(1, 1)] + [g[3] for g in grows]
     slot = {k: n for n, k in enumerate(order)}
-    stack = (np.empty((len(order), *hm.shape), np.float32) if scratch is None
-             else _scratch(scratch, (len(order), *hm.shape), np.float32))
-    stack[0] = hm
-    maps: dict[tuple[int, int], NDArray[np.float32]] = {(1, 1): hm}
+    lag = {(1, 1): 0}
+    ops = []
+    for src, sh, axis, dst in grows:
+        lag[dst] = lag[src] + (sh if axis == 0 else 0)
+        ops.append((slot[dst], slot[src], sh, axis, lag[dst]))
+    arr = np.array(ops, np.int64).reshape(-1, 5)
+    arr.setflags(write=False)
+    return tuple(order), arr
 
-    def grow(src_k: tuple[int, int], s: int, axis: int, shape: tuple[int, int]) -> None:
-        # max of src at 0 and at +s along axis; near the far edge the window of src
-        # already reaches the grid's end (2·size ≥ size + s), so src itself is the answer
-        src, out = maps[src_k], stack[slot[shape]]
-        if axis == 0:
-            np.maximum(src[:-s], src[s:], out=out[:-s])
-            out[-s:] = src[-s:]
-        else:
-            np.maximum(src[:, :-s], src[:, s:], out=out[:, :-s])
-            out[:, -s:] = src[:, -s:]
-        maps[shape] = out
 
-    plan = {(1, 1): None}
-    for kk in sorted(shapes, key=lambda k: k[0] * k[1]):
-        make(*kk, grow)
-    return maps, stack, slot
+@njit(cache=True, nogil=True)
+def _box_rows(hm, ops, stack):  # noqa: ANN001, ANN201
+    """The maps of :func:`_box_plan`'s ops into ``stack`` (slot 0: ``hm``), row by row:
+    pass t makes row t − lag of every op's map, its source rows being made in earlier
+    passes (or earlier in this one). Per cell the maximum of the same two values, in the
+    same operand order, as the whole-map ``np.maximum`` (x > y ? x : y), or the source
+    itself where the shifted box leaves the grid."""
+    H, W = hm.shape
+    Wu = np.uint64(W)
+    nlag = 0
+    for k in range(ops.shape[0]):
+        nlag = max(nlag, ops[k, 4])
+    for t in range(H + nlag):
+        if t < H:
+            _copy(stack[0, t], hm[t], Wu)
+        for k in range(ops.shape[0]):
+            d, sr, sh, axis, lag = ops[k, 0], ops[k, 1], ops[k, 2], ops[k, 3], ops[k, 4]
+            i = t - lag
+            if i < 0 or i >= H:
+                continue
+            src = stack[sr, i]
+            dst = stack[d, i]
+            if axis == 0:
+                if i + sh < H:
+                    _max2(dst, src, stack[sr, i + sh], Wu)
+                else:
+                    _copy(dst, src, Wu)
+            else:
+                n = max(W - sh, 0)
+                _max2(dst, src, src[sh:], np.uint64(n))
+                _copy(dst[n:], src[n:], np.uint64(W - n))
 
 
 def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
