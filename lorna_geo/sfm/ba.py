@@ -638,12 +638,6 @@ def bundle_adjust(
                                          motion or [], ranges, cfg, lens_now)
         if rnd == 0:
             initial_error = float(graph.error(values))
-        if lens_now is not None:
-            # the points first, the poses and the calibration last (the Schur order):
-            # COLAMD left to itself pulls K(0), which every factor touches, in early
-            ordering = gtsam.Ordering.ColamdConstrainedLastNonlinearFactorGraph(
-                graph, gtsam.KeyVector([X(i) for i in range(n)] + [K(0)]))
-            params.setOrdering(ordering)
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
         with _quiet_stdout(lens_now is not None):
             result = optimizer.optimize()
