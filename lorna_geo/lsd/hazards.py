@@ -173,12 +173,17 @@ def usable_cells(dem: Dem) -> NDArray[np.bool_]:
 _GUARD_ULPS = 16
 
 
-def _rounding_guards(hz: NDArray[np.float32], radius_m: float) -> tuple[float, float]:
+def _rounding_guards(hz: NDArray[np.float32], radius_m: float,
+                     extremes: tuple[float, float] | None = None) -> tuple[float, float]:
     """How far inside the roughness limit (m) and the slope limit (deg) a float32 value must
     be for the exact value to be inside too: ``_GUARD_ULPS`` ulps of the largest height
     above or below the reference (at least 1 m), and that over the envelope radius as a
-    tilt. Micrometres and 1e-4 degrees on the terrains here: no usable cell is lost."""
-    big = float(np.max(np.abs(hz), initial=0.0))  # (unknown cells hold 0 here)
+    tilt. Micrometres and 1e-4 degrees on the terrains here: no usable cell is lost.
+    ``extremes``: (max, min) of ``hz`` when known."""
+    # max |hz| as max(max, −min, 0): the same value without an |hz| map (unknown cells
+    # hold 0 here; abs and negation are exact)
+    hi, lo = extremes if extremes is not None else (float(hz.max(initial=0.0)), float(hz.min(initial=0.0)))
+    big = max(hi, -lo, 0.0)
     e = _GUARD_ULPS * float(np.finfo(np.float32).eps) * max(big, 1.0)
     return e, math.degrees(e / max(radius_m, 1e-6))
 
@@ -235,7 +240,9 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         hz[~valid] = 0.0
         hm = np.where(valid, hz, _NEG).astype(np.float32)
     R = lander.envelope_radius_m
-    rg, sg = _rounding_guards(hz, R)
+    # (the extremes serve the guards and, where hm is hz, the argmax keys' quantum)
+    ext = (float(hz.max()), float(hz.min())) if hz.size else None
+    rg, sg = _rounding_guards(hz, R, ext)
     di, dj = disk_offsets(R, res)
     m = int(max(np.abs(di).max(), np.abs(dj).max()))
     slim, rlim = lander.detector_max_slope_deg, lander.detector_max_roughness_m
@@ -279,7 +286,8 @@ def compute_hazards(dem: Dem, lander: Lander, cfg: LsdConfig | None = None) -> H
         unc = np.zeros((H, W), np.float32)
         base_ok = complete & (lander.max_uncertainty_m >= 0.0)
     # (the box maps in work arrays: the blocks live only inside this call)
-    blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors, "box_env")
+    blocks = _DiskBlocks(hm, di, dj, m, res, cfg.block_splits, cfg.sectors, "box_env",
+                         ext if hm is hz else None)
     consider = _considered(base_ok, slope, np.float32(slim_g))
     rough, exact, n_exact = _clearance(blocks, a, gx, gy, consider, rlim_g, cfg.exact_band_m, gn)
     footpads = cfg.plane_model == "footpads" and lander.n_footpads >= 3

@@ -13,6 +13,7 @@ from numba.cpython.unsafe.numbers import trailing_zeros
 from numpy.typing import NDArray
 
 from lorna_geo.lsd._work import _fma32, _max_sel, _scratch
+from lorna_geo.lsd.hazards_dilate import _key_bound_at
 from lorna_geo.lsd.hazards_tree import _DiskBlocks
 
 
@@ -47,16 +48,24 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
     # (the level-0 lower bound on the grid, written at the cells of ic only)
     lo0 = _scratch("cells_lo0", a.size, np.float32)
     if blocks.Mbits is None:
-        bits, omax, mask = np.empty(0, np.int32), 0, 0
+        bits, omax, mask, kb, kq, kg = np.empty(0, np.int32), 0, 0, 0, 0.0, 0.0
         dxl = dyl = np.empty(0, np.float32)
+        M = blocks.M.ravel()
     else:
+        # (the whole-disk bound is read from the keys in the kernel, not made as a map)
         bits = blocks.Mbits.ravel()
         mask = (1 << blocks._pos_bits) - 1
         omax, dxl, dyl = _offset_lut(a.shape[1], blocks.m, blocks._pos_bits, blocks.res)
-    n = _level0_cells(vflat, (np.hypot(gx, gy) if gn is None else gn).ravel(), np.float32(blocks.rho_all),
-                      consider.ravel(), a.ravel(), gx.ravel(), gy.ravel(),
-                      blocks.M.ravel(), bits, blocks.hm.ravel(), dxl, dyl, omax, mask,
-                      np.float32(blocks.M_slack), up_t, lo_t, above, ic, lo0)
+        kb, kq, kg = blocks._pos_bits, float(blocks.M_q), float(blocks.M_gamma)
+        M = np.empty(0, np.float32)
+    gnf = (np.hypot(gx, gy) if gn is None else gn).ravel()
+    args = (consider.ravel(), a.ravel(), gx.ravel(), gy.ravel())
+    tail = (blocks.hm.ravel(), dxl, dyl, omax, mask, np.float32(blocks.M_slack), up_t, lo_t, above, ic, lo0)
+    n = _level0_cells(vflat, gnf, np.float32(blocks.rho_all), *args, M, bits, kb, kq, kg, *tail)
+    if n < 0:
+        # a cell where OpenCV's two ways of rounding the bound differ: its own map then
+        n = _level0_cells(vflat, gnf, np.float32(blocks.rho_all), *args, blocks.M.ravel(), bits, kb, kq, kg,
+                          *tail)
     ic = ic[:n]
     if blocks.sectors and n:
         sel_s = _sector_level(blocks, ic, a.ravel()[ic], gx.ravel()[ic], gy.ravel()[ic], vflat, up_t, lo_t)
@@ -69,22 +78,36 @@ def _clearance(blocks: _DiskBlocks, a: NDArray[np.float32],
 
 
 @njit(cache=True, nogil=True)
-def _level0_cells(vflat, gn, rho, consider, a, gx, gy, M, bits, hm, dxl, dyl, omax, mask,  # noqa: ANN001, ANN201
-                  slack, up_t, lo_t, above, ic, lo0):
+def _level0_cells(vflat, gn, rho, consider, a, gx, gy, M, bits, kb, kq, kg, hm, dxl, dyl, omax,  # noqa: ANN001, ANN201
+                  mask, slack, up_t, lo_t, above, ic, lo0):
     """Level 0 of the branch and bound at every cell (see :func:`_clearance`): the upper
     bound M − a + |g|ρ into ``vflat``; the cells the whole-disk bounds leave undecided go
     to ``ic`` (ascending) and their lower bound to ``lo0`` (flat over the grid, written
     there only); a cell whose
     lower bound exceeds the limit gets its upper bound raised above the limit. The lower
     bound is the exact value at the disk's highest cell (``bits``: the packed argmax keys,
-    :func:`_argmax_dilate`; empty: M − |g|ρ). Returns the number of cells written."""
+    :func:`_argmax_dilate`; empty: M − |g|ρ). M: the whole-disk upper bound map, or
+    (empty, with ``bits``) read from the keys, (key >> kb)·kq + kg (:func:`_key_bound_at`):
+    then −1 is returned, nothing else done, if at a cell the two roundings OpenCV's map
+    may have differ (the caller passes the map then). Returns the number of cells written."""
     N = vflat.size
     # Two vectorised passes (few arrays each, so the compiler vectorises them) give every
     # cell's upper bound and whether the whole-disk bounds leave it undecided; the argmax
     # lower bound is then read at those cells only. Same operations per cell as one pass.
-    for k in range(N):
-        v = M[k] - a[k]
-        vflat[k] = v + gn[k] * rho
+    enc = bits.size > 0
+    if M.size == 0:
+        nd = 0
+        for k in range(N):
+            mf, mp = _key_bound_at(bits[k], kb, kq, kg)
+            nd += mf != mp
+            v = mf - a[k]
+            vflat[k] = v + gn[k] * rho
+        if nd:
+            return -1
+    else:
+        for k in range(N):
+            v = M[k] - a[k]
+            vflat[k] = v + gn[k] * rho
     flag = np.empty(N, np.uint8)
     for k in range(N):
         rg = gn[k] * rho
@@ -95,7 +118,6 @@ def _level0_cells(vflat, gn, rho, consider, a, gx, gy, M, bits, hm, dxl, dyl, om
         # (low > lo_t implies value > lo_t: value ≥ low in float arithmetic too)
         flag[k] = np.uint8(v > up_t and low <= lo_t) & consider[k]
     n = 0
-    enc = bits.size > 0
     for k in range(N):
         if not flag[k]:
             continue

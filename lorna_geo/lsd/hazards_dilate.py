@@ -9,7 +9,8 @@ import functools
 
 import cv2
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from lorna_geo.lsd._work import _NEG, _fma32, _scratch
@@ -331,14 +332,27 @@ def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
     the quantised maximum and a cell holding it (unique in the window as 2^b exceeds the
     span of the window's flat offsets). Returns (an upper bound of the true maximum, < 4.5q
     above it; the packed maxima; b), or None when the window is too large to encode.
-    Unknown cells (``_NEG``) never beat a known one."""
+    Unknown cells (``_NEG``) never beat a known one. (:func:`_argmax_keys` and
+    :func:`_key_bound`, the bound read from the keys.)"""
+    enc = _argmax_keys(hm, disk, m)
+    if enc is None:
+        return None
+    Mk, b, q, gamma = enc
+    return _key_bound(Mk, b, q, gamma), Mk, b, q
+
+
+def _argmax_keys(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int,
+                 extremes: tuple[float, float] | None = None
+                 ) -> tuple[NDArray[np.int32], int, float, float] | None:
+    """The packed maxima of :func:`_argmax_dilate` and how to read the bound from them:
+    (keys, b, q, γ), the bound being (keys >> b)·q + γ (:func:`_key_bound`); None when the
+    window is too large to encode. ``extremes``: (max, min) of ``hm`` when known."""
     H, W = hm.shape
     b = int(2 * (m * W + m)).bit_length()
     kbits = 30 - b
     if kbits < 10:
         return None
-    hi = float(hm.max())
-    lo = float(hm.min())
+    hi, lo = extremes if extremes is not None else (float(hm.max()), float(hm.min()))
     if hi <= _NEG / 2:
         return None
     unknown = lo <= _NEG / 2
@@ -350,9 +364,39 @@ def _argmax_dilate(hm: NDArray[np.float32], disk: NDArray[np.uint8], m: int
     key = _scratch("am_key", hm.shape, np.int32)
     _pack_keys(hm.ravel(), np.float32(1.0 / q), np.float32(-lo / q), unknown, b, key.ravel())
     Mk = _disk_dilate(key.view(np.float32), disk, 0.0).view(np.int32)
-    hq = np.right_shift(Mk, b, out=_scratch("am_hq", hm.shape, np.int32))
-    Mup = cv2.addWeighted(hq, q, hq, 0.0, lo + q * (2.5 - (1 << (23 - b))), dtype=cv2.CV_32F)
-    return Mup, Mk, b, q
+    return Mk, b, q, lo + q * (2.5 - (1 << (23 - b)))
+
+
+def _key_bound(Mk: NDArray[np.int32], b: int, q: float, gamma: float) -> NDArray[np.float32]:
+    """The upper bound (Mk >> b)·q + γ of :func:`_argmax_keys`' maxima (``cv2.addWeighted``,
+    whose arithmetic :func:`_key_bound_at` repeats cell by cell)."""
+    hq = np.right_shift(Mk, b, out=_scratch("am_hq", Mk.shape, np.int32))
+    return cv2.addWeighted(hq, q, hq, 0.0, gamma, dtype=cv2.CV_32F)
+
+
+@intrinsic
+def _fma64(typingctx, x, y, z):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    """float64 x·y + z rounded once (LLVM ``fma``)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202
+        return builder.fma(args[0], args[1], args[2])
+
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _key_bound_at(key, b, q, gamma):  # noqa: ANN001, ANN202
+    """One cell of :func:`_key_bound`, ``cv2.addWeighted(hq, q, hq, 0, γ)`` of the int32
+    hq = key >> b into float32, as (fused, plain): OpenCV evaluates it in float64, in its
+    SIMD loop with fused multiply-adds, fma(hq, q, fma(hq, 0, γ)), in its scalar loop (short
+    rows, tails) as (hq·q + hq·0) + γ, then rounds to float32. Where the two agree that is
+    the value whichever loop made it; they differ only where the float64 results straddle
+    a float32 rounding boundary (about 2^-29 of the cells) or cancel to near 0."""
+    x = np.float64(key >> b)
+    fused = np.float32(_fma64(x, q, _fma64(x, 0.0, gamma)))
+    plain = np.float32(x * q + x * 0.0 + gamma)
+    return fused, plain
 
 
 @njit(cache=True, nogil=True)

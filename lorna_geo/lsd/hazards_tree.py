@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lorna_geo.lsd._work import _NEG
-from lorna_geo.lsd.hazards_dilate import _argmax_dilate, _box_maxima, _disk_dilate, _kernel
+from lorna_geo.lsd.hazards_dilate import _argmax_keys, _box_maxima, _disk_dilate, _kernel, _key_bound
 
 
 @dataclass(frozen=True)
@@ -165,10 +165,12 @@ class _DiskBlocks:
     it (None for disks too large to encode), whose exact value is a lower bound.
     ``scratch``: a work-array prefix for the box maps (:func:`_box_maxima`); an object made
     with one is valid until the next one made with the same prefix in the same thread.
+    ``extremes``: (max, min) of ``hm`` when the caller knows them.
     """
 
     def __init__(self, hm: NDArray[np.float32], di: NDArray[np.int64], dj: NDArray[np.int64],
-                 m: int, res: float, splits: int, sectors: int, scratch: str | None = None) -> None:
+                 m: int, res: float, splits: int, sectors: int, scratch: str | None = None,
+                 extremes: tuple[float, float] | None = None) -> None:
         self.m, self.res = m, res
         H, W = hm.shape
         self.W = W
@@ -190,17 +192,25 @@ class _DiskBlocks:
         self.maps, self.stack, self.slot = _box_maxima(hm, shapes | split,
                                                        None if scratch is None else f"{scratch}stack")
         disk = _kernel(di, dj, m, dtype=np.uint8)
-        enc = _argmax_dilate(hm, disk, m)
+        enc = _argmax_keys(hm, disk, m, extremes)
         if enc is None:
             self.M = _disk_dilate(hm, disk, float(_NEG))
             self.Mbits: NDArray[np.int32] | None = None
             self.M_slack = 0.0
         else:
-            self.M, self.Mbits, self._pos_bits, q = enc
-            self.M_slack = 4.5 * q  # M − 4.5q is below the true maximum
+            # (the bound M itself is read from the keys where it is used: :attr:`M`)
+            self.Mbits, self._pos_bits, self.M_q, self.M_gamma = enc
+            self.M_slack = 4.5 * self.M_q  # M − 4.5q is below the true maximum
         self.rho_all = float(np.sqrt((di ** 2 + dj ** 2).max())) * res
         self.sectors = _sector_maps(hm, di, dj, m, res, sectors)
         self._pieces: dict[tuple, list[_Piece]] = {}
+
+    @functools.cached_property
+    def M(self) -> NDArray[np.float32]:  # noqa: N802
+        """The level-0 upper bound map (read from the argmax keys; the level-0 kernel
+        reads it cell by cell instead)."""
+        assert self.Mbits is not None
+        return _key_bound(self.Mbits, self._pos_bits, self.M_q, self.M_gamma)
 
     def pieces(self, key: tuple) -> list[_Piece]:
         """The pieces an entry of ``key`` evaluates (cached): the children of a level-1 node
