@@ -133,16 +133,24 @@ def _valid_points(disp: NDArray[np.float32], L: NDArray[np.uint8], in_l: NDArray
     good = (disp >= min_valid) & in_l
     # the match in the right image must lie inside its source image too (exact in float32:
     # columns and disparities in 1/16 px are far below 2^20)
-    xr = np.rint(np.arange(disp.shape[1], dtype=np.float32)[None, :] - disp)
+    h, w = disp.shape
+    xr = np.rint(np.arange(w, dtype=np.float32)[None, :] - disp)
     good &= xr >= 0
-    good &= np.take_along_axis(in_r, np.clip(xr, 0, in_r.shape[1] - 1).astype(np.intp), axis=1)
+    # the match's pixel as one flat index into the right mask (take_along_axis built a
+    # row index of the image's size again: 9.5 ms of a ×2 pair against 2 ms)
+    idx = np.clip(xr, 0, w - 1, out=xr).astype(np.intp)
+    idx += (np.arange(h, dtype=np.intp) * w)[:, None]
+    good &= np.ascontiguousarray(in_r).reshape(-1).take(idx)
+    del idx, xr
     # columns left of the search band never get a match; do not count them as candidates
     n_cand = int(in_l[:, min_disp + num:].sum())
     disp[~good] = np.nan
     if is_vert:
         disp = np.ascontiguousarray(disp.T)
         good = good.T
-    xyz = cv2.reprojectImageTo3D(np.where(good, disp, np.float32(0.0)), Q)  # float32
+    # every pixel's point is its own disparity's: the invalid ones (NaN) give NaN points,
+    # which ``keep`` leaves out with the rest of ~good
+    xyz = cv2.reprojectImageTo3D(disp, Q)  # float32
     # finite and in front, tested on the float32 image (the float64 points are its exact
     # widening), then the depth range on the points
     zi = xyz[..., 2]
@@ -150,10 +158,12 @@ def _valid_points(disp: NDArray[np.float32], L: NDArray[np.uint8], in_l: NDArray
     at = np.flatnonzero(keep)  # one index for the points and their grey (a take is 4× a mask)
     p_rect = xyz.reshape(-1, 3).take(at, axis=0).astype(np.float64)
     grey = (np.ascontiguousarray(L.T) if is_vert else L).reshape(-1).take(at)
-    if depth_range_m is not None:
+    if depth_range_m is not None and len(p_rect):
         z = p_rect[:, 2]
-        near = (z > 0.5 * depth_range_m[0]) & (z < 2.0 * depth_range_m[1])
-        if not near.all():
+        lo, hi = 0.5 * depth_range_m[0], 2.0 * depth_range_m[1]
+        # the usual case, every point in range, from two reductions (z is finite)
+        if not (z.min() > lo and z.max() < hi):
+            near = (z > lo) & (z < hi)
             p_rect, grey = p_rect[near], grey[near]
     return disp, p_rect, grey, n_cand
 
@@ -321,11 +331,22 @@ def dense_pair(
     p_cam = _rotate(R1.T, p_rect)  # R1 maps unrectified → rectified, so R1ᵀ back
     wTc_ref = poses[0]
     p_w = _rotate(wTc_ref[:3, :3], p_cam, wTc_ref[:3, 3])
-    q = z * z / (f * b)
+    # q = z²/(f·b); σ_z = sqrt(q²·(σ_d² + (f·σ_θ)²) + (z·σ_b/b)²): the same operations in
+    # the same order, in place (each fresh array of a ×2 pair's ~1 M points page-faults
+    # 8 MB anew)
+    q = np.multiply(z, z)
+    np.divide(q, f * b, out=q)
     sigma_zd = q * cfg.sigma_d_px
     if pose_sigmas is not None:
         s_b, s_t = pose_sigmas
-        sigma_z = np.sqrt(q ** 2 * (cfg.sigma_d_px**2 + (f * s_t) ** 2) + (z * s_b / b) ** 2)
+        sigma_z = np.square(q)
+        np.multiply(sigma_z, cfg.sigma_d_px**2 + (f * s_t) ** 2, out=sigma_z)
+        t = np.multiply(z, s_b)
+        np.divide(t, b, out=t)
+        np.square(t, out=t)
+        np.add(sigma_z, t, out=sigma_z)
+        np.sqrt(sigma_z, out=sigma_z)
+        del t
     else:
         sigma_z = sigma_zd
     # every point is finite with z > 0, so sigma and footprint are positive: no filtering
@@ -346,22 +367,41 @@ def true_depth_at(res: DenseResult, camera_ref: Camera, true_depth: ArrayLike
     pixel; NaN where none) and the mask of the points that have one (they project inside
     the image onto finite truth)."""
     td = np.asarray(true_depth, dtype=float)
-    # per coordinate, not (N, 2) arrays and their .all(axis=1): a ×2 pair has ~1 M points
+    H, W = td.shape
+    # per coordinate, not (N, 2) arrays and their .all(axis=1): a ×2 pair has ~1 M points;
+    # in place where the arrays are this function's own (each fresh one page-faults 8 MB)
     p = np.asarray(res.points_cam, dtype=float).reshape(-1, 3)
     if camera_ref.has_distortion:
         uv = camera_ref.project(p)
-        pu, pv = uv[:, 0], uv[:, 1]
-        fin = np.isfinite(pu) & np.isfinite(pv)
+        pu, pv = uv[:, 0].copy(), uv[:, 1].copy()
+        front = None  # project gave NaN behind the camera
     else:  # Camera.project's pinhole, f·(x/z) + c, without its (N, 2) copies
         with np.errstate(divide="ignore", invalid="ignore"):
-            pu = camera_ref.fx * (p[:, 0] / p[:, 2]) + camera_ref.cx
-            pv = camera_ref.fy * (p[:, 1] / p[:, 2]) + camera_ref.cy
-        fin = (p[:, 2] > 0) & np.isfinite(pu) & np.isfinite(pv)
-    u = np.rint(np.where(fin, pu, -1.0)).astype(np.int64)
-    v = np.rint(np.where(fin, pv, -1.0)).astype(np.int64)
-    ok = fin & (u >= 0) & (v >= 0) & (u < td.shape[1]) & (v < td.shape[0])
-    tz = np.full(len(p), np.nan)
-    tz[ok] = td.reshape(-1).take(v[ok] * td.shape[1] + u[ok])
+            pu = np.divide(p[:, 0], p[:, 2])
+            pv = np.divide(p[:, 1], p[:, 2])
+        for a, f, c in ((pu, camera_ref.fx, camera_ref.cx), (pv, camera_ref.fy, camera_ref.cy)):
+            np.multiply(a, f, out=a)
+            np.add(a, c, out=a)
+        front = p[:, 2] > 0
+    # the nearest pixel; NaN and ±inf fail a bound, so the bounds hold only for finite
+    # pixels (as with an isfinite test first), and rint's integers are exact in float64
+    np.rint(pu, out=pu)
+    np.rint(pv, out=pv)
+    ok = (pu >= 0) & (pv >= 0) & (pu < W) & (pv < H)
+    if front is not None:
+        ok &= front
+    every = bool(ok.all())
+    # the flat index v·W + u, exact in float64 (integers far below 2^53); the points
+    # outside (±inf, NaN) are zeroed before the cast
+    with np.errstate(invalid="ignore"):
+        np.multiply(pv, W, out=pv)
+        np.add(pv, pu, out=pv)
+    del pu
+    if not every:
+        pv[~ok] = 0.0
+    tz = td.reshape(-1).take(pv.astype(np.int64))
+    if not every:
+        tz[~ok] = np.nan
     return tz, ok & np.isfinite(tz)
 
 
