@@ -107,11 +107,20 @@ class MapReadout(MapState):
         return out
 
     def _world_order(self, a: NDArray[Any], k: int) -> NDArray[Any]:
+        """Layer k's storage-order (n, n) array ``a`` in world order: a fresh array rolled
+        by the window origin, row ``(o_r + i) % n`` and column ``(o_c + j) % n`` of ``a`` at
+        (i, j). Four block copies (the rotation's quadrants): indexing rows then columns
+        by the rotated indices gathered element by element, 10-13 ms a 1024² layer against
+        0.6 ms, and a layer is read out several times a run."""
         n = self.sizes[k]
-        o_r, o_c = self.layer_origin(k)
-        ri = (o_r + np.arange(n)) % n
-        ci = (o_c + np.arange(n)) % n
-        return a[ri][:, ci]
+        o_r, o_c = (o % n for o in self.layer_origin(k))
+        r, c = n - o_r, n - o_c
+        out = np.empty(a.shape, a.dtype)
+        out[:r, :c] = a[o_r:, o_c:]
+        out[:r, c:] = a[o_r:, :o_c]
+        out[r:, :c] = a[:o_r, o_c:]
+        out[r:, c:] = a[:o_r, :o_c]
+        return out
 
     def layer_dem(self, k: int) -> Dem:
         """Layer k as a :class:`Dem` over the current window in world order (rows north,
