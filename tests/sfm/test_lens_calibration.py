@@ -10,9 +10,9 @@ from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import rotation_angle_deg
 from lorna_geo.sfm.ba import bundle_adjust
 from lorna_geo.sfm.config import BAConfig, LensPrior
+from tests.sfm.synth import look_at, observe, perturbed_priors
 
 CFG = BAConfig(compute_covariance=False)
-from tests.sfm.synth import look_at, observe, perturbed_priors
 
 TRUE = Camera(1000, 750, 720.0, 720.0, 499.5, 374.5, (-0.06, 0.02, 0.0, 0.0))
 NOMINAL = Camera(1000, 750, 760.0, 760.0, 499.5, 374.5)  # EXIF's focal length, no lens
