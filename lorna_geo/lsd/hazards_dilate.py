@@ -106,6 +106,7 @@ def _disk_max(img, border, widths, steps, slot, out):  # noqa: ANN001, ANN201
     P = int(widths.max())
     L = W + 2 * P
     ring = np.empty((K, nw, L), img.dtype)
+    pend = np.empty((4, 2), np.int64)  # kernel rows waiting to be maxed into the output row
     Wu = np.uint64(W)
     for r in range(H + m):
         if r < H:
@@ -130,6 +131,9 @@ def _disk_max(img, border, widths, steps, slot, out):  # noqa: ANN001, ANN201
             continue
         o = out[y]
         first = True
+        # (kernel rows inside the grid four at a time in one loop: the same maxima in the
+        # same order as one pass per row, without re-reading and re-writing o for each)
+        npend = 0
         for dy in range(-m, m + 1):
             w_slot = slot[dy + m]
             if w_slot < 0:
@@ -139,12 +143,64 @@ def _disk_max(img, border, widths, steps, slot, out):  # noqa: ANN001, ANN201
                 if first:
                     _fill(o, border)
                 else:
+                    if npend:
+                        _flush_rows(o, ring, pend, npend, P, Wu)
+                        npend = 0
                     _max_scalar(o, border, Wu)
             elif first:
                 _copy(o, ring[yy % K, w_slot, P:P + W], Wu)
             else:
-                _max2(o, o, ring[yy % K, w_slot, P:P + W], Wu)
+                pend[npend, 0] = yy % K
+                pend[npend, 1] = w_slot
+                npend += 1
+                if npend == 4:
+                    _flush_rows(o, ring, pend, 4, P, Wu)
+                    npend = 0
             first = False
+        if npend:
+            _flush_rows(o, ring, pend, npend, P, Wu)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _flush_rows(o, ring, pend, npend, P, Wu):  # noqa: ANN001, ANN202
+    """o = max(…max(max(o, r_1), r_2)…, r_npend) over the ring rows ``pend[:npend]``
+    (ring index, width slot), in that order, in one loop over the row."""
+    W = np.int64(Wu)
+    a = ring[pend[0, 0], pend[0, 1], P:P + W]
+    if npend == 1:
+        _max2(o, o, a, Wu)
+        return
+    b = ring[pend[1, 0], pend[1, 1], P:P + W]
+    if npend == 2:
+        for x in range(Wu):
+            u = o[x]
+            v = a[x]
+            u = u if u > v else v
+            v = b[x]
+            o[x] = u if u > v else v
+        return
+    c = ring[pend[2, 0], pend[2, 1], P:P + W]
+    if npend == 3:
+        for x in range(Wu):
+            u = o[x]
+            v = a[x]
+            u = u if u > v else v
+            v = b[x]
+            u = u if u > v else v
+            v = c[x]
+            o[x] = u if u > v else v
+        return
+    d = ring[pend[3, 0], pend[3, 1], P:P + W]
+    for x in range(Wu):
+        u = o[x]
+        v = a[x]
+        u = u if u > v else v
+        v = b[x]
+        u = u if u > v else v
+        v = c[x]
+        u = u if u > v else v
+        v = d[x]
+        o[x] = u if u > v else v
 
 
 @njit(cache=True, nogil=True, inline="always")
