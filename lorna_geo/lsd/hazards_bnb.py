@@ -8,8 +8,11 @@ from __future__ import annotations
 import functools
 
 import numpy as np
-from numba import njit
+from llvmlite import ir
+from numba import njit, types
+from numba.core import cgutils
 from numba.cpython.unsafe.numbers import trailing_zeros
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from lorna_geo.lsd._work import _fma32, _max_sel, _scratch
@@ -149,6 +152,45 @@ _BNB_GAP_DENSE = 32  # the same for a run that is already _BNB_DENSE cells long
 _W_GX, _W_GY, _W_AGX, _W_AGY, _W_TLO, _W_THI, _W_ACT, _W_LOB, _W_CD, _W_EXB, _W_UP1 = range(11)
 _W_ROWS = 11
 _BNB_DENSE = 24  # level 2 over the whole run from runs this long, else cell by cell
+
+
+@intrinsic
+def _prefetch(typingctx, arr, idx):  # type: ignore[no-untyped-def]  # noqa: ANN001, ANN202
+    """Hint that ``arr[idx]`` is read soon (LLVM ``prefetch``, read, keep in all levels):
+    no effect on any value, and no fault whatever the index."""
+    sig = types.void(arr, idx)
+
+    def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        ptr = builder.bitcast(builder.gep(ary.data, [args[1]]), i8p)
+        builder.call(fn, [ptr, ir.Constant(i32, 0), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@njit(cache=True, nogil=True, inline="never")
+def _prefetch_level2(flat, ic, c0, c1, k0, omin, go, hot, t_key, k_p0, k_p1, p_abs):  # noqa: ANN001, ANN201
+    """Before a short run's cells go through levels ≥ 2 one by one (:func:`_bnb_cells`),
+    ask for the map values of their hot blocks' pieces, which lie on up to 2m + 1 rows
+    of several maps each (a cell at a time, each read waited for the memory in turn).
+    Its own function: inside the kernel the hint's code made the compiler's other loops
+    slower."""
+    for c in range(c0, c1):
+        k = ic[c]
+        q = np.uint64(k - k0)
+        if not go[q]:
+            continue
+        i0 = k + omin
+        for r in range(t_key.size):
+            if hot[r, q]:
+                key = t_key[r]
+                for p in range(k_p0[key], k_p1[key]):
+                    _prefetch(flat, p_abs[p] + i0)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -372,6 +414,9 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
                     sp = np.uint64(p)
                     for q in range(ncu):
                         hb[q] |= np.uint64(hp[q]) << sp
+        if not dense:
+            # (a dense run's level-3 reads gained nothing from the same hint)
+            _prefetch_level2(flat, ic, c0, c1, k0, omin, go, hot, t_key, k_p0, k_p1, p_abs)
         for c in range(c0, c1):
             k = ic[c]
             q = np.uint64(k - k0)
