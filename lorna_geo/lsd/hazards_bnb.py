@@ -193,6 +193,34 @@ def _prefetch_level2(flat, ic, c0, c1, k0, omin, go, hot, t_key, k_p0, k_p1, p_a
                     _prefetch(flat, p_abs[p] + i0)
 
 
+@njit(cache=True, nogil=True, inline="never")
+def _prefetch_dense(flat, go, hot, ncu, t_key, k_p0, k_p1, p_abs, base, nc):  # noqa: ANN001, ANN201
+    """Before a dense run's level 2 (:func:`_bnb_cells`), ask for the map rows it reads:
+    the run's span of every piece of each block hot at one of its cells (each a new
+    stretch of a map, on another row: the hardware prefetcher starts late on so many)."""
+    for r in range(t_key.size):
+        act = 0
+        hr = hot[r]
+        for q in range(ncu):
+            act |= go[q] & hr[q]
+        if act == 0:
+            continue
+        key = t_key[r]
+        for p in range(k_p0[key], k_p1[key]):
+            o = p_abs[p] + base
+            for x in range(0, nc + 15, 16):  # (a 64-byte line holds 16 floats)
+                _prefetch(flat, o + x)
+
+
+@njit(cache=True, nogil=True, inline="never")
+def _prefetch_spans(flat, starts, base, nc):  # noqa: ANN001, ANN201
+    """Ask for flat[s + base : s + base + nc] for every s of ``starts``."""
+    for r in range(starts.size):
+        o = starts[r] + base
+        for x in range(0, nc + 15, 16):
+            _prefetch(flat, o + x)
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _block_bound(t: np.float32, g_x: np.float32, g_y: np.float32, agx: np.float32,
                  agy: np.float32, cx: np.float32, ex: np.float32, cy: np.float32,
@@ -295,6 +323,7 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
             c1 += 1
         nc = ic[c1 - 1] - k0 + 1
         ncu = np.uint64(nc)
+        _prefetch_spans(flat, t_abs, k0, nc)
         g_xs = gx[k0:k0 + nc]
         g_ys = gy[k0:k0 + nc]
         a_s = a[k0:k0 + nc]
@@ -348,6 +377,8 @@ def _bnb_cells(maps, ic, a, gx, gy, lo0, up_t, lo_t, omin,  # noqa: ANN001, ANN2
         # are exact: the bounds, and so the cell's outcome, are the same (the sequential
         # stop at a lower bound over the limit only skips work whose results are unused).
         dense = nc >= _BNB_DENSE
+        if dense:
+            _prefetch_dense(flat, go, hot, ncu, t_key, k_p0, k_p1, p_abs, k0 + omin, nc)
         for r in range(ntop if dense else 0):
             hr = hot[r]
             na = 0
