@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -186,7 +187,10 @@ def profile_cost(dataset_dir: str | Path, out_dir: str | Path, repeats: int = 5
     seconds per frame, medians of ``repeats``, the two profiles interleaved in this
     process after one untimed run of each (imports, numba compilation and the disk cache
     would otherwise land on whichever runs first); per-stage wall seconds of the median
-    run. Run folders go to ``out_dir``/fast and ``out_dir``/auto."""
+    run. Also the kernel's part of the CPU (``*_sys_s_per_frame``: page faults of fresh
+    arrays, which the auto profile's ~1 M-point pairs make by the gigabyte) and the ratio
+    of the fastest runs (``ratio_wall_min``: on a shared machine the least disturbed).
+    Run folders go to ``out_dir``/fast and ``out_dir``/auto."""
     from lorna_geo.config import LornaConfig
     from lorna_geo.dataset.contract import read_dataset
     from lorna_geo.pipeline.reconstruct import reconstruct
@@ -195,24 +199,28 @@ def profile_cost(dataset_dir: str | Path, out_dir: str | Path, repeats: int = 5
     out = Path(out_dir)
     wall: dict[str, list[float]] = {"fast": [], "auto": []}
     cpu: dict[str, list[float]] = {"fast": [], "auto": []}
+    sys_s: dict[str, list[float]] = {"fast": [], "auto": []}
     stages: dict[str, list[dict[str, float]]] = {"fast": [], "auto": []}
     for rep in range(repeats + 1):
         for prof in ("fast", "auto"):
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0, k0 = time.perf_counter(), time.process_time(), os.times().system
             r = reconstruct(dataset_dir, out / prof, LornaConfig(), profile=prof)
             if rep:  # the first round is the warm-up
                 wall[prof].append((time.perf_counter() - t0) / n)
                 cpu[prof].append((time.process_time() - c0) / n)
+                sys_s[prof].append((os.times().system - k0) / n)
                 stages[prof].append(r["timings_s"])
     res: dict[str, Any] = {"dataset": str(dataset_dir), "frames": n, "repeats": repeats}
     for prof in ("fast", "auto"):
         res[f"{prof}_wall_s_per_frame"] = float(np.median(wall[prof]))
         res[f"{prof}_cpu_s_per_frame"] = float(np.median(cpu[prof]))
+        res[f"{prof}_sys_s_per_frame"] = float(np.median(sys_s[prof]))
         res[f"{prof}_stages_s"] = stages[prof][int(np.argsort(wall[prof])[len(wall[prof]) // 2])]
     res["ratio_wall"] = res["auto_wall_s_per_frame"] / res["fast_wall_s_per_frame"]
     res["ratio_cpu"] = res["auto_cpu_s_per_frame"] / res["fast_cpu_s_per_frame"]
+    res["ratio_wall_min"] = min(wall["auto"]) / min(wall["fast"])
     res["target_ratio"] = 2.0
-    res["runs"] = {"wall": wall, "cpu": cpu}
+    res["runs"] = {"wall": wall, "cpu": cpu, "sys": sys_s}
     return res
 
 
