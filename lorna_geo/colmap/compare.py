@@ -150,13 +150,14 @@ def reuse_colmap_run(run_dir: str | Path, ds: Dataset) -> SfmRun:
 
 def write_refined_dataset(ds: Dataset, ours: SfmRun, root: Path) -> Path:
     """A copy of the dataset (same images, bit for bit) whose frames.csv holds our refined
-    poses (registered images) or the priors (the others), with priors_sigma.csv and
+    poses (registered images) or the priors (the others) and whose camera.yaml is our
+    run's camera (its lens calibrated, :attr:`OursConfig.lens`), with priors_sigma.csv and
     ground_truth/ carried over."""
     import shutil
 
     frames = [Frame(f.image, f.timestamp, ours.wTc.get(f.image, f.wTc)) for f in ds.frames]
     images = {f.image: (ds.root / "images" / f.image).read_bytes() for f in ds.frames}
-    write_dataset(root, ds.camera, frames, images, true_frames=ds.true_frames)
+    write_dataset(root, ours.camera, frames, images, true_frames=ds.true_frames)
     for extra in ("priors_sigma.csv", "import_report.json"):
         if (ds.root / extra).is_file():
             shutil.copyfile(ds.root / extra, root / extra)

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from lorna_geo.colmap.incremental import IncrementalConfig
+from lorna_geo.sfm.config import LensPrior
 
 
 @dataclass(frozen=True)
@@ -15,7 +16,10 @@ class PycolmapConfig:
     matching: "auto" = exhaustive up to ``exhaustive_max_images`` images, else sequential
     (overlap ``sequential_overlap``) — or "spatial" when the priors are trusted.
     max_num_features: SIFT features per image (COLMAP default 8192). Intrinsics are the
-    dataset's camera.yaml (PINHOLE) and are held fixed in the mapper's bundle adjustment.
+    dataset's camera.yaml (PINHOLE) and are held fixed in the mapper's bundle adjustment
+    (``refine_intrinsics``: its focal length refined), unless ``lens`` calibrates them:
+    "auto" (photos whose camera import-photos took from EXIF, as ``OursConfig.lens``),
+    "calibrate" or "fixed"; calibrated, the camera is RADIAL with f, k1 and k2 refined.
     """
 
     matching: Literal["auto", "exhaustive", "sequential", "spatial"] = "auto"
@@ -26,6 +30,12 @@ class PycolmapConfig:
     num_threads: int = -1
     refine_intrinsics: bool = False
     min_num_matches: int = 15
+    lens: Literal["auto", "calibrate", "fixed"] = "auto"
+
+    def __post_init__(self) -> None:
+        if self.lens not in ("auto", "calibrate", "fixed"):
+            raise ValueError(f"colmap.lens must be 'auto', 'calibrate' or 'fixed', got "
+                             f"{self.lens!r}")
 
 
 @dataclass(frozen=True)
@@ -92,6 +102,15 @@ class OursConfig:
     of that view, the run's observations are returned in the images' own pixels). None
     takes the width import-photos recorded (``--sfm-width``, 1000 px by default) or,
     without one, the images' own (fountain-P11's 3072 px); 0 the images' own always.
+    lens: calibrate the camera's focal length and radial distortion (k1, k2) in the BA,
+    with the priors ``lens_prior`` around its own values
+    (:class:`~lorna_geo.sfm.config.LensPrior`): "auto" when import-photos took the camera
+    from the photos' EXIF (a nominal focal length and an unknown lens), "calibrate"
+    always, "fixed" never (a camera.yaml of calibrated intrinsics is held as given, as is
+    every non-photo dataset under "auto"). The calibration is kept when the photos
+    determine it: the corner shift of the fitted lens at least ``lens_min_significance``
+    times its σ from the BA's marginal covariance (brighton's 18 photos: 5.0 ± 1.5 px at
+    1000 px, seneca's 27: 9.5 ± 0.7 px; six of brighton's at 640 px: 2.4 ± 2.9 px, held).
     """
 
     seed: int = 0
@@ -133,6 +152,14 @@ class OursConfig:
     guided_min_share: float = 0.2
     guided_per_image: int = 6
     incremental: IncrementalConfig = field(default_factory=IncrementalConfig)
+    lens: Literal["auto", "calibrate", "fixed"] = "auto"
+    lens_prior: LensPrior = field(default_factory=LensPrior)
+    lens_min_significance: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.lens not in ("auto", "calibrate", "fixed"):
+            raise ValueError(f"ours.lens must be 'auto', 'calibrate' or 'fixed', got "
+                             f"{self.lens!r}")
 
 
 @dataclass(frozen=True)

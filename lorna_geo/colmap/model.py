@@ -2,8 +2,9 @@
 model form (cameras / images / points3D, text and binary) so both open in the COLMAP GUI.
 
 COLMAP stores ``cam_from_world`` (= our ``cTw``); we store ``wTc``. The camera model is
-PINHOLE (fx, fy, cx, cy), pixel coordinates in COLMAP's convention (origin at the corner
-of the top-left pixel) = ours + 0.5 — converted on the way in and out.
+PINHOLE (fx, fy, cx, cy), or OPENCV (the same and k1, k2, p1, p2) for a camera with a
+lens; pixel coordinates in COLMAP's convention (origin at the corner of the top-left
+pixel) = ours + 0.5 — converted on the way in and out.
 """
 
 from __future__ import annotations
@@ -52,6 +53,8 @@ class SfmRun:
     yaw_check: dict[str, object] = field(default_factory=dict)  # gauge of the prior-yaw check
     unregistered_reasons: dict[str, str] = field(default_factory=dict)  # image → why not
     incremental: dict[str, object] = field(default_factory=dict)  # the incremental start
+    # the lens the BA calibrated (OursConfig.lens): f, k1, k2, nominal f, corner shift px
+    lens: dict[str, float] = field(default_factory=dict)
 
     @property
     def registered(self) -> list[str]:
@@ -65,7 +68,7 @@ class SfmRun:
         return np.bincount(self.obs_point, minlength=len(self.points)).astype(np.int64)
 
     def reprojection_errors_px(self) -> F64:
-        """(M,) per-observation reprojection error (px) of the ideal pinhole camera."""
+        """(M,) per-observation reprojection error (px) of the camera (its lens included)."""
         err = np.full(len(self.obs_image), np.nan)
         for k, name in enumerate(self.images):
             if name not in self.wTc:
@@ -75,9 +78,12 @@ class SfmRun:
                 continue
             T = self.wTc[name]
             p = (self.points[self.obs_point[m]] - T[:3, 3]) @ T[:3, :3]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uv = np.stack([self.camera.fx * p[:, 0] / p[:, 2] + self.camera.cx,
-                               self.camera.fy * p[:, 1] / p[:, 2] + self.camera.cy], axis=1)
+            if self.camera.has_distortion:
+                uv = self.camera.project(p)
+            else:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    uv = np.stack([self.camera.fx * p[:, 0] / p[:, 2] + self.camera.cx,
+                                   self.camera.fy * p[:, 1] / p[:, 2] + self.camera.cy], axis=1)
             e = np.linalg.norm(uv - self.obs_uv[m], axis=1)
             e[p[:, 2] <= 0] = np.inf
             err[m] = e
@@ -98,12 +104,14 @@ class SfmRun:
 
 
 def to_reconstruction(run: SfmRun) -> pycolmap.Reconstruction:
-    """The run as a pycolmap Reconstruction (one PINHOLE camera, trivial rigs/frames)."""
+    """The run as a pycolmap Reconstruction (one PINHOLE camera, OPENCV with a lens;
+    trivial rigs/frames)."""
     rec = pycolmap.Reconstruction()
     c = run.camera
-    cam = pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height,
-                          params=[c.fx, c.fy, c.cx + COLMAP_PIXEL_OFFSET, c.cy + COLMAP_PIXEL_OFFSET],
-                          camera_id=1)
+    pp = [c.fx, c.fy, c.cx + COLMAP_PIXEL_OFFSET, c.cy + COLMAP_PIXEL_OFFSET]
+    cam = pycolmap.Camera(model="OPENCV", width=c.width, height=c.height,
+                          params=[*pp, *c.dist], camera_id=1) if c.has_distortion else \
+        pycolmap.Camera(model="PINHOLE", width=c.width, height=c.height, params=pp, camera_id=1)
     rec.add_camera_with_trivial_rig(cam)
     obs_rows: dict[int, NDArray[np.int64]] = {}
     for k, name in enumerate(run.images):

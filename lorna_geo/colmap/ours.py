@@ -33,10 +33,10 @@ from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import rot_z
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import Dataset
-from lorna_geo.dataset.photos import recorded_sfm_width
+from lorna_geo.dataset.photos import recorded_nominal_camera, recorded_sfm_width
 from lorna_geo.dataset.priors import read_prior_sigmas
 from lorna_geo.sfm.ba import PosePrior, bundle_adjust
-from lorna_geo.sfm.config import BAConfig
+from lorna_geo.sfm.config import BAConfig, LensPrior
 from lorna_geo.sfm.tracks import Tracks
 
 log = logging.getLogger(__name__)
@@ -506,10 +506,64 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
     run = _run_ours(ds, cfg, ba_cfg, progress)
     if ds is not full:
         run.obs_uv = _in_image_pixels(run.obs_uv, ds.camera, full.camera)
-        run.camera = full.camera
+        run.camera = _at_image_size(run.camera, ds.camera, full.camera)
         run.notes.append(f"ours: SfM on the images at {ds.camera.width} px (they are "
                          f"{full.camera.width} px)")
     return run
+
+
+def _at_image_size(cal: Camera, view: Camera, full: Camera) -> Camera:
+    """The calibration ``cal`` of the ``view`` camera (``full`` scaled) as ``full``'s:
+    the focal lengths scaled back, the distortion (of normalised coordinates) as is."""
+    if cal is view:
+        return full
+    return dataclasses.replace(full, fx=full.fx * cal.fx / view.fx,
+                               fy=full.fy * cal.fy / view.fy, dist=cal.dist)
+
+
+def lens_prior(ds: Dataset, cfg: OursConfig) -> LensPrior | None:
+    """The self-calibration the BA does on ``ds`` (``cfg.lens``), None to hold the camera."""
+    if cfg.lens == "fixed" or (cfg.lens == "auto" and not recorded_nominal_camera(ds.root)):
+        return None
+    if ds.camera.dist[2:] != (0.0, 0.0):
+        log.warning("ours: the camera has tangential distortion; held as given, not "
+                    "calibrated (the BA's lens model is radial)")
+        return None
+    return cfg.lens_prior
+
+
+def _corner_shift(x: F64, half_diagonal_px: float) -> float:
+    """Pixels the radial lens (f, k1, k2) = ``x`` moves the image corner by."""
+    f, k1, k2 = x
+    r = half_diagonal_px / f
+    return float(f * r * (k1 * r * r + k2 * r ** 4))
+
+
+def lens_summary(cal: Camera, nominal: Camera, cov: F64 | None = None) -> dict[str, float]:
+    """The calibrated lens against the nominal camera: f (px of ``cal``'s width), its
+    change, k1, k2, how far the lens moves the image corners (px) and, from the BA's
+    marginal covariance ``cov`` of (f, k1, k2), the 1-σ of that shift and of f."""
+    x = np.array([cal.fx, cal.dist[0], cal.dist[1]])
+    h = np.hypot(nominal.width, nominal.height) / 2
+    out = {"width_px": cal.width, "f_px": cal.fx, "nominal_f_px": nominal.fx,
+           "f_change": cal.fx / nominal.fx - 1, "k1": cal.dist[0], "k2": cal.dist[1],
+           "corner_shift_px": abs(_corner_shift(x, h))}
+    if cov is not None and np.isfinite(cov).all():
+        step = np.array([1e-3 * cal.fx, 1e-6, 1e-6])
+        g = np.array([(_corner_shift(x + e, h) - _corner_shift(x - e, h)) / (2 * e[k])
+                      for k, e in enumerate(np.diag(step))])
+        out["corner_shift_sigma_px"] = float(np.sqrt(max(g @ cov @ g, 0.0)))
+        out["f_sigma_px"] = float(np.sqrt(max(cov[0, 0], 0.0)))
+    return out
+
+
+def lens_text(lens: dict[str, float]) -> str:
+    """One line of :func:`lens_summary`'s figures."""
+    sf = f" ± {lens['f_sigma_px']:.1f}" if "f_sigma_px" in lens else ""
+    ss = f" ± {lens['corner_shift_sigma_px']:.1f}" if "corner_shift_sigma_px" in lens else ""
+    return (f"f {lens['f_px']:.1f}{sf} px (nominal {lens['nominal_f_px']:.1f}, "
+            f"{100 * lens['f_change']:+.1f} %), k1 {lens['k1']:+.4f}, k2 {lens['k2']:+.4f}: "
+            f"{lens['corner_shift_px']:.1f}{ss} px at the corners at {lens['width_px']:.0f} px")
 
 
 def _run_ours(ds: Dataset, cfg: OursConfig, ba_cfg: BAConfig | None,
@@ -620,16 +674,20 @@ def _run_ours(ds: Dataset, cfg: OursConfig, ba_cfg: BAConfig | None,
     ba_first = BAConfig(compute_covariance=False, relative_error_tol=cfg.first_pass_tol,
                         max_iterations=first_it)
     ba_cfg = ba_cfg or BAConfig(compute_covariance=False, relative_error_tol=cfg.last_pass_tol)
+    lens = lens_prior(ds, cfg)
     progress(2, 4, "ours: bundle adjustment")
     ts = time.perf_counter()
     res = None
     cur = tracks
+    cam = ds.camera  # each pass starts from the lens the one before calibrated
     for p in range(max(1, cfg.refine_passes)):
         if len(cur) == 0:
             break
         last = p + 1 >= cfg.refine_passes
-        res = bundle_adjust(ds.camera, priors if last else first, cur, points_init,
-                            ba_cfg if last else ba_first, wTc_init=wTc_init)
+        start = wTc_init
+        res = bundle_adjust(cam, priors if last else first, cur, points_init,
+                            ba_cfg if last else ba_first, wTc_init=wTc_init, lens=lens,
+                            lens_nominal=ds.camera)
         if last and first is not priors and wTc_init is not None and (
                 cfg.cold_start_when_placed or not placed_all):
             # the same graph solved from the priors too: the warm start is a better start
@@ -639,16 +697,32 @@ def _run_ours(ds: Dataset, cfg: OursConfig, ba_cfg: BAConfig | None,
             # rotations are then that reconstruction's, the start from them the warm
             # start with the GPS positions, not an independent guess (the four sets
             # without gimbal attitude: the same error or a worse one, 0.3-2.4 s each)
-            cold = bundle_adjust(ds.camera, priors, cur, points_init, ba_cfg)
+            cold = bundle_adjust(cam, priors, cur, points_init, ba_cfg, lens=lens,
+                                 lens_nominal=ds.camera)
             log.info("ours: final BA error %.1f warm-started, %.1f from the priors; kept "
                      "the %s", res.final_error, cold.final_error,
                      "warm start" if res.final_error <= cold.final_error else "priors' start")
             res = res if res.final_error <= cold.final_error else cold
+        if last and res.camera is not None:
+            run.lens = lens_summary(res.camera, ds.camera, res.lens_covariance())
+            sig = run.lens.get("corner_shift_sigma_px", float("inf"))
+            if not run.lens["corner_shift_px"] >= cfg.lens_min_significance * sig:
+                # the photos do not see the lens (few, or their points near the centre):
+                # a calibration of noise bends the pairs more than the nominal lens does
+                # (6 brighton photos at 640 px: 2.4 ± 2.9 px at the corners). Decided on
+                # the last pass: the first stops early, its lens barely off the nominal
+                log.info("ours: lens not determined by the photos (%s); the camera held "
+                         "as given", lens_text(run.lens))
+                run.lens = {**run.lens, "held": 1.0}
+                res = bundle_adjust(ds.camera, priors, cur, points_init, ba_cfg,
+                                    wTc_init=start)
         wTc_init = list(res.wTc)
+        cam = res.camera or cam
         if last:
             break
         # drop outlying observations, restart from the refined poses and points
-        tmp = SfmRun("tmp", ds.camera, names, {nm: T for nm, T in zip(names, res.wTc, strict=True)},
+        tmp = SfmRun("tmp", res.camera or ds.camera, names,
+                     {nm: T for nm, T in zip(names, res.wTc, strict=True)},
                      res.points, None, cur.frame_idx, cur.track_idx, cur.uv)
         err = tmp.reprojection_errors_px()
         keep = np.isfinite(err) & (err <= cfg.outlier_px) & res.point_valid[cur.track_idx]
@@ -665,6 +739,9 @@ def _run_ours(ds: Dataset, cfg: OursConfig, ba_cfg: BAConfig | None,
         run.wTc = {}
         run.seconds = time.perf_counter() - t0
         return run
+    if res.camera is not None:
+        run.camera = res.camera
+        log.info("ours: lens calibrated in the BA: %s", lens_text(run.lens))
     valid = res.point_valid & well_triangulated(res.wTc, res.points, cur,
                                                 cfg.min_triangulation_angle_deg,
                                                 cfg.max_depth_ratio)

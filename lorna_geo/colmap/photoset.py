@@ -134,6 +134,13 @@ class PhotoSetPath:
                 self.level = _level(ds, self.ours)
         return self.ours
 
+    def calibrated(self, ds: Dataset) -> Dataset:
+        """``ds`` with the camera our SfM calibrated (:attr:`SfmRun.camera`, the lens the
+        BA fitted: ``OursConfig.lens``), ``ds`` itself before :meth:`sfm` or when the SfM
+        held the camera as given."""
+        cam = self.ours.camera if self.ours is not None else ds.camera
+        return ds if cam == ds.camera else ds.with_camera(cam)
+
     def sfm_width(self, ds: Dataset) -> int:
         """The width (px) our SfM sees the photos at (:func:`lorna_geo.colmap.ours.sfm_view`)."""
         from lorna_geo.colmap.ours import sfm_view
@@ -185,7 +192,8 @@ class PhotoSetPath:
             "reprojection_error_median_px": float(np.nanmedian(ours.reprojection_errors_px()))
             if len(ours.obs_uv) else None,
             "seconds": ours.seconds, "stages_seconds": ours.stages, "notes": ours.notes,
-            "incremental": dict(ours.incremental), "level": dict(self.level)}
+            "incremental": dict(ours.incremental), "level": dict(self.level),
+            "lens": dict(ours.lens)}
         report["photos"] = info
         clouds: list[PointCloud] = []
         res_px = (report.get("resolution") or {}).get("image_px") or (ds.camera.width,)
@@ -295,6 +303,13 @@ class PhotoSetPath:
              f"{len((p.get('dense') or {}).get('pairs', []))} used, "
              f"{len((p.get('dense') or {}).get('skipped_pairs', []))} skipped; "
              f"{p.get('clouds')} clouds, {p.get('dense_points')} points"]
+        if p.get("lens"):
+            from lorna_geo.colmap.ours import lens_text
+
+            L.append(f"- lens not determined by the photos ({lens_text(p['lens'])}): the "
+                     "camera held as given" if p["lens"].get("held") else
+                     f"- lens calibrated in the BA (the dense pairs use it): "
+                     f"{lens_text(p['lens'])}")
         sw = p.get("sweep")
         if sw:
             L.append(f"- no rectified pair gave points: multi-view plane sweep at "

@@ -130,6 +130,15 @@ class Dataset:
         return dataclasses.replace(self, camera=full.scaled(width / full.width),
                                    images_camera=full)
 
+    def with_camera(self, camera: Camera) -> Dataset:
+        """This dataset with the intrinsics ``camera`` (e.g. as a bundle adjustment
+        calibrated them) for the images on disk: the same size, frames and poses."""
+        full = self.images_camera or self.camera
+        if (camera.width, camera.height) != (full.width, full.height):
+            raise ValueError(f"Dataset.with_camera: the camera is {camera.width}x{camera.height}"
+                             f", the images {full.width}x{full.height}")
+        return dataclasses.replace(self, camera=camera, images_camera=None)
+
     @property
     def scale(self) -> float:
         """Width of ``camera`` over that of the images on disk (1 unless a working view)."""

@@ -312,6 +312,9 @@ class ImportReport:
     origin: dict[str, float] = field(default_factory=dict)
     camera: dict[str, object] = field(default_factory=dict)
     camera_source: str = ""
+    # the camera is EXIF's nominal focal length with an unknown lens (no camera.yaml
+    # override): the SfM calibrates it (OursConfig.lens "auto")
+    camera_nominal: bool = False
     metadata: dict[str, dict[str, object]] = field(default_factory=dict)
     # the width (px) the SfM works at (ImportConfig.sfm_width, never above the images')
     sfm_width_px: int | None = None
@@ -450,6 +453,7 @@ def import_photos(
     camera = cam_full.scaled(s) if s != 1.0 else cam_full
     rep.camera_source = "camera.yaml override" if override is not None else (
         f"EXIF focal {kept[0].focal_mm} mm, model {kept[0].model!r}")
+    rep.camera_nominal = override is None
     rep.camera = camera.to_dict()
     if cfg.sfm_width is not None and cfg.sfm_width < camera.width:
         rep.sfm_width_px = int(cfg.sfm_width)
@@ -538,6 +542,16 @@ def recorded_sfm_width(root: str | Path) -> int | None:
     (``import_report.json`` → ``sfm_width_px``); None without one (the images' width)."""
     w = (read_import_report(root) or {}).get("sfm_width_px")
     return int(w) if isinstance(w, int | float) and w > 0 else None
+
+
+def recorded_nominal_camera(root: str | Path) -> bool:
+    """Whether import-photos took the camera of the dataset at ``root`` from the photos'
+    EXIF (``camera_nominal``; older reports: a ``camera_source`` of "EXIF …"), not from a
+    calibrated camera.yaml. False without an import report."""
+    rep = read_import_report(root) or {}
+    if isinstance(rep.get("camera_nominal"), bool):
+        return bool(rep["camera_nominal"])
+    return str(rep.get("camera_source", "")).startswith("EXIF")
 
 
 def source_name(rep: ImportReport, image: str) -> str:

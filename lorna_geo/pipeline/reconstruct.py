@@ -475,6 +475,8 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     min_width = 1000
     if photo is not None:
         photo.sfm(ds, timer, progress)
+        # from here on, the lens as the SfM calibrated it (dense pairs, sweep, mosaic)
+        ds = photo.calibrated(ds)
         agl = photo.altitude_agl()
         min_width = photo.sfm_width(ds)
     cfg, lander_obj, resolution = resolve_run_config(ds, cfg, lander_obj, profile, pinned,

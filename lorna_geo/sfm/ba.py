@@ -242,6 +242,14 @@ class BAResult:
         self.pose_cov[i] = np.asarray(m.marginalCovariance(X(int(i))), dtype=float)
         return self.pose_cov[i]
 
+    def lens_covariance(self) -> F64:
+        """(3, 3) marginal covariance of the calibrated (f px, k1, k2) (computed on use;
+        NaN without a calibrated camera or when not computable)."""
+        m = self._marginals() if self.camera is not None else None
+        if m is None:
+            return np.full((3, 3), np.nan)
+        return np.asarray(m.marginalCovariance(K(0)), dtype=float)
+
     def joint_marginal(self, i: int, j: int) -> F64:
         """(12, 12) joint marginal covariance of poses i and j (order X(i), X(j))."""
         key = (int(i), int(j))
@@ -705,6 +713,7 @@ def bundle_adjust(
         outliers=outlier, camera=None if lstate is None else lstate.current,
         _graph=graph, _values=result,
     )
+
     if cfg.compute_covariance:
         for i in range(n):
             res.marginal(i)

@@ -109,6 +109,15 @@ def test_camera_override_and_cli(photo_dir: Path, tmp_path: Path) -> None:
                  "--width", "500", "--camera", str(cam_yaml)]) == 0
     ds = read_dataset(tmp_path / "ds")
     assert ds.camera.width == 500 and ds.camera.fx == pytest.approx(1150.0 / 4, rel=1e-3)
+    # a calibrated camera.yaml is held as given: no lens calibration under "auto"
+    from lorna_geo.colmap.config import OursConfig
+    from lorna_geo.colmap.ours import lens_prior
+    from lorna_geo.dataset.photos import recorded_nominal_camera
+
+    assert not recorded_nominal_camera(ds.root) and lens_prior(ds, OursConfig()) is None
+    assert lens_prior(ds, OursConfig(lens="calibrate")) is not None
+    with pytest.raises(ValueError, match="ours.lens"):
+        OursConfig(lens="free")  # type: ignore[arg-type]
 
 
 def test_no_usable_photo(tmp_path: Path) -> None:
@@ -236,7 +245,13 @@ def test_the_photos_stay_full_size_and_the_sfm_width_is_recorded(photo_dir: Path
     assert sfm_view(ds, OursConfig(max_width_px=0)) is ds
     run = run_ours(ds)
     small = run_ours(view, OursConfig(max_width_px=0))
-    assert run.camera == ds.camera and len(run.registered) == len(small.registered) == 3
+    assert len(run.registered) == len(small.registered) == 3
+    # EXIF's camera is nominal: the BA calibrated f, k1, k2 at 1000 px, handed back at 4000
+    assert rep.camera_nominal and run.camera.has_distortion
+    assert run.camera.dist == small.camera.dist and run.camera.dist[2:] == (0.0, 0.0)
+    assert run.camera.fx / ds.camera.fx == pytest.approx(small.camera.fx / view.camera.fx)
+    assert (run.camera.cx, run.camera.cy, run.camera.width) == (ds.camera.cx, ds.camera.cy, 4000)
+    assert run_ours(ds, OursConfig(lens="fixed")).camera == ds.camera
     for n in run.registered:
         np.testing.assert_allclose(run.wTc[n], small.wTc[n], atol=1e-9)
     s = np.array([4000 / 1000, 2250 / view.camera.height])  # the view's rows: 562
