@@ -131,11 +131,14 @@ def evaluate(ds: Dataset, ours: SfmRun | None, colmap: SfmRun | None, cfg: Compa
         if run is None:
             continue
         d: dict[str, Any] = {"seconds": run.seconds, "registered_images": len(run.registered),
-                             "unregistered_images": run.unregistered, "stages_seconds": run.stages}
+                             "unregistered_images": run.unregistered, "stages_seconds": run.stages,
+                             "camera": run.camera.to_dict()}
         if run.unregistered_reasons:
             d["unregistered_reasons"] = dict(run.unregistered_reasons)
         if run.incremental:
             d["incremental"] = dict(run.incremental)
+        if run.lens:
+            d["lens"] = dict(run.lens)
         d.update(reconstruction_metrics(run))
         rep[name] = d
     if ours is not None and colmap is not None and ours.seconds > 0:

@@ -2,8 +2,13 @@
 
 SIFT extraction (one shared PINHOLE camera from camera.yaml) → matching (exhaustive for
 small sets, sequential for long sequences, or spatial from the priors) → incremental
-mapping with the intrinsics held fixed. The largest model is kept; images it does not
-register are listed in the run's notes, never an error.
+mapping with the intrinsics held fixed. When our SfM calibrates the lens
+(``PycolmapConfig.lens``, as ``OursConfig.lens``: photos with EXIF's nominal camera) the
+camera is COLMAP's RADIAL (f, cx, cy, k1, k2) instead, its f, k1 and k2 refined by the
+mapper with the priors' positions in its global bundle adjustment
+(``use_prior_position``), so that the two are compared with the same inputs and freedom.
+The largest model is kept; images it does not register are listed in the run's notes,
+never an error.
 """
 
 from __future__ import annotations
@@ -17,9 +22,12 @@ import numpy as np
 
 from lorna_geo.colmap.config import PycolmapConfig
 from lorna_geo.colmap.model import COLMAP_PIXEL_OFFSET, SfmRun, from_reconstruction
+from lorna_geo.core.camera import Camera
 from lorna_geo.core.extras import lazy
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import Dataset
+from lorna_geo.dataset.photos import recorded_nominal_camera
+from lorna_geo.dataset.priors import read_prior_sigmas
 
 # imported at first use: pycolmap is the optional extra 'colmap' (no aarch64 Linux wheel)
 pycolmap = lazy("pycolmap", "the COLMAP reference reconstruction", "colmap")
@@ -34,21 +42,43 @@ def choose_matching(cfg: PycolmapConfig, n_images: int) -> str:
 
 
 def _write_pose_priors(db_path: Path, ds: Dataset) -> int:
-    """Write the priors' positions into the database (for spatial matching)."""
+    """Write the priors' positions into the database (for spatial matching and the
+    mapper's position priors), with their covariance from ``priors_sigma.csv`` (isotropic,
+    the largest axis σ) where the dataset has one."""
     by_name = {f.image: f for f in ds.frames}
+    sig = read_prior_sigmas(ds.root) or {}
     n = 0
     with pycolmap.Database.open(str(db_path)) as db:
         for img in db.read_all_images():
             f = by_name.get(img.name)
             if f is None:
                 continue
+            kw = {}
+            if img.name in sig:
+                kw["position_covariance"] = np.eye(3) * float(sig[img.name].sigma_pos_m.max()) ** 2
             prior = pycolmap.PosePrior(
                 position=np.asarray(f.wTc[:3, 3], float),
                 coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN,
-                corr_data_id=img.data_id)
+                corr_data_id=img.data_id, **kw)
             db.write_pose_prior(prior)
             n += 1
     return n
+
+
+def calibrates_lens(ds: Dataset, cfg: PycolmapConfig) -> bool:
+    """Whether COLMAP's mapper refines f, k1 and k2 on ``ds`` (``cfg.lens``: "auto" when
+    import-photos took the camera from EXIF), as our SfM does."""
+    if cfg.lens == "fixed" or ds.camera.dist[2:] != (0.0, 0.0):
+        return False
+    return cfg.lens == "calibrate" or recorded_nominal_camera(ds.root)
+
+
+def _radial_camera(rec: pycolmap.Reconstruction, nominal: Camera) -> Camera:
+    """The calibrated RADIAL camera of ``rec`` in our conventions."""
+    f, cx, cy, k1, k2 = (float(x) for x in next(iter(rec.cameras.values())).params)
+    return Camera(nominal.width, nominal.height, f, f * nominal.fy / nominal.fx,
+                  cx - COLMAP_PIXEL_OFFSET, cy - COLMAP_PIXEL_OFFSET, (k1, k2, 0.0, 0.0),
+                  nominal.stereo)
 
 
 def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = None,
@@ -71,10 +101,16 @@ def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = Non
     pycolmap.set_random_seed(seed)
     t0 = time.perf_counter()
 
+    calibrate = calibrates_lens(ds, cfg)
     reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = "PINHOLE"
-    reader.camera_params = (f"{c.fx},{c.fy},{c.cx + COLMAP_PIXEL_OFFSET},"
-                            f"{c.cy + COLMAP_PIXEL_OFFSET}")
+    if calibrate:
+        reader.camera_model = "RADIAL"
+        reader.camera_params = (f"{c.fx},{c.cx + COLMAP_PIXEL_OFFSET},"
+                                f"{c.cy + COLMAP_PIXEL_OFFSET},{c.dist[0]},{c.dist[1]}")
+    else:
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = (f"{c.fx},{c.fy},{c.cx + COLMAP_PIXEL_OFFSET},"
+                                f"{c.cy + COLMAP_PIXEL_OFFSET}")
     ext = pycolmap.FeatureExtractionOptions()
     ext.num_threads = cfg.num_threads
     ext.sift.max_num_features = cfg.max_num_features
@@ -86,6 +122,7 @@ def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = Non
     run.stages["features"] = time.perf_counter() - ts
 
     method = choose_matching(cfg, len(names))
+    priors_written = False
     mopt = pycolmap.FeatureMatchingOptions()
     mopt.num_threads = cfg.num_threads
     progress(1, 3, f"colmap: {method} matching")
@@ -98,6 +135,7 @@ def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = Non
         pycolmap.match_sequential(db, matching_options=mopt, pairing_options=po,
                                   device=pycolmap.Device.cpu)
     elif method == "spatial":
+        priors_written = True
         _write_pose_priors(db, ds)
         po = pycolmap.SpatialPairingOptions()
         po.ignore_z = False
@@ -115,11 +153,19 @@ def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = Non
     opts.min_num_matches = cfg.min_num_matches
     opts.multiple_models = True
     opts.min_model_size = 2
-    opts.ba_refine_focal_length = cfg.refine_intrinsics
+    opts.ba_refine_focal_length = cfg.refine_intrinsics or calibrate
     opts.ba_refine_principal_point = False
-    opts.ba_refine_extra_params = False
-    opts.mapper.abs_pose_refine_focal_length = cfg.refine_intrinsics
-    opts.mapper.abs_pose_refine_extra_params = False
+    opts.ba_refine_extra_params = calibrate
+    opts.mapper.abs_pose_refine_focal_length = cfg.refine_intrinsics or calibrate
+    opts.mapper.abs_pose_refine_extra_params = calibrate
+    if calibrate:
+        # the same inputs as ours: the GPS positions go into COLMAP's global BA. They do
+        # not hold its focal length on a nadir survey, where f trades with the depth:
+        # brighton_beach at 1000 px, f 653.4 px with them and 653.0 without (EXIF 585.1;
+        # ours 577.2), so the report names both sides' lens
+        if not priors_written:
+            _write_pose_priors(db, ds)
+        opts.use_prior_position = True
     progress(2, 3, "colmap: incremental mapping")
     ts = time.perf_counter()
     recs: dict[int, pycolmap.Reconstruction] = {}
@@ -139,6 +185,11 @@ def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = Non
                          f"({recs[best_id].num_reg_images()} images)")
     out = from_reconstruction(recs[best_id], "colmap", names, c)
     out.seconds, out.stages, out.notes = run.seconds, run.stages, run.notes
+    if calibrate:
+        out.camera = _radial_camera(recs[best_id], c)
+        out.notes.append(f"COLMAP calibrated the lens (RADIAL): f {out.camera.fx:.1f} px "
+                         f"(nominal {c.fx:.1f}), k1 {out.camera.dist[0]:+.4f}, k2 "
+                         f"{out.camera.dist[1]:+.4f}")
     for n in out.unregistered:
         out.notes.append(f"COLMAP did not register {n}")
     (work / "model").mkdir(exist_ok=True)

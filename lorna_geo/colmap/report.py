@@ -357,12 +357,24 @@ def _med(d: dict[str, Any] | None, key: str) -> Any:
     return v.get("median") if isinstance(v, dict) else v
 
 
+def _lens_line(rep: dict[str, Any]) -> str:
+    """How each side treated the camera (``rep[side]["camera"]``)."""
+    cams = {k: rep[k]["camera"] for k in ("ours", "colmap") if "camera" in rep.get(k, {})}
+    if not any("dist" in c for c in cams.values()):
+        return "Both with the same fixed intrinsics."
+    parts = []
+    for k, c in cams.items():
+        k1, k2 = (c.get("dist") or [0.0, 0.0])[:2]
+        parts.append(f"{k} f {c['fx']:.1f} px, k1 {k1:+.4f}, k2 {k2:+.4f}")
+    return ("The lens calibrated by each (f, k1, k2; COLMAP's RADIAL with the GPS positions "
+            "in its bundle adjustment): " + "; ".join(parts) + ".")
+
+
 def markdown(comp: Comparison, plots: dict[str, str]) -> str:
     rep = comp.report
     L = [f"# COLMAP comparison — {Path(rep['dataset']).name}", "",
          f"{rep['images']} images. Metric names as GTSfM. Ours = priors + OpenCV SIFT + GTSAM "
-         "BA (lorna_geo.sfm.ba); COLMAP = pycolmap incremental mapping with the same fixed "
-         "intrinsics.", ""]
+         "BA (lorna_geo.sfm.ba); COLMAP = pycolmap incremental mapping. " + _lens_line(rep), ""]
     L += ["## Timings and registration", "", "| | ours | colmap |", "|---|---|---|"]
     o, c = rep.get("ours", {}), rep.get("colmap", {})
     L.append(f"| seconds | {_f(o.get('seconds'))} | {_f(c.get('seconds'))} |")
