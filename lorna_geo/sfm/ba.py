@@ -244,11 +244,24 @@ class BAResult:
 
     def lens_covariance(self) -> F64:
         """(3, 3) marginal covariance of the calibrated (f px, k1, k2) (computed on use;
-        NaN without a calibrated camera or when not computable)."""
-        m = self._marginals() if self.camera is not None else None
-        if m is None:
+        NaN without a calibrated camera or when not computable). Every point gets a prior
+        of σ 1 km first: one point seen from two nearly parallel rays makes the whole
+        system indeterminate for ``gtsam.Marginals`` (odm_data_lewis), and such a prior
+        changes the lens's covariance by nothing measurable."""
+        if self.camera is None or self._graph is None or self._values is None:
             return np.full((3, 3), np.nan)
-        return np.asarray(m.marginalCovariance(K(0)), dtype=float)
+        g, v = gtsam.NonlinearFactorGraph(), self._values
+        g.push_back(self._graph)
+        weak = gtsam.noiseModel.Isotropic.Sigma(3, 1e3)
+        for key in v.keys():  # noqa: SIM118 (gtsam.Values is not iterable)
+            if gtsam.Symbol(key).chr() == ord("l"):
+                g.add(gtsam.PriorFactorPoint3(key, v.atPoint3(key), weak))
+        try:
+            return np.asarray(gtsam.Marginals(g, v).marginalCovariance(K(0)), dtype=float)
+        except RuntimeError as e:
+            log.warning("bundle_adjust: the lens's covariance is not computable: %s",
+                        " ".join(str(e).split("\n")[:2]).strip() or type(e).__name__)
+            return np.full((3, 3), np.nan)
 
     def joint_marginal(self, i: int, j: int) -> F64:
         """(12, 12) joint marginal covariance of poses i and j (order X(i), X(j))."""
