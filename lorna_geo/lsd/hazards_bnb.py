@@ -142,9 +142,9 @@ def _level0_cells(vflat, gn, rho, consider, a, gx, gy, M, bits, kb, kq, kg, hm, 
     return n
 
 
-_BNB_CHUNK = 256  # grid cells per level-1 pass at most: its work rows stay in L1
+_BNB_CHUNK = 512  # grid cells per level-1 pass at most: its work rows (22 KiB) stay in L1
 _BNB_GAP = 8  # a run ends at a larger gap between cells (computing the cells between costs more)
-_BNB_GAP_DENSE = 32  # the same for a run that is already _BNB_DENSE cells long
+_BNB_GAP_DENSE = 48  # the same for a run that is already _BNB_DENSE cells long
 # rows of _bnb_cells' per-cell work array: plane gradient and its magnitudes, the upper and
 # lower limits (absolute), cell active at level 2, best lower bound, cold maximum, exact
 # maximum, largest level-1 bound
