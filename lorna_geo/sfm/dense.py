@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -68,6 +70,28 @@ class DenseResult:
     seconds: float
 
 
+class DenseScratch:
+    """Reusable working arrays of :func:`dense_pair` for one thread (not thread-safe: one
+    per worker). A ×2 pair's temporaries (coordinate and index images, its points before
+    the rotation, σ's intermediates) are ~80 MB; fresh each pair, every byte was a page
+    fault, and with numpy's huge-page advice the kernel compacted and zeroed 2 MiB per
+    fault: half of ``dense_pair``'s system time on an auto reconstruct. The results never
+    live here (they are fresh arrays): only what a call drops before it returns."""
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, NDArray[Any]] = {}
+
+    def get(self, name: str, shape: tuple[int, ...], dtype: type | np.dtype) -> NDArray[Any]:
+        """An uninitialised (shape, dtype) array, the same memory as the last ``name``'s
+        when that was as large."""
+        n = math.prod(shape)
+        dt = np.dtype(dtype)
+        b = self._bufs.get(name)
+        if b is None or b.dtype != dt or b.size < n:
+            b = self._bufs[name] = np.empty(max(n, 1), dt)
+        return b[:n].reshape(shape)
+
+
 def _grey(img: ArrayLike) -> NDArray[np.uint8]:
     a = np.asarray(img)
     if a.ndim == 3:
@@ -119,7 +143,8 @@ def _prepass_band(L: NDArray[np.uint8], R: NDArray[np.uint8], in_l: NDArray[np.b
 
 def _valid_points(disp: NDArray[np.float32], L: NDArray[np.uint8], in_l: NDArray[np.bool_],
                   in_r: NDArray[np.bool_], Q: F64, is_vert: bool, min_disp: int, num: int,
-                  min_valid: float, depth_range_m: tuple[float, float] | None
+                  min_valid: float, depth_range_m: tuple[float, float] | None,
+                  scratch: DenseScratch | None = None
                   ) -> tuple[NDArray[np.float32], F64, NDArray[np.uint8], int]:
     """SGBM's disparity (rectified rows along the baseline, px) → (disparity with NaN where
     invalid, back in the rectified image's orientation; the valid pixels' points (N, 3) in
@@ -129,16 +154,21 @@ def _valid_points(disp: NDArray[np.float32], L: NDArray[np.uint8], in_l: NDArray
     ``depth_range_m``, a depth within (0.5 z_min, 2 z_max).
 
     Whole-image masks and one index instead of gathers over the valid pixels: a ×2 pair
-    has ~1 M of them and the gathers were half its time."""
+    has ~1 M of them and the gathers were half its time. The points come in ``scratch``'s
+    memory when one is given (the caller's to copy out before its next use)."""
+    sc = scratch if scratch is not None else DenseScratch()
     good = (disp >= min_valid) & in_l
     # the match in the right image must lie inside its source image too (exact in float32:
     # columns and disparities in 1/16 px are far below 2^20)
     h, w = disp.shape
-    xr = np.rint(np.arange(w, dtype=np.float32)[None, :] - disp)
+    xr = np.subtract(np.arange(w, dtype=np.float32)[None, :], disp, out=sc.get("xr", (h, w), np.float32))
+    np.rint(xr, out=xr)
     good &= xr >= 0
     # the match's pixel as one flat index into the right mask (take_along_axis built a
     # row index of the image's size again: 9.5 ms of a ×2 pair against 2 ms)
-    idx = np.clip(xr, 0, w - 1, out=xr).astype(np.intp)
+    np.clip(xr, 0, w - 1, out=xr)
+    idx = sc.get("idx", (h, w), np.intp)
+    np.copyto(idx, xr, casting="unsafe")  # xr.astype(np.intp)
     idx += (np.arange(h, dtype=np.intp) * w)[:, None]
     good &= np.ascontiguousarray(in_r).reshape(-1).take(idx)
     del idx, xr
@@ -150,13 +180,18 @@ def _valid_points(disp: NDArray[np.float32], L: NDArray[np.uint8], in_l: NDArray
         good = good.T
     # every pixel's point is its own disparity's: the invalid ones (NaN) give NaN points,
     # which ``keep`` leaves out with the rest of ~good
-    xyz = cv2.reprojectImageTo3D(disp, Q)  # float32
+    xyz = cv2.reprojectImageTo3D(disp, Q, sc.get("xyz", (*disp.shape, 3), np.float32))
     # finite and in front, tested on the float32 image (the float64 points are its exact
     # widening), then the depth range on the points
     zi = xyz[..., 2]
     keep = good & np.isfinite(xyz[..., 0]) & np.isfinite(xyz[..., 1]) & np.isfinite(zi) & (zi > 0)
     at = np.flatnonzero(keep)  # one index for the points and their grey (a take is 4× a mask)
-    p_rect = xyz.reshape(-1, 3).take(at, axis=0).astype(np.float64)
+    # (mode "clip": the indices are valid, and "raise" would buffer ``out`` anew)
+    p32 = xyz.reshape(-1, 3).take(at, axis=0, out=sc.get("p32", (at.size, 3), np.float32),
+                                  mode="clip")
+    p_rect = sc.get("p_rect", (at.size, 3), np.float64)
+    np.copyto(p_rect, p32)  # p32.astype(np.float64)
+    del p32
     grey = (np.ascontiguousarray(L.T) if is_vert else L).reshape(-1).take(at)
     if depth_range_m is not None and len(p_rect):
         z = p_rect[:, 2]
@@ -194,6 +229,7 @@ def dense_pair(
     depth_range_m: tuple[float, float] | None = None,
     timestamp: float | None = None,
     pose_sigmas: tuple[float, float] | None = None,
+    scratch: DenseScratch | None = None,
 ) -> DenseResult:
     """Dense depth of a calibrated pair with known poses → world cloud.
 
@@ -207,6 +243,8 @@ def dense_pair(
     :func:`lorna_geo.sfm.ba.relative_pose_sigmas`). Without them σ_z is eq. 5.3 alone
     (a calibrated rig); with them σ_z² = (z²/(f·b))²·(σ_d² + (f·σ_θ)²) + (z·σ_b/b)², since
     a baseline error scales depth and a rotation error shifts disparity.
+    scratch: working arrays to reuse (:class:`DenseScratch`, one per thread); the result
+    is the same with or without.
     """
     t0 = time.perf_counter()
     cfg = cfg or DenseConfig()
@@ -321,9 +359,13 @@ def dense_pair(
     min_disp = max(min_disp, 0)
     if cfg.band_prepass_margin_px > 0 and num > 4 * cfg.band_prepass_margin_px:
         min_disp, num = _prepass_band(L, R, in_l, cfg, min_disp, num)
-    disp = _matcher(cfg, min_disp, num).compute(L, R).astype(np.float32) / 16.0
+    sc = scratch if scratch is not None else DenseScratch()
+    # SGBM's 1/16 px as float32 px: the int16 → float32 cast and the division in one pass
+    disp = np.divide(_matcher(cfg, min_disp, num).compute(L, R), np.float32(16.0),
+                     dtype=np.float32)
     disp, p_rect, grey, n_cand = _valid_points(disp, L, in_l, in_r, Q, is_vert, min_disp, num,
-                                               max(min_disp, cfg.min_disparity_px), depth_range_m)
+                                               max(min_disp, cfg.min_disparity_px), depth_range_m,
+                                               sc)
     z = np.ascontiguousarray(p_rect[:, 2])
     if cfg.max_points and z.size > cfg.max_points:
         sel = np.linspace(0, z.size - 1, cfg.max_points).astype(np.int64)
@@ -334,14 +376,14 @@ def dense_pair(
     # q = z²/(f·b); σ_z = sqrt(q²·(σ_d² + (f·σ_θ)²) + (z·σ_b/b)²): the same operations in
     # the same order, in place (each fresh array of a ×2 pair's ~1 M points page-faults
     # 8 MB anew)
-    q = np.multiply(z, z)
+    q = np.multiply(z, z, out=sc.get("q", z.shape, np.float64))
     np.divide(q, f * b, out=q)
     sigma_zd = q * cfg.sigma_d_px
     if pose_sigmas is not None:
         s_b, s_t = pose_sigmas
         sigma_z = np.square(q)
         np.multiply(sigma_z, cfg.sigma_d_px**2 + (f * s_t) ** 2, out=sigma_z)
-        t = np.multiply(z, s_b)
+        t = np.multiply(z, s_b, out=sc.get("t", z.shape, np.float64))
         np.divide(t, b, out=t)
         np.square(t, out=t)
         np.add(sigma_z, t, out=sigma_z)

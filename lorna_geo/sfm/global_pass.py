@@ -5,6 +5,7 @@ carries (the online pairs' too)."""
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -15,7 +16,7 @@ from lorna_geo.core.camera import Camera
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.sfm.ba import bundle_adjust, relative_pose_sigmas
 from lorna_geo.sfm.config import BAConfig, DenseConfig, SfmConfig
-from lorna_geo.sfm.dense import DegeneratePairError, DenseResult, dense_pair
+from lorna_geo.sfm.dense import DegeneratePairError, DenseResult, DenseScratch, dense_pair
 from lorna_geo.sfm.priors import WindowPriors, range_observations
 from lorna_geo.sfm.records import GlobalResult, Keyframe, PairPlan
 from lorna_geo.sfm.shared_error import pair_shared_sigma
@@ -71,12 +72,18 @@ def global_pass(camera: Camera, cfg: SfmConfig, ba_cfg: BAConfig, kfs: list[Keyf
         sig = relative_pose_sigmas(C, ba.wTc[i], ba.wTc[j]) if np.isfinite(C).all() else None
         jobs.append((p, i, j, C, sig))
 
+    # each worker reuses its own working arrays from pair to pair (freed with the pool)
+    local = threading.local()
+
     def one(job: tuple) -> DenseResult | DegeneratePairError:
         p, i, j, _, sig = job
+        sc = getattr(local, "scratch", None)
+        if sc is None:
+            sc = local.scratch = DenseScratch()
         try:
             return dense_pair(kfs[i].image, kfs[j].image, camera, camera, ba.wTc[i],
                               ba.wTc[j], cfg.dense, depth_range_m=p.depth_range_m,
-                              timestamp=p.timestamp, pose_sigmas=sig)
+                              timestamp=p.timestamp, pose_sigmas=sig, scratch=sc)
         except DegeneratePairError as e:
             return e
 
