@@ -7,7 +7,10 @@ The photos come from ``tools/fetch_photosets.py`` into ``$LORNA_PHOTOSETS`` (def
 /work/photosets); the tests skip with the reason without them. A COLMAP model of a set
 (``<set>/colmap_model``, e.g. copied from ``lorna-geo compare-colmap``'s run folder) adds
 the pose check; COLMAP's registration counts below were measured that way
-(pycolmap 4.2, exhaustive matching, 1000 px)."""
+(pycolmap 4.2, exhaustive matching, the full-size photos). The models here are of
+compare-colmap's defaults: with our SfM calibrating the EXIF camera's lens, COLMAP
+calibrates it too (RADIAL; the earlier PINHOLE models at 1000 px sit beside them as
+``colmap_model_pinhole1000``)."""
 
 from __future__ import annotations
 
@@ -19,12 +22,11 @@ import pytest
 
 # of 29, 30 and 17 imported photos; lewis is a kite's (tilts 7-100°): the incremental start
 COLMAP_REGISTERED = {"seneca": 24, "caliterra": 30, "lewis": 17}
-# median rotation from COLMAP's cameras (deg). lewis does not hold the issue's 1°: over
-# matching seeds 0-3 it sat 0.77 / 1.26 / 0.90 / 1.12° from COLMAP when imported at 1000
-# px and 1.16 / 1.27 / 1.00 / 0.93° with the SfM at 1000 px on full-size photos (the
-# matches' random k-d trees and RANSAC move it; translation stays at 0.4-0.6 m). Its bound
-# guards against getting worse than that spread
-MAX_ROTATION_DEG = {"seneca": 1.0, "caliterra": 1.0, "lewis": 1.3}
+# median rotation from COLMAP's cameras (deg), the issue's 1°. Measured with both lenses
+# calibrated (seneca, lewis; caliterra's is held, 1.8 ± 0.9 px at the corners):
+# seneca 0.52°, caliterra 0.21°, lewis 0.19° (with the pinhole held on both sides lewis
+# sat 0.93-1.27° from COLMAP over matching seeds 0-3)
+MAX_ROTATION_DEG = {"seneca": 1.0, "caliterra": 1.0, "lewis": 1.0}
 ROOT = Path(os.environ.get("LORNA_PHOTOSETS", "/work/photosets"))
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -246,12 +247,20 @@ def test_the_photos_stay_full_size_and_the_sfm_width_is_recorded(photo_dir: Path
     run = run_ours(ds)
     small = run_ours(view, OursConfig(max_width_px=0))
     assert len(run.registered) == len(small.registered) == 3
-    # EXIF's camera is nominal: the BA calibrated f, k1, k2 at 1000 px, handed back at 4000
-    assert rep.camera_nominal and run.camera.has_distortion
-    assert run.camera.dist == small.camera.dist and run.camera.dist[2:] == (0.0, 0.0)
-    assert run.camera.fx / ds.camera.fx == pytest.approx(small.camera.fx / view.camera.fx)
-    assert (run.camera.cx, run.camera.cy, run.camera.width) == (ds.camera.cx, ds.camera.cy, 4000)
-    assert run_ours(ds, OursConfig(lens="fixed")).camera == ds.camera
+    # EXIF's camera is nominal, so the BA fits its lens; three photos do not determine
+    # it (about 1 ± 12 px at the corners), so the camera is held as given
+    assert rep.camera_nominal and run.lens["held"] and small.lens["held"]
+    assert run.lens["corner_shift_px"] < 2 * run.lens["corner_shift_sigma_px"]
+    assert run.camera == ds.camera
+    # kept regardless: fitted at 1000 px, handed back at 4000
+    keep = OursConfig(lens_min_significance=0.0)
+    cal = run_ours(ds, keep)
+    cal_small = run_ours(view, dataclasses.replace(keep, max_width_px=0))
+    assert cal.camera.has_distortion and cal.camera.dist[2:] == (0.0, 0.0)
+    assert cal.camera.dist == cal_small.camera.dist
+    assert cal.camera.fx / ds.camera.fx == pytest.approx(cal_small.camera.fx / view.camera.fx)
+    assert (cal.camera.cx, cal.camera.cy, cal.camera.width) == (ds.camera.cx, ds.camera.cy, 4000)
+    assert not run_ours(ds, OursConfig(lens="fixed")).lens
     for n in run.registered:
         np.testing.assert_allclose(run.wTc[n], small.wTc[n], atol=1e-9)
     s = np.array([4000 / 1000, 2250 / view.camera.height])  # the view's rows: 562
