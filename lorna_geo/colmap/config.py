@@ -111,6 +111,9 @@ class OursConfig:
     determine it: the corner shift of the fitted lens at least ``lens_min_significance``
     times its σ from the BA's marginal covariance (brighton's 18 photos: 5.0 ± 1.5 px at
     1000 px, seneca's 27: 9.5 ± 0.7 px; six of brighton's at 640 px: 2.4 ± 2.9 px, held).
+    A lens that moves the image corners by ``lens_rematch_px`` (working-view px) or more
+    has the pairs matched and the SfM run once more through it: the first round verified
+    them through the pinhole, 5–10 times the RANSAC threshold off at the corners.
     """
 
     seed: int = 0
@@ -155,6 +158,7 @@ class OursConfig:
     lens: Literal["auto", "calibrate", "fixed"] = "auto"
     lens_prior: LensPrior = field(default_factory=LensPrior)
     lens_min_significance: float = 2.0
+    lens_rematch_px: float = 10.0
 
     def __post_init__(self) -> None:
         if self.lens not in ("auto", "calibrate", "fixed"):

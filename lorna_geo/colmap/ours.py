@@ -504,6 +504,22 @@ def run_ours(ds: Dataset, cfg: OursConfig | None = None, ba_cfg: BAConfig | None
         log.info("ours: SfM on the images at %d px (they are %d px)", ds.camera.width,
                  full.camera.width)
     run = _run_ours(ds, cfg, ba_cfg, progress)
+    shift = run.lens.get("corner_shift_px", 0.0) if not run.lens.get("held") else 0.0
+    if run.camera is not ds.camera and shift >= cfg.lens_rematch_px:
+        # the pairs were verified through the pinhole, whose error at the corners then
+        # exceeds the RANSAC threshold many times over: the outer matches, the ones the
+        # lens bends most, were lost. Once more through the calibrated lens (garfield's
+        # Parrot Sequoia, 95 px: 1.60 -> 0.41 deg from COLMAP's RADIAL model)
+        log.info("ours: the lens moves the corners %.0f px; matching again through it",
+                 shift)
+        first, nominal = run, ds.camera
+        full = full.with_camera(_at_image_size(first.camera, ds.camera, full.camera))
+        ds = sfm_view(full, cfg)
+        run = _run_ours(ds, cfg, ba_cfg, progress)
+        run.seconds += first.seconds
+        run.lens["first_round_corner_shift_px"] = shift
+        if "f_px" in run.lens:  # the change of f against EXIF's, not the first round's
+            run.lens.update(nominal_f_px=nominal.fx, f_change=run.lens["f_px"] / nominal.fx - 1)
     if ds is not full:
         run.obs_uv = _in_image_pixels(run.obs_uv, ds.camera, full.camera)
         run.camera = _at_image_size(run.camera, ds.camera, full.camera)

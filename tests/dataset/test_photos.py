@@ -261,6 +261,15 @@ def test_the_photos_stay_full_size_and_the_sfm_width_is_recorded(photo_dir: Path
     assert cal.camera.fx / ds.camera.fx == pytest.approx(cal_small.camera.fx / view.camera.fx)
     assert (cal.camera.cx, cal.camera.cy, cal.camera.width) == (ds.camera.cx, ds.camera.cy, 4000)
     assert not run_ours(ds, OursConfig(lens="fixed")).lens
+    # a strong lens is matched again through itself: the second round starts from the
+    # first's lens (the prior on it) and reports f against EXIF's
+    again = run_ours(ds, dataclasses.replace(keep, lens_rematch_px=0.0))
+    assert again.lens["first_round_corner_shift_px"] == pytest.approx(
+        cal.lens["corner_shift_px"])
+    assert again.lens["nominal_f_px"] == pytest.approx(view.camera.fx)
+    assert len(again.registered) == 3
+    assert again.camera.has_distortion and again.camera.width == 4000
+    assert again.camera.cx == ds.camera.cx
     for n in run.registered:
         np.testing.assert_allclose(run.wTc[n], small.wTc[n], atol=1e-9)
     s = np.array([4000 / 1000, 2250 / view.camera.height])  # the view's rows: 562
