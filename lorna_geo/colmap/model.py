@@ -186,7 +186,30 @@ def from_reconstruction(rec: pycolmap.Reconstruction, name: str, images: list[st
     )
 
 
+def camera_from_colmap(cam: pycolmap.Camera, like: Camera) -> Camera:
+    """A COLMAP camera (PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV) in our conventions;
+    ``like``'s for any other model (its size and stereo rig are kept)."""
+    p = [float(x) for x in cam.params]
+    o = COLMAP_PIXEL_OFFSET
+    model = cam.model.name
+    if model == "PINHOLE":
+        return Camera(like.width, like.height, p[0], p[1], p[2] - o, p[3] - o, stereo=like.stereo)
+    if model in ("SIMPLE_RADIAL", "RADIAL"):
+        k = (p[3], p[4] if model == "RADIAL" else 0.0, 0.0, 0.0)
+        return Camera(like.width, like.height, p[0], p[0], p[1] - o, p[2] - o, k, like.stereo)
+    if model == "OPENCV":
+        return Camera(like.width, like.height, p[0], p[1], p[2] - o, p[3] - o,
+                      (p[4], p[5], p[6], p[7]), like.stereo)
+    return like
+
+
 def read_colmap_model(folder: str | Path, name: str, images: list[str], camera: Camera) -> SfmRun:
-    """Read a COLMAP model folder (text or binary) back into an SfmRun."""
+    """Read a COLMAP model folder (text or binary) back into an SfmRun; its camera is the
+    model's own where that is of the same size (:func:`camera_from_colmap`), else
+    ``camera``."""
     rec = pycolmap.Reconstruction(str(folder))
-    return from_reconstruction(rec, name, images, camera)
+    run = from_reconstruction(rec, name, images, camera)
+    cams = list(rec.cameras.values())
+    if len(cams) == 1 and (cams[0].width, cams[0].height) == (camera.width, camera.height):
+        run.camera = camera_from_colmap(cams[0], camera)
+    return run

@@ -21,8 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from lorna_geo.colmap.config import PycolmapConfig
-from lorna_geo.colmap.model import COLMAP_PIXEL_OFFSET, SfmRun, from_reconstruction
-from lorna_geo.core.camera import Camera
+from lorna_geo.colmap.model import (
+    COLMAP_PIXEL_OFFSET,
+    SfmRun,
+    camera_from_colmap,
+    from_reconstruction,
+)
 from lorna_geo.core.extras import lazy
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import Dataset
@@ -71,14 +75,6 @@ def calibrates_lens(ds: Dataset, cfg: PycolmapConfig) -> bool:
     if cfg.lens == "fixed" or ds.camera.dist[2:] != (0.0, 0.0):
         return False
     return cfg.lens == "calibrate" or recorded_nominal_camera(ds.root)
-
-
-def _radial_camera(rec: pycolmap.Reconstruction, nominal: Camera) -> Camera:
-    """The calibrated RADIAL camera of ``rec`` in our conventions."""
-    f, cx, cy, k1, k2 = (float(x) for x in next(iter(rec.cameras.values())).params)
-    return Camera(nominal.width, nominal.height, f, f * nominal.fy / nominal.fx,
-                  cx - COLMAP_PIXEL_OFFSET, cy - COLMAP_PIXEL_OFFSET, (k1, k2, 0.0, 0.0),
-                  nominal.stereo)
 
 
 def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = None,
@@ -186,7 +182,7 @@ def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = Non
     out = from_reconstruction(recs[best_id], "colmap", names, c)
     out.seconds, out.stages, out.notes = run.seconds, run.stages, run.notes
     if calibrate:
-        out.camera = _radial_camera(recs[best_id], c)
+        out.camera = camera_from_colmap(next(iter(recs[best_id].cameras.values())), c)
         out.notes.append(f"COLMAP calibrated the lens (RADIAL): f {out.camera.fx:.1f} px "
                          f"(nominal {c.fx:.1f}), k1 {out.camera.dist[0]:+.4f}, k2 "
                          f"{out.camera.dist[1]:+.4f}")

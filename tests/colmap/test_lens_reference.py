@@ -13,7 +13,12 @@ import pycolmap
 import pytest
 
 from lorna_geo.colmap.config import PycolmapConfig
-from lorna_geo.colmap.model import SfmRun, write_colmap_model
+from lorna_geo.colmap.model import (
+    SfmRun,
+    camera_from_colmap,
+    read_colmap_model,
+    write_colmap_model,
+)
 from lorna_geo.colmap.photo_import import import_photos
 from lorna_geo.colmap.pipeline import calibrates_lens, run_pycolmap
 from lorna_geo.core.camera import Camera
@@ -75,3 +80,11 @@ def test_a_lens_camera_round_trips_through_the_colmap_model(tmp_path: Path) -> N
     c = next(iter(pycolmap.Reconstruction(str(tmp_path / "m")).cameras.values()))
     assert c.model.name == "OPENCV"
     np.testing.assert_allclose(c.params, [500.0, 501.0, 320.0, 240.0, -0.05, 0.01, 0.0, 0.0])
+    # read back (compare-colmap --colmap-from): the model's own lens, not the one given
+    back = read_colmap_model(tmp_path / "m", "x", run.images, Camera(640, 480, 1, 1, 0, 0))
+    assert back.camera == cam
+    np.testing.assert_allclose(back.reprojection_errors_px(), 0.0, atol=1e-9)
+    radial = pycolmap.Camera(model="RADIAL", width=640, height=480,
+                             params=[510.0, 320.0, 240.0, -0.1, 0.02])
+    assert camera_from_colmap(radial, cam) == Camera(640, 480, 510.0, 510.0, 319.5, 239.5,
+                                                     (-0.1, 0.02, 0.0, 0.0))
