@@ -71,7 +71,7 @@ class OursConfig:
     (0.2° on fountain vs 0.03° for SIFT).
     usac_screen: a pair's matches first go through OpenCV's USAC essential matrix, and
     only pairs with ``min_inliers`` USAC inliers on to the RANSAC that verifies them (the
-    same inliers as without the screen; see :func:`lorna_geo.colmap.ours._usac_verifies`):
+    same inliers as without the screen; see :func:`lorna_geo.colmap.matching._usac_verifies`):
     half of lewis's matching time was RANSAC on pairs that then failed.
     min_triangulation_angle_deg: points whose rays meet at a smaller angle are dropped after
     the BA (COLMAP's filter_min_tri_angle), and those deeper than ``max_depth_ratio`` × the

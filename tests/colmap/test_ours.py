@@ -10,8 +10,9 @@ import pycolmap
 import pytest
 
 from lorna_geo.colmap.config import OursConfig
+from lorna_geo.colmap.matching import _match_pair, build_tracks, select_pairs
 from lorna_geo.colmap.model import SfmRun, read_colmap_model, write_colmap_model
-from lorna_geo.colmap.ours import _match_pair, build_tracks, select_pairs, yaw_corrections
+from lorna_geo.colmap.ours import yaw_corrections
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import make_pose, nadir_wTc, rot_z, so3_exp
 
