@@ -30,12 +30,8 @@ GTSAM is used only inside ``lorna_geo.sfm``.
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import os
-import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import cv2
@@ -46,6 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from lorna_geo.core.camera import Camera
 from lorna_geo.core.poses import inverse
+from lorna_geo.sfm.ba_lens import LensState, quiet_stdout
 from lorna_geo.sfm.config import BAConfig, LensPrior
 from lorna_geo.sfm.tracks import Tracks
 
@@ -436,71 +433,10 @@ def _rmse(err: F64) -> float:
     return float(np.sqrt(np.mean(e * e))) if e.size else float("nan")
 
 
-@dataclass(eq=False)
-class _Lens:
-    """The self-calibration's state: the camera the prior is centred on, the current
-    estimate, the prior's σ (f px, k1, k2) and the raw pixels with v scaled to fx's
-    aspect (Cal3Bundler has one focal length)."""
-
-    prior: Camera
-    current: Camera
-    sigmas: F64
-    uv_raw: F64
-
-    @staticmethod
-    def start(nominal: Camera, c: Camera, lp: LensPrior, uv: F64) -> _Lens:
-        for k in (nominal, c):
-            if k.dist[2] != 0.0 or k.dist[3] != 0.0:
-                raise ValueError("bundle_adjust: lens self-calibration models radial k1, k2 "
-                                 f"only; the camera has tangential terms p1, p2 = {k.dist[2:]}")
-        if (nominal.width, nominal.height, nominal.cx, nominal.cy) != (c.width, c.height, c.cx,
-                                                                       c.cy):
-            raise ValueError("bundle_adjust: lens_nominal must be the camera's size and "
-                             "principal point")
-        raw = np.asarray(uv, float).copy()
-        raw[:, 1] = c.cy + (raw[:, 1] - c.cy) * (c.fx / c.fy)
-        return _Lens(nominal, c, np.array([lp.sigma_f_rel * nominal.fx, lp.sigma_k1,
-                                           lp.sigma_k2]), raw)
-
-    @staticmethod
-    def cal(c: Camera) -> gtsam.Cal3Bundler:
-        return gtsam.Cal3Bundler(float(c.fx), c.dist[0], c.dist[1], float(c.cx), float(c.cy))
-
-    def camera_of(self, cal: gtsam.Cal3Bundler) -> Camera:
-        c = self.current
-        f = float(cal.fx())
-        return Camera(c.width, c.height, f, f * c.fy / c.fx, c.cx, c.cy,
-                      (float(cal.k1()), float(cal.k2()), 0.0, 0.0), c.stereo)
-
-
-@contextlib.contextmanager
-def _quiet_stdout(on: bool) -> Iterator[None]:
-    """File descriptor 1 to /dev/null while ``on``: GeneralSFMFactor2 prints a line to
-    C++'s stdout for every point an LM step puts behind a camera (it then gives the
-    observation no error: the point leaves the solve, which is what the BA wants of it,
-    and the validity check after the solve drops it)."""
-    if not on:
-        yield
-        return
-    sys.stdout.flush()
-    try:
-        saved = os.dup(1)
-    except OSError:  # no stdout to quieten
-        yield
-        return
-    try:
-        with open(os.devnull, "wb") as null:
-            os.dup2(null.fileno(), 1)
-            yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 def _graph(priors: list[PosePrior], poses: list[F64], pts: F64, in_graph: NDArray[np.bool_],
            tracks: Tracks, uv: F64, obs: NDArray[np.int64], gcal: list[gtsam.Cal3_S2],
            motion: list[MotionPrior], ranges: list[RangeObservation], cfg: BAConfig,
-           lens: _Lens | None = None) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
+           lens: LensState | None = None) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, int]:
     """The factor graph of :func:`bundle_adjust` over observations ``obs`` (rows of
     ``tracks``) and the points ``in_graph``, initial values ``poses`` and ``pts``; and the
     number of range factors in it. With ``lens``, the observations are raw pixels on the
@@ -523,8 +459,8 @@ def _graph(priors: list[PosePrior], poses: list[F64], pts: F64, in_graph: NDArra
             i, j = int(tracks.frame_idx[r]), int(tracks.track_idx[r])
             graph.add(gtsam.GenericProjectionFactorCal3_S2(uv[r], noise, X(i), L(j), gcal[i]))
     else:
-        values.insert(K(0), _Lens.cal(lens.current))
-        graph.add(gtsam.PriorFactorCal3Bundler(K(0), _Lens.cal(lens.prior),
+        values.insert(K(0), LensState.cal(lens.current))
+        graph.add(gtsam.PriorFactorCal3Bundler(K(0), LensState.cal(lens.prior),
                                                gtsam.noiseModel.Diagonal.Sigmas(lens.sigmas)))
         for r in obs:
             i, j = int(tracks.frame_idx[r]), int(tracks.track_idx[r])
@@ -638,7 +574,7 @@ def bundle_adjust(
     if outlier_rounds < 0:
         raise ValueError(f"bundle_adjust: outlier_rounds must be >= 0, got {outlier_rounds}")
     gcal = [_cal(c) for c in cams]
-    lstate = _Lens.start(lens_nominal or cams[0], cams[0], lens, tracks.uv) \
+    lstate = LensState.start(lens_nominal or cams[0], cams[0], lens, tracks.uv) \
         if lens is not None else None
     err0, _ = _reproj_residuals(cams, wTc0, pts, tracks.select(obs), uv[obs])
     outlier = np.zeros(len(tracks), dtype=bool)
@@ -660,7 +596,7 @@ def bundle_adjust(
         if rnd == 0:
             initial_error = float(graph.error(values))
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-        with _quiet_stdout(lens_now is not None):
+        with quiet_stdout(lens_now is not None):
             result = optimizer.optimize()
         iterations += int(optimizer.iterations())
         poses = [np.asarray(result.atPose3(X(i)).matrix(), dtype=float) for i in range(n)]
