@@ -29,15 +29,23 @@ def _at_image_size(cal: Camera, view: Camera, full: Camera) -> Camera:
                                fy=full.fy * cal.fy / view.fy, dist=cal.dist)
 
 
+def calibrates_lens(ds: Dataset, mode: str) -> bool:
+    """Whether a lens setting ``mode`` ("auto", "calibrate", "fixed"; ``OursConfig.lens``
+    and ``PycolmapConfig.lens`` alike) fits f, k1, k2 on ``ds``: "auto" when import-photos
+    took the camera from EXIF; never a camera with tangential terms (the fitted model is
+    radial)."""
+    if mode == "fixed" or (mode == "auto" and not recorded_nominal_camera(ds.root)):
+        return False
+    if ds.camera.dist[2:] != (0.0, 0.0):
+        log.warning("the camera has tangential distortion; held as given, not calibrated "
+                    "(the lens model fitted is radial)")
+        return False
+    return True
+
+
 def lens_prior(ds: Dataset, cfg: OursConfig) -> LensPrior | None:
     """The self-calibration the BA does on ``ds`` (``cfg.lens``), None to hold the camera."""
-    if cfg.lens == "fixed" or (cfg.lens == "auto" and not recorded_nominal_camera(ds.root)):
-        return None
-    if ds.camera.dist[2:] != (0.0, 0.0):
-        log.warning("ours: the camera has tangential distortion; held as given, not "
-                    "calibrated (the BA's lens model is radial)")
-        return None
-    return cfg.lens_prior
+    return cfg.lens_prior if calibrates_lens(ds, cfg.lens) else None
 
 
 def _corner_shift(x: F64, half_diagonal_px: float) -> float:

@@ -304,7 +304,7 @@ class PhotoSetPath:
              f"{len((p.get('dense') or {}).get('skipped_pairs', []))} skipped; "
              f"{p.get('clouds')} clouds, {p.get('dense_points')} points"]
         if p.get("lens"):
-            from lorna_geo.colmap.ours import lens_text
+            from lorna_geo.colmap.lens import lens_text
 
             L.append(f"- lens not determined by the photos ({lens_text(p['lens'])}): the "
                      "camera held as given" if p["lens"].get("held") else

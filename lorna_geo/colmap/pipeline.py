@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from lorna_geo.colmap.config import PycolmapConfig
+from lorna_geo.colmap.lens import calibrates_lens
 from lorna_geo.colmap.model import (
     COLMAP_PIXEL_OFFSET,
     SfmRun,
@@ -30,7 +31,6 @@ from lorna_geo.colmap.model import (
 from lorna_geo.core.extras import lazy
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.dataset.contract import Dataset
-from lorna_geo.dataset.photos import recorded_nominal_camera
 from lorna_geo.dataset.priors import read_prior_sigmas
 
 # imported at first use: pycolmap is the optional extra 'colmap' (no aarch64 Linux wheel)
@@ -69,14 +69,6 @@ def _write_pose_priors(db_path: Path, ds: Dataset) -> int:
     return n
 
 
-def calibrates_lens(ds: Dataset, cfg: PycolmapConfig) -> bool:
-    """Whether COLMAP's mapper refines f, k1 and k2 on ``ds`` (``cfg.lens``: "auto" when
-    import-photos took the camera from EXIF), as our SfM does."""
-    if cfg.lens == "fixed" or ds.camera.dist[2:] != (0.0, 0.0):
-        return False
-    return cfg.lens == "calibrate" or recorded_nominal_camera(ds.root)
-
-
 def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = None,
                  seed: int = 0, progress: ProgressFn = null_progress) -> SfmRun:
     """Run COLMAP on ``ds``'s images; ``work`` receives ``database.db`` and ``sparse/``.
@@ -97,7 +89,7 @@ def run_pycolmap(ds: Dataset, work: str | Path, cfg: PycolmapConfig | None = Non
     pycolmap.set_random_seed(seed)
     t0 = time.perf_counter()
 
-    calibrate = calibrates_lens(ds, cfg)
+    calibrate = calibrates_lens(ds, cfg.lens)  # as our SfM decides it
     reader = pycolmap.ImageReaderOptions()
     if calibrate:
         reader.camera_model = "RADIAL"

@@ -13,6 +13,7 @@ import pycolmap
 import pytest
 
 from lorna_geo.colmap.config import PycolmapConfig
+from lorna_geo.colmap.lens import calibrates_lens
 from lorna_geo.colmap.model import (
     SfmRun,
     camera_from_colmap,
@@ -20,7 +21,7 @@ from lorna_geo.colmap.model import (
     write_colmap_model,
 )
 from lorna_geo.colmap.photo_import import import_photos
-from lorna_geo.colmap.pipeline import calibrates_lens, run_pycolmap
+from lorna_geo.colmap.pipeline import run_pycolmap
 from lorna_geo.core.camera import Camera
 from lorna_geo.dataset.contract import read_dataset, write_camera_yaml
 from lorna_geo.dataset.photos import ImportConfig
@@ -41,8 +42,8 @@ def photos(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_colmap_calibrates_the_lens_of_an_exif_camera(photos: Path, tmp_path: Path) -> None:
     import_photos(photos, tmp_path / "ds", ImportConfig(width=640, check_yaw=False))
     ds = read_dataset(tmp_path / "ds")
-    assert calibrates_lens(ds, PycolmapConfig())
-    assert not calibrates_lens(ds, PycolmapConfig(lens="fixed"))
+    assert calibrates_lens(ds, PycolmapConfig().lens)
+    assert not calibrates_lens(ds, PycolmapConfig(lens="fixed").lens)
     run = run_pycolmap(ds, tmp_path / "work")
     assert len(run.registered) >= 3
     rec = pycolmap.Reconstruction(str(tmp_path / "work" / "model"))
@@ -63,7 +64,7 @@ def test_a_calibrated_camera_yaml_is_held(photos: Path, tmp_path: Path) -> None:
     write_camera_yaml(cam, Camera(4000, 2250, 2300.0, 2300.0, 1999.5, 1124.5))
     import_photos(photos, tmp_path / "ds", ImportConfig(width=640, check_yaw=False),
                   camera_yaml=cam)
-    assert not calibrates_lens(read_dataset(tmp_path / "ds"), PycolmapConfig())
+    assert not calibrates_lens(read_dataset(tmp_path / "ds"), PycolmapConfig().lens)
 
 
 def test_a_lens_camera_round_trips_through_the_colmap_model(tmp_path: Path) -> None:
