@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lorna_geo.colmap.config import CompareConfig
 from lorna_geo.core import config as _cfg
 from lorna_geo.flight.config import FlightConfig
 from lorna_geo.lsd.config import LsdConfig
@@ -18,7 +19,10 @@ from lorna_geo.sim.config import SimConfig
 
 @dataclass(frozen=True)
 class LornaConfig:
-    """All settings of a run. ``seed`` seeds every random generator of the run."""
+    """All settings of a run. ``seed`` seeds every random generator of the run.
+    ``photos``: the photo-set path of ``reconstruct`` (sets made by import-photos, and
+    sparse nadir photos): ``photos.ours`` is our SfM of them (e.g. ``photos.ours.lens``),
+    the rest the COLMAP reference and comparison that ``compare-colmap`` runs."""
 
     seed: int = 0
     sim: SimConfig = field(default_factory=SimConfig)
@@ -27,6 +31,7 @@ class LornaConfig:
     lsd: LsdConfig = field(default_factory=LsdConfig)
     flight: FlightConfig = field(default_factory=FlightConfig)
     runner: RunnerConfig = field(default_factory=RunnerConfig)
+    photos: CompareConfig = field(default_factory=CompareConfig)
 
 
 def load_config(path: str | Path | None = None,

@@ -5,8 +5,26 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from lorna_geo.colmap.incremental import IncrementalConfig
 from lorna_geo.sfm.config import LensPrior
+
+
+@dataclass(frozen=True)
+class IncrementalConfig:
+    """Settings of :func:`incremental_poses` (pixels of the working image, degrees)."""
+
+    min_init_angle_deg: float = 3.0
+    min_angle_deg: float = 1.5
+    max_reproj_px: float = 4.0
+    min_pnp_points: int = 15
+    min_pnp_inlier_ratio: float = 0.25
+    pnp_iterations: int = 1000
+    align_max_error_ratio: float = 0.3
+    align_line_ratio: float = 0.1
+    refine_growth: float = 1.5
+    refine_iterations: int = 10
+    refine_points_per_image: int = 150
+    max_models: int = 4
+    min_model_images: int = 3
 
 
 @dataclass(frozen=True)

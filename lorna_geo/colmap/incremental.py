@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from lorna_geo.colmap.config import IncrementalConfig
 from lorna_geo.core.camera import Camera
 from lorna_geo.sfm.ba import PosePrior, bundle_adjust
 from lorna_geo.sfm.config import BAConfig
@@ -43,25 +44,6 @@ from lorna_geo.sfm.tracks import Tracks
 
 log = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class IncrementalConfig:
-    """Settings of :func:`incremental_poses` (pixels of the working image, degrees)."""
-
-    min_init_angle_deg: float = 3.0
-    min_angle_deg: float = 1.5
-    max_reproj_px: float = 4.0
-    min_pnp_points: int = 15
-    min_pnp_inlier_ratio: float = 0.25
-    pnp_iterations: int = 1000
-    align_max_error_ratio: float = 0.3
-    align_line_ratio: float = 0.1
-    refine_growth: float = 1.5
-    refine_iterations: int = 10
-    refine_points_per_image: int = 150
-    max_models: int = 4
-    min_model_images: int = 3
 
 
 @dataclass

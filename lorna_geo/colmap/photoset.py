@@ -104,13 +104,14 @@ def photo_set_reason(ds: Dataset) -> str | None:
     return None
 
 
-def photo_set_path(ds: Dataset) -> PhotoSetPath | None:
-    """The photo path for ``ds``, or None when ``ds`` is not a photo set."""
+def photo_set_path(ds: Dataset, compare: CompareConfig | None = None) -> PhotoSetPath | None:
+    """The photo path for ``ds`` with the settings ``compare`` (``LornaConfig.photos``;
+    default :class:`CompareConfig`), or None when ``ds`` is not a photo set."""
     reason = photo_set_reason(ds)
     if reason is None:
         return None
     log.info("reconstruct: %s", reason)
-    return PhotoSetPath(reason)
+    return PhotoSetPath(reason, compare or CompareConfig())
 
 
 @dataclass(eq=False)

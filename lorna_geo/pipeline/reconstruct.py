@@ -470,7 +470,7 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
 
     # sparse, large-motion photo sets (import-photos) take the descriptor-matching path;
     # its SfM runs first, as it knows the height above the ground the priors may not
-    photo = photo_set_path(ds)  # None for stereo sets and video-rate flights
+    photo = photo_set_path(ds, cfg.photos)  # None for stereo sets and video-rate flights
     agl = None
     min_width = 1000
     if photo is not None:

@@ -15,8 +15,9 @@ import pytest
 
 from lorna_geo.colmap.photo_import import import_photos
 from lorna_geo.colmap.photoset import photo_set_reason
-from lorna_geo.config import LornaConfig
+from lorna_geo.config import LornaConfig, load_config
 from lorna_geo.core.camera import Camera
+from lorna_geo.core.errors import ConfigError
 from lorna_geo.core.poses import nadir_wTc
 from lorna_geo.dataset.contract import Frame, read_dataset, write_dataset
 from lorna_geo.dataset.photos import ImportConfig
@@ -149,3 +150,10 @@ def test_unregistrable_photo_set_reports_instead_of_crashing(tmp_path: Path) -> 
     assert all("no image pair verified" in v for v in rep["photos"]["unregistered_reasons"].values())
     assert rep["photos"]["no_cloud_reason"] and rep["sites"]["n"] == 0
     assert "no verified matches" in (tmp_path / "run" / "report.md").read_text()
+    # the photo path's settings are LornaConfig's photos section, as --config gives them
+    rep = reconstruct(root, tmp_path / "run7",
+                      load_config(overrides={"photos": {"ours": {"min_inliers": 7}}}))
+    assert all(">= 7 inliers" in v for v in rep["photos"]["unregistered_reasons"].values())
+    assert load_config(tmp_path / "run7" / "config.yaml").photos.ours.min_inliers == 7
+    with pytest.raises(ConfigError, match="photos.ours.lens"):
+        load_config(overrides={"photos": {"ours": {"lens": "pinhole"}}})

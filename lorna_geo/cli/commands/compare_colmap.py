@@ -14,7 +14,9 @@ HELP = "run pycolmap and our pipeline on a dataset; align by Sim(3); metrics + r
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("dataset", help="dataset folder (the contract of DESIGN §4)")
     p.add_argument("--out", required=True, help="run folder to write")
-    p.add_argument("--config", default=None, help="CompareConfig .yaml/.toml (colmap:, ours:, ...)")
+    p.add_argument("--config", default=None,
+                   help="CompareConfig .yaml/.toml (colmap:, ours:, ...), or a reconstruct "
+                        "config whose photos: section is taken")
     p.add_argument("--matching", choices=["auto", "exhaustive", "sequential", "spatial"],
                    default=None, help="COLMAP matching (default auto)")
     p.add_argument("--reference-cloud", default=None,
@@ -53,7 +55,11 @@ def run(args: argparse.Namespace) -> int:
         over["run_colmap"] = False
     if args.seed is not None:
         over["seed"] = args.seed
-    cfg = core_config.load(CompareConfig, args.config, over)
+    data = core_config.read_mapping(args.config) if args.config else {}
+    # a reconstruct config (LornaConfig) carries these settings as its photos: section
+    key = "photos" if "photos" in data else ""
+    data = (data.get("photos") or {}) if key else data
+    cfg = core_config.from_dict(CompareConfig, core_config.merge(data, over), key)
     comp = compare_colmap(args.dataset, args.out, cfg, reference_cloud=args.reference_cloud,
                           ours_run=args.ours_run, dense_sites=args.dense_sites,
                           progress=TerminalProgress("compare-colmap"),
