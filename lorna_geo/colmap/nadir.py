@@ -1,14 +1,15 @@
 """Dense clouds, map and landing sites of a nadir photo set from refined poses.
 
-:func:`dense_clouds` (SGBM on consecutive registered photos of one flight leg,
+:func:`dense_clouds` (SGBM on registered photos of one flight leg and their partners,
 sfm.dense.dense_pair) is shared by ``reconstruct``'s photo-set path
 (:mod:`lorna_geo.colmap.photoset`) and ``compare-colmap``'s dense fallback
 :func:`nadir_map_and_sites` (→ map.MultiResMap → lsd.detect_sites → lsd.write_detection,
 the same run-folder files as ``reconstruct``: dem_layer{k}.npz, sites.json, debug.png;
 its map window spans the whole camera spread + 40 m at 0.2 m).
 
-Pairs: consecutive registered images whose baseline/depth ratio is in
-[min_ratio, max_ratio] and whose optical axes agree within 10° (same flight leg).
+Pairs: each registered image and, of the next few on its leg (optical axes within
+``max_axis_deg``), the one whose baseline/depth ratio in [min_ratio, max_ratio] is
+nearest PARTNER_TARGET_RATIO.
 """
 
 from __future__ import annotations
@@ -92,14 +93,72 @@ def drop_below_sparse_ground(res: Any, ground: Any) -> tuple[Any, int]:
                                sigma_z_disparity=res.sigma_z_disparity[keep]), n
 
 
+# A photo's dense partner: of the next PARTNER_LOOKAHEAD registered photos of its leg, the
+# one whose baseline/depth ratio is nearest PARTNER_TARGET_RATIO (σ_z = z²/(f·b)·σ_d falls
+# as 1/b). Consecutive photos of a survey flown at 80-90 % forward overlap are 0.08-0.23
+# apart (odm_data_caliterra): there two pairs' cells disagreed by 0.16 m at high
+# frequency (0.9 m mean removed) against 0.10 m of eq. 5.3, while brighton_beach's
+# consecutive pairs at 0.36 agree to their σ (0.036 against 0.039 m).
+PARTNER_TARGET_RATIO = 0.35
+PARTNER_LOOKAHEAD = 4
+# a partner must see this share of the sparse points the first photo sees
+PARTNER_MIN_SHARED = 0.5
+
+
+def _shared_share(camera: Any, A: np.ndarray, B: np.ndarray, points: np.ndarray | None
+                  ) -> float:
+    """Share of the ``points`` in A's image that also project into B's (1.0 without
+    points: the band and axis checks decide alone)."""
+    if points is None:
+        return 1.0
+
+    def inside(T: np.ndarray) -> np.ndarray:
+        uv = camera.project((points - T[:3, 3]) @ T[:3, :3])
+        return ((uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0)
+                & (uv[:, 1] < camera.height))
+
+    a = inside(A)
+    return float((a & inside(B)).sum() / max(int(a.sum()), 1))
+
+
+def _partner(camera: Any, names: list[str], wTc: dict[str, np.ndarray], k: int,
+             depth: float, points: np.ndarray | None, min_ratio: float, max_ratio: float,
+             max_axis_deg: float) -> tuple[str, float, bool]:
+    """(name, baseline/depth ratio, optical axes agree) of photo ``k``'s dense partner among
+    the next PARTNER_LOOKAHEAD registered photos: the one in the band [min_ratio,
+    max_ratio], on the same leg (axes within ``max_axis_deg``) and seeing
+    PARTNER_MIN_SHARED of k's sparse points, whose ratio is nearest PARTNER_TARGET_RATIO
+    (in log). Without such a photo, the next one (the caller skips it)."""
+    A = wTc[names[k]]
+    cos_max = np.cos(np.radians(max_axis_deg))
+    first: tuple[str, float, bool] | None = None
+    best: tuple[float, tuple[str, float, bool]] | None = None
+    for j in range(k + 1, min(k + 1 + PARTNER_LOOKAHEAD, len(names))):
+        B = wTc[names[j]]
+        ratio = float(np.linalg.norm(A[:3, 3] - B[:3, 3])) / max(depth, 1e-6)
+        axis_ok = bool(float(A[:3, 2] @ B[:3, 2]) > cos_max)
+        cand = (names[j], ratio, axis_ok)
+        first = first or cand
+        if not axis_ok or ratio > max_ratio:
+            break  # past a turn, or further along the leg only gets wider
+        if ratio < min_ratio or _shared_share(camera, A, B, points) < PARTNER_MIN_SHARED:
+            continue
+        cost = abs(np.log(ratio / PARTNER_TARGET_RATIO))
+        if best is None or cost < best[0]:
+            best = (cost, cand)
+    assert first is not None  # k < len(names) - 1
+    return best[1] if best is not None else first
+
+
 def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
                  ground_z: float = 0.0, points: np.ndarray | None = None,
                  min_ratio: float = 0.1, max_ratio: float = 0.6,
                  progress: ProgressFn = null_progress,
                  max_axis_deg: float = 10.0) -> tuple[list[Any], dict[str, Any]]:
-    """Dense clouds (world frame) of the consecutive registered images of a nadir set whose
-    baseline/depth ratio is in [min_ratio, max_ratio] and whose optical axes agree within
-    ``max_axis_deg`` (same flight leg), by :func:`lorna_geo.sfm.dense.dense_pair` with ``dense_cfg``
+    """Dense clouds (world frame) of each registered image of a nadir set and its partner
+    (:func:`_partner`: of the next few on its leg, the baseline/depth ratio in [min_ratio,
+    max_ratio] nearest PARTNER_TARGET_RATIO, optical axes within ``max_axis_deg``), by
+    :func:`lorna_geo.sfm.dense.dense_pair` with ``dense_cfg``
     (an :class:`lorna_geo.sfm.config.DenseConfig`). A pair's depth (for the baseline/depth
     ratio) and SGBM depth band come from the sparse ``points`` (N, 3) the first photo sees:
     their median depth along its optical axis and their 5–95 % depth range ± 20 % of it;
@@ -119,9 +178,8 @@ def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
     results = []
     ground = BaseSurface.from_points(P, SPARSE_GROUND_CELL_M) if P is not None else None
     for k in range(len(names) - 1):
-        a, b = names[k], names[k + 1]
-        A, B = wTc[a], wTc[b]
-        base = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+        a = names[k]
+        A = wTc[a]
         seen = _depths_in_view(ds.camera, A, P)
         if seen is not None:
             # the depths along A's optical axis of the sparse points it sees: a tilted or
@@ -134,8 +192,9 @@ def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
         else:
             depth = float(A[2, 3] - ground_z)
             band = (0.5 * depth, 1.5 * depth)
-        ratio = base / max(depth, 1e-6)
-        axis_ok = float(A[:3, 2] @ B[:3, 2]) > np.cos(np.radians(max_axis_deg))
+        b, ratio, axis_ok = _partner(ds.camera, names, wTc, k, depth, P, min_ratio, max_ratio,
+                                     max_axis_deg)
+        B = wTc[b]
         if not (min_ratio <= ratio <= max_ratio and axis_ok and depth > 0):
             summary["skipped_pairs"].append({"pair": [a, b], "baseline_ratio": ratio,
                                              "axes_agree": axis_ok})

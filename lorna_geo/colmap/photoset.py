@@ -12,9 +12,9 @@ image — and reconstructed with the same pieces ``compare-colmap`` uses for "ou
    priors suggest (sequential window + spatial neighbours), essential-matrix RANSAC,
    union-find tracks, prior yaws checked against the image geometry, GTSAM BA with the
    priors and their sigmas (``priors_sigma.csv``);
-2. :func:`lorna_geo.colmap.nadir.dense_clouds`: SGBM on consecutive registered images of
-   one flight leg (baseline/depth band of ``sfm.keyframes``, ``sfm.dense`` settings, depth
-   band from the sparse points);
+2. :func:`lorna_geo.colmap.nadir.dense_clouds`: SGBM on each registered image and its
+   partner further along the flight leg (baseline/depth band of ``sfm.keyframes``,
+   ``sfm.dense`` settings, depth band from the sparse points);
 3. back in ``reconstruct``: the same map, landing sites and run folder as any dataset;
 4. :meth:`PhotoSetPath.finish`: :func:`lorna_geo.colmap.evaluate.evaluate` against the
    references the dataset carries — a reference cloud (e.g. ODM's ``model.laz``, DEM
@@ -222,7 +222,7 @@ class PhotoSetPath:
                    if "reason" in p]
             info["no_cloud_reason"] = (
                 f"only {len(ours.registered)} photos registered" if len(ours.registered) < 2
-                else "no consecutive registered pair within the baseline/depth band "
+                else "no registered pair of one leg within the baseline/depth band "
                      f"[{cfg.sfm.keyframes.min_baseline_ratio}, "
                      f"{max(cfg.sfm.keyframes.max_baseline_ratio, PHOTO_MAX_BASELINE_RATIO)}]"
                      f" with optical axes within {PHOTO_MAX_AXIS_DEG:g} deg"

@@ -55,3 +55,46 @@ def test_flipped_yaw_is_corrected_and_all_register(brighton_small: Path) -> None
     assert (out / "debug.png").is_file() and (out / "dem_layer3.npz").is_file()
     sites = json.loads((out / "sites.json").read_text())
     assert sites["frame"] == "enu"
+
+
+def _leg(step_m: float, n: int, turn_at: int | None = None) -> dict[str, np.ndarray]:
+    """Nadir poses 40 m up along x, ``step_m`` apart; from ``turn_at`` on the camera is
+    tilted 30° about its x axis (its optical axis leaves the leg's by more than 20°)."""
+    from lorna_geo.core.poses import nadir_wTc
+
+    out = {}
+    for k in range(n):
+        T = nadir_wTc([step_m * k, 0.0, 40.0])
+        if turn_at is not None and k >= turn_at:
+            c, s = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
+            T = T.copy()
+            T[:3, :3] = T[:3, :3] @ np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+        out[f"{k:02d}"] = T
+    return out
+
+
+def test_dense_partner_is_the_one_nearest_the_target_ratio() -> None:
+    """A photo pairs with the next one on its leg whose baseline/depth ratio is nearest
+    PARTNER_TARGET_RATIO (0.35): at 0.15 between shots the second (0.30), at 0.36 the
+    next; never across a turn, never one that sees under half its sparse points."""
+    from lorna_geo.colmap.nadir import PARTNER_TARGET_RATIO, _partner
+    from lorna_geo.core.camera import Camera
+
+    assert pytest.approx(0.35) == PARTNER_TARGET_RATIO
+    cam = Camera(640, 480, 500.0, 500.0, 319.5, 239.5)
+    wTc = _leg(6.0, 8)  # ratio 0.15
+    names = sorted(wTc)
+    assert _partner(cam, names, wTc, 0, 40.0, None, 0.03, 0.8, 20.0)[:2] == ("02", pytest.approx(0.3))
+    assert _partner(cam, names, wTc, 6, 40.0, None, 0.03, 0.8, 20.0)[0] == "07"  # the last pair
+    wide = _leg(14.4, 4)  # 0.36: the next one
+    assert _partner(cam, sorted(wide), wide, 0, 40.0, None, 0.03, 0.8, 20.0)[0] == "01"
+    turned = _leg(6.0, 6, turn_at=2)  # the second photo after k = 0 is past a turn
+    assert _partner(cam, sorted(turned), turned, 0, 40.0, None, 0.03, 0.8, 20.0)[0] == "01"
+    # sparse points at x −20…−9.5 m: photo 0 (footprint x ±25.6 m) and 01 (6 m on) see
+    # them all, 02 (12 m on) 39 %, so 02 is not a partner
+    rng = np.random.default_rng(0)
+    P = np.c_[rng.uniform(-20.0, -9.5, 400), rng.uniform(-15.0, 15.0, 400), np.zeros(400)]
+    b, ratio, axes = _partner(cam, names, wTc, 0, 40.0, P, 0.03, 0.8, 20.0)
+    assert b == "01" and axes
+    # nothing in the band: the next photo comes back for the caller to skip
+    assert _partner(cam, names, wTc, 0, 40.0, None, 0.5, 0.55, 20.0)[0] == "01"
