@@ -154,7 +154,8 @@ def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
                  ground_z: float = 0.0, points: np.ndarray | None = None,
                  min_ratio: float = 0.1, max_ratio: float = 0.6,
                  progress: ProgressFn = null_progress,
-                 max_axis_deg: float = 10.0) -> tuple[list[Any], dict[str, Any]]:
+                 max_axis_deg: float = 10.0, sigma_cell_m: float = 0.1
+                 ) -> tuple[list[Any], dict[str, Any]]:
     """Dense clouds (world frame) of each registered image of a nadir set and its partner
     (:func:`_partner`: of the next few on its leg, the baseline/depth ratio in [min_ratio,
     max_ratio] nearest PARTNER_TARGET_RATIO, optical axes within ``max_axis_deg``), by
@@ -164,8 +165,12 @@ def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
     their median depth along its optical axis and their 5–95 % depth range ± 20 % of it;
     without such points, the height above ``ground_z`` and 0.5–1.5 × that. With the sparse
     points, a pair's points far below their ground go (:func:`drop_below_sparse_ground`).
+    The pairs' σ is then checked where pairs that share no photo overlap, in cells of
+    ``sigma_cell_m`` (the map's finest), and scaled up to their disagreement
+    (:func:`lorna_geo.colmap.overlap.pair_sigma_scale`; ``summary["sigma_check"]``).
     Returns the per-pair :class:`~lorna_geo.sfm.dense.DenseResult` list and a summary
     (pairs used / skipped)."""
+    from lorna_geo.colmap.overlap import pair_sigma_scale, scaled
     from lorna_geo.sfm.config import DenseConfig
     from lorna_geo.sfm.dense import DegeneratePairError, dense_pair
     from lorna_geo.sfm.sweep import BaseSurface
@@ -215,7 +220,14 @@ def dense_clouds(ds: Dataset, wTc: dict[str, np.ndarray], dense_cfg: Any = None,
                                  "points": int(len(res.cloud.xyz)),
                                  "below_sparse_ground": below})
         progress(k + 1, len(names) - 1, f"dense {a}+{b}")
-    return results, summary
+    check = pair_sigma_scale([r.cloud for r in results],
+                             [tuple(p["pair"]) for p in summary["pairs"]], sigma_cell_m)
+    summary["sigma_check"] = check
+    if check["scale"] > 1.0:
+        log.info("dense pairs: sigma x %.2f (pairs that share no photo differ by %.3f m in "
+                 "%.2f m cells, eq. 5.3 predicted %.3f m)", check["scale"],
+                 check["disagreement_m"], sigma_cell_m, check["predicted_m"])
+    return scaled(results, check["scale"]), summary
 
 
 def nadir_map_and_sites(ds: Dataset, wTc: dict[str, np.ndarray], out: str | Path,
@@ -242,7 +254,8 @@ def nadir_map_and_sites(ds: Dataset, wTc: dict[str, np.ndarray], out: str | Path
     m = MultiResMap(mcfg, center_xy=centre)
     dcfg = DenseConfig(downscale=cfg.dense_downscale, num_disparities=cfg.num_disparities)
     results, summary = dense_clouds(ds, wTc, dcfg, ground_z, points, cfg.min_ratio,
-                                    cfg.max_ratio, progress, cfg.max_axis_deg)
+                                    cfg.max_ratio, progress, cfg.max_axis_deg,
+                                    cfg.finest_resolution_m)
     n_pts = 0
     for res, p in zip(results, summary["pairs"], strict=True):
         st = m.fuse(res.cloud, timestamp=res.cloud.timestamp or 0.0)

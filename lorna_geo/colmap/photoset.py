@@ -14,7 +14,7 @@ image — and reconstructed with the same pieces ``compare-colmap`` uses for "ou
    priors and their sigmas (``priors_sigma.csv``);
 2. :func:`lorna_geo.colmap.nadir.dense_clouds`: SGBM on each registered image and its
    partner further along the flight leg (baseline/depth band of ``sfm.keyframes``,
-   ``sfm.dense`` settings, depth band from the sparse points);
+   ``sfm.dense`` settings, depth band from the sparse points), σ checked on the overlaps;
 3. back in ``reconstruct``: the same map, landing sites and run folder as any dataset;
 4. :meth:`PhotoSetPath.finish`: :func:`lorna_geo.colmap.evaluate.evaluate` against the
    references the dataset carries — a reference cloud (e.g. ODM's ``model.laz``, DEM
@@ -207,7 +207,8 @@ class PhotoSetPath:
                     view, ours.wTc, dcfg, points=ours.points,
                     min_ratio=kf.min_baseline_ratio,
                     max_ratio=max(kf.max_baseline_ratio, PHOTO_MAX_BASELINE_RATIO),
-                    progress=progress, max_axis_deg=PHOTO_MAX_AXIS_DEG)
+                    progress=progress, max_axis_deg=PHOTO_MAX_AXIS_DEG,
+                    sigma_cell_m=cfg.map.finest_resolution_m)
             clouds = [r.cloud for r in results if len(r.cloud)]
             info["dense"] = dense
         if not clouds and len(ours.registered) >= 2:
@@ -304,6 +305,13 @@ class PhotoSetPath:
              f"{len((p.get('dense') or {}).get('pairs', []))} used, "
              f"{len((p.get('dense') or {}).get('skipped_pairs', []))} skipped; "
              f"{p.get('clouds')} clouds, {p.get('dense_points')} points"]
+        chk = (p.get("dense") or {}).get("sigma_check") or {}
+        if chk.get("compared", 0) >= 1:
+            n = chk["compared"]
+            L.append(f"- their σ checked where {n} pair{'s' if n > 1 else ''} of pairs that "
+                     f"share no photo overlap ({chk['cell_m']:g} m cells): they differ by "
+                     f"{chk['disagreement_m']:.3f} m, eq. 5.3 gave {chk['predicted_m']:.3f} m, "
+                     f"so σ × {chk['scale']:.2f}")
         if p.get("lens"):
             from lorna_geo.colmap.lens import lens_text
 
