@@ -179,7 +179,7 @@ def test_detection_is_reproducible_bit_for_bit(cases):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_mean_shift_weight_tiles_equal_the_numpy_expression(seed):
     # _weights_tile (numba) is bit for bit the whole-map numpy expression, NaN / inf too.
-    from lorna_geo.lsd.detect import _weights_tile
+    from lorna_geo.lsd.peaks import _weights_tile
 
     rng = np.random.default_rng(seed)
     rough = rng.uniform(-0.05, 0.2, (64, 64)).astype(np.float32)
@@ -267,7 +267,7 @@ def test_nms_peaks_are_those_of_a_box_dilation(seed):
     # order, as dist >= cv2.dilate(dist, box) & dist > 0 & dist >= min size (ties included).
     import cv2
 
-    from lorna_geo.lsd.detect import _nms
+    from lorna_geo.lsd.peaks import _nms
 
     rng = np.random.default_rng(seed)
     for _ in range(10):
@@ -297,7 +297,7 @@ def _greedy_from_mask(dist: np.ndarray, peak: np.ndarray, r: float, n_keep: int)
 
 def _mean_shift_numpy(i, j, safe, dist, rough, unc, rlim, dmax, umax, use_unc, res, factor, iters):
     # the numpy formulation _mean_shift_all replaced (window weights + 1e-6, np.sum)
-    from lorna_geo.lsd.detect import _weights_tile
+    from lorna_geo.lsd.peaks import _weights_tile
 
     H, W = safe.shape
     wmap = np.empty(dist.shape, np.float32)
@@ -329,7 +329,7 @@ def test_compiled_mean_shift_is_the_numpy_one(seed):
     # cells from the same candidates, with and without σ, radii under a cell too.
     import cv2
 
-    from lorna_geo.lsd.detect import _distance_m, _mean_shift_all
+    from lorna_geo.lsd.peaks import _distance_m, _mean_shift_all
 
     rng = np.random.default_rng(seed)
     H, W = (int(x) for x in rng.integers(40, 160, 2))

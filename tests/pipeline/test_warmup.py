@@ -9,11 +9,11 @@ from numba.core.registry import CPUDispatcher
 from lorna_geo.pipeline.warmup import warm_up
 
 KERNEL_MODULES = ("lorna_geo.sim.render", "lorna_geo.map.multires", "lorna_geo.lsd.hazards",
-                  "lorna_geo.lsd.detect")
+                  "lorna_geo.lsd.peaks")
 # called only from other kernels (compiled into them, no signature of their own once the
 # callers come from numba's on-disk cache)
 INNER = {"lorna_geo.sim.render._log2_at_least_1", "lorna_geo.sim.render._fold",
-         "lorna_geo.lsd.detect._weights_tile", "lorna_geo.lsd.detect._pairwise"}
+         "lorna_geo.lsd.peaks._weights_tile", "lorna_geo.lsd.peaks._pairwise"}
 
 
 def _kernels() -> dict[str, CPUDispatcher]:
