@@ -230,7 +230,27 @@ def _empty(dem: Dem | None, layer: int, reason: str, t: dict[str, float]) -> Det
                      np.zeros(shape, np.float32), layer, reason, timings_s=t)
 
 
-def _no_safe_reason(hz: Hazards, lander: Lander) -> str:
+def _noise_max_m(dem: Dem, hz: Hazards) -> tuple[float, float, int]:
+    """(the cell σ of the quietest tenth of the complete footprints' cells (10th
+    percentile), the expected largest of a footprint's cells above its plane from that
+    noise alone, cells per footprint): the expected maximum of n independent N(0, σ²)
+    heights, σ·Φ⁻¹(n / (n + 1)), for a reason that says when noise, not relief, reads
+    rough even where the map is best."""
+    from statistics import NormalDist
+
+    if dem.sigma is None:
+        return math.nan, math.nan, 0
+    di, _ = _disk(hz.radius_m, dem.resolution)
+    n = int(len(di))
+    s = np.asarray(dem.sigma, np.float64)[hz.complete]
+    s = s[np.isfinite(s)]
+    if not len(s) or n < 2:
+        return math.nan, math.nan, n
+    sigma = float(np.percentile(s, 10.0))
+    return sigma, sigma * NormalDist().inv_cdf(n / (n + 1.0)), n
+
+
+def _no_safe_reason(hz: Hazards, lander: Lander, dem: Dem | None = None) -> str:
     c = hz.complete
     n = max(1, int(c.sum()))
     if not c.any():
@@ -239,9 +259,16 @@ def _no_safe_reason(hz: Hazards, lander: Lander) -> str:
         steep = float(np.mean(hz.slope_deg[c] > hz.max_slope_deg))
         rough = float(np.mean(hz.roughness_m[c] > hz.max_roughness_m))
         unc = float(np.mean(hz.uncertainty_m[c] > lander.max_uncertainty_m))
-    return (f"no safe cell: of {n} cells with a complete footprint {100 * steep:.0f}% are steeper "
-            f"than {hz.max_slope_deg:g} deg, {100 * rough:.0f}% rougher than {hz.max_roughness_m:g} m, "
-            f"{100 * unc:.0f}% more uncertain than {lander.max_uncertainty_m:g} m")
+    why = (f"no safe cell: of {n} cells with a complete footprint {100 * steep:.0f}% are steeper "
+           f"than {hz.max_slope_deg:g} deg, {100 * rough:.0f}% rougher than {hz.max_roughness_m:g} m, "
+           f"{100 * unc:.0f}% more uncertain than {lander.max_uncertainty_m:g} m")
+    if dem is not None and rough > 0.5:
+        sigma, noise, cells = _noise_max_m(dem, hz)
+        if noise > hz.max_roughness_m:
+            why += (f"; even the quietest tenth of the map (σ ≤ {sigma:.3f} m a cell) reads "
+                    f"{noise:.3f} m at the highest of a footprint's {cells} cells from its "
+                    "noise alone: the map is too noisy to certify that limit")
+    return why
 
 
 def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None = None,
@@ -288,7 +315,7 @@ def detect_sites(dem: Dem | Sequence[Dem], lander: Lander, cfg: LsdConfig | None
     det = Detection([], safe_map, hz.slope_deg, hz.roughness_m, hz.uncertainty_m, dist, k,
                     hazards=hz, timings_s=t, p_subres=p_sub)
     if not hz.safe.any():
-        det.reason = _no_safe_reason(hz, lander)
+        det.reason = _no_safe_reason(hz, lander, d)
         t["total"] = time.perf_counter() - t0
         return det
     n_cand = max(1, cfg.max_sites * cfg.candidates_factor)

@@ -93,6 +93,27 @@ def test_all_hazard_says_why():
     assert det.sites == [] and "steeper" in det.reason
 
 
+def test_a_flat_map_too_noisy_to_certify_says_so():
+    """Flat ground whose heights carry 5 cm of noise (σ says so) reads rougher than the
+    0.10 m limit from the noise alone: the reason names the quietest tenth's σ and what it
+    reads over a footprint (σ·Φ⁻¹(n/(n+1)) ≈ 2.7 σ for the default lander's ~316 cells at
+    0.1 m)."""
+    lander = load_lander("default")
+    rng = np.random.default_rng(1)
+    h = rng.normal(0.0, 0.05, (120, 120)).astype(np.float32)
+    noisy = Dem(h, 0, 0, 0.1, sigma=np.full(h.shape, 0.05, np.float32))
+    det = detect_sites(noisy, lander)
+    assert det.sites == [] and "rougher than" in det.reason
+    assert "too noisy to certify" in det.reason and "σ ≤ 0.050 m" in det.reason
+    got = float(det.reason.split(" a cell) reads ")[1].split(" m")[0])
+    assert 0.125 < got < 0.150
+    # rough for real (a 0.3 m bump field, 1 mm noise): no word about noise
+    bumps = (0.3 * (rng.random(h.shape) > 0.97)).astype(np.float32)
+    rough = Dem(bumps, 0, 0, 0.1, sigma=np.full(h.shape, 0.001, np.float32))
+    det = detect_sites(rough, lander)
+    assert det.sites == [] and "rougher than" in det.reason and "noisy" not in det.reason
+
+
 def test_layer_choice_by_hazard_size_and_altitude():
     lander = load_lander("default")
     cfg = LsdConfig()
