@@ -10,25 +10,29 @@ Furukawa & Hernández, *Multi-View Stereo: A Tutorial*, 2015, §2–3).
 
 How (:func:`sweep_clouds`):
 
-1. the ground window is cut into square tiles of ``tile_cells`` cells of ``cell_m``;
-2. the base surface is the sparse points' heights, gridded on cells of ``base_cell_m``
-   (:class:`BaseSurface`: median per cell, empty cells filled from the nearest one);
-3. a tile's sweep spans the heights of the sparse points over it and one base cell round
-   it, relative to that base (2nd to 98th percentile, ± ``pad_m``); tiles with fewer than
-   ``min_sparse`` such points are left out (no evidence of where the ground is);
-4. :func:`lorna_geo.sfm.multiview.height_field` sweeps the tile in the views that see all
-   of it (up to ``max_views``, spread evenly), without the per-patch registration the
-   site check uses (it would absorb a base-height error as a shift between views);
-5. a tile is kept when the sparse points held out of steps 2–3 (every fifth) agree with
-   the swept heights (median distance ≤ ``check_sigmas`` × √(σ_z² + (cell/2)²): feature
-   triangulation and photo-consistency are two independent measures of one surface);
-   its swept cells (least cost clearly below the
-   mean cost over the sweep) become one point cloud, each point with σ_z of eq. 5.3 for
-   the widest pair of the views that see the tile at their slant range (:func:`_sigma_z`).
-
-Cells stay unswept where fewer than ``min_views`` views see the whole tile, on textureless
-ground, and where occluders (trees, buildings seen from the side) break photo-consistency:
-their least cost is not clearly below the mean.
+1. the ground window is cut into square tiles of ``tile_cells`` cells of ``cell_m``, wider
+   (up to ``max_tile_cells``) where the sparse cloud is thin, so that ``check_points_per_tile``
+   points lie on a tile on average;
+2. the tiles fall in four folds by the parity of their row and column; the base surface of a
+   tile is the sparse points' heights *off its fold*, gridded on cells of ``base_cell_m``
+   (:class:`BaseSurface`: median per cell, empty cells filled from the nearest one), so no
+   point on the tile shapes it;
+3. a tile's sweep spans the heights of those points over it and one base cell round it (or
+   its ring of neighbour tiles), relative to that base (2nd to 98th percentile, widened to
+   the base's own spread over the tile, ± ``pad_m``); tiles with fewer than ``min_sparse``
+   such points are left out (no evidence of where the ground is);
+4. :func:`lorna_geo.sfm.sweep_field.tile_height_field` sweeps the tile in the views that see
+   all of it (up to ``max_views``, spread evenly): window-normalised photo-consistency, each
+   view read at the pyramid level of its ground pixel, the height step from the slant range;
+5. a tile is kept when the sparse points on it, on the cells it resolves, agree with the
+   swept heights: the median of |z_swept − z_point| / √(σ_z² + σ_point² + (cell/2)²) is at
+   most ``check_sigmas`` (feature triangulation and photo-consistency are two independent
+   measures of one surface; σ_point is the point's own, :func:`sparse_point_sigma`, when the
+   caller gives it); its resolved cells (least cost clearly below the mean cost over the
+   sweep, not at either end of the span) become one point cloud, each point with σ_z of
+   eq. 5.3 for the widest pair of the views that see the tile at their slant range
+   (:func:`_sigma_z`), or the spread of the tile's residuals beyond its points' own σ when
+   that is larger (the map's σ must hold what the check measured).
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ from lorna_geo.core.camera import Camera
 from lorna_geo.core.pointcloud import PointCloud
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.sfm.config import MultiViewConfig
-from lorna_geo.sfm.multiview import height_field, views_seeing
+from lorna_geo.sfm.multiview import views_seeing
 
 log = logging.getLogger(__name__)
 F64 = NDArray[np.float64]
@@ -64,9 +68,18 @@ class SweepConfig:
     sigma_px: the matching precision behind each point's σ_z. max_offset_m: the widest
     sweep either side of the base (caps the cost of a tile with stray sparse points).
     min_check_points / check_sigmas: a swept tile is kept only where at least this many
-    held-out sparse points (every fifth, left out of the base and the span) lie on it and
-    their median distance to the swept heights is at most check_sigmas × √(σ_z² + (cell/2)²)
-    (a Gaussian residual's median is 0.67 σ: 2 × is three times what a right sweep gives).
+    sparse points off the tile's base (module docstring, step 2) lie on its resolved cells
+    and the median of their distances to the swept heights over √(σ_z² + σ_point² +
+    (cell/2)²) is at most check_sigmas (a Gaussian residual's median is 0.67 σ: 2 × is
+    three times what a right sweep gives).
+    check_points_per_tile / max_tile_cells: tiles grow (up to max_tile_cells) until the
+    window's mean sparse density puts this many points on each. min_window_px: the sweep's
+    cell is the output cell doubled until window_cells cells hold this many pixels along
+    the views' lines of sight (:func:`_pixel_along_m`): a window of fewer matches noise
+    (odm_data_lewis at 0.1 m, 4.5 px: 58 tiles kept, MAD 0.94 m against COLMAP's points
+    within 150 m; at 0.2 m, 9 px: 97 tiles, 0.57 m; the rendered flight 75° off nadir
+    holds 5.0 px at 0.1 m and is 0.07 m MAD from the truth there, tests/sfm/test_sweep.py);
+    its points carry that cell as footprint.
     """
 
     tile_cells: int = 48
@@ -83,10 +96,19 @@ class SweepConfig:
     max_offset_m: float = 10.0
     min_check_points: int = 5
     check_sigmas: float = 2.0
+    check_points_per_tile: float = 10.0
+    max_tile_cells: int = 160
+    min_window_px: float = 5.0
 
     def __post_init__(self) -> None:
-        if self.tile_cells < 8:
-            raise ValueError(f"sweep.tile_cells must be >= 8, got {self.tile_cells}")
+        if self.tile_cells < 8 or self.max_tile_cells < self.tile_cells:
+            raise ValueError("sweep: need 8 <= tile_cells <= max_tile_cells, got "
+                             f"{self.tile_cells}, {self.max_tile_cells}")
+        if not (math.isfinite(self.min_window_px) and self.min_window_px >= 0):
+            raise ValueError(f"sweep.min_window_px must be >= 0, got {self.min_window_px}")
+        if not (math.isfinite(self.check_points_per_tile) and self.check_points_per_tile > 0):
+            raise ValueError("sweep.check_points_per_tile must be positive, got "
+                             f"{self.check_points_per_tile}")
         for k in ("base_cell_m", "pad_m", "step_px", "sigma_px", "max_offset_m"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v > 0):
@@ -142,23 +164,72 @@ class BaseSurface:
         return self.at(X, Y)
 
 
+def sparse_point_sigma(points: F64, obs_point: NDArray[np.int64], obs_centre: F64,
+                       focal_px: float, sigma_px: float) -> F64:
+    """Each sparse point's depth σ (m), eq. 5.3 over its own track: R²/(f·B)·σ_px with B
+    the widest separation of the cameras that observed it (``obs_centre``: (M, 3), one row
+    per observation, beside ``obs_point``), R their mean range, f (px) and σ_px the
+    reprojection precision at the observations' pixel size. inf for a point seen once.
+    odm_data_lewis (our SfM at 1000 px, σ_px = the 68th percentile of the reprojection
+    errors, 1.84 px at 4000 px): 0.70 of the points within 1 σ of COLMAP's nearest point."""
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    out = np.full(len(P), np.inf)
+    op = np.asarray(obs_point, np.int64)
+    C = np.asarray(obs_centre, np.float64).reshape(-1, 3)
+    ok = np.isfinite(C).all(axis=1) & (op >= 0) & (op < len(P))
+    op, C = op[ok], C[ok]
+    if not len(op):
+        return out
+    order = np.argsort(op, kind="stable")
+    op, C = op[order], C[order]
+    u, st = np.unique(op, return_index=True)
+    for p, c in zip(u, np.split(C, st[1:]), strict=True):
+        if len(c) < 2:
+            continue
+        B = float(np.max(np.linalg.norm(c[:, None, :] - c[None, :, :], axis=-1)))
+        if B > 0:
+            R = float(np.mean(np.linalg.norm(c - P[p], axis=1)))
+            out[p] = R * R / (focal_px * B) * sigma_px
+    return out
+
+
+def _tile_folds(P: F64, x_min: float, y_min: float, side: float) -> NDArray[np.int64]:
+    """The fold (0–3) of each point: the parity of the tile it lies on, (row % 2)·2 + col % 2."""
+    tj = np.floor((P[:, 0] - x_min) / side).astype(np.int64)
+    ti = np.floor((P[:, 1] - y_min) / side).astype(np.int64)
+    return (ti % 2) * 2 + tj % 2
+
+
 def sweep_clouds(images: Sequence[NDArray[Any]], wTcs: Sequence[F64], camera: Camera,
                  points: F64, cell_m: float, cfg: SweepConfig | None = None,
                  bounds: tuple[float, float, float, float] | None = None,
-                 progress: ProgressFn = null_progress, timestamp: float = 0.0
+                 progress: ProgressFn = null_progress, timestamp: float = 0.0,
+                 point_sigma: F64 | None = None
                  ) -> tuple[list[PointCloud], dict[str, Any]]:
     """Point clouds (world frame, one per swept tile) of the ground the views see.
 
     images: grey images of the views; wTcs: their poses (camera → world, the sparse
     points' frame); points: (N, 3) sparse world points (the base surface and each tile's
     sweep span); cell_m: the output cell (m); bounds: (x_min, y_min, x_max, y_max) of the
-    window (default: the sparse points' 2nd–98th percentiles). Returns the clouds and a
-    summary (tiles swept / skipped and why, points)."""
+    window (default: the sparse points' 2nd–98th percentiles); point_sigma: (N,) each
+    sparse point's own σ (m, :func:`sparse_point_sigma`; default 0: exact points). Returns
+    the clouds and a summary (tiles swept / skipped and why, points)."""
+    from lorna_geo.sfm.sweep_field import FieldConfig, ViewPyramid, tile_height_field
+
     cfg = cfg or SweepConfig()
     if not (math.isfinite(cell_m) and cell_m > 0):
         raise ValueError(f"sweep: cell_m must be positive, got {cell_m}")
     P = np.asarray(points, np.float64).reshape(-1, 3)
-    P = P[np.isfinite(P).all(axis=1)]
+    if point_sigma is None:
+        S = np.zeros(len(P))
+    else:
+        S = np.asarray(point_sigma, np.float64).reshape(-1)
+        if len(S) != len(P):
+            raise ValueError(f"sweep: {len(P)} points but {len(S)} point sigmas")
+        if (S < 0).any() or np.isnan(S).any():
+            raise ValueError("sweep: point sigmas must be >= 0 (inf: unknown)")
+    keep = np.isfinite(P).all(axis=1)
+    P, S = P[keep], S[keep]
     skipped: dict[str, int] = {}
     summary: dict[str, Any] = {"tiles": 0, "swept": 0, "skipped": skipped, "points": 0,
                                "cell_m": float(cell_m)}
@@ -172,24 +243,53 @@ def sweep_clouds(images: Sequence[NDArray[Any]], wTcs: Sequence[F64], camera: Ca
         hi = np.percentile(P[:, :2], 98.0, axis=0)
         bounds = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
     x_min, y_min, x_max, y_max = bounds
+    in_win = ((P[:, 0] >= x_min) & (P[:, 0] < x_max) & (P[:, 1] >= y_min) & (P[:, 1] < y_max))
+    n_in = int(in_win.sum())
+    # the sweep's cell: the output cell, doubled until the window holds min_window_px
+    # pixels along the line of sight of the views (median over the window's sparse points)
+    pix = _pixel_along_m(camera, wTcs, P[in_win])
+    summary["pixel_along_m"] = pix
+    out_cell = float(cell_m)
+    if math.isfinite(pix):
+        while cfg.window_cells * cell_m < cfg.min_window_px * pix and cell_m < 64 * out_cell:
+            cell_m *= 2.0
+    summary["cell_m"] = float(cell_m)
+    # tiles of at least tile_cells, wider where the sparse cloud is thin: on average
+    # check_points_per_tile points on each (a survey's cloud, ~0.03 points per m² on
+    # odm_data_lewis, puts under one on a 48-cell tile of 0.1 m)
+    area = max((x_max - x_min) * (y_max - y_min), cell_m * cell_m)
     t = cfg.tile_cells
-    nx = max(1, int(math.ceil((x_max - x_min) / (t * cell_m))))
-    ny = max(1, int(math.ceil((y_max - y_min) / (t * cell_m))))
+    if n_in > 0:
+        want = math.sqrt(cfg.check_points_per_tile * area / n_in) / cell_m
+        t = int(min(max(t, math.ceil(want)), cfg.max_tile_cells))
+    side = t * cell_m
+    summary["tile_cells"] = t
+    nx = max(1, int(math.ceil((x_max - x_min) / side)))
+    ny = max(1, int(math.ceil((y_max - y_min) / side)))
+    fcfg = FieldConfig(window_cells=cfg.window_cells, step_px=cfg.step_px,
+                       min_views=cfg.min_views, max_views=cfg.max_views,
+                       min_contrast=cfg.min_contrast, median_cells=cfg.median_cells)
     mv = MultiViewConfig(window_cells=cfg.window_cells, step_px=cfg.step_px,
                          min_views=cfg.min_views, max_views=cfg.max_views,
                          min_contrast=cfg.min_contrast, median_cells=cfg.median_cells,
                          align_iterations=0)
-    # every fifth sparse point is held out of the base and the sweep span: the tiles are
-    # checked against them (a sweep that stayed near a base made from the same points
-    # would agree with those points whatever the images say)
-    held = np.arange(len(P)) % 5 == 4
-    if (~held).sum() >= cfg.min_sparse:
-        P, Pc = P[~held], P[held]
-    else:
-        Pc = P
-    surface = BaseSurface.from_points(P, cfg.base_cell_m)
+    # Each tile is checked against every sparse point on it, and none of those shaped its
+    # base or its sweep span: the tiles fall in four folds by the parity of their row and
+    # column, and a tile's base surface is made from the points off the tiles of its fold
+    # (its eight neighbours are of the other three). A sweep that stayed near a base made
+    # from its own check points would agree with them whatever the images say; holding out
+    # every fifth point instead left a survey's thin sparse cloud (odm_data_lewis: ~1 point
+    # per 30 m²) with under 5 check points on nearly every tile.
+    fold = _tile_folds(P, x_min, y_min, side)
+    surfaces: dict[int, BaseSurface | None] = {}
+    for f in range(4):
+        off = fold != f
+        surfaces[f] = (BaseSurface.from_points(P[off], cfg.base_cell_m)
+                       if off.sum() >= cfg.min_sparse else None)
+    pyr: ViewPyramid | None = None
     clouds: list[PointCloud] = []
-    chk: list[float] = []  # held-out points' median distance to the swept heights, a tile each
+    chk: list[float] = []  # check points' median distance to the swept heights, a tile each
+    sig_tiles: list[float] = []  # the σ each kept tile's points carry
     summary["tiles"] = nx * ny
     done = 0
     for ti in range(ny):
@@ -198,48 +298,79 @@ def sweep_clouds(images: Sequence[NDArray[Any]], wTcs: Sequence[F64], camera: Ca
             progress(done, nx * ny, f"sweep tile {done}/{nx * ny}")
             x = x_min + (tj * t + np.arange(t) + 0.5) * cell_m
             y = y_min + (ti * t + np.arange(t) + 0.5) * cell_m
-            # the sparse points over the tile and one base cell round it (a survey's
-            # sparse cloud is thin: ~1 point per 10 m² on odm_data_lewis)
+            f = (ti % 2) * 2 + tj % 2
+            surface = surfaces[f]
+            # the sparse points round the tile (one base cell out), off its fold
             mrg = 0.5 * cell_m + cfg.base_cell_m
-            inside = ((P[:, 0] >= x[0] - mrg) & (P[:, 0] < x[-1] + mrg)
-                      & (P[:, 1] >= y[0] - mrg) & (P[:, 1] < y[-1] + mrg))
-            if int(inside.sum()) < cfg.min_sparse:
+            near = ((P[:, 0] >= x[0] - mrg - side) & (P[:, 0] < x[-1] + mrg + side)
+                    & (P[:, 1] >= y[0] - mrg - side) & (P[:, 1] < y[-1] + mrg + side))
+            inside = near & (fold != f) & (P[:, 0] >= x[0] - mrg) & (P[:, 0] < x[-1] + mrg) \
+                & (P[:, 1] >= y[0] - mrg) & (P[:, 1] < y[-1] + mrg)
+            ring = near & (fold != f)
+            if surface is None or int(ring.sum()) < cfg.min_sparse:
                 skipped["few_sparse_points"] = skipped.get("few_sparse_points", 0) + 1
                 continue
             # (before the sweep: a tile that cannot be checked is not swept)
-            own = ((Pc[:, 0] >= x[0] - 0.5 * cell_m) & (Pc[:, 0] < x[-1] + 0.5 * cell_m)
-                   & (Pc[:, 1] >= y[0] - 0.5 * cell_m) & (Pc[:, 1] < y[-1] + 0.5 * cell_m))
+            own = ((P[:, 0] >= x[0] - 0.5 * cell_m) & (P[:, 0] < x[-1] + 0.5 * cell_m)
+                   & (P[:, 1] >= y[0] - 0.5 * cell_m) & (P[:, 1] < y[-1] + 0.5 * cell_m)
+                   & np.isfinite(S))
             if int(own.sum()) < cfg.min_check_points:
                 skipped["few_sparse_points_to_check"] = skipped.get("few_sparse_points_to_check", 0) + 1
                 continue
             base = surface.on_grid(x, y)
-            resid = P[inside, 2] - surface.at(P[inside, 0], P[inside, 1])
+            # the span: the heights of the points round the tile relative to the base (the
+            # ring of neighbour tiles when fewer than min_sparse lie within a base cell)
+            sel = inside if int(inside.sum()) >= cfg.min_sparse else ring
+            resid = P[sel, 2] - surface.at(P[sel, 0], P[sel, 1])
+            # and the base's own spread over the tile (it is extrapolated from the neighbours)
             r_lo, r_hi = np.percentile(resid, [2.0, 98.0])
+            r_lo = min(float(r_lo), float(np.min(base) - np.max(base)))
+            r_hi = max(float(r_hi), float(np.max(base) - np.min(base)))
             lo_off = float(np.clip(r_lo - cfg.pad_m, -cfg.max_offset_m, -cfg.step_px * 1e-3))
             hi_off = float(np.clip(r_hi + cfg.pad_m, cfg.step_px * 1e-3, cfg.max_offset_m))
-            tile_cfg = dataclasses.replace(mv, min_offset_m=min(lo_off, -1e-3),
-                                           max_offset_m=max(hi_off, 1e-3))
-            hf = height_field(images, wTcs, camera, x, y, base, tile_cfg)
+            lo_off, hi_off = min(lo_off, -1e-3), max(hi_off, 1e-3)
+            if pyr is None:
+                pyr = ViewPyramid(images)
+            hf, _ = tile_height_field(pyr, wTcs, camera, x, y, base, lo_off, hi_off, fcfg)
             if hf.n_views < cfg.min_views:
                 skipped["few_views"] = skipped.get("few_views", 0) + 1
                 continue
             if not hf.resolved.any():
                 skipped["no_cell_resolved"] = skipped.get("no_cell_resolved", 0) + 1
                 continue
+            tile_cfg = dataclasses.replace(mv, min_offset_m=lo_off, max_offset_m=hi_off)
             sig = _sigma_z(camera, wTcs, x, y, base, tile_cfg, cfg.sigma_px)
             if not math.isfinite(sig):
                 skipped["no_parallax"] = skipped.get("no_parallax", 0) + 1
                 continue
             # the sweep must agree with the features triangulated over the tile: two
             # independent measures of one surface (a wrong minimum over low or repeated
-            # texture, or trees seen edge-on, makes the photo-consistency surface wander)
-            ci = np.clip(((Pc[own, 1] - y[0]) / cell_m + 0.5).astype(np.int64), 0, t - 1)
-            cj = np.clip(((Pc[own, 0] - x[0]) / cell_m + 0.5).astype(np.int64), 0, t - 1)
-            disagree = float(np.median(np.abs(hf.z[ci, cj] - Pc[own, 2])))
-            chk.append(disagree)
-            if not disagree <= cfg.check_sigmas * math.hypot(sig, 0.5 * cell_m):
+            # texture, or trees seen edge-on, makes the photo-consistency surface wander),
+            # each residual in units of both measures' σ and the cell's half width
+            # (only on the cells it maps: an unresolved cell keeps the base, which is made
+            # of sparse points and agrees with its neighbours' whatever the images say)
+            ci = np.clip(((P[own, 1] - y[0]) / cell_m).astype(np.int64), 0, t - 1)
+            cj = np.clip(((P[own, 0] - x[0]) / cell_m).astype(np.int64), 0, t - 1)
+            on = hf.resolved[ci, cj]
+            if int(on.sum()) < cfg.min_check_points:
+                skipped["few_check_points_on_swept_cells"] = skipped.get(
+                    "few_check_points_on_swept_cells", 0) + 1
+                continue
+            d = np.abs(hf.z[ci[on], cj[on]] - P[own][on, 2])
+            tol = np.sqrt(sig * sig + S[own][on] ** 2 + (0.5 * cell_m) ** 2)
+            chk.append(float(np.median(d)))
+            if not float(np.median(d / tol)) <= cfg.check_sigmas:
                 skipped["disagrees_with_sparse"] = skipped.get("disagrees_with_sparse", 0) + 1
                 continue
+            # the tile's σ: eq. 5.3's, or the spread of its residuals that the sparse points'
+            # own σ does not explain, when larger (odm_data_lewis: tiles ~300 m away agree
+            # with their points to 2-3 m MAD against eq. 5.3's 0.1-0.3 m — pose error and
+            # trees grow with the range as the disparity term does, and are not in it)
+            r = hf.z[ci[on], cj[on]] - P[own][on, 2]
+            spread = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+            excess = spread * spread - float(np.median(S[own][on] ** 2))
+            sig = max(sig, math.sqrt(excess) if excess > 0 else 0.0)
+            sig_tiles.append(sig)
             X, Y = np.meshgrid(x, y)
             m = hf.resolved & np.isfinite(hf.z)
             n = int(m.sum())
@@ -250,9 +381,39 @@ def sweep_clouds(images: Sequence[NDArray[Any]], wTcs: Sequence[F64], camera: Ca
             summary["points"] += n
     summary["check_m"] = ({"tiles": len(chk), "median": float(np.median(chk)),
                            "p90": float(np.percentile(chk, 90))} if chk else None)
+    summary["sigma_m"] = ({"median": float(np.median(sig_tiles)),
+                           "p90": float(np.percentile(sig_tiles, 90))} if sig_tiles else None)
     log.info("plane sweep: %d of %d tiles swept, %d points at %.3f m", summary["swept"],
              nx * ny, summary["points"], cell_m)
     return clouds, summary
+
+
+def _pixel_along_m(camera: Camera, wTcs: Sequence[F64], points: F64, n_max: int = 2000) -> float:
+    """Median over ``points`` (at most ``n_max``, evenly taken) of the finest ground pixel
+    along the line of sight among the views that see each: R/(f·|cos θ|), θ between the
+    ray and the normal of the plane through the points (capped at 85°); nan without any."""
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(P) < 3 or not len(wTcs):
+        return float("nan")
+    P = P[np.linspace(0, len(P) - 1, min(n_max, len(P))).astype(np.int64)]
+    n = np.linalg.svd(P - P.mean(axis=0), full_matrices=False)[2][-1]
+    best = np.full(len(P), np.inf)
+    cmin = math.cos(math.radians(85.0))
+    for T in wTcs:
+        T = np.asarray(T, np.float64)
+        pc = (P - T[:3, 3]) @ T[:3, :3]
+        front = pc[:, 2] > 0
+        uv = np.full((len(P), 2), -1.0)
+        if front.any():
+            uv[front] = camera.project(pc[front])
+        seen = front & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) \
+            & (uv[:, 1] < camera.height)
+        ray = P - T[:3, 3]
+        R = np.linalg.norm(ray, axis=1)
+        c = np.maximum(np.abs(ray @ n) / np.maximum(R, 1e-9), cmin)
+        best = np.where(seen, np.minimum(best, R / (camera.focal_px * c)), best)
+    ok = np.isfinite(best)
+    return float(np.median(best[ok])) if ok.any() else float("nan")
 
 
 def _sigma_z(camera: Camera, wTcs: Sequence[F64], x: F64, y: F64, base: F64,
@@ -278,4 +439,4 @@ def _sigma_z(camera: Camera, wTcs: Sequence[F64], x: F64, y: F64, base: F64,
     return float(rng * rng / (camera.focal_px * spread) * sigma_px)
 
 
-__all__ = ["BaseSurface", "SweepConfig", "sweep_clouds"]
+__all__ = ["BaseSurface", "SweepConfig", "sparse_point_sigma", "sweep_clouds"]

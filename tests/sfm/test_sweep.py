@@ -139,20 +139,88 @@ def test_reconstruct_maps_an_oblique_photo_set_with_the_sweep(world: tuple[Rende
     rep = reconstruct(root, tmp_path / "run")
     ph = rep["photos"]
     assert rep["mode"] == "photos" and ph["registered"] == len(frames)
-    assert ph["sweep"]["swept"] > 0 and ph["dense_points"] > 10_000, ph.get("sweep")
+    assert ph["sweep"]["swept"] > 0, ph.get("sweep")
     assert "no_cloud_reason" not in ph
-    d = Dem.load_npz(tmp_path / "run" / "dem_layer3.npz")
+    # 75° off nadir from 20 m: at the image centres a pixel covers ~15 cm across and ~57 cm
+    # along the line of sight (lorna_geo.sfm.oblique), the area of a 30 cm square, so the
+    # map's finest layer is 0.4 m (0.1 m from the nadir formula's 4 cm "ground pixel")
+    res = rep["resolution"]
+    assert res["altitude_source"].startswith("nadir equivalent")
+    assert 0.25 < res["ground_pixel_m"] < 0.5 and res["map_finest_m"] == pytest.approx(0.4)
+    d = Dem.load_npz(sorted((tmp_path / "run").glob("dem_layer*.npz"))[-1])
+    assert d.resolution == pytest.approx(0.4)
     h = np.asarray(d.height, np.float64)
     ok = np.isfinite(h) & np.asarray(d.observed, bool)
     ii, jj = np.nonzero(ok)
     x, y = d.x0 + (jj + 0.5) * d.resolution, d.y0 + (ii + 0.5) * d.resolution
     e = h[ok] - np.array([r.height_at(a, b) for a, b in zip(x, y, strict=True)])
-    assert ok.sum() > 10_000
-    # (the photo path's BA frame is the priors', here the true poses: no datum shift)
-    assert abs(np.median(e)) < 0.05 and np.percentile(np.abs(e), 90) < 0.3
+    e = e[np.isfinite(e)]  # (cells past the rendered terrain's edge have no truth)
+    assert len(e) > 3000  # ~500 m² at 0.4 m
+    # (the photo path's BA frame is the priors', here the true poses: no datum shift);
+    # measured: bias 0.058 m, p90 0.56 m against the 0.4 m cells' centres
+    assert abs(np.median(e)) < 0.1 and np.percentile(np.abs(e), 90) < 0.75
     assert "multi-view plane sweep" in (tmp_path / "run" / "report.md").read_text()
     # the run folder's config is the one the map had (rerunnable as it stands)
     from lorna_geo.config import load_config
 
     assert load_config(tmp_path / "run" / "config.yaml").map.size_m == pytest.approx(
         rep["map"]["extent_m"], abs=2 * d.resolution * 8)
+
+
+def _thin(sparse: np.ndarray, n: int, noise_m: float, seed: int) -> np.ndarray:
+    """A survey's thin sparse cloud: n of the points, with noise_m of height noise."""
+    rng = np.random.default_rng(seed)
+    P = sparse[rng.choice(len(sparse), n, replace=False)].copy()
+    P[:, 2] += rng.normal(0.0, noise_m, n)
+    return P
+
+
+def test_thin_noisy_sparse_cloud_with_its_sigma_maps_the_ground(
+        world: tuple[Renderer, np.ndarray]) -> None:
+    """A survey's sparse cloud (odm_data_lewis: ~0.03 points per m², σ ~0.9 m at 1000 px):
+    tiles grow until points lie on them, and the check weighs each point by its own σ.
+    The heights are the images', not the sparse points': against the truth they are far
+    better than the points' 0.3 m, in every band of distance from the flight."""
+    r, sparse = world
+    imgs, poses = _flight(r, 45.0)
+    thin = _thin(sparse, 120, 0.3, 5)
+    clouds, summary = sweep_clouds(imgs, poses, CAM, thin, 0.1, bounds=WINDOW,
+                                   point_sigma=np.full(len(thin), 0.3))
+    assert summary["tile_cells"] > SweepConfig().tile_cells
+    e, sig = _errors(r, clouds)
+    xyz = np.vstack([c.xyz for c in clouds])
+    n_cells = (WINDOW[2] - WINDOW[0]) * (WINDOW[3] - WINDOW[1]) / 0.01
+    assert len(e) >= 0.5 * n_cells, summary
+    # bands of distance ahead of the first camera (y = -30): 15-30, 30-40, 40-50 m
+    for lo, hi, mad_max in ((15.0, 30.0, 0.06), (30.0, 40.0, 0.08), (40.0, 50.0, 0.12)):
+        band = (xyz[:, 1] + 30.0 >= lo) & (xyz[:, 1] + 30.0 < hi)
+        assert band.sum() > 0.1 * len(e), (lo, hi)
+        eb = e[band]
+        assert abs(np.median(eb)) < 0.03, (lo, hi)
+        assert 1.4826 * np.median(np.abs(eb - np.median(eb))) < mad_max, (lo, hi)
+        assert np.percentile(np.abs(eb), 95) < 4 * mad_max, (lo, hi)
+
+
+def test_thin_cloud_refuses_wrong_images_and_overclaimed_points(
+        world: tuple[Renderer, np.ndarray]) -> None:
+    """Bad input the check must catch: the images of another place (the flight reversed)
+    and sparse points that claim σ 0 with 0.3 m of noise both leave (nearly) nothing."""
+    r, sparse = world
+    imgs, poses = _flight(r, 45.0)
+    thin = _thin(sparse, 120, 0.3, 5)
+    sig = np.full(len(thin), 0.3)
+    good, _ = sweep_clouds(imgs, poses, CAM, thin, 0.1, bounds=WINDOW, point_sigma=sig)
+    bad, s_bad = sweep_clouds(imgs[::-1], poses, CAM, thin, 0.1, bounds=WINDOW, point_sigma=sig)
+    n_good = sum(len(c) for c in good)
+    assert sum(len(c) for c in bad) < 0.2 * n_good, s_bad
+    assert s_bad["skipped"].get("disagrees_with_sparse", 0) > 0
+    over, s_over = sweep_clouds(imgs, poses, CAM, thin, 0.1, bounds=WINDOW)
+    assert sum(len(c) for c in over) < 0.2 * n_good, s_over
+    with pytest.raises(ValueError, match="point sigmas"):
+        sweep_clouds(imgs, poses, CAM, thin, 0.1, point_sigma=sig[:-1])
+    with pytest.raises(ValueError, match="point sigmas"):
+        sweep_clouds(imgs, poses, CAM, thin, 0.1, point_sigma=-sig)
+    with pytest.raises(ValueError, match="check_points_per_tile"):
+        SweepConfig(check_points_per_tile=0.0)
+    with pytest.raises(ValueError, match="max_tile_cells"):
+        SweepConfig(tile_cells=64, max_tile_cells=32)
