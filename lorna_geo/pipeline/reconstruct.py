@@ -472,12 +472,20 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     # its SfM runs first, as it knows the height above the ground the priors may not
     photo = photo_set_path(ds)  # None for stereo sets and video-rate flights
     agl = None
+    oblique = None
     min_width = 1000
     if photo is not None:
         photo.sfm(ds, timer, progress)
         # from here on, the lens as the SfM calibrated it (dense pairs, sweep, mosaic)
         ds = photo.calibrated(ds)
         agl = photo.altitude_agl()
+        oblique = _oblique_view(photo, ds)
+        if oblique is not None and oblique.oblique:
+            # tilted photos: the ground pixel at the image centres' slant range and
+            # incidence (lorna_geo.sfm.oblique), not the height above the ground over f
+            agl = (oblique.nadir_equivalent_altitude_m(),
+                   f"nadir equivalent of the SfM's {oblique.text(ds.camera.focal_px)} "
+                   f"at {ds.camera.width} px")
         min_width = photo.sfm_width(ds)
     cfg, lander_obj, resolution = resolve_run_config(ds, cfg, lander_obj, profile, pinned,
                                                      altitude=agl, photos=photo is not None,
@@ -520,6 +528,10 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
             x_lo, y_lo, x_hi, y_hi = swept["bounds_m"]
             centre = np.array([0.5 * (x_lo + x_hi), 0.5 * (y_lo + y_hi)])
             size = max(cfg.map.size_m, x_hi - x_lo, y_hi - y_lo)
+            if oblique is not None and oblique.oblique:
+                # (the window resolve_config sized from a nadir footprint, image width ×
+                # ground pixel, is not what tilted photos see: the swept ground is)
+                size = max(x_hi - x_lo, y_hi - y_lo) + 2.0 * cfg.map.finest_resolution_m
             cfg = dataclasses.replace(cfg, map=dataclasses.replace(cfg.map, size_m=float(size)))
             prepare_run_dir(run, cfg)  # config.yaml: the window the map really has
         m = MultiResMap(cfg.map, center_xy=centre)
@@ -556,6 +568,8 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
         mv_check = MultiViewSiteCheck([kf_images[k] for k in ks], [refined[k] for k in ks],
                                       ds.camera, lander_obj, cfg.sfm.multiview)
     gsd = _ground_pixel_at_detection(layers, alt, resolution.focal_px, resolution.ground_pixel_m)
+    if oblique is not None and oblique.oblique:
+        gsd = resolution.ground_pixel_m  # tilted photos: camera height over f is not it
     with timer("detect"):
         det = detect_sites(layers, lander_obj, cfg.lsd, altitude_m=alt,
                            timestamp=float(ds.frames[-1].timestamp), verify=mv_check,
@@ -614,6 +628,16 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     report["timings_s"]["total"] = time.perf_counter() - t_start
     write_report(run, report, _markdown(report) + photo_md)
     return report
+
+
+def _oblique_view(photo: Any, ds: Dataset) -> Any:
+    """The photo SfM's :class:`lorna_geo.sfm.oblique.CentreView` (None without one)."""
+    from lorna_geo.sfm.oblique import centre_view
+
+    ours = getattr(photo, "ours", None)
+    if ours is None or not ours.wTc:
+        return None
+    return centre_view(ds.camera, ours.wTc, ours.points)
 
 
 def _ground_pixel_at_detection(layers: list[Dem], alt_z: float, focal_px: float,
