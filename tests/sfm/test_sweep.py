@@ -13,7 +13,7 @@ from lorna_geo.core.camera import Camera
 from lorna_geo.core.dem import Dem
 from lorna_geo.dataset.contract import Frame, write_dataset
 from lorna_geo.sfm.dense import DegeneratePairError, dense_pair
-from lorna_geo.sfm.sweep import BaseSurface, SweepConfig, sweep_clouds
+from lorna_geo.sfm.sweep import BaseSurface, SweepConfig, sparse_point_sigma, sweep_clouds
 from lorna_geo.sim.render import Renderer
 from lorna_geo.sim.terrain import TerrainConfig, generate_terrain
 
@@ -224,3 +224,19 @@ def test_thin_cloud_refuses_wrong_images_and_overclaimed_points(
         SweepConfig(check_points_per_tile=0.0)
     with pytest.raises(ValueError, match="max_tile_cells"):
         SweepConfig(tile_cells=64, max_tile_cells=32)
+
+
+def test_sparse_point_sigma_is_eq_5_3_over_each_track() -> None:
+    P = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [0.0, 9.0, 0.0]])
+    cams = np.array([[-10.0, 0.0, 100.0], [10.0, 0.0, 100.0], [0.0, 0.0, 100.0]])
+    # point 0: three views, widest pair 20 m apart; point 1: one view; point 2: none
+    obs_point = np.array([0, 0, 0, 1])
+    obs_centre = cams[[0, 1, 2, 0]]
+    s = sparse_point_sigma(P, obs_point, obs_centre, focal_px=1000.0, sigma_px=2.0)
+    R = np.mean(np.linalg.norm(cams - P[0], axis=1))
+    assert s[0] == pytest.approx(R * R / (1000.0 * 20.0) * 2.0)
+    assert np.isinf(s[1]) and np.isinf(s[2])
+    # observations of unknown cameras (nan centres) or out-of-range points are left out
+    bad = sparse_point_sigma(P, np.array([0, 0, 7]), np.array([cams[0], [np.nan] * 3, cams[1]]),
+                             1000.0, 2.0)
+    assert np.isinf(bad).all()
