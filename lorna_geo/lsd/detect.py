@@ -93,8 +93,11 @@ def choose_layer(layers: Sequence[Dem], lander: Lander, cfg: LsdConfig,
         ground = float(np.median(np.asarray(layers[k_best].height)[_known(layers[k_best])]))
 
     def fits(k: int) -> bool:
+        # the footprint inside the grid, and wide enough for a plane: a cell coarser than
+        # the envelope radius leaves the disk one cell, with no slope to fit
         d = layers[k]
-        return 2 * lander.envelope_radius_m / d.resolution + 1 <= min(d.shape) and counts[k] > 0
+        return (2 * lander.envelope_radius_m / d.resolution + 1 <= min(d.shape)
+                and d.resolution <= lander.envelope_radius_m and counts[k] > 0)
 
     def seen_from_altitude(k: int) -> bool:
         return (ground is None or altitude_m is None
@@ -114,7 +117,9 @@ def choose_layer(layers: Sequence[Dem], lander: Lander, cfg: LsdConfig,
             return k, ""
     ok = [k for k in range(len(layers)) if fits(k)]
     if not ok:
-        return -1, "no layer is large enough to hold the lander footprint"
+        return -1, ("no layer holds the lander footprint (envelope radius "
+                    f"{lander.envelope_radius_m:g} m) both inside its grid and over more than "
+                    "one cell")
     return max(ok, key=lambda k: counts[k]), ""
 
 

@@ -114,6 +114,19 @@ def test_a_flat_map_too_noisy_to_certify_says_so():
     assert det.sites == [] and "rougher than" in det.reason and "noisy" not in det.reason
 
 
+def test_a_layer_coarser_than_the_footprint_is_never_chosen():
+    """A cell wider than the envelope radius leaves the footprint one cell: no plane to fit
+    (it divided by zero). Alone it gives no sites and a reason; beside a finer layer the
+    finer one is taken."""
+    lander = load_lander("default")  # envelope radius 1 m
+    coarse = Dem(np.zeros((40, 40), np.float32), 0, 0, 1.5)
+    det = detect_sites([coarse], lander)
+    assert det.layer == -1 and det.sites == [] and "over more than one cell" in det.reason
+    fine = Dem(np.zeros((60, 60), np.float32), 0, 0, 0.75)
+    det = detect_sites([coarse, fine], lander)
+    assert det.layer == 1 and len(det.sites) >= 1
+
+
 def test_layer_choice_by_hazard_size_and_altitude():
     lander = load_lander("default")
     cfg = LsdConfig()
