@@ -387,17 +387,27 @@ def _sweep(ds: Dataset, ours: SfmRun, cfg: LornaConfig, progress: ProgressFn
     median. The summary's ``bounds_m`` is the window (``reconstruct`` centres its map there:
     an oblique camera sees ground far from below itself)."""
     from lorna_geo.sfm.resolution import MAX_MAP_CELLS
-    from lorna_geo.sfm.sweep import sweep_clouds
+    from lorna_geo.sfm.sweep import sparse_point_sigma, sweep_clouds
 
     names = [f.image for f in ds.frames if f.image in ours.wTc]
     idx = {f.image: k for k, f in enumerate(ds.frames)}
     P = np.asarray(ours.points, np.float64).reshape(-1, 3)
-    P = P[np.isfinite(P).all(axis=1)]
+    # each point's own σ (eq. 5.3 over its track at the SfM's reprojection precision, the
+    # 68th percentile of its errors): the sweep's check weighs its residuals by it
+    err = ours.reprojection_errors_px()
+    err = err[np.isfinite(err)]
+    sigma_px = float(np.percentile(err, 68)) if len(err) else 1.0
+    C_obs = np.array([ours.wTc[ours.images[i]][:3, 3] if ours.images[i] in ours.wTc
+                      else np.full(3, np.nan) for i in ours.obs_image]).reshape(-1, 3)
+    S = sparse_point_sigma(P, ours.obs_point, C_obs, ours.camera.focal_px, sigma_px)
+    fin = np.isfinite(P).all(axis=1)
+    P, S = P[fin], S[fin]
     cell = float(cfg.map.finest_resolution_m)
     C = np.array([ours.wTc[n][:3, 3] for n in names])
     if len(P):
         near = np.min(np.linalg.norm(P[:, None, :] - C[None, :, :], axis=-1), axis=1)
-        P = P[near <= ds.camera.focal_px * SWEEP_GSD_CELLS * cell]
+        keep = near <= ds.camera.focal_px * SWEEP_GSD_CELLS * cell
+        P, S = P[keep], S[keep]
     if len(P) < 20:
         return [], {"skipped": {"too_few_sparse_points_in_range": len(P)}}
     lo = np.percentile(P[:, :2], 2.0, axis=0)
@@ -410,8 +420,10 @@ def _sweep(ds: Dataset, ours: SfmRun, cfg: LornaConfig, progress: ProgressFn
     images = [ds.load_image(idx[n], grayscale=True) for n in names]
     clouds, summary = sweep_clouds(images, [ours.wTc[n] for n in names], ds.camera, P, cell,
                                    bounds=bounds, progress=progress,
-                                   timestamp=float(ds.frames[idx[names[-1]]].timestamp))
+                                   timestamp=float(ds.frames[idx[names[-1]]].timestamp),
+                                   point_sigma=S)
     summary["bounds_m"] = list(bounds)
+    summary["sparse_sigma_px"] = sigma_px
     return clouds, summary
 
 

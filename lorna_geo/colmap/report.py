@@ -228,9 +228,10 @@ def mosaic_image(ds: Dataset, poses: dict[str, F64], dem: Dem, resolution: float
                 cache[key] = img
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-        u = np.rint(uv[:, 0]).astype(int)
-        v = np.rint(uv[:, 1]).astype(int)
-        ok = np.isfinite(uv).all(axis=1) & (u >= 0) & (u < img.shape[1]) & (v >= 0) & (v < img.shape[0])
+        fin = np.isfinite(uv).all(axis=1)  # NaN behind the camera (an oblique view's sky)
+        u = np.rint(np.where(fin, uv[:, 0], -1.0)).astype(int)
+        v = np.rint(np.where(fin, uv[:, 1], -1.0)).astype(int)
+        ok = fin & (u >= 0) & (u < img.shape[1]) & (v >= 0) & (v < img.shape[0])
         rows, cols = np.nonzero(m)
         out[rows[ok], cols[ok]] = img[v[ok], u[ok], :3][:, ::-1]
     return out, (x0, x0 + W * res, y0, y0 + H * res)
