@@ -36,6 +36,7 @@ from lorna_geo.core.poses import inverse, relative_rotation_error_deg
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.core.run import StageTimer, prepare_run_dir, write_report
 from lorna_geo.dataset.contract import Dataset, Frame, read_dataset, write_frames_csv
+from lorna_geo.pipeline.depth_figures import _dense_figures, _depth_stats
 
 log = logging.getLogger(__name__)
 
@@ -136,71 +137,6 @@ def _scenario_terrain(ds: Dataset) -> Any | None:
         return None
 
 
-def _median_of(parts: list[F64], buf: F64 | None = None) -> float:
-    """np.median of the concatenated ``parts``, through ``buf`` (a float64 array of their
-    total size, overwritten) when given: one copy of the data, partitioned in place."""
-    a = np.concatenate(parts, out=buf) if buf is not None else np.concatenate(parts)
-    return float(np.median(a, overwrite_input=True))
-
-
-def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64],
-                 true_z: list[F64] | None = None,
-                 sigma_medians: tuple[float, float] | None = None) -> dict[str, float]:
-    """Depth error of dense points against the true depth of their reference frame.
-
-    With ``true_z`` (each cloud's true depths, the same points as ``errs``) also a
-    DIAGNOSTIC that is not the issue's measure: the ratio to the eq. 5.3 σ_z after each
-    pair's common-mode scale (median estimated/true depth of the pair) is divided out —
-    how much of the error is the flight's scale, which images cannot observe (the scale
-    of a pair's baseline comes from the drifting priors). ``sigma_medians``: the medians
-    of the concatenated ``sig`` and ``sig_d`` when the caller has them already.
-
-    A ×2 flight has ~15 M points: the figures are those of the concatenated arrays, but
-    each median is taken once, in place, and one buffer holds |error| and then the
-    diagnostic's errors (every fresh array of that size costs as much as a median)."""
-    if not errs:
-        return {}
-    a = np.concatenate(errs)
-    n, mean_e = int(a.size), float(a.mean())
-    np.abs(a, out=a)
-    # shares within σ: counts per cloud (exact integers) over the total
-    within = within_d = 0
-    o = 0
-    for s_i, sd_i in zip(sig, sig_d, strict=True):
-        ai = a[o:o + len(s_i)]
-        within += int(np.count_nonzero(ai <= s_i))
-        within_d += int(np.count_nonzero(ai <= sd_i))
-        o += len(s_i)
-    m_a = float(np.median(a, overwrite_input=True))  # a's order is spent from here
-    if sigma_medians is None:
-        m_s, m_sd = _median_of(sig, a), _median_of(sig_d, a)
-    else:
-        m_s, m_sd = sigma_medians
-    out = {"n_points": n, "median_abs_error_m": m_a, "mean_error_m": mean_e,
-           "median_sigma_z_m": m_s, "median_sigma_z_disparity_m": m_sd,
-           "ratio_median_error_to_sigma": m_a / m_s,
-           "ratio_median_error_to_sigma_disparity": m_a / m_sd,
-           "share_within_sigma": within / n, "share_within_sigma_disparity": within_d / n}
-    if true_z is not None:
-        scales = []
-        o = 0
-        for ei, tz in zip(errs, true_z, strict=True):
-            if not len(tz):
-                continue
-            u = ei + tz
-            sc = float(np.median(u / tz, overwrite_input=True))
-            scales.append(sc)
-            # |(e + z) / scale − z| into the buffer
-            np.divide(u, sc, out=u)
-            np.subtract(u, tz, out=u)
-            np.abs(u, out=a[o:o + len(u)])
-            o += len(u)
-        out["pair_scale_error_median_abs"] = float(np.median(np.abs(np.array(scales) - 1.0)))
-        out["diagnostic_ratio_to_sigma_disparity_pair_scale_removed"] = float(
-            np.median(a[:o], overwrite_input=True) / m_sd)
-    return out
-
-
 # --- the run -----------------------------------------------------------------------------
 def export_layer_with_data(layers: list[Dem], k: int) -> int | None:
     """The layer written as cloud.ply: ``k`` (map.export_layer, −1 = finest) when it has an
@@ -228,47 +164,6 @@ def write_empty_ply(path: str | Path) -> None:
     atomic_write_text(path, "ply\nformat ascii 1.0\ncomment lorna_geo: the map has no observed "
                       "cell\nelement vertex 0\nproperty double x\nproperty double y\n"
                       "property double z\nproperty double sigma\nend_header\n")
-
-
-def _dense_figures(ds: Dataset, clouds: list[tuple[int, Any]], plans: list[Any],
-                   timer: StageTimer) -> dict[str, Any]:
-    """The dense clouds' figures for the report: the σ_z medians of the sfm summary and,
-    with true depth, the depth error (:func:`_depth_stats`); ``clouds``: (keyframe index,
-    DenseResult) of the SfM, ``plans``: its pair plans. Reads the clouds, changes nothing."""
-    from lorna_geo.sfm.dense import true_depth_at
-
-    out: dict[str, Any] = {}
-    with timer("dense_figures"):
-        if not clouds:
-            return out
-        buf = np.empty(sum(len(d.sigma_z) for _, d in clouds))  # one buffer for both medians
-        sigma_medians = (_median_of([d.sigma_z for _, d in clouds], buf),
-                         _median_of([d.sigma_z_disparity for _, d in clouds], buf))
-        del buf
-        out["median_sigma_z_m"], out["median_sigma_z_disparity_m"] = sigma_medians
-        if not ds.has_true_depth:
-            return out
-        errs, sig, sig_d, tzs = [], [], [], []
-        every_point = True  # then the σ medians are the sfm summary's
-        for idx, d in clouds:
-            plan = next(p for p in plans if p.index == idx)
-            ref = idx if d.ref == 0 else plan.pair_index
-            # one lookup of the truth for the errors and both σ_z (with / without pose)
-            tz, ok = true_depth_at(d, ds.camera, ds.load_depth(ref, true=True))
-            if ok.all():  # the usual case: no gathers over the pair's ~1 M points
-                errs.append(d.points_cam[:, 2] - tz)
-                tzs.append(tz)
-                sig.append(d.sigma_z)
-                sig_d.append(d.sigma_z_disparity)
-            else:
-                every_point = False
-                errs.append(d.points_cam[ok, 2] - tz[ok])
-                tzs.append(tz[ok])
-                sig.append(d.sigma_z[ok])
-                sig_d.append(d.sigma_z_disparity[ok])
-        out["depth_error"] = _depth_stats(errs, sig, sig_d, tzs,
-                                          sigma_medians if every_point else None)
-    return out
 
 
 def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
