@@ -5,6 +5,8 @@ beside the map and the detection."""
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -16,11 +18,46 @@ from lorna_geo.dataset.contract import Dataset
 F64 = NDArray[np.float64]
 
 
-def _median_of(parts: list[F64], buf: F64 | None = None) -> float:
-    """np.median of the concatenated ``parts``, through ``buf`` (a float64 array of their
-    total size, overwritten) when given: one copy of the data, partitioned in place."""
-    a = np.concatenate(parts, out=buf) if buf is not None else np.concatenate(parts)
-    return float(np.median(a, overwrite_input=True))
+# below this many values a median is np.median's (the bracket's sample would be most of them)
+_BRACKET_SAMPLE = 1 << 16
+
+
+def median_of_parts(parts: Sequence[F64]) -> float:
+    """``float(np.median(np.concatenate(parts)))`` of 1-D float arrays, without the copy
+    and the partition of all of them: a sorted sample (every k-th value, ~65 k) brackets
+    the middle ranks, one pass per part counts the values below the bracket and takes out
+    those inside it (~1 % of them), and only those are partitioned. The two middle values
+    are the same order statistics np.median finds and are averaged the way it averages
+    them (np.mean of the pair), so the result is its, bit for bit. When the sample misled
+    (the middle fell outside the bracket) or a value is NaN, it is np.median's own.
+    A ×2 flight's ~8 M σ or errors: ~35 ms against ~125 ms (copy and introselect)."""
+    n = sum(int(p.size) for p in parts)
+    if n < 4 * _BRACKET_SAMPLE:
+        return float(np.median(np.concatenate(parts)))
+    lo_k, hi_k = (n - 1) // 2, n // 2  # the middle ranks (equal for odd n)
+    step = n // _BRACKET_SAMPLE
+    sample = np.sort(np.concatenate([p[::step] for p in parts]))
+    m = sample.size
+    # ±4√m sample ranks: ~8 standard deviations of the middle's rank in a random sample
+    c, d = int(m * (lo_k + 0.5) / n), 4 * math.isqrt(m) + 16
+    lo, hi = sample[max(c - d, 0)], sample[min(c + d, m - 1)]
+    below, inside = 0, []
+    if lo <= hi:  # (NaN in the sample: not)
+        for p in parts:
+            ge, le = p >= lo, p <= hi
+            n_ge, n_le = int(np.count_nonzero(ge)), int(np.count_nonzero(le))
+            np.logical_and(ge, le, out=ge)
+            inside.append(p[ge])
+            if n_ge + n_le - inside[-1].size != p.size:  # a value neither ≥ lo nor ≤ hi: NaN
+                break
+            below += p.size - n_ge
+        else:
+            mid = np.concatenate(inside)
+            a, b = lo_k - below, hi_k - below
+            if a >= 0 and b < mid.size:
+                mid.partition([a, b] if a != b else a)
+                return float(np.mean(mid[a:b + 1]))
+    return float(np.median(np.concatenate(parts)))
 
 
 def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64],
@@ -35,8 +72,8 @@ def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64],
     of a pair's baseline comes from the drifting priors). ``sigma_medians``: the medians
     of the concatenated ``sig`` and ``sig_d`` when the caller has them already.
 
-    A ×2 flight has ~15 M points: the figures are those of the concatenated arrays, but
-    each median is taken once, in place, and one buffer holds |error| and then the
+    A ×2 flight has ~8 M points: the figures are those of the concatenated arrays, but
+    the medians are :func:`median_of_parts`' and one buffer holds |error| and then the
     diagnostic's errors (every fresh array of that size costs as much as a median)."""
     if not errs:
         return {}
@@ -51,9 +88,9 @@ def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64],
         within += int(np.count_nonzero(ai <= s_i))
         within_d += int(np.count_nonzero(ai <= sd_i))
         o += len(s_i)
-    m_a = float(np.median(a, overwrite_input=True))  # a's order is spent from here
+    m_a = median_of_parts([a])
     if sigma_medians is None:
-        m_s, m_sd = _median_of(sig, a), _median_of(sig_d, a)
+        m_s, m_sd = median_of_parts(sig), median_of_parts(sig_d)
     else:
         m_s, m_sd = sigma_medians
     out = {"n_points": n, "median_abs_error_m": m_a, "mean_error_m": mean_e,
@@ -64,11 +101,12 @@ def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64],
     if true_z is not None:
         scales = []
         o = 0
+        ratio = np.empty(max(len(tz) for tz in true_z))  # (e + z) / z, pair after pair
         for ei, tz in zip(errs, true_z, strict=True):
             if not len(tz):
                 continue
             u = ei + tz
-            sc = float(np.median(u / tz, overwrite_input=True))
+            sc = median_of_parts([np.divide(u, tz, out=ratio[:len(tz)])])
             scales.append(sc)
             # |(e + z) / scale − z| into the buffer
             np.divide(u, sc, out=u)
@@ -77,7 +115,7 @@ def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64],
             o += len(u)
         out["pair_scale_error_median_abs"] = float(np.median(np.abs(np.array(scales) - 1.0)))
         out["diagnostic_ratio_to_sigma_disparity_pair_scale_removed"] = float(
-            np.median(a[:o], overwrite_input=True) / m_sd)
+            median_of_parts([a[:o]]) / m_sd)
     return out
 
 
@@ -92,10 +130,8 @@ def _dense_figures(ds: Dataset, clouds: list[tuple[int, Any]], plans: list[Any],
     with timer("dense_figures"):
         if not clouds:
             return out
-        buf = np.empty(sum(len(d.sigma_z) for _, d in clouds))  # one buffer for both medians
-        sigma_medians = (_median_of([d.sigma_z for _, d in clouds], buf),
-                         _median_of([d.sigma_z_disparity for _, d in clouds], buf))
-        del buf
+        sigma_medians = (median_of_parts([d.sigma_z for _, d in clouds]),
+                         median_of_parts([d.sigma_z_disparity for _, d in clouds]))
         out["median_sigma_z_m"], out["median_sigma_z_disparity_m"] = sigma_medians
         if not ds.has_true_depth:
             return out

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from lorna_geo.core.camera import Camera
+from lorna_geo.pipeline.depth_figures import median_of_parts
 from lorna_geo.pipeline.reconstruct import _depth_stats
 from lorna_geo.sfm.dense import _valid_points, true_depth_at
 from lorna_geo.sfm.multiview import _sweep_costs
@@ -142,7 +143,7 @@ def _depth_stats_ref(errs, sig, sig_d, true_z):  # noqa: ANN001, ANN202
     return out
 
 
-@pytest.mark.parametrize("sizes", [[1001, 2000, 0, 777], [4, 5], [1]])
+@pytest.mark.parametrize("sizes", [[1001, 2000, 0, 777], [4, 5], [1], [300_001, 0, 250_000]])
 def test_depth_stats_equal_the_direct_figures(sizes: list[int]) -> None:
     rng = np.random.default_rng(11)
     tz = [rng.uniform(28, 32, n) for n in sizes]
@@ -161,6 +162,45 @@ def test_depth_stats_equal_the_direct_figures(sizes: list[int]) -> None:
     known = (ref["median_sigma_z_m"], ref["median_sigma_z_disparity_m"])
     assert _depth_stats(errs, sig, sig_d, tz, known) == ref
     assert _depth_stats([], [], [], []) == {}
+
+
+def _parts(rng: np.random.Generator, kind: str) -> list[np.ndarray]:
+    if kind == "normal-odd":
+        return [rng.normal(0.1, 0.05, 400_001), np.empty(0), rng.normal(0.3, 0.1, 150_000)]
+    if kind == "normal-even":
+        return [np.abs(rng.normal(0, 1, 300_000)), np.sort(rng.normal(0, 1, 300_000))]
+    if kind == "ties":  # few distinct values: the bracket is one value wide
+        return [rng.integers(0, 7, 500_000).astype(float), rng.integers(3, 5, 100_001).astype(float)]
+    if kind == "infinite":
+        a = rng.normal(0, 1, 600_000)
+        a[::5] = np.inf
+        a[1::7] = -np.inf
+        return [a]
+    if kind == "nan":
+        a = rng.normal(0, 1, 600_000)
+        a[12345] = np.nan
+        return [a[:300_000], a[300_000:]]
+    # "misleading": every value the strided sample reads is far above the rest
+    a = rng.normal(0, 1, 800_000)
+    a[:: 800_000 // (1 << 16)] = 1e9
+    return [a]
+
+
+@pytest.mark.parametrize("kind", ["normal-odd", "normal-even", "ties", "infinite", "nan",
+                                  "misleading"])
+def test_median_of_parts_is_np_median_of_the_concatenation(kind: str) -> None:
+    rng = np.random.default_rng(7)
+    parts = _parts(rng, kind)
+    copies = [p.copy() for p in parts]
+    with np.errstate(invalid="ignore"):
+        want = float(np.median(np.concatenate(parts)))
+    got = median_of_parts(parts)
+    assert got == want or (np.isnan(want) and np.isnan(got))
+    assert all(np.array_equal(p, c, equal_nan=True) for p, c in zip(parts, copies, strict=True))
+    # small inputs (np.median's own path) and a single value
+    assert median_of_parts([parts[0][:1001], parts[-1][:10]]) == float(
+        np.median(np.concatenate([parts[0][:1001], parts[-1][:10]]))) or kind == "nan"
+    assert median_of_parts([np.array([2.5])]) == 2.5
 
 
 # --- the truth at each dense point ---------------------------------------------------------
