@@ -345,7 +345,19 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     ``profile``: "auto" (default) picks the resolution-aware settings for the dataset's
     camera and altitude, keeping every knob the config sets (a value other than the
     default, or a dotted key in ``pinned``); "fast": the config as given.
-    Returns the report (also written as report.json / report.md)."""
+    Returns the report (also written as report.json / report.md).
+
+    numpy's huge-page advice is off meanwhile (:mod:`lorna_geo.pipeline.hugepages`: the
+    kernel's share of an auto run's CPU went from a fifth to a twentieth)."""
+    from lorna_geo.pipeline.hugepages import numpy_hugepages_off
+
+    with numpy_hugepages_off():
+        return _reconstruct(dataset, out, config, lander, progress, profile, pinned)
+
+
+def _reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaConfig | None,
+                 lander: Lander | str, progress: ProgressFn, profile: str,
+                 pinned: Collection[str]) -> dict[str, Any]:
     from lorna_geo.lsd.detect import detect_sites
     from lorna_geo.lsd.output import write_detection
     from lorna_geo.lsd.scoring import site_precision
