@@ -158,6 +158,23 @@ def export_layer_with_data(layers: list[Dem], k: int) -> int | None:
     return next((i for i in range(n - 1, -1, -1) if has_data(i)), None)
 
 
+def _write_map_files(run: Path, m: Any, layers: list[Dem], export_layer: int,
+                     timer: StageTimer) -> int | None:
+    """``dem_layer{k}.npz`` of every layer and ``cloud.ply`` of
+    :func:`export_layer_with_data` (an empty PLY without observed cells) into ``run``;
+    returns the exported layer."""
+    from lorna_geo.map import open3d_io
+
+    with timer("write_map"):
+        m.write_layers(run)
+        k_cloud = export_layer_with_data(layers, export_layer)
+        if k_cloud is None:
+            write_empty_ply(run / "cloud.ply")
+        else:
+            open3d_io.write_cloud_ply(run / "cloud.ply", m.export_cloud(k_cloud))
+    return k_cloud
+
+
 def write_empty_ply(path: str | Path) -> None:
     """A valid PLY with no vertices (Open3D refuses to write an empty cloud): the run
     folder keeps the same files whatever the flight saw."""
@@ -361,7 +378,6 @@ def _reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCo
     from lorna_geo.lsd.detect import detect_sites
     from lorna_geo.lsd.output import write_detection
     from lorna_geo.lsd.scoring import site_precision
-    from lorna_geo.map import open3d_io
     from lorna_geo.map.fuse import dem_error
     from lorna_geo.map.multires import MultiResMap
 
@@ -444,31 +460,28 @@ def _reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCo
     report["map"] = {"n_layers": m.n_layers, "resolutions_m": list(m.resolutions),
                      "extent_m": m.extent_m, "observed_cells": list(m.n_observed()),
                      "points": fused}
-    with timer("write_map"):
-        m.write_layers(run)
-        k_cloud = export_layer_with_data(layers, cfg.map.export_layer)
-        if k_cloud is None:
-            write_empty_ply(run / "cloud.ply")
-        else:
-            open3d_io.write_cloud_ply(run / "cloud.ply", m.export_cloud(k_cloud))
-    report["map"]["cloud_layer"] = k_cloud
+    # --- landing sites (the map's files written beside them) -------------------------
+    # The detection reads the layers, not the files: the npz compression and the PLY
+    # (zlib and Open3D release the GIL) run while the multi-view check sweeps.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="reconstruct-map-files") as files:
+        map_files = files.submit(_write_map_files, run, m, layers, cfg.map.export_layer, timer)
+        alt = float(np.median(cams[:, 2]))
+        mv_check = None
+        if cfg.sfm.multiview.enabled and kf_images and refined:
+            from lorna_geo.sfm.multiview import MultiViewSiteCheck
 
-    # --- landing sites -------------------------------------------------------------------
-    alt = float(np.median(cams[:, 2]))
-    mv_check = None
-    if cfg.sfm.multiview.enabled and kf_images and refined:
-        from lorna_geo.sfm.multiview import MultiViewSiteCheck
-
-        ks = sorted(refined)
-        mv_check = MultiViewSiteCheck([kf_images[k] for k in ks], [refined[k] for k in ks],
-                                      ds.camera, lander_obj, cfg.sfm.multiview)
-    gsd = _ground_pixel_at_detection(layers, alt, resolution.focal_px, resolution.ground_pixel_m)
-    with timer("detect"):
-        det = detect_sites(layers, lander_obj, cfg.lsd, altitude_m=alt,
-                           timestamp=float(ds.frames[-1].timestamp), verify=mv_check,
-                           ground_pixel_m=gsd)
-    with timer("write_sites"):
-        write_detection(run, det, layers[det.layer] if det.layer >= 0 else layers[-1])
+            ks = sorted(refined)
+            mv_check = MultiViewSiteCheck([kf_images[k] for k in ks], [refined[k] for k in ks],
+                                          ds.camera, lander_obj, cfg.sfm.multiview)
+        gsd = _ground_pixel_at_detection(layers, alt, resolution.focal_px,
+                                         resolution.ground_pixel_m)
+        with timer("detect"):
+            det = detect_sites(layers, lander_obj, cfg.lsd, altitude_m=alt,
+                               timestamp=float(ds.frames[-1].timestamp), verify=mv_check,
+                               ground_pixel_m=gsd)
+        with timer("write_sites"):
+            write_detection(run, det, layers[det.layer] if det.layer >= 0 else layers[-1])
+    report["map"]["cloud_layer"] = map_files.result()
     if ds.origin is not None:  # georeferenced outputs (DESIGN §4); skipped without 'geo'
         from lorna_geo.pipeline.georef import write_georeferenced
 
