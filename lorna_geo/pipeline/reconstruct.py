@@ -183,13 +183,36 @@ def write_empty_ply(path: str | Path) -> None:
                       "property double z\nproperty double sigma\nend_header\n")
 
 
+class _MapFeed:
+    """The run's map and its fusion counts, fused one cloud after the other; a monocular
+    flight's clouds go in as the dense pass makes them (:func:`_mono_clouds`), so the map
+    fuses a pair while the workers triangulate the next ones."""
+
+    def __init__(self, cfg: LornaConfig, centre: F64, cams: F64) -> None:
+        from lorna_geo.map.multires import MultiResMap
+
+        self.m = MultiResMap(cfg.map, center_xy=centre)
+        span = float(np.ptp(cams[:, :2], axis=0).max()) if len(cams) > 1 else 0.0
+        if span > self.m.extent_m:
+            log.warning("the flight spans %.0f m but the map window is %.0f m: the ends fall "
+                        "outside (raise map.size_m)", span, self.m.extent_m)
+        self.fused = {"accepted": 0, "rejected_invalid": 0, "rejected_gate": 0}
+
+    def __call__(self, c: PointCloud) -> None:
+        st = self.m.fuse(c, timestamp=c.timestamp or 0.0)
+        d = st.to_dict()
+        for key in self.fused:
+            self.fused[key] += int(d.get(key, 0))
+
+
 def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
-                 report: dict[str, Any]
+                 report: dict[str, Any], feed: _MapFeed | None = None
                  ) -> tuple[list[PointCloud], dict[int, F64], dict[int, F64],
                             dict[int, NDArray[np.uint8]], Future[dict[str, Any]]]:
     """Clouds, refined keyframe poses, their priors and the keyframes' grey images (all by
     frame index) of a monocular flight, and the clouds' figures being computed beside the
-    caller's next stages (:func:`_dense_figures`, for the report)."""
+    caller's next stages (:func:`_dense_figures`, for the report). ``feed``: gets each
+    cloud as soon as it is done (in the order of the returned list)."""
     from lorna_geo.sfm.pipeline import KeyframeSfM
 
     sfm = KeyframeSfM(ds.camera, cfg.sfm, dense_online=False, keep_history=True)
@@ -205,7 +228,8 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
                            "reproj_rmse_px": None if r.ba is None else r.ba.reproj_rmse_px})
         progress(k + 1, n, f"tracking {fr.image}")
     with timer("sfm_global_ba_and_dense"):
-        g = sfm.finalize(dense=True, progress=progress)
+        g = sfm.finalize(dense=True, progress=progress,
+                         on_cloud=None if feed is None else lambda _, d: feed(d.cloud))
     st = sfm.stats
     report["sfm"] = {
         "frames": st.n_frames, "skipped": st.n_skipped, "keyframes": st.n_keyframes,
@@ -379,7 +403,6 @@ def _reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCo
     from lorna_geo.lsd.output import write_detection
     from lorna_geo.lsd.scoring import site_precision
     from lorna_geo.map.fuse import dem_error
-    from lorna_geo.map.multires import MultiResMap
 
     cfg = config or LornaConfig()
     t_start = time.perf_counter()
@@ -414,14 +437,17 @@ def _reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCo
     refined: dict[int, F64] = {}
     kf_images: dict[int, NDArray[np.uint8]] = {}  # the SfM's keyframes (video-rate flights)
     figures: Future[dict[str, Any]] | None = None  # the dense clouds' figures (mono SfM)
+    feed: _MapFeed | None = None  # the map, when the SfM fuses into it (mono SfM)
     if ds.is_stereo:
         clouds = _stereo_clouds(ds, cfg, timer, progress, report)
     else:
         if photo is not None:
             clouds, refined, priors = photo.clouds(ds, cfg, timer, progress, report)
         else:
+            cams = np.array([f.wTc[:3, 3] for f in ds.frames])
+            feed = _MapFeed(cfg, cams[:, :2].mean(axis=0), cams)
             clouds, refined, priors, kf_images, figures = _mono_clouds(ds, cfg, timer, progress,
-                                                                       report)
+                                                                       report, feed)
         if refined:  # the keyframes' bundle-adjusted poses, for stages rerun on this folder
             write_frames_csv(run / "frames_refined.csv",
                              [Frame(ds.frames[k].image, ds.frames[k].timestamp, refined[k])
@@ -445,17 +471,11 @@ def _reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCo
             size = max(cfg.map.size_m, x_hi - x_lo, y_hi - y_lo)
             cfg = dataclasses.replace(cfg, map=dataclasses.replace(cfg.map, size_m=float(size)))
             prepare_run_dir(run, cfg)  # config.yaml: the window the map really has
-        m = MultiResMap(cfg.map, center_xy=centre)
-        span = float(np.ptp(cams[:, :2], axis=0).max()) if len(cams) > 1 else 0.0
-        if span > m.extent_m:
-            log.warning("the flight spans %.0f m but the map window is %.0f m: the ends fall "
-                        "outside (raise map.size_m)", span, m.extent_m)
-        fused = {"accepted": 0, "rejected_invalid": 0, "rejected_gate": 0}
-        for c in clouds:
-            st = m.fuse(c, timestamp=c.timestamp or 0.0)
-            d = st.to_dict()
-            for key in fused:
-                fused[key] += int(d.get(key, 0))
+        if feed is None:  # (a monocular flight's map has its clouds already)
+            feed = _MapFeed(cfg, centre, cams)
+            for c in clouds:
+                feed(c)
+        m, fused = feed.m, feed.fused
         layers = m.layer_dems()
     report["map"] = {"n_layers": m.n_layers, "resolutions_m": list(m.resolutions),
                      "extent_m": m.extent_m, "observed_cells": list(m.n_observed()),

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -37,10 +38,13 @@ def share_error(d: DenseResult, joint_cov: F64, wTc_a: F64, wTc_b: F64,
 
 def global_pass(camera: Camera, cfg: SfmConfig, ba_cfg: BAConfig, kfs: list[Keyframe],
                 pair_plans: list[PairPlan], priors: WindowPriors, outlier_rounds: int,
-                dense: bool = True, progress: ProgressFn = null_progress) -> GlobalResult:
+                dense: bool = True, progress: ProgressFn = null_progress,
+                on_cloud: Callable[[int, DenseResult], None] | None = None) -> GlobalResult:
     """Bundle-adjust the keyframes ``kfs`` (the run's, in order) together and, with
     ``dense``, make the dense cloud of every plan of ``pair_plans`` whose keyframes are
-    among them. ``outlier_rounds``: the solve's rounds of removing observations."""
+    among them. ``outlier_rounds``: the solve's rounds of removing observations.
+    ``on_cloud(index, result)``: called with each cloud as it is done (in plan order, on
+    the calling thread, the shared error set), while the workers make the next ones."""
     t0 = time.perf_counter()
     out = GlobalResult({k.index: k.wTc for k in kfs}, None)
     if len(kfs) < 2:
@@ -97,6 +101,8 @@ def global_pass(camera: Camera, cfg: SfmConfig, ba_cfg: BAConfig, kfs: list[Keyf
             else:
                 share_error(d, C, ba.wTc[i], ba.wTc[j], cfg.dense)
                 out.clouds.append((p.index, d))
+                if on_cloud is not None:
+                    on_cloud(p.index, d)
             progress(n + 1, len(plans), f"dense {p.index}-{p.pair_index}")
     out.seconds["dense"] = time.perf_counter() - td
     return out

@@ -28,6 +28,7 @@ import collections
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -38,7 +39,7 @@ from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.sfm import features
 from lorna_geo.sfm.ba import bundle_adjust, project_points, relative_pose_sigmas
 from lorna_geo.sfm.config import SfmConfig
-from lorna_geo.sfm.dense import DegeneratePairError, dense_pair
+from lorna_geo.sfm.dense import DegeneratePairError, DenseResult, dense_pair
 from lorna_geo.sfm.global_pass import global_pass, share_error
 from lorna_geo.sfm.priors import WindowPriors, range_observations
 from lorna_geo.sfm.records import FrameResult, GlobalResult, Keyframe, PairPlan, SfmStats
@@ -468,14 +469,17 @@ class KeyframeSfM:
         self._prev_uv, self._prev_ids = kf.uv, kf.ids
 
     # ------------------------------------------------------------------------------------
-    def finalize(self, dense: bool = True, progress: ProgressFn = null_progress) -> GlobalResult:
+    def finalize(self, dense: bool = True, progress: ProgressFn = null_progress,
+                 on_cloud: Callable[[int, DenseResult], None] | None = None) -> GlobalResult:
         """Bundle-adjust every keyframe of the run together (needs ``keep_history``) and,
         with ``dense``, make the dense cloud of every planned pair from those poses
         (``dense_online=False``: tracking only plans them). The longer span pins the scale
-        and heading of the whole flight better than any one buffer."""
+        and heading of the whole flight better than any one buffer. ``on_cloud(index,
+        result)``: each cloud as soon as it is done, in plan order (see
+        :func:`~lorna_geo.sfm.global_pass.global_pass`)."""
         out = global_pass(self.camera, self.cfg, self._ba_cfg, self.history, self.pair_plans,
                           self.priors, self._rounds(self.history[0].index) if self.history else 0,
-                          dense, progress)
+                          dense, progress, on_cloud)
         if out.ba is not None:
             self.stats.n_ranges = out.ba.n_ranges
         self.stats.n_clouds += len(out.clouds)

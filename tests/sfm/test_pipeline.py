@@ -45,7 +45,10 @@ def test_flight_ba_and_dense_accuracy(flight: dict, renderer: Renderer) -> None:
     assert sfm.stats.n_skipped == 0
     assert sfm.stats.n_keyframes >= 4
     assert all(r.ba is not None and r.ba.reproj_rmse_px < 0.5 for r in results[1:])
-    g = sfm.finalize()
+    seen: list[tuple] = []  # each cloud as it is done: plan order, its shared error set
+    g = sfm.finalize(on_cloud=lambda i, d: seen.append((i, d, d.cloud)))
+    assert [(i, id(d), id(d.cloud)) for i, d, _ in seen] == [(i, id(d), id(d.cloud)) for i, d in g.clouds]
+    assert all(c is d.cloud and c.sigma_common is not None for _, d, c in seen)
     true, pri = flight["true"], flight["priors"]
     ks = sorted(g.wTc)
     e_prior = [_disp_err(pri[i], pri[j], true[i], true[j]) for i, j in zip(ks[:-1], ks[1:], strict=True)]
