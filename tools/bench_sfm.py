@@ -1,5 +1,7 @@
 """Benchmark of the sfm stage (``lorna_geo.bench.sfm``); ``--accept`` runs the issue's
-accuracy flights (jezero at 30 m and 100 m with drifting priors, the stereo rig at 5 m)."""
+accuracy flights (jezero at 30 m and 100 m with drifting priors, the stereo rig at 5 m);
+``--profile-cost DATASET`` the issue's cost figure, reconstruct with profile auto against
+profile fast (:func:`lorna_geo.bench.sfm.profile_cost`)."""
 
 from __future__ import annotations
 
@@ -37,10 +39,18 @@ def main() -> int:
     p.add_argument("--mv-speed", metavar="DIR",
                    help="time the site detection with and without the multi-view check on "
                         "the 30 m runs of an --accept DIR for --seeds")
+    p.add_argument("--profile-cost", metavar="DATASET",
+                   help="time reconstruct of DATASET with profile auto against profile fast "
+                        "(interleaved in this process, medians of --repeats)")
+    p.add_argument("--repeats", type=int, default=5, help="rounds of --profile-cost")
+    p.add_argument("--out", default="runs/profile_cost",
+                   help="run folders of --profile-cost (OUT/fast, OUT/auto)")
     p.add_argument("--json", help="also write the figures to this file")
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(levelname).1s %(name)s: %(message)s")
-    if a.mv_retention:
+    if a.profile_cost:
+        res = sfm.profile_cost(a.profile_cost, a.out, a.repeats)
+    elif a.mv_retention:
         mvc = sfm.acceptance_config(40, 30.0, 500.0)[0].sfm.multiview
         per = {s: sfm.multiview_retention(Path(a.mv_retention) / f"run_30m_s{s}",
                                           Path(a.mv_retention) / f"jezero_30m_s{s}", mvc)

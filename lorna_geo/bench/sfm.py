@@ -189,7 +189,8 @@ def profile_cost(dataset_dir: str | Path, out_dir: str | Path, repeats: int = 5
     would otherwise land on whichever runs first); per-stage wall seconds of the median
     run. Also the kernel's part of the CPU (``*_sys_s_per_frame``: page faults of fresh
     arrays, which the auto profile's ~1 M-point pairs make by the gigabyte) and the ratio
-    of the fastest runs (``ratio_wall_min``: on a shared machine the least disturbed).
+    of the fastest runs (``ratio_wall_min``: on a shared machine the least disturbed), and
+    the machine's load averages at the start and the end.
     Run folders go to ``out_dir``/fast and ``out_dir``/auto."""
     from lorna_geo.config import LornaConfig
     from lorna_geo.dataset.contract import read_dataset
@@ -197,6 +198,7 @@ def profile_cost(dataset_dir: str | Path, out_dir: str | Path, repeats: int = 5
 
     n = len(read_dataset(dataset_dir).frames)
     out = Path(out_dir)
+    load0 = os.getloadavg()  # the figures of a shared machine say little without it
     wall: dict[str, list[float]] = {"fast": [], "auto": []}
     cpu: dict[str, list[float]] = {"fast": [], "auto": []}
     sys_s: dict[str, list[float]] = {"fast": [], "auto": []}
@@ -220,6 +222,8 @@ def profile_cost(dataset_dir: str | Path, out_dir: str | Path, repeats: int = 5
     res["ratio_cpu"] = res["auto_cpu_s_per_frame"] / res["fast_cpu_s_per_frame"]
     res["ratio_wall_min"] = min(wall["auto"]) / min(wall["fast"])
     res["target_ratio"] = 2.0
+    res["load_average"] = {"start": list(load0), "end": list(os.getloadavg()),
+                           "cpus": os.cpu_count()}
     res["runs"] = {"wall": wall, "cpu": cpu, "sys": sys_s}
     return res
 
