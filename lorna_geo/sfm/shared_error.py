@@ -48,9 +48,21 @@ def camera_height_sigma(pose_cov: ArrayLike, wTc: ArrayLike, xyz: ArrayLike) -> 
     M = A.T @ C @ A
     dx = X[:, 0] - T[0, 3]
     dy = X[:, 1] - T[1, 3]
-    var = ((M[0, 0] * dx + 2.0 * M[0, 1] * dy + 2.0 * M[0, 2]) * dx
-           + (M[1, 1] * dy + 2.0 * M[1, 2]) * dy + M[2, 2])
-    return np.sqrt(np.maximum(var, 0.0))
+    # var = (M00·dx + 2M01·dy + 2M02)·dx + (M11·dy + 2M12)·dy + M22: the same products and
+    # sums in the same order, in two arrays (each fresh one of a ×2 pair's ~1 M points is
+    # 8 MB more to fault in and write)
+    var = np.multiply(dx, M[0, 0])
+    t = np.multiply(dy, 2.0 * M[0, 1])
+    np.add(var, t, out=var)
+    np.add(var, 2.0 * M[0, 2], out=var)
+    np.multiply(var, dx, out=var)
+    np.multiply(dy, M[1, 1], out=t)
+    np.add(t, 2.0 * M[1, 2], out=t)
+    np.multiply(t, dy, out=t)
+    np.add(var, t, out=var)
+    np.add(var, M[2, 2], out=var)
+    np.maximum(var, 0.0, out=var)
+    return np.sqrt(var, out=var)
 
 
 def pair_shared_sigma(res: DenseResult, joint_cov: ArrayLike, wTc_a: ArrayLike,
@@ -68,14 +80,25 @@ def pair_shared_sigma(res: DenseResult, joint_cov: ArrayLike, wTc_a: ArrayLike,
     k = 6 * int(res.ref)
     wTc_ref = np.asarray(wTc_b if res.ref else wTc_a, dtype=float)
     z = np.asarray(res.depth, dtype=float)
-    rel2 = np.maximum(np.square(res.sigma_z) - np.square(res.sigma_z_disparity), 0.0) \
-        if relative else np.zeros_like(z)
+    if relative:  # max(σ_z² − σ_zd², 0), in place
+        rel2 = np.square(res.sigma_z)
+        np.subtract(rel2, np.square(res.sigma_z_disparity), out=rel2)
+        np.maximum(rel2, 0.0, out=rel2)
+    else:
+        rel2 = np.zeros_like(z)
     # a depth error δz moves the point along its ray by δz / z of the ray, so its height
     # by (R·p_cam)_z · δz / z
-    up = np.abs(res.points_cam @ wTc_ref[2, :3]) / z
+    up = res.points_cam @ wTc_ref[2, :3]
+    np.abs(up, out=up)
+    np.divide(up, z, out=up)
     cam = camera_height_sigma(C[k:k + 6, k:k + 6], wTc_ref, res.cloud.xyz)
     if z.size and log.isEnabledFor(logging.DEBUG):  # two medians of ~1 M points: not for free
         log.debug("pair shared height error: relative poses %.3f m, reference camera %.3f m "
                   "(medians over %d points)", float(np.median(np.sqrt(rel2) * up)),
                   float(np.median(cam)), z.size)
-    return np.sqrt(rel2 * up * up + cam * cam)
+    # sqrt(rel2·up·up + cam·cam), the same operations in place
+    np.multiply(rel2, up, out=rel2)
+    np.multiply(rel2, up, out=rel2)
+    np.multiply(cam, cam, out=cam)
+    np.add(rel2, cam, out=rel2)
+    return np.sqrt(rel2, out=rel2)

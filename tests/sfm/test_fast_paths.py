@@ -250,3 +250,51 @@ def test_true_depth_at_equals_the_projection_formulation(dist: tuple) -> None:
     tz_r, ok_r = _true_depth_at_ref(res, cam, td)
     assert np.array_equal(ok, ok_r) and np.array_equal(tz, tz_r, equal_nan=True)
     assert 0 < ok.sum() < len(p)
+
+
+# --- the shared error of a pair's points ---------------------------------------------------
+def _shared_ref(res, C, wTc_a, wTc_b, relative):  # noqa: ANN001, ANN202
+    k = 6 * int(res.ref)
+    T = np.asarray(wTc_b if res.ref else wTc_a, dtype=float)
+    R = T[:3, :3]
+    A = np.zeros((6, 3))
+    A[:3, 0] = -R[1, :]
+    A[:3, 1] = R[0, :]
+    A[3:, 2] = R[2, :]
+    M = A.T @ C[k:k + 6, k:k + 6] @ A
+    X = res.cloud.xyz
+    dx, dy = X[:, 0] - T[0, 3], X[:, 1] - T[1, 3]
+    var = ((M[0, 0] * dx + 2.0 * M[0, 1] * dy + 2.0 * M[0, 2]) * dx
+           + (M[1, 1] * dy + 2.0 * M[1, 2]) * dy + M[2, 2])
+    cam = np.sqrt(np.maximum(var, 0.0))
+    z = res.depth
+    rel2 = np.maximum(np.square(res.sigma_z) - np.square(res.sigma_z_disparity), 0.0) \
+        if relative else np.zeros_like(z)
+    up = np.abs(res.points_cam @ T[2, :3]) / z
+    return np.sqrt(rel2 * up * up + cam * cam)
+
+
+@pytest.mark.parametrize("relative", [True, False])
+@pytest.mark.parametrize("ref", [0, 1])
+def test_pair_shared_sigma_equals_the_direct_formulas(relative: bool, ref: int) -> None:
+    from lorna_geo.core.poses import nadir_wTc
+    from lorna_geo.sfm.shared_error import pair_shared_sigma
+
+    rng = np.random.default_rng(8 + ref)
+    n = 5000
+    wTc_a, wTc_b = nadir_wTc((0.0, 0.0, 30.0), 0.2), nadir_wTc((12.0, 1.0, 30.5), 0.25)
+    T = wTc_b if ref else wTc_a
+    p_cam = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-15, 15, n), rng.uniform(27, 33, n)])
+    xyz = p_cam @ T[:3, :3].T + T[:3, 3]
+    sd = p_cam[:, 2] ** 2 / (400.0 * 12.0) * 0.5
+    sz = np.hypot(sd, rng.uniform(0.0, 0.5, n))
+    sz[:50] = sd[:50] * 0.5  # σ_z under σ_zd: the relative part clips at 0
+    B = rng.normal(size=(12, 12))
+    C = B @ B.T * 1e-4
+    res = SimpleNamespace(ref=ref, depth=p_cam[:, 2].copy(), sigma_z=sz, sigma_z_disparity=sd,
+                          points_cam=p_cam, cloud=SimpleNamespace(xyz=xyz))
+    copies = [a.copy() for a in (sz, sd, p_cam, xyz)]
+    got = pair_shared_sigma(res, C, wTc_a, wTc_b, relative=relative)
+    assert np.array_equal(got, _shared_ref(res, C, wTc_a, wTc_b, relative))
+    assert all(np.array_equal(a, c) for a, c in zip((sz, sd, p_cam, xyz), copies, strict=True))
+    assert got.min() > 0 and np.ptp(got) > 0
