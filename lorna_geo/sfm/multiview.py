@@ -272,6 +272,9 @@ class MultiViewSiteCheck:
                  lander: Lander, cfg: MultiViewConfig | None = None) -> None:
         self.cfg = cfg or MultiViewConfig()
         self.images, self.wTcs, self.camera = images, list(wTcs), camera
+        # the sweep samples float32 images: converted once here, not per site and view
+        # (~30 sites x ~10-20 views of a flight's check)
+        self._images_f32 = [np.asarray(im, np.float32) for im in images]
         self.lander = lander
         self.limit_m = lander.max_roughness_m * self.cfg.retention
         self.checks: list[tuple[LandingSite, SiteCheck]] = []
@@ -290,7 +293,7 @@ class MultiViewSiteCheck:
         X, Y = np.meshgrid(x, y)
         base = dem.sample(X, Y)
         base[~np.isfinite(base)] = fallback_z
-        return height_field(self.images, self.wTcs, self.camera, x, y, base, self.cfg), x, y
+        return height_field(self._images_f32, self.wTcs, self.camera, x, y, base, self.cfg), x, y
 
     def on_layer(self, dem: Dem, xy: tuple[float, float], half_m: float, fallback_z: float
                  ) -> tuple[HeightField, F64, F64, F64]:
