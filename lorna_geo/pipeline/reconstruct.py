@@ -36,6 +36,7 @@ from lorna_geo.core.poses import inverse, relative_rotation_error_deg
 from lorna_geo.core.progress import ProgressFn, null_progress
 from lorna_geo.core.run import StageTimer, prepare_run_dir, write_report
 from lorna_geo.dataset.contract import Dataset, Frame, read_dataset, write_frames_csv
+from lorna_geo.pipeline.depth_figures import _dense_figures, _depth_stats
 
 log = logging.getLogger(__name__)
 
@@ -136,71 +137,6 @@ def _scenario_terrain(ds: Dataset) -> Any | None:
         return None
 
 
-def _median_of(parts: list[F64], buf: F64 | None = None) -> float:
-    """np.median of the concatenated ``parts``, through ``buf`` (a float64 array of their
-    total size, overwritten) when given: one copy of the data, partitioned in place."""
-    a = np.concatenate(parts, out=buf) if buf is not None else np.concatenate(parts)
-    return float(np.median(a, overwrite_input=True))
-
-
-def _depth_stats(errs: list[F64], sig: list[F64], sig_d: list[F64],
-                 true_z: list[F64] | None = None,
-                 sigma_medians: tuple[float, float] | None = None) -> dict[str, float]:
-    """Depth error of dense points against the true depth of their reference frame.
-
-    With ``true_z`` (each cloud's true depths, the same points as ``errs``) also a
-    DIAGNOSTIC that is not the issue's measure: the ratio to the eq. 5.3 σ_z after each
-    pair's common-mode scale (median estimated/true depth of the pair) is divided out —
-    how much of the error is the flight's scale, which images cannot observe (the scale
-    of a pair's baseline comes from the drifting priors). ``sigma_medians``: the medians
-    of the concatenated ``sig`` and ``sig_d`` when the caller has them already.
-
-    A ×2 flight has ~15 M points: the figures are those of the concatenated arrays, but
-    each median is taken once, in place, and one buffer holds |error| and then the
-    diagnostic's errors (every fresh array of that size costs as much as a median)."""
-    if not errs:
-        return {}
-    a = np.concatenate(errs)
-    n, mean_e = int(a.size), float(a.mean())
-    np.abs(a, out=a)
-    # shares within σ: counts per cloud (exact integers) over the total
-    within = within_d = 0
-    o = 0
-    for s_i, sd_i in zip(sig, sig_d, strict=True):
-        ai = a[o:o + len(s_i)]
-        within += int(np.count_nonzero(ai <= s_i))
-        within_d += int(np.count_nonzero(ai <= sd_i))
-        o += len(s_i)
-    m_a = float(np.median(a, overwrite_input=True))  # a's order is spent from here
-    if sigma_medians is None:
-        m_s, m_sd = _median_of(sig, a), _median_of(sig_d, a)
-    else:
-        m_s, m_sd = sigma_medians
-    out = {"n_points": n, "median_abs_error_m": m_a, "mean_error_m": mean_e,
-           "median_sigma_z_m": m_s, "median_sigma_z_disparity_m": m_sd,
-           "ratio_median_error_to_sigma": m_a / m_s,
-           "ratio_median_error_to_sigma_disparity": m_a / m_sd,
-           "share_within_sigma": within / n, "share_within_sigma_disparity": within_d / n}
-    if true_z is not None:
-        scales = []
-        o = 0
-        for ei, tz in zip(errs, true_z, strict=True):
-            if not len(tz):
-                continue
-            u = ei + tz
-            sc = float(np.median(u / tz, overwrite_input=True))
-            scales.append(sc)
-            # |(e + z) / scale − z| into the buffer
-            np.divide(u, sc, out=u)
-            np.subtract(u, tz, out=u)
-            np.abs(u, out=a[o:o + len(u)])
-            o += len(u)
-        out["pair_scale_error_median_abs"] = float(np.median(np.abs(np.array(scales) - 1.0)))
-        out["diagnostic_ratio_to_sigma_disparity_pair_scale_removed"] = float(
-            np.median(a[:o], overwrite_input=True) / m_sd)
-    return out
-
-
 # --- the run -----------------------------------------------------------------------------
 def export_layer_with_data(layers: list[Dem], k: int) -> int | None:
     """The layer written as cloud.ply: ``k`` (map.export_layer, −1 = finest) when it has an
@@ -222,6 +158,23 @@ def export_layer_with_data(layers: list[Dem], k: int) -> int | None:
     return next((i for i in range(n - 1, -1, -1) if has_data(i)), None)
 
 
+def _write_map_files(run: Path, m: Any, layers: list[Dem], export_layer: int,
+                     timer: StageTimer) -> int | None:
+    """``dem_layer{k}.npz`` of every layer and ``cloud.ply`` of
+    :func:`export_layer_with_data` (an empty PLY without observed cells) into ``run``;
+    returns the exported layer."""
+    from lorna_geo.map import open3d_io
+
+    with timer("write_map"):
+        m.write_layers(run)
+        k_cloud = export_layer_with_data(layers, export_layer)
+        if k_cloud is None:
+            write_empty_ply(run / "cloud.ply")
+        else:
+            open3d_io.write_cloud_ply(run / "cloud.ply", m.export_cloud(k_cloud))
+    return k_cloud
+
+
 def write_empty_ply(path: str | Path) -> None:
     """A valid PLY with no vertices (Open3D refuses to write an empty cloud): the run
     folder keeps the same files whatever the flight saw."""
@@ -230,54 +183,36 @@ def write_empty_ply(path: str | Path) -> None:
                       "property double z\nproperty double sigma\nend_header\n")
 
 
-def _dense_figures(ds: Dataset, clouds: list[tuple[int, Any]], plans: list[Any],
-                   timer: StageTimer) -> dict[str, Any]:
-    """The dense clouds' figures for the report: the σ_z medians of the sfm summary and,
-    with true depth, the depth error (:func:`_depth_stats`); ``clouds``: (keyframe index,
-    DenseResult) of the SfM, ``plans``: its pair plans. Reads the clouds, changes nothing."""
-    from lorna_geo.sfm.dense import true_depth_at
+class _MapFeed:
+    """The run's map and its fusion counts, fused one cloud after the other; a monocular
+    flight's clouds go in as the dense pass makes them (:func:`_mono_clouds`), so the map
+    fuses a pair while the workers triangulate the next ones."""
 
-    out: dict[str, Any] = {}
-    with timer("dense_figures"):
-        if not clouds:
-            return out
-        buf = np.empty(sum(len(d.sigma_z) for _, d in clouds))  # one buffer for both medians
-        sigma_medians = (_median_of([d.sigma_z for _, d in clouds], buf),
-                         _median_of([d.sigma_z_disparity for _, d in clouds], buf))
-        del buf
-        out["median_sigma_z_m"], out["median_sigma_z_disparity_m"] = sigma_medians
-        if not ds.has_true_depth:
-            return out
-        errs, sig, sig_d, tzs = [], [], [], []
-        every_point = True  # then the σ medians are the sfm summary's
-        for idx, d in clouds:
-            plan = next(p for p in plans if p.index == idx)
-            ref = idx if d.ref == 0 else plan.pair_index
-            # one lookup of the truth for the errors and both σ_z (with / without pose)
-            tz, ok = true_depth_at(d, ds.camera, ds.load_depth(ref, true=True))
-            if ok.all():  # the usual case: no gathers over the pair's ~1 M points
-                errs.append(d.points_cam[:, 2] - tz)
-                tzs.append(tz)
-                sig.append(d.sigma_z)
-                sig_d.append(d.sigma_z_disparity)
-            else:
-                every_point = False
-                errs.append(d.points_cam[ok, 2] - tz[ok])
-                tzs.append(tz[ok])
-                sig.append(d.sigma_z[ok])
-                sig_d.append(d.sigma_z_disparity[ok])
-        out["depth_error"] = _depth_stats(errs, sig, sig_d, tzs,
-                                          sigma_medians if every_point else None)
-    return out
+    def __init__(self, cfg: LornaConfig, centre: F64, cams: F64) -> None:
+        from lorna_geo.map.multires import MultiResMap
+
+        self.m = MultiResMap(cfg.map, center_xy=centre)
+        span = float(np.ptp(cams[:, :2], axis=0).max()) if len(cams) > 1 else 0.0
+        if span > self.m.extent_m:
+            log.warning("the flight spans %.0f m but the map window is %.0f m: the ends fall "
+                        "outside (raise map.size_m)", span, self.m.extent_m)
+        self.fused = {"accepted": 0, "rejected_invalid": 0, "rejected_gate": 0}
+
+    def __call__(self, c: PointCloud) -> None:
+        st = self.m.fuse(c, timestamp=c.timestamp or 0.0)
+        d = st.to_dict()
+        for key in self.fused:
+            self.fused[key] += int(d.get(key, 0))
 
 
 def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: ProgressFn,
-                 report: dict[str, Any]
+                 report: dict[str, Any], feed: _MapFeed | None = None
                  ) -> tuple[list[PointCloud], dict[int, F64], dict[int, F64],
                             dict[int, NDArray[np.uint8]], Future[dict[str, Any]]]:
     """Clouds, refined keyframe poses, their priors and the keyframes' grey images (all by
     frame index) of a monocular flight, and the clouds' figures being computed beside the
-    caller's next stages (:func:`_dense_figures`, for the report)."""
+    caller's next stages (:func:`_dense_figures`, for the report). ``feed``: gets each
+    cloud as soon as it is done (in the order of the returned list)."""
     from lorna_geo.sfm.pipeline import KeyframeSfM
 
     sfm = KeyframeSfM(ds.camera, cfg.sfm, dense_online=False, keep_history=True)
@@ -293,7 +228,8 @@ def _mono_clouds(ds: Dataset, cfg: LornaConfig, timer: StageTimer, progress: Pro
                            "reproj_rmse_px": None if r.ba is None else r.ba.reproj_rmse_px})
         progress(k + 1, n, f"tracking {fr.image}")
     with timer("sfm_global_ba_and_dense"):
-        g = sfm.finalize(dense=True, progress=progress)
+        g = sfm.finalize(dense=True, progress=progress,
+                         on_cloud=None if feed is None else lambda _, d: feed(d.cloud))
     st = sfm.stats
     report["sfm"] = {
         "frames": st.n_frames, "skipped": st.n_skipped, "keyframes": st.n_keyframes,
@@ -450,13 +386,23 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     ``profile``: "auto" (default) picks the resolution-aware settings for the dataset's
     camera and altitude, keeping every knob the config sets (a value other than the
     default, or a dotted key in ``pinned``); "fast": the config as given.
-    Returns the report (also written as report.json / report.md)."""
+    Returns the report (also written as report.json / report.md).
+
+    numpy's huge-page advice is off meanwhile (:mod:`lorna_geo.pipeline.hugepages`: the
+    kernel's share of an auto run's CPU went from a fifth to a twentieth)."""
+    from lorna_geo.pipeline.hugepages import numpy_hugepages_off
+
+    with numpy_hugepages_off():
+        return _reconstruct(dataset, out, config, lander, progress, profile, pinned)
+
+
+def _reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaConfig | None,
+                 lander: Lander | str, progress: ProgressFn, profile: str,
+                 pinned: Collection[str]) -> dict[str, Any]:
     from lorna_geo.lsd.detect import detect_sites
     from lorna_geo.lsd.output import write_detection
     from lorna_geo.lsd.scoring import site_precision
-    from lorna_geo.map import open3d_io
     from lorna_geo.map.fuse import dem_error
-    from lorna_geo.map.multires import MultiResMap
 
     cfg = config or LornaConfig()
     t_start = time.perf_counter()
@@ -499,14 +445,17 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
     refined: dict[int, F64] = {}
     kf_images: dict[int, NDArray[np.uint8]] = {}  # the SfM's keyframes (video-rate flights)
     figures: Future[dict[str, Any]] | None = None  # the dense clouds' figures (mono SfM)
+    feed: _MapFeed | None = None  # the map, when the SfM fuses into it (mono SfM)
     if ds.is_stereo:
         clouds = _stereo_clouds(ds, cfg, timer, progress, report)
     else:
         if photo is not None:
             clouds, refined, priors = photo.clouds(ds, cfg, timer, progress, report)
         else:
+            cams = np.array([f.wTc[:3, 3] for f in ds.frames])
+            feed = _MapFeed(cfg, cams[:, :2].mean(axis=0), cams)
             clouds, refined, priors, kf_images, figures = _mono_clouds(ds, cfg, timer, progress,
-                                                                       report)
+                                                                       report, feed)
         if refined:  # the keyframes' bundle-adjusted poses, for stages rerun on this folder
             write_frames_csv(run / "frames_refined.csv",
                              [Frame(ds.frames[k].image, ds.frames[k].timestamp, refined[k])
@@ -534,48 +483,39 @@ def reconstruct(dataset: str | Path | Dataset, out: str | Path, config: LornaCon
                 size = max(x_hi - x_lo, y_hi - y_lo) + 2.0 * cfg.map.finest_resolution_m
             cfg = dataclasses.replace(cfg, map=dataclasses.replace(cfg.map, size_m=float(size)))
             prepare_run_dir(run, cfg)  # config.yaml: the window the map really has
-        m = MultiResMap(cfg.map, center_xy=centre)
-        span = float(np.ptp(cams[:, :2], axis=0).max()) if len(cams) > 1 else 0.0
-        if span > m.extent_m:
-            log.warning("the flight spans %.0f m but the map window is %.0f m: the ends fall "
-                        "outside (raise map.size_m)", span, m.extent_m)
-        fused = {"accepted": 0, "rejected_invalid": 0, "rejected_gate": 0}
-        for c in clouds:
-            st = m.fuse(c, timestamp=c.timestamp or 0.0)
-            d = st.to_dict()
-            for key in fused:
-                fused[key] += int(d.get(key, 0))
+        if feed is None:  # (a monocular flight's map has its clouds already)
+            feed = _MapFeed(cfg, centre, cams)
+            for c in clouds:
+                feed(c)
+        m, fused = feed.m, feed.fused
         layers = m.layer_dems()
     report["map"] = {"n_layers": m.n_layers, "resolutions_m": list(m.resolutions),
                      "extent_m": m.extent_m, "observed_cells": list(m.n_observed()),
                      "points": fused}
-    with timer("write_map"):
-        m.write_layers(run)
-        k_cloud = export_layer_with_data(layers, cfg.map.export_layer)
-        if k_cloud is None:
-            write_empty_ply(run / "cloud.ply")
-        else:
-            open3d_io.write_cloud_ply(run / "cloud.ply", m.export_cloud(k_cloud))
-    report["map"]["cloud_layer"] = k_cloud
+    # --- landing sites (the map's files written beside them) -------------------------
+    # The detection reads the layers, not the files: the npz compression and the PLY
+    # (zlib and Open3D release the GIL) run while the multi-view check sweeps.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="reconstruct-map-files") as files:
+        map_files = files.submit(_write_map_files, run, m, layers, cfg.map.export_layer, timer)
+        alt = float(np.median(cams[:, 2]))
+        mv_check = None
+        if cfg.sfm.multiview.enabled and kf_images and refined:
+            from lorna_geo.sfm.multiview import MultiViewSiteCheck
 
-    # --- landing sites -------------------------------------------------------------------
-    alt = float(np.median(cams[:, 2]))
-    mv_check = None
-    if cfg.sfm.multiview.enabled and kf_images and refined:
-        from lorna_geo.sfm.multiview import MultiViewSiteCheck
-
-        ks = sorted(refined)
-        mv_check = MultiViewSiteCheck([kf_images[k] for k in ks], [refined[k] for k in ks],
-                                      ds.camera, lander_obj, cfg.sfm.multiview)
-    gsd = _ground_pixel_at_detection(layers, alt, resolution.focal_px, resolution.ground_pixel_m)
-    if oblique is not None and oblique.oblique:
-        gsd = resolution.ground_pixel_m  # tilted photos: camera height over f is not it
-    with timer("detect"):
-        det = detect_sites(layers, lander_obj, cfg.lsd, altitude_m=alt,
-                           timestamp=float(ds.frames[-1].timestamp), verify=mv_check,
-                           ground_pixel_m=gsd)
-    with timer("write_sites"):
-        write_detection(run, det, layers[det.layer] if det.layer >= 0 else layers[-1])
+            ks = sorted(refined)
+            mv_check = MultiViewSiteCheck([kf_images[k] for k in ks], [refined[k] for k in ks],
+                                          ds.camera, lander_obj, cfg.sfm.multiview)
+        gsd = _ground_pixel_at_detection(layers, alt, resolution.focal_px,
+                                         resolution.ground_pixel_m)
+        if oblique is not None and oblique.oblique:
+            gsd = resolution.ground_pixel_m  # tilted photos: camera height over f is not it
+        with timer("detect"):
+            det = detect_sites(layers, lander_obj, cfg.lsd, altitude_m=alt,
+                               timestamp=float(ds.frames[-1].timestamp), verify=mv_check,
+                               ground_pixel_m=gsd)
+        with timer("write_sites"):
+            write_detection(run, det, layers[det.layer] if det.layer >= 0 else layers[-1])
+    report["map"]["cloud_layer"] = map_files.result()
     if ds.origin is not None:  # georeferenced outputs (DESIGN §4); skipped without 'geo'
         from lorna_geo.pipeline.georef import write_georeferenced
 

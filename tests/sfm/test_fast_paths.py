@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from lorna_geo.core.camera import Camera
+from lorna_geo.pipeline.depth_figures import median_of_parts
 from lorna_geo.pipeline.reconstruct import _depth_stats
 from lorna_geo.sfm.dense import _valid_points, true_depth_at
 from lorna_geo.sfm.multiview import _sweep_costs
@@ -142,7 +143,7 @@ def _depth_stats_ref(errs, sig, sig_d, true_z):  # noqa: ANN001, ANN202
     return out
 
 
-@pytest.mark.parametrize("sizes", [[1001, 2000, 0, 777], [4, 5], [1]])
+@pytest.mark.parametrize("sizes", [[1001, 2000, 0, 777], [4, 5], [1], [300_001, 0, 250_000]])
 def test_depth_stats_equal_the_direct_figures(sizes: list[int]) -> None:
     rng = np.random.default_rng(11)
     tz = [rng.uniform(28, 32, n) for n in sizes]
@@ -161,6 +162,45 @@ def test_depth_stats_equal_the_direct_figures(sizes: list[int]) -> None:
     known = (ref["median_sigma_z_m"], ref["median_sigma_z_disparity_m"])
     assert _depth_stats(errs, sig, sig_d, tz, known) == ref
     assert _depth_stats([], [], [], []) == {}
+
+
+def _parts(rng: np.random.Generator, kind: str) -> list[np.ndarray]:
+    if kind == "normal-odd":
+        return [rng.normal(0.1, 0.05, 400_001), np.empty(0), rng.normal(0.3, 0.1, 150_000)]
+    if kind == "normal-even":
+        return [np.abs(rng.normal(0, 1, 300_000)), np.sort(rng.normal(0, 1, 300_000))]
+    if kind == "ties":  # few distinct values: the bracket is one value wide
+        return [rng.integers(0, 7, 500_000).astype(float), rng.integers(3, 5, 100_001).astype(float)]
+    if kind == "infinite":
+        a = rng.normal(0, 1, 600_000)
+        a[::5] = np.inf
+        a[1::7] = -np.inf
+        return [a]
+    if kind == "nan":
+        a = rng.normal(0, 1, 600_000)
+        a[12345] = np.nan
+        return [a[:300_000], a[300_000:]]
+    # "misleading": every value the strided sample reads is far above the rest
+    a = rng.normal(0, 1, 800_000)
+    a[:: 800_000 // (1 << 16)] = 1e9
+    return [a]
+
+
+@pytest.mark.parametrize("kind", ["normal-odd", "normal-even", "ties", "infinite", "nan",
+                                  "misleading"])
+def test_median_of_parts_is_np_median_of_the_concatenation(kind: str) -> None:
+    rng = np.random.default_rng(7)
+    parts = _parts(rng, kind)
+    copies = [p.copy() for p in parts]
+    with np.errstate(invalid="ignore"):
+        want = float(np.median(np.concatenate(parts)))
+    got = median_of_parts(parts)
+    assert got == want or (np.isnan(want) and np.isnan(got))
+    assert all(np.array_equal(p, c, equal_nan=True) for p, c in zip(parts, copies, strict=True))
+    # small inputs (np.median's own path) and a single value
+    assert median_of_parts([parts[0][:1001], parts[-1][:10]]) == float(
+        np.median(np.concatenate([parts[0][:1001], parts[-1][:10]]))) or kind == "nan"
+    assert median_of_parts([np.array([2.5])]) == 2.5
 
 
 # --- the truth at each dense point ---------------------------------------------------------
@@ -210,3 +250,51 @@ def test_true_depth_at_equals_the_projection_formulation(dist: tuple) -> None:
     tz_r, ok_r = _true_depth_at_ref(res, cam, td)
     assert np.array_equal(ok, ok_r) and np.array_equal(tz, tz_r, equal_nan=True)
     assert 0 < ok.sum() < len(p)
+
+
+# --- the shared error of a pair's points ---------------------------------------------------
+def _shared_ref(res, C, wTc_a, wTc_b, relative):  # noqa: ANN001, ANN202
+    k = 6 * int(res.ref)
+    T = np.asarray(wTc_b if res.ref else wTc_a, dtype=float)
+    R = T[:3, :3]
+    A = np.zeros((6, 3))
+    A[:3, 0] = -R[1, :]
+    A[:3, 1] = R[0, :]
+    A[3:, 2] = R[2, :]
+    M = A.T @ C[k:k + 6, k:k + 6] @ A
+    X = res.cloud.xyz
+    dx, dy = X[:, 0] - T[0, 3], X[:, 1] - T[1, 3]
+    var = ((M[0, 0] * dx + 2.0 * M[0, 1] * dy + 2.0 * M[0, 2]) * dx
+           + (M[1, 1] * dy + 2.0 * M[1, 2]) * dy + M[2, 2])
+    cam = np.sqrt(np.maximum(var, 0.0))
+    z = res.depth
+    rel2 = np.maximum(np.square(res.sigma_z) - np.square(res.sigma_z_disparity), 0.0) \
+        if relative else np.zeros_like(z)
+    up = np.abs(res.points_cam @ T[2, :3]) / z
+    return np.sqrt(rel2 * up * up + cam * cam)
+
+
+@pytest.mark.parametrize("relative", [True, False])
+@pytest.mark.parametrize("ref", [0, 1])
+def test_pair_shared_sigma_equals_the_direct_formulas(relative: bool, ref: int) -> None:
+    from lorna_geo.core.poses import nadir_wTc
+    from lorna_geo.sfm.shared_error import pair_shared_sigma
+
+    rng = np.random.default_rng(8 + ref)
+    n = 5000
+    wTc_a, wTc_b = nadir_wTc((0.0, 0.0, 30.0), 0.2), nadir_wTc((12.0, 1.0, 30.5), 0.25)
+    T = wTc_b if ref else wTc_a
+    p_cam = np.column_stack([rng.uniform(-20, 20, n), rng.uniform(-15, 15, n), rng.uniform(27, 33, n)])
+    xyz = p_cam @ T[:3, :3].T + T[:3, 3]
+    sd = p_cam[:, 2] ** 2 / (400.0 * 12.0) * 0.5
+    sz = np.hypot(sd, rng.uniform(0.0, 0.5, n))
+    sz[:50] = sd[:50] * 0.5  # σ_z under σ_zd: the relative part clips at 0
+    B = rng.normal(size=(12, 12))
+    C = B @ B.T * 1e-4
+    res = SimpleNamespace(ref=ref, depth=p_cam[:, 2].copy(), sigma_z=sz, sigma_z_disparity=sd,
+                          points_cam=p_cam, cloud=SimpleNamespace(xyz=xyz))
+    copies = [a.copy() for a in (sz, sd, p_cam, xyz)]
+    got = pair_shared_sigma(res, C, wTc_a, wTc_b, relative=relative)
+    assert np.array_equal(got, _shared_ref(res, C, wTc_a, wTc_b, relative))
+    assert all(np.array_equal(a, c) for a, c in zip((sz, sd, p_cam, xyz), copies, strict=True))
+    assert got.min() > 0 and np.ptp(got) > 0
