@@ -53,11 +53,18 @@ def _depths_in_view(camera: Any, wTc: np.ndarray, points: np.ndarray | None,
     image of the camera at ``wTc``; None when fewer than ``min_points`` do."""
     if points is None:
         return None
+    pc, inside = _in_view(camera, wTc, points)
+    d = pc[inside, 2]
+    return d if len(d) >= min_points else None
+
+
+def _in_view(camera: Any, wTc: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The ``points`` (N, 3) in the camera frame at ``wTc`` and which project into its
+    image."""
     pc = (points - wTc[:3, 3]) @ wTc[:3, :3]  # camera frame: Rᵀ(p − t)
     uv = camera.project(pc)  # NaN behind the camera: the comparisons below are False
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < camera.height)
-    d = pc[inside, 2]
-    return d if len(d) >= min_points else None
+    return pc, inside
 
 
 # A dense point this far below the sparse points' ground (a share of its depth, at least
@@ -111,14 +118,8 @@ def _shared_share(camera: Any, A: np.ndarray, B: np.ndarray, points: np.ndarray 
     points: the band and axis checks decide alone)."""
     if points is None:
         return 1.0
-
-    def inside(T: np.ndarray) -> np.ndarray:
-        uv = camera.project((points - T[:3, 3]) @ T[:3, :3])
-        return ((uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0)
-                & (uv[:, 1] < camera.height))
-
-    a = inside(A)
-    return float((a & inside(B)).sum() / max(int(a.sum()), 1))
+    a, b = _in_view(camera, A, points)[1], _in_view(camera, B, points)[1]
+    return float((a & b).sum() / max(int(a.sum()), 1))
 
 
 def _partner(camera: Any, names: list[str], wTc: dict[str, np.ndarray], k: int,

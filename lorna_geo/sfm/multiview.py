@@ -144,6 +144,25 @@ def _sweep_costs(imgs: Sequence[F32], camera: Camera, pc0: F32, rz: F32, offsets
     return cost
 
 
+def least_cost(cost: NDArray[np.floating], min_contrast: float
+               ) -> tuple[NDArray[np.intp], NDArray[np.bool_], NDArray[np.bool_], NDArray[np.float64]]:
+    """Per cell of a sweep's cost volume (S, H, W): the step of least cost, whether it is
+    resolved (below ``min_contrast`` × the cell's mean cost), whether it lies inside the
+    span with a convex neighbourhood, and the sub-step from the parabola through it and
+    its two neighbours (0 where not inside)."""
+    S, H, W = cost.shape
+    best = np.argmin(cost, axis=0)
+    ii, jj = np.indices((H, W))
+    cmin = cost[best, ii, jj]
+    resolved = cmin < min_contrast * cost.mean(axis=0)
+    b0, b2 = np.clip(best - 1, 0, S - 1), np.clip(best + 1, 0, S - 1)
+    c0, c2 = cost[b0, ii, jj].astype(np.float64), cost[b2, ii, jj].astype(np.float64)
+    den = c0 - 2 * cmin + c2
+    inner = (best > 0) & (best < S - 1) & (den > 0)
+    frac = np.where(inner, 0.5 * (c0 - c2) / np.where(inner, den, 1.0), 0.0)
+    return best, resolved, inner, frac
+
+
 def height_field(images: Sequence[NDArray], wTcs: Sequence[F64], camera: Camera,
                  x: F64, y: F64, base: F64, cfg: MultiViewConfig | None = None) -> HeightField:
     """Heights of the ground cells (x[j], y[i]) that make the views agree.
@@ -228,16 +247,7 @@ def height_field(images: Sequence[NDArray], wTcs: Sequence[F64], camera: Camera,
     pc0 = np.stack([cam_points(k, base, shifts[k]).astype(np.float32) for k in range(nv)])
     rz = np.stack([cTws[k][:3, 2].astype(np.float32) for k in range(nv)])
     cost = _sweep_costs(imgs, camera, pc0, rz, offsets, (H, W), win)
-    best = np.argmin(cost, axis=0)
-    ii, jj = np.indices((H, W))
-    cmin = cost[best, ii, jj]
-    resolved = cmin < cfg.min_contrast * cost.mean(axis=0)
-    # sub-step: parabola through the least cost and its two neighbours
-    b0, b2 = np.clip(best - 1, 0, len(offsets) - 1), np.clip(best + 1, 0, len(offsets) - 1)
-    c0, c2 = cost[b0, ii, jj].astype(np.float64), cost[b2, ii, jj].astype(np.float64)
-    den = c0 - 2 * cmin + c2
-    inner = (best > 0) & (best < len(offsets) - 1) & (den > 0)
-    frac = np.where(inner, 0.5 * (c0 - c2) / np.where(inner, den, 1.0), 0.0)
+    best, resolved, _, frac = least_cost(cost, cfg.min_contrast)
     z = base + offsets[best] + np.clip(frac, -0.5, 0.5) * step
     z = np.where(resolved, z, base)
     if cfg.median_cells > 1:

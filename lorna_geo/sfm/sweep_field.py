@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from lorna_geo.core.camera import Camera
-from lorna_geo.sfm.multiview import HeightField, views_seeing
+from lorna_geo.sfm.multiview import HeightField, least_cost, views_seeing
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -159,17 +159,9 @@ def tile_height_field(pyr: ViewPyramid, wTcs: Sequence[F64], camera: Camera, x: 
         s1 = samples.sum(axis=0)
         s2 = (samples * samples).sum(axis=0)
         cost[d] = _box((s2 - s1 * s1 / nv) / nv, win)
-    best = np.argmin(cost, axis=0)
-    ii, jj = np.indices((H, W))
-    cmin = cost[best, ii, jj]
-    resolved = cmin < cfg.min_contrast * cost.mean(axis=0)
-    b0, b2 = np.clip(best - 1, 0, len(offsets) - 1), np.clip(best + 1, 0, len(offsets) - 1)
-    c0, c2 = cost[b0, ii, jj].astype(np.float64), cost[b2, ii, jj].astype(np.float64)
-    den = c0 - 2 * cmin + c2
-    inner = (best > 0) & (best < len(offsets) - 1) & (den > 0)
+    best, resolved, inner, frac = least_cost(cost, cfg.min_contrast)
     # a least cost at either end of the span: the surface lies outside it
     resolved &= inner
-    frac = np.where(inner, 0.5 * (c0 - c2) / np.where(inner, den, 1.0), 0.0)
     z = base + offsets[best] + np.clip(frac, -0.5, 0.5) * step
     z = np.where(resolved, z, base)
     if cfg.median_cells > 1:
